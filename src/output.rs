@@ -1,0 +1,158 @@
+//! Image files for people and for other tools: float32 FITS with the model in the
+//! header, and PNG pictures with an asinh stretch that shows faint dust.
+//! Every file is written atomically.
+
+use crate::atomic;
+use crate::render::Image;
+use anyhow::{Context, Result, bail};
+use fitsio::FitsFile;
+use fitsio::images::{ImageDescription, ImageType};
+use std::path::Path;
+
+/// A FITS header value, typed so that fitsio writes it as the right kind of card.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Card {
+    Real(f64),
+    Int(i64),
+    Text(String),
+}
+
+/// An ordered list of (keyword, value, comment) header cards.
+pub type Header = Vec<(String, Card, String)>;
+
+pub fn card(key: &str, value: Card, comment: &str) -> (String, Card, String) {
+    (key.to_string(), value, comment.to_string())
+}
+
+/// Output kinds chosen by file extension.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ImageFormat {
+    Fits,
+    Png,
+}
+
+impl ImageFormat {
+    pub fn from_path(path: &Path) -> Result<Self> {
+        let name = path.to_string_lossy().to_ascii_lowercase();
+        if name.ends_with(".fits") || name.ends_with(".fit") || name.ends_with(".fts") {
+            Ok(Self::Fits)
+        } else if name.ends_with(".png") {
+            Ok(Self::Png)
+        } else {
+            bail!(
+                "{}: unknown output format; use a name ending in .fits or .png",
+                path.display()
+            )
+        }
+    }
+}
+
+fn write_cards(f: &mut FitsFile, hdu: &fitsio::hdu::FitsHdu, header: &Header) -> Result<()> {
+    for (key, value, comment) in header {
+        let c = comment.as_str();
+        match value {
+            Card::Real(v) => hdu.write_key(f, key, (*v, c))?,
+            Card::Int(v) => hdu.write_key(f, key, (*v, c))?,
+            Card::Text(v) => hdu.write_key(f, key, (v.as_str(), c))?,
+        }
+    }
+    Ok(())
+}
+
+/// Writes a float32 image (or a cube of equal planes) as the primary HDU.
+pub fn write_fits(path: &Path, planes: &[&Image], header: &Header) -> Result<()> {
+    let first = planes.first().context("no image to write")?;
+    if planes
+        .iter()
+        .any(|p| (p.width, p.height) != (first.width, first.height))
+    {
+        bail!("planes of a FITS cube must share one size");
+    }
+    atomic::write_with(path, |tmp| {
+        let dims: Vec<usize> = if planes.len() == 1 {
+            vec![first.height, first.width]
+        } else {
+            vec![planes.len(), first.height, first.width]
+        };
+        let desc = ImageDescription {
+            data_type: ImageType::Float,
+            dimensions: &dims,
+        };
+        let mut f = FitsFile::create(tmp).with_custom_primary(&desc).open()?;
+        let hdu = f.primary_hdu()?;
+        let data: Vec<f32> = planes.iter().flat_map(|p| p.data.iter().copied()).collect();
+        hdu.write_image(&mut f, &data)?;
+        write_cards(&mut f, &hdu, header)?;
+        Ok(())
+    })
+    .with_context(|| format!("{}: cannot write FITS file", path.display()))
+}
+
+/// The asinh stretch of a PNG preview: `asinh(v / soft) / asinh(white / soft)` with
+/// white at the 99.9th percentile of the lit pixels and the softening at 2% of it,
+/// so faint dust stays visible next to the bright core.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Stretch {
+    pub white: f64,
+    pub soft: f64,
+}
+
+impl Stretch {
+    pub fn for_values<'a>(values: impl Iterator<Item = &'a f32>) -> Self {
+        let mut lit: Vec<f32> = values.copied().filter(|v| *v > 0.0).collect();
+        if lit.is_empty() {
+            return Self {
+                white: 1.0,
+                soft: 0.02,
+            };
+        }
+        let k = ((lit.len() - 1) as f64 * 0.999).round() as usize;
+        let (_, white, _) = lit.select_nth_unstable_by(k, f32::total_cmp);
+        let white = *white as f64;
+        Self {
+            white,
+            soft: white * 0.02,
+        }
+    }
+
+    pub fn apply(&self, v: f32) -> f64 {
+        let v = (v as f64).max(0.0);
+        ((v / self.soft).asinh() / (self.white / self.soft).asinh()).clamp(0.0, 1.0)
+    }
+}
+
+fn save_png(path: &Path, img: image::DynamicImage) -> Result<()> {
+    atomic::write_with(path, |tmp| {
+        img.save_with_format(tmp, image::ImageFormat::Png)?;
+        Ok(())
+    })
+    .with_context(|| format!("{}: cannot write PNG", path.display()))
+}
+
+/// A grey PNG, top row = the image's last row (FITS displays row 0 at the bottom).
+pub fn write_png(path: &Path, img: &Image) -> Result<()> {
+    let stretch = Stretch::for_values(img.data.iter());
+    let mut out = image::GrayImage::new(img.width as u32, img.height as u32);
+    for y in 0..img.height {
+        for x in 0..img.width {
+            let v = (stretch.apply(img.at(x, y)) * 255.0).round() as u8;
+            out.put_pixel(x as u32, (img.height - 1 - y) as u32, image::Luma([v]));
+        }
+    }
+    save_png(path, image::DynamicImage::ImageLuma8(out))
+}
+
+/// A colour PNG from three planes (red, green, blue) under one common stretch, so
+/// that colour ratios are kept.
+pub fn write_rgb_png(path: &Path, rgb: [&Image; 3]) -> Result<()> {
+    let (w, h) = (rgb[0].width, rgb[0].height);
+    let stretch = Stretch::for_values(rgb.iter().flat_map(|p| p.data.iter()));
+    let mut out = image::RgbImage::new(w as u32, h as u32);
+    for y in 0..h {
+        for x in 0..w {
+            let px = rgb.map(|p| (stretch.apply(p.at(x, y)) * 255.0).round() as u8);
+            out.put_pixel(x as u32, (h - 1 - y) as u32, image::Rgb(px));
+        }
+    }
+    save_png(path, image::DynamicImage::ImageRgb8(out))
+}

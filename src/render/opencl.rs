@@ -1,0 +1,244 @@
+//! OpenCL backend through `opencl3`. The kernels in `kernels/*.cl` are embedded in
+//! the binary and compiled at run time with the scene's build options (`Spec`);
+//! compiled programs are cached per option string for the life of the backend.
+
+use super::{Backend, CAMERA_PARAMS, Image, Plan, Precision, finish_image};
+use crate::scene::{Camera, Scene};
+use anyhow::{Context as _, Result, anyhow, bail};
+use opencl3::command_queue::CommandQueue;
+use opencl3::context::Context;
+use opencl3::device::{CL_DEVICE_TYPE_ALL, CL_DEVICE_TYPE_GPU, Device};
+use opencl3::kernel::{ExecuteKernel, Kernel};
+use opencl3::memory::{Buffer, CL_MEM_READ_ONLY, CL_MEM_READ_WRITE, CL_MEM_WRITE_ONLY};
+use opencl3::platform::get_platforms;
+use opencl3::program::Program;
+use opencl3::types::{CL_BLOCKING, cl_float};
+use std::collections::HashMap;
+use std::ptr;
+
+/// The kernel sources, in the order they are concatenated.
+pub const KERNEL_SOURCES: [(&str, &str); 3] = [
+    ("common.cl", include_str!("../../kernels/common.cl")),
+    ("illuminate.cl", include_str!("../../kernels/illuminate.cl")),
+    ("project.cl", include_str!("../../kernels/project.cl")),
+];
+
+/// The kernels as one program text. (opencl3 0.12's multi-source create passes the
+/// sources in a way PoCL 3.1 reads past, so they are joined here.)
+pub fn kernel_source() -> String {
+    KERNEL_SOURCES
+        .iter()
+        .map(|(name, text)| format!("/* ---- {name} ---- */\n{text}\n"))
+        .collect()
+}
+
+/// One OpenCL device as `nebula3d devices` lists it.
+#[derive(Debug, Clone)]
+pub struct DeviceInfo {
+    pub index: usize,
+    pub platform: String,
+    pub name: String,
+    pub kind: &'static str,
+    pub compute_units: u32,
+    pub fp64: bool,
+    pub version: String,
+}
+
+fn all_devices() -> Result<Vec<(DeviceInfo, Device)>> {
+    let platforms = get_platforms().map_err(|e| anyhow!("no OpenCL platform ({e})"))?;
+    let mut out = Vec::new();
+    for p in platforms {
+        let pname = p.name().unwrap_or_else(|_| "unknown platform".into());
+        let Ok(ids) = p.get_devices(CL_DEVICE_TYPE_ALL) else {
+            continue;
+        };
+        for id in ids {
+            let d = Device::new(id);
+            let ty = d.dev_type().unwrap_or(0);
+            let info = DeviceInfo {
+                index: out.len(),
+                platform: pname.clone(),
+                name: d.name().unwrap_or_else(|_| "unknown device".into()),
+                kind: if ty & CL_DEVICE_TYPE_GPU != 0 {
+                    "GPU"
+                } else if ty & opencl3::device::CL_DEVICE_TYPE_CPU != 0 {
+                    "CPU"
+                } else {
+                    "other"
+                },
+                compute_units: d.max_compute_units().unwrap_or(0),
+                fp64: d.double_fp_config().map(|c| c != 0).unwrap_or(false),
+                version: d.version().unwrap_or_default(),
+            };
+            out.push((info, d));
+        }
+    }
+    Ok(out)
+}
+
+/// Every OpenCL device on this machine, GPUs and CPUs alike.
+pub fn list_devices() -> Result<Vec<DeviceInfo>> {
+    Ok(all_devices()?.into_iter().map(|(i, _)| i).collect())
+}
+
+pub struct OpenClBackend {
+    info: DeviceInfo,
+    context: Context,
+    queue: CommandQueue,
+    double: bool,
+    programs: HashMap<String, Program>,
+}
+
+impl OpenClBackend {
+    /// Opens device `index` of `nebula3d devices`, or by default the first GPU, else
+    /// the first device of any kind.
+    pub fn new(index: Option<usize>, precision: Precision) -> Result<Self> {
+        let devices = all_devices()?;
+        if devices.is_empty() {
+            bail!("no OpenCL device found");
+        }
+        let (info, device) = match index {
+            Some(i) => devices.get(i).cloned().ok_or_else(|| {
+                anyhow!(
+                    "OpenCL device {i} does not exist ({} found; see `nebula3d devices`)",
+                    devices.len()
+                )
+            })?,
+            None => devices
+                .iter()
+                .find(|(i, _)| i.kind == "GPU")
+                .unwrap_or(&devices[0])
+                .clone(),
+        };
+        let double = precision == Precision::F64;
+        if double && !info.fp64 {
+            bail!("OpenCL device '{}' has no float64 support; use --precision f32", info.name);
+        }
+        let context = Context::from_device(&device)
+            .map_err(|e| anyhow!("cannot create an OpenCL context on '{}': {e}", info.name))?;
+        #[allow(deprecated)]
+        let queue = CommandQueue::create_default(&context, 0)
+            .map_err(|e| anyhow!("cannot create an OpenCL queue on '{}': {e}", info.name))?;
+        Ok(Self {
+            info,
+            context,
+            queue,
+            double,
+            programs: HashMap::new(),
+        })
+    }
+
+    pub fn info(&self) -> &DeviceInfo {
+        &self.info
+    }
+
+    fn kernel(&mut self, options: &str, name: &str) -> Result<Kernel> {
+        if !self.programs.contains_key(options) {
+            let program = Program::create_and_build_from_source(&self.context, &kernel_source(), options)
+                .map_err(|log| {
+                    anyhow!("OpenCL build failed on '{}' with options {options}: {log}", self.info.name)
+                })?;
+            self.programs.insert(options.to_string(), program);
+        }
+        Kernel::create(&self.programs[options], name)
+            .map_err(|e| anyhow!("OpenCL kernel '{name}': {e}"))
+    }
+
+    fn upload<T>(&self, data: &[T], flags: u64) -> Result<Buffer<T>> {
+        let mut buf = unsafe {
+            Buffer::<T>::create(&self.context, flags, data.len().max(1), ptr::null_mut())?
+        };
+        if !data.is_empty() {
+            unsafe { self.queue.enqueue_write_buffer(&mut buf, CL_BLOCKING, 0, data, &[])? };
+        }
+        Ok(buf)
+    }
+
+    fn alloc<T>(&self, len: usize, flags: u64) -> Result<Buffer<T>> {
+        Ok(unsafe { Buffer::<T>::create(&self.context, flags, len.max(1), ptr::null_mut())? })
+    }
+
+    /// Runs `illuminate` and, when `image` is set, `project`; returns the source (as
+    /// f64, only without `image`) and the unit-luminosity image.
+    fn run(&mut self, plan: &Plan, density: &[f32], image: bool) -> Result<(Vec<f64>, Vec<f64>)> {
+        if plan.spec.double != self.double {
+            bail!("internal: plan precision differs from the backend's");
+        }
+        let options = plan.spec.build_options();
+        let illuminate = self.kernel(&options, "illuminate")?;
+        let project = self.kernel(&options, "project")?;
+        let stars: Vec<f64> = plan.stars.iter().flatten().copied().collect();
+        let cam: [f64; CAMERA_PARAMS] = plan.camera_params();
+        let n = density.len();
+        let rho = self.upload(density, CL_MEM_READ_ONLY)?;
+        let (w, h) = (plan.camera.width, plan.camera.height);
+        let out = self.alloc::<cl_float>(w * h, CL_MEM_WRITE_ONLY)?;
+        let mut unit = vec![0.0f32; w * h];
+        macro_rules! go {
+            ($t:ty) => {{
+                let stars: Vec<$t> = stars.iter().map(|&v| v as $t).collect();
+                let cam: Vec<$t> = cam.iter().map(|&v| v as $t).collect();
+                let stars = self.upload(&stars, CL_MEM_READ_ONLY)?;
+                let cam = self.upload(&cam, CL_MEM_READ_ONLY)?;
+                let src = self.alloc::<$t>(n, CL_MEM_READ_WRITE)?;
+                unsafe {
+                    ExecuteKernel::new(&illuminate)
+                        .set_arg(&rho)
+                        .set_arg(&stars)
+                        .set_arg(&cam)
+                        .set_arg(&src)
+                        .set_global_work_size(n)
+                        .enqueue_nd_range(&self.queue)?;
+                    if image {
+                        ExecuteKernel::new(&project)
+                            .set_arg(&rho)
+                            .set_arg(&src)
+                            .set_arg(&cam)
+                            .set_arg(&out)
+                            .set_global_work_sizes(&[w, h])
+                            .enqueue_nd_range(&self.queue)?;
+                        self.queue
+                            .enqueue_read_buffer(&out, CL_BLOCKING, 0, &mut unit, &[])?;
+                    }
+                }
+                // A render needs only the image; the source is read back on request.
+                let mut host = vec![0 as $t; if image { 0 } else { n }];
+                if !image {
+                    unsafe {
+                        self.queue
+                            .enqueue_read_buffer(&src, CL_BLOCKING, 0, &mut host, &[])?;
+                    }
+                }
+                host.into_iter().map(|v| v as f64).collect::<Vec<f64>>()
+            }};
+        }
+        let src = if self.double { go!(f64) } else { go!(f32) };
+        self.queue.finish()?;
+        Ok((src, unit.into_iter().map(f64::from).collect()))
+    }
+}
+
+impl Backend for OpenClBackend {
+    fn describe(&self) -> String {
+        format!(
+            "OpenCL device {} '{}' ({}, {}, {})",
+            self.info.index,
+            self.info.name,
+            self.info.platform,
+            self.info.kind,
+            if self.double { "float64" } else { "float32" }
+        )
+    }
+
+    fn source(&mut self, plan: &Plan, density: &[f32]) -> Result<Vec<f64>> {
+        Ok(self.run(plan, density, false)?.0)
+    }
+
+    fn render(&mut self, scene: &Scene, camera: &Camera) -> Result<Image> {
+        let plan = Plan::new(scene, camera, self.double);
+        let (_, unit) = self
+            .run(&plan, &scene.volume.density, true)
+            .with_context(|| format!("rendering on {}", self.info.name))?;
+        finish_image(&plan, unit)
+    }
+}

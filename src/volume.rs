@@ -1,0 +1,352 @@
+//! The dust volume and its HDF5 file (MODEL.md, "The volume file").
+//!
+//! Layout: dataset `/density`, float32, shape `(nz, ny, nx)`, C order, chunked and
+//! compressed (shuffle, then deflate); the physics and provenance as root attributes.
+
+use crate::atomic;
+use crate::dust::Dust;
+use anyhow::{Context, Result, anyhow, bail};
+use glam::DVec3;
+use hdf5_metno as hdf5;
+use hdf5::types::VarLenUnicode;
+use ndarray::Array3;
+use std::path::Path;
+use std::str::FromStr;
+
+pub const AXIS_ORDER: &str = "z,y,x";
+pub const VIEW_AXIS: &str = "+z toward observer";
+
+/// Largest voxel count accepted (2^31 keeps every index an `i32` in the kernels).
+pub const MAX_VOXELS: usize = i32::MAX as usize;
+
+/// Piecewise-constant density on a box of `nx × ny × nz` cubic voxels of edge
+/// `voxel_size`, centred on the origin. Storage is `[z][y][x]`, x fastest.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Volume {
+    pub nx: usize,
+    pub ny: usize,
+    pub nz: usize,
+    pub voxel_size: f64,
+    pub density: Vec<f32>,
+}
+
+impl Volume {
+    pub fn new(nx: usize, ny: usize, nz: usize, voxel_size: f64) -> Result<Self> {
+        Self::from_density(nx, ny, nz, voxel_size, vec![0.0; nx * ny * nz])
+    }
+
+    pub fn from_density(
+        nx: usize,
+        ny: usize,
+        nz: usize,
+        voxel_size: f64,
+        density: Vec<f32>,
+    ) -> Result<Self> {
+        if nx == 0 || ny == 0 || nz == 0 {
+            bail!("volume dimensions must be at least 1 (got {nx} x {ny} x {nz})");
+        }
+        let n = nx
+            .checked_mul(ny)
+            .and_then(|v| v.checked_mul(nz))
+            .filter(|&v| v <= MAX_VOXELS)
+            .ok_or_else(|| anyhow!("volume of {nx} x {ny} x {nz} voxels is too large"))?;
+        if density.len() != n {
+            bail!(
+                "density has {} values, expected {nx} x {ny} x {nz} = {n}",
+                density.len()
+            );
+        }
+        if !(voxel_size.is_finite() && voxel_size > 0.0) {
+            bail!("voxel size {voxel_size} must be finite and positive");
+        }
+        if let Some(bad) = density.iter().position(|d| !(d.is_finite() && *d >= 0.0)) {
+            let (x, y, z) = (bad % nx, (bad / nx) % ny, bad / (nx * ny));
+            bail!(
+                "density at voxel (x={x}, y={y}, z={z}) is {}: densities must be finite and >= 0",
+                density[bad]
+            );
+        }
+        Ok(Self {
+            nx,
+            ny,
+            nz,
+            voxel_size,
+            density,
+        })
+    }
+
+    pub fn len(&self) -> usize {
+        self.density.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.density.is_empty()
+    }
+
+    #[inline]
+    pub fn index(&self, x: usize, y: usize, z: usize) -> usize {
+        (z * self.ny + y) * self.nx + x
+    }
+
+    pub fn at(&self, x: usize, y: usize, z: usize) -> f32 {
+        self.density[self.index(x, y, z)]
+    }
+
+    /// Centre of voxel (x, y, z) in length units, box centred on the origin.
+    pub fn voxel_centre(&self, x: usize, y: usize, z: usize) -> DVec3 {
+        let h = self.voxel_size;
+        DVec3::new(
+            (x as f64 + 0.5 - self.nx as f64 / 2.0) * h,
+            (y as f64 + 0.5 - self.ny as f64 / 2.0) * h,
+            (z as f64 + 0.5 - self.nz as f64 / 2.0) * h,
+        )
+    }
+
+    /// Box extent (full edge lengths) in length units.
+    pub fn extent(&self) -> DVec3 {
+        DVec3::new(self.nx as f64, self.ny as f64, self.nz as f64) * self.voxel_size
+    }
+
+    /// A position in length units expressed in grid units (voxel i spans [i, i+1]).
+    pub fn to_grid(&self, p: DVec3) -> DVec3 {
+        p / self.voxel_size + DVec3::new(self.nx as f64, self.ny as f64, self.nz as f64) / 2.0
+    }
+
+    pub fn max_density(&self) -> f32 {
+        self.density.iter().copied().fold(0.0, f32::max)
+    }
+}
+
+/// Provenance carried in the volume file so a user can trace any result.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Provenance {
+    pub program_version: String,
+    pub input_file: String,
+    pub input_checksum: String,
+    /// FITS header cards (80-character records, newline separated) of the crop's WCS.
+    pub wcs: String,
+    /// Optimizer settings as JSON.
+    pub optimizer_settings: String,
+    /// Final weighted error of the fit (NaN when the volume was not fitted).
+    pub final_error: f64,
+}
+
+/// Band-dependent dust stored under `/bands/<name>`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BandDust {
+    pub name: String,
+    pub dust: Dust,
+}
+
+/// Everything in a volume file: the volume, the physics it was made with, provenance.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VolumeFile {
+    pub volume: Volume,
+    pub length_unit: String,
+    pub dust: Dust,
+    /// Star position in length units, box centred on the origin.
+    pub star_position: DVec3,
+    pub star_luminosity: f64,
+    /// Unit of the image the volume reproduces (FITS BUNIT); L_star is in this unit
+    /// times length².
+    pub image_unit: String,
+    pub provenance: Provenance,
+    pub bands: Vec<BandDust>,
+}
+
+fn vlu(s: &str) -> Result<VarLenUnicode> {
+    VarLenUnicode::from_str(s).map_err(|e| anyhow!("string attribute {s:?}: {e}"))
+}
+
+fn write_f64(loc: &hdf5::Location, name: &str, v: f64) -> Result<()> {
+    loc.new_attr::<f64>()
+        .create(name)?
+        .write_scalar(&v)
+        .with_context(|| format!("writing attribute {name}"))
+}
+
+fn write_str(loc: &hdf5::Location, name: &str, v: &str) -> Result<()> {
+    loc.new_attr::<VarLenUnicode>()
+        .create(name)?
+        .write_scalar(&vlu(v)?)
+        .with_context(|| format!("writing attribute {name}"))
+}
+
+fn write_dust(loc: &hdf5::Location, dust: &Dust) -> Result<()> {
+    write_f64(loc, "kappa", dust.kappa)?;
+    write_f64(loc, "albedo", dust.albedo)?;
+    write_f64(loc, "g", dust.g())
+}
+
+fn read_f64(loc: &hdf5::Location, name: &str) -> Result<f64> {
+    let attr = loc
+        .attr(name)
+        .map_err(|_| anyhow!("required attribute '{name}' is missing"))?;
+    attr.read_scalar::<f64>()
+        .map_err(|e| anyhow!("attribute '{name}' is not a scalar number: {e}"))
+}
+
+fn read_str(loc: &hdf5::Location, name: &str) -> Result<String> {
+    let attr = loc
+        .attr(name)
+        .map_err(|_| anyhow!("required attribute '{name}' is missing"))?;
+    if let Ok(s) = attr.read_scalar::<VarLenUnicode>() {
+        return Ok(s.as_str().to_string());
+    }
+    attr.read_scalar::<hdf5::types::VarLenAscii>()
+        .map(|s| s.as_str().to_string())
+        .map_err(|e| anyhow!("attribute '{name}' is not a string: {e}"))
+}
+
+fn read_opt_str(loc: &hdf5::Location, name: &str) -> String {
+    read_str(loc, name).unwrap_or_default()
+}
+
+fn read_dust(loc: &hdf5::Location) -> Result<Dust> {
+    let kappa = read_f64(loc, "kappa")?;
+    let albedo = read_f64(loc, "albedo")?;
+    let g = read_f64(loc, "g")?;
+    Ok(Dust::new(albedo, g, kappa)?)
+}
+
+/// Chunk of at most 32 voxels a side: small enough for partial reads, large enough
+/// for deflate to work on.
+fn chunk_shape(v: &Volume) -> (usize, usize, usize) {
+    (v.nz.min(32), v.ny.min(32), v.nx.min(32))
+}
+
+impl VolumeFile {
+    /// Writes the file atomically: a temporary file beside `path`, then a rename.
+    pub fn write(&self, path: &Path) -> Result<()> {
+        atomic::write_with(path, |tmp| self.write_to(tmp))
+            .with_context(|| format!("{}: cannot write volume file", path.display()))
+    }
+
+    fn write_to(&self, path: &Path) -> Result<()> {
+        let v = &self.volume;
+        let file = hdf5::File::create(path)?;
+        let arr = Array3::from_shape_vec((v.nz, v.ny, v.nx), v.density.clone())?;
+        let ds = file
+            .new_dataset_builder()
+            .chunk(chunk_shape(v))
+            .shuffle()
+            .deflate(4)
+            .with_data(&arr)
+            .create("density")?;
+        write_str(&ds, "units", "density (extinction per length = kappa * density)")?;
+        let root: &hdf5::Location = &file;
+        write_f64(root, "voxel_size", v.voxel_size)?;
+        write_str(root, "length_unit", &self.length_unit)?;
+        write_dust(root, &self.dust)?;
+        let s = self.star_position;
+        root.new_attr_builder()
+            .with_data(&[s.x, s.y, s.z])
+            .create("star_position")?;
+        root.new_attr_builder()
+            .with_data(&[v.nx as i64, v.ny as i64, v.nz as i64])
+            .create("shape_xyz")?;
+        write_f64(root, "star_luminosity", self.star_luminosity)?;
+        write_str(root, "image_unit", &self.image_unit)?;
+        write_str(root, "axis_order", AXIS_ORDER)?;
+        write_str(root, "view_axis", VIEW_AXIS)?;
+        let p = &self.provenance;
+        let version = if p.program_version.is_empty() {
+            crate::version_string()
+        } else {
+            p.program_version.clone()
+        };
+        write_str(root, "program_version", &version)?;
+        write_str(root, "input_file", &p.input_file)?;
+        write_str(root, "input_checksum", &p.input_checksum)?;
+        write_str(root, "wcs", &p.wcs)?;
+        write_str(root, "optimizer_settings", &p.optimizer_settings)?;
+        write_f64(root, "final_error", p.final_error)?;
+        if !self.bands.is_empty() {
+            let group = file.create_group("bands")?;
+            for band in &self.bands {
+                let g = group.create_group(&band.name)?;
+                write_dust(&g, &band.dust)?;
+            }
+        }
+        file.flush()?;
+        Ok(())
+    }
+
+    /// Reads and validates a volume file; every refusal names the file and the problem.
+    pub fn read(path: &Path) -> Result<Self> {
+        Self::read_inner(path).with_context(|| format!("{}", path.display()))
+    }
+
+    fn read_inner(path: &Path) -> Result<Self> {
+        if !path.exists() {
+            bail!("no such file");
+        }
+        let file = hdf5::File::open(path).map_err(|_| anyhow!("not a readable HDF5 file"))?;
+        let ds = file
+            .dataset("density")
+            .map_err(|_| anyhow!("no dataset '/density'"))?;
+        let shape = ds.shape();
+        if shape.len() != 3 {
+            bail!(
+                "'/density' has {} dimensions, expected 3 (nz, ny, nx)",
+                shape.len()
+            );
+        }
+        let root: &hdf5::Location = &file;
+        let axis = read_str(root, "axis_order")?;
+        if axis != AXIS_ORDER {
+            bail!("axis_order is '{axis}', expected '{AXIS_ORDER}'");
+        }
+        let voxel_size = read_f64(root, "voxel_size")?;
+        let length_unit = read_str(root, "length_unit")?;
+        let dust = read_dust(root)?;
+        let star = root
+            .attr("star_position")
+            .map_err(|_| anyhow!("required attribute 'star_position' is missing"))?
+            .read_raw::<f64>()
+            .map_err(|e| anyhow!("attribute 'star_position' is not numeric: {e}"))?;
+        if star.len() != 3 || star.iter().any(|v| !v.is_finite()) {
+            bail!("star_position must be 3 finite numbers (x, y, z), got {star:?}");
+        }
+        let star_luminosity = read_f64(root, "star_luminosity")?;
+        check_luminosity(star_luminosity)?;
+        let density: Vec<f32> = ds
+            .read_raw::<f32>()
+            .map_err(|e| anyhow!("'/density' cannot be read as float32: {e}"))?;
+        let volume = Volume::from_density(shape[2], shape[1], shape[0], voxel_size, density)?;
+        let provenance = Provenance {
+            program_version: read_opt_str(root, "program_version"),
+            input_file: read_opt_str(root, "input_file"),
+            input_checksum: read_opt_str(root, "input_checksum"),
+            wcs: read_opt_str(root, "wcs"),
+            optimizer_settings: read_opt_str(root, "optimizer_settings"),
+            final_error: read_f64(root, "final_error").unwrap_or(f64::NAN),
+        };
+        let mut bands = Vec::new();
+        if let Ok(group) = file.group("bands") {
+            for name in group.member_names()? {
+                let g = group.group(&name)?;
+                let dust = read_dust(&g).with_context(|| format!("band '{name}'"))?;
+                bands.push(BandDust { name, dust });
+            }
+        }
+        Ok(Self {
+            volume,
+            length_unit,
+            dust,
+            star_position: DVec3::new(star[0], star[1], star[2]),
+            star_luminosity,
+            image_unit: read_str(root, "image_unit").unwrap_or_else(|_| "arbitrary".into()),
+            provenance,
+            bands,
+        })
+    }
+}
+
+/// Luminosity is a positive, finite number (MODEL.md units: image units × length²).
+pub fn check_luminosity(l: f64) -> Result<()> {
+    if !(l.is_finite() && l > 0.0) {
+        bail!("star luminosity {l} must be finite and positive");
+    }
+    Ok(())
+}
