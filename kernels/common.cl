@@ -20,11 +20,15 @@ typedef float3 real3;
 /* r >= h/2: a star inside a voxel gives it a finite flux (MODEL.md). */
 #define MIN_R2 ((real)0.25)
 
-/* Henyey-Greenstein per steradian. 1 + g^2 - 2 g cos t is written as
- * (1 - g)^2 + 2 g (1 - cos t), which keeps float32 accurate for g near +-1. */
-inline real hg_phase(real cos_t) {
+/* Henyey-Greenstein per steradian between unit travel directions w_in and w_out.
+ * 1 + g^2 - 2 g cos t = (1 - |g|)^2 + |g| |w_in - sign(g) w_out|^2: both terms are
+ * non-negative and the difference vector is formed before squaring, so float32 keeps
+ * its accuracy at the peak for g near +-1, where 1 +- cos t would cancel. */
+inline real hg_phase(real3 w_in, real3 w_out) {
     const real g = (real)HG_G;
-    const real denom = fmax((1 - g) * (1 - g) + 2 * g * (1 - cos_t), (real)0);
+    const real a = fabs(g);
+    const real3 e = w_in - (g >= 0 ? w_out : -w_out);
+    const real denom = (1 - a) * (1 - a) + a * dot(e, e);
     return (1 - g * g) / (FOUR_PI * denom * sqrt(denom));
 }
 
@@ -44,11 +48,14 @@ inline bool clip_to_box(real3 o, real3 d, real *lo, real *hi) {
     return *lo < *hi;
 }
 
-/* Amanatides-Woo traversal. Crossings are recomputed from the cell index at each
- * step (not accumulated), so rounding does not grow along the ray. */
+/* Amanatides-Woo traversal. The next crossing of an axis is recomputed from the
+ * cell index when that axis steps (not accumulated), so rounding does not grow
+ * along the ray. Mirrored by `Walk` in src/render/grid.rs. */
 typedef struct {
-    real3 o, d;
-    int cx, cy, cz;
+    real3 o, inv;
+    int cx, cy, cz, sx, sy, sz;
+    real tx, ty, tz;
+    int idx;
     real t, t_end;
     int steps_left;
 } Walk;
@@ -59,53 +66,56 @@ inline int start_cell(real p, real d, int n) {
     return clamp((int)c, 0, n - 1);
 }
 
+inline real crossing(real o, real inv, int c, int step) {
+    if (step > 0) return ((real)(c + 1) - o) * inv;
+    if (step < 0) return ((real)c - o) * inv;
+    return INFINITY;
+}
+
+inline int sign_step(real d) { return d > 0 ? 1 : (d < 0 ? -1 : 0); }
+
 inline Walk walk_new(real3 o, real3 d, real t_start, real t_end) {
     Walk w;
     w.o = o;
-    w.d = d;
+    w.inv = (real3)(1 / d.x, 1 / d.y, 1 / d.z);
     const real3 p = o + d * t_start;
     w.cx = start_cell(p.x, d.x, NX);
     w.cy = start_cell(p.y, d.y, NY);
     w.cz = start_cell(p.z, d.z, NZ);
+    w.sx = sign_step(d.x);
+    w.sy = sign_step(d.y);
+    w.sz = sign_step(d.z);
+    w.tx = crossing(o.x, w.inv.x, w.cx, w.sx);
+    w.ty = crossing(o.y, w.inv.y, w.cy, w.sy);
+    w.tz = crossing(o.z, w.inv.z, w.cz, w.sz);
+    w.idx = (w.cz * NY + w.cy) * NX + w.cx;
     w.t = t_start;
     w.t_end = t_end;
     w.steps_left = NX + NY + NZ + 3;
     return w;
 }
 
-inline real next_crossing(real o, real d, int c) {
-    if (d > 0) return ((real)(c + 1) - o) / d;
-    if (d < 0) return ((real)c - o) / d;
-    return INFINITY;
-}
+/* Steps axis A (x, y or z; N cells, index stride STRIDE) after leaving at t_exit. */
+#define WALK_STEP(A, N, STRIDE)                                          \
+    {                                                                    \
+        const real t_exit = fmax(fmin(w->t##A, w->t_end), w->t);         \
+        *idx = w->idx;                                                   \
+        *dt = t_exit - w->t;                                             \
+        w->t = t_exit;                                                   \
+        if (t_exit < w->t_end) {                                         \
+            w->c##A += w->s##A;                                          \
+            w->idx += w->s##A * (STRIDE);                                \
+            if (w->c##A < 0 || w->c##A >= (N)) w->t = w->t_end;          \
+            w->t##A = crossing(w->o.A, w->inv.A, w->c##A, w->s##A);      \
+        }                                                                \
+    }
 
 /* Yields the current cell's linear index and the t-length of the ray inside it. */
 inline bool walk_next(Walk *w, int *idx, real *dt) {
     if (w->t >= w->t_end || w->steps_left <= 0) return false;
     w->steps_left--;
-    const real tx = next_crossing(w->o.x, w->d.x, w->cx);
-    const real ty = next_crossing(w->o.y, w->d.y, w->cy);
-    const real tz = next_crossing(w->o.z, w->d.z, w->cz);
-    int axis;
-    real tn;
-    if (tx <= ty && tx <= tz) { axis = 0; tn = tx; }
-    else if (ty <= tz) { axis = 1; tn = ty; }
-    else { axis = 2; tn = tz; }
-    const real t_exit = fmax(fmin(tn, w->t_end), w->t);
-    *idx = (w->cz * NY + w->cy) * NX + w->cx;
-    *dt = t_exit - w->t;
-    w->t = t_exit;
-    if (t_exit < w->t_end) {
-        if (axis == 0) {
-            w->cx += w->d.x > 0 ? 1 : -1;
-            if (w->cx < 0 || w->cx >= NX) w->t = w->t_end;
-        } else if (axis == 1) {
-            w->cy += w->d.y > 0 ? 1 : -1;
-            if (w->cy < 0 || w->cy >= NY) w->t = w->t_end;
-        } else {
-            w->cz += w->d.z > 0 ? 1 : -1;
-            if (w->cz < 0 || w->cz >= NZ) w->t = w->t_end;
-        }
-    }
+    if (w->tx <= w->ty && w->tx <= w->tz) WALK_STEP(x, NX, 1)
+    else if (w->ty <= w->tz) WALK_STEP(y, NY, NX)
+    else WALK_STEP(z, NZ, NX * NY)
     return true;
 }

@@ -36,7 +36,7 @@ kernel void illuminate(global const float *rho, global const real *stars,
 #if ISOTROPIC
         const real p = 1 / FOUR_PI;
 #else
-        const real p = r2 > 0 ? hg_phase(dot(d, w_out) / sqrt(r2)) : 1 / FOUR_PI;
+        const real p = r2 > 0 ? hg_phase(d / sqrt(r2), w_out) : 1 / FOUR_PI;
 #endif
         acc += stars[4 * k + 3] * p * exp(-tau) / (FOUR_PI * fmax(r2, MIN_R2));
     }

@@ -16,7 +16,11 @@ use std::time::Instant;
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     let n = v.len();
-    if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
 }
 
 /// Voxels visited by the star-to-voxel traversals (cells crossed + 1 per voxel).
@@ -88,7 +92,11 @@ pub fn render(
         let scene = Scene::new(&volume, dust, &stars)?;
         let sg = volume.to_grid(stars[0].position);
         let cells = traversal_cells(&volume, sg) + (n * n * n) as u64;
-        let bare = median((0..runs.min(3)).map(|_| bare_traversal_pass(&volume, sg)).collect());
+        let bare = median(
+            (0..runs.min(3))
+                .map(|_| bare_traversal_pass(&volume, sg))
+                .collect(),
+        );
         for backend in opened.iter_mut() {
             for view in [ViewSpec::Front, ViewSpec::Side] {
                 let cam = Camera::new(view, &volume, None, None)?;

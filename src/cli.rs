@@ -87,16 +87,16 @@ pub struct RenderArgs {
     #[arg(long)]
     pub oversample: Option<u32>,
     /// Override the file's albedo.
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     pub albedo: Option<f64>,
     /// Override the file's Henyey-Greenstein asymmetry g.
     #[arg(long, allow_hyphen_values = true)]
     pub g: Option<f64>,
     /// Override the file's extinction per density and length.
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     pub kappa: Option<f64>,
     /// Override the file's star luminosity.
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     pub luminosity: Option<f64>,
     /// Override the star position X,Y,Z (length units, box centred on the origin).
     #[arg(long, allow_hyphen_values = true)]
@@ -279,16 +279,52 @@ pub fn image_header(
 ) -> Header {
     let v = &vf.volume;
     let mut h: Header = vec![
-        card("BUNIT", Card::Text(vf.image_unit.clone()), "surface brightness unit"),
-        card("VIEW", Card::Text(camera.view.to_string()), "front, side or AZ,EL (deg)"),
-        card("ALBEDO", Card::Real(vf.dust.albedo), "dust single-scattering albedo"),
-        card("HG_G", Card::Real(vf.dust.g()), "Henyey-Greenstein asymmetry"),
-        card("KAPPA", Card::Real(vf.dust.kappa), "extinction per density per length"),
-        card("LSTAR", Card::Real(star.luminosity), "star luminosity, BUNIT * length^2"),
-        card("STARX", Card::Real(star.position.x), "star x, length units from centre"),
+        card(
+            "BUNIT",
+            Card::Text(vf.image_unit.clone()),
+            "surface brightness unit",
+        ),
+        card(
+            "VIEW",
+            Card::Text(camera.view.to_string()),
+            "front, side or AZ,EL (deg)",
+        ),
+        card(
+            "ALBEDO",
+            Card::Real(vf.dust.albedo),
+            "dust single-scattering albedo",
+        ),
+        card(
+            "HG_G",
+            Card::Real(vf.dust.g()),
+            "Henyey-Greenstein asymmetry",
+        ),
+        card(
+            "KAPPA",
+            Card::Real(vf.dust.kappa),
+            "extinction per density per length",
+        ),
+        card(
+            "LSTAR",
+            Card::Real(star.luminosity),
+            "star luminosity, BUNIT * length^2",
+        ),
+        card(
+            "STARX",
+            Card::Real(star.position.x),
+            "star x, length units from centre",
+        ),
         card("STARY", Card::Real(star.position.y), "star y"),
-        card("STARZ", Card::Real(star.position.z), "star z (toward observer)"),
-        card("VOXSIZE", Card::Real(v.voxel_size), "voxel edge, length units"),
+        card(
+            "STARZ",
+            Card::Real(star.position.z),
+            "star z (toward observer)",
+        ),
+        card(
+            "VOXSIZE",
+            Card::Real(v.voxel_size),
+            "voxel edge, length units",
+        ),
         card("LUNIT", Card::Text(vf.length_unit.clone()), "length unit"),
         card("VOLNX", Card::Int(v.nx as i64), "volume voxels along x"),
         card("VOLNY", Card::Int(v.ny as i64), "volume voxels along y"),
@@ -303,7 +339,11 @@ pub fn image_header(
             Card::Int((camera.oversample * camera.oversample) as i64),
             "rays averaged per pixel",
         ),
-        card("BACKEND", Card::Text(backend.chars().take(68).collect()), "renderer"),
+        card(
+            "BACKEND",
+            Card::Text(backend.chars().take(68).collect()),
+            "renderer",
+        ),
         card("PROGRAM", Card::Text(crate::version_string()), "software"),
         card(
             "VOLUME",

@@ -49,9 +49,31 @@ impl HenyeyGreenstein {
 
     /// Phase function per steradian for the cosine between travel directions.
     pub fn eval(&self, cos_t: f64) -> f64 {
-        let g = self.g;
-        // 1 + g² - 2g cos t, written so that it stays accurate for g near ±1.
-        let denom = ((1.0 - g) * (1.0 - g) + 2.0 * g * (1.0 - cos_t)).max(0.0);
+        // |w_in - sign(g) w_out|² = 2 (1 - sign(g) cos t).
+        let c = cos_t.clamp(-1.0, 1.0);
+        let e2 = if self.g >= 0.0 {
+            2.0 * (1.0 - c)
+        } else {
+            2.0 * (1.0 + c)
+        };
+        self.with_separation(e2)
+    }
+
+    /// Phase function between unit travel directions, in the form of
+    /// `kernels/common.cl`: `1 + g² - 2 g cos t = (1 - |g|)² + |g| |w_in - sign(g) w_out|²`,
+    /// two non-negative terms, accurate at the peak for g near ±1.
+    pub fn eval_dirs(&self, w_in: glam::DVec3, w_out: glam::DVec3) -> f64 {
+        let e = if self.g >= 0.0 {
+            w_in - w_out
+        } else {
+            w_in + w_out
+        };
+        self.with_separation(e.length_squared())
+    }
+
+    fn with_separation(&self, e2: f64) -> f64 {
+        let (g, a) = (self.g, self.g.abs());
+        let denom = (1.0 - a) * (1.0 - a) + a * e2;
         (1.0 - g * g) / (4.0 * PI * denom * denom.sqrt())
     }
 

@@ -149,10 +149,7 @@ impl Camera {
                 let (sa, ca) = az.to_radians().sin_cos();
                 let (se, ce) = el.to_radians().sin_cos();
                 let (sa, ca, se, ce) = (snap(sa), snap(ca), snap(se), snap(ce));
-                (
-                    DVec3::new(sa * ce, se, ca * ce),
-                    DVec3::new(ca, 0.0, -sa),
-                )
+                (DVec3::new(sa * ce, se, ca * ce), DVec3::new(ca, 0.0, -sa))
             }
         };
         let u = d.cross(r);

@@ -49,7 +49,10 @@ pub fn nebula(nx: usize, ny: usize, nz: usize, seed: u64, tau: f64, kappa: f64) 
     let blobs: Vec<[f64; 7]> = (0..24)
         .map(|_| {
             let r = rng.range(0.15, 0.75);
-            let (th, ph) = (rng.range(0.0, std::f64::consts::PI), rng.range(0.0, std::f64::consts::TAU));
+            let (th, ph) = (
+                rng.range(0.0, std::f64::consts::PI),
+                rng.range(0.0, std::f64::consts::TAU),
+            );
             [
                 r * th.sin() * ph.cos(),
                 r * th.sin() * ph.sin(),
@@ -63,7 +66,14 @@ pub fn nebula(nx: usize, ny: usize, nz: usize, seed: u64, tau: f64, kappa: f64) 
         .collect();
     // A few random plane waves give the clouds texture.
     let waves: Vec<[f64; 4]> = (0..6)
-        .map(|_| [rng.normal() * 6.0, rng.normal() * 6.0, rng.normal() * 6.0, rng.range(0.0, 6.3)])
+        .map(|_| {
+            [
+                rng.normal() * 6.0,
+                rng.normal() * 6.0,
+                rng.normal() * 6.0,
+                rng.range(0.0, 6.3),
+            ]
+        })
         .collect();
     let mut density = vec![0f32; nx * ny * nz];
     for z in 0..nz {
@@ -89,7 +99,8 @@ pub fn nebula(nx: usize, ny: usize, nz: usize, seed: u64, tau: f64, kappa: f64) 
                 let r2 = p[0] * p[0] + p[1] * p[1] + p[2] * p[2];
                 let cavity = 1.0 - (-r2 / 0.02).exp();
                 let edge = (-(r2 / 0.8).powi(3)).exp();
-                density[(z * ny + y) * nx + x] = (d * (1.0 + 0.5 * texture) * cavity * edge).max(0.0) as f32;
+                density[(z * ny + y) * nx + x] =
+                    (d * (1.0 + 0.5 * texture) * cavity * edge).max(0.0) as f32;
             }
         }
     }

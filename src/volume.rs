@@ -7,8 +7,8 @@ use crate::atomic;
 use crate::dust::Dust;
 use anyhow::{Context, Result, anyhow, bail};
 use glam::DVec3;
-use hdf5_metno as hdf5;
 use hdf5::types::VarLenUnicode;
+use hdf5_metno as hdf5;
 use ndarray::Array3;
 use std::path::Path;
 use std::str::FromStr;
@@ -233,7 +233,11 @@ impl VolumeFile {
             .deflate(4)
             .with_data(&arr)
             .create("density")?;
-        write_str(&ds, "units", "density (extinction per length = kappa * density)")?;
+        write_str(
+            &ds,
+            "units",
+            "density (extinction per length = kappa * density)",
+        )?;
         let root: &hdf5::Location = &file;
         write_f64(root, "voxel_size", v.voxel_size)?;
         write_str(root, "length_unit", &self.length_unit)?;

@@ -44,30 +44,32 @@ pub fn source(plan: &Plan, density: &[f32], w_out: DVec3) -> Vec<f64> {
     let phase = HenyeyGreenstein::new(spec.g).expect("validated in Dust");
     let slice = spec.nx * spec.ny;
     let mut out = vec![0.0f64; density.len()];
-    out.par_chunks_mut(slice).enumerate().for_each(|(z, plane)| {
-        for (i, o) in plane.iter_mut().enumerate() {
-            let (x, y) = (i % spec.nx, i / spec.nx);
-            let c = DVec3::new(x as f64 + 0.5, y as f64 + 0.5, z as f64 + 0.5);
-            let mut acc = 0.0;
-            for st in &plan.stars {
-                let s = DVec3::new(st[0], st[1], st[2]);
-                let d = c - s;
-                let r2 = d.length_squared();
-                let tau = if spec.extinction && r2 > 0.0 {
-                    spec.kh * column_to(density, n, s, d)
-                } else {
-                    0.0
-                };
-                let p = if spec.isotropic || r2 == 0.0 {
-                    1.0 / (4.0 * PI)
-                } else {
-                    phase.eval(d.dot(w_out) / r2.sqrt())
-                };
-                acc += st[3] * p * (-tau).exp() / (4.0 * PI * r2.max(MIN_R2_GRID));
+    out.par_chunks_mut(slice)
+        .enumerate()
+        .for_each(|(z, plane)| {
+            for (i, o) in plane.iter_mut().enumerate() {
+                let (x, y) = (i % spec.nx, i / spec.nx);
+                let c = DVec3::new(x as f64 + 0.5, y as f64 + 0.5, z as f64 + 0.5);
+                let mut acc = 0.0;
+                for st in &plan.stars {
+                    let s = DVec3::new(st[0], st[1], st[2]);
+                    let d = c - s;
+                    let r2 = d.length_squared();
+                    let tau = if spec.extinction && r2 > 0.0 {
+                        spec.kh * column_to(density, n, s, d)
+                    } else {
+                        0.0
+                    };
+                    let p = if spec.isotropic || r2 == 0.0 {
+                        1.0 / (4.0 * PI)
+                    } else {
+                        phase.eval_dirs(d / r2.sqrt(), w_out)
+                    };
+                    acc += st[3] * p * (-tau).exp() / (4.0 * PI * r2.max(MIN_R2_GRID));
+                }
+                *o = spec.albedo * acc;
             }
-            *o = spec.albedo * acc;
-        }
-    });
+        });
     out
 }
 
@@ -117,7 +119,10 @@ pub fn project(plan: &Plan, density: &[f32], src: &[f64]) -> Vec<f64> {
 
 impl Backend for CpuBackend {
     fn describe(&self) -> String {
-        format!("CPU (Rust, float64, {} threads)", rayon::current_num_threads())
+        format!(
+            "CPU (Rust, float64, {} threads)",
+            rayon::current_num_threads()
+        )
     }
 
     fn source(&mut self, plan: &Plan, density: &[f32]) -> Result<Vec<f64>> {

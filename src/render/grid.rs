@@ -30,9 +30,14 @@ pub fn clip_to_box(o: DVec3, dir: DVec3, n: [usize; 3], t0: f64, t1: f64) -> Opt
 /// they contribute nothing.
 pub struct Walk {
     o: DVec3,
-    dir: DVec3,
+    inv: DVec3,
     cell: [i64; 3],
     n: [i64; 3],
+    /// Next crossing per axis, recomputed from the cell index when that axis steps.
+    next: [f64; 3],
+    step: [i64; 3],
+    stride: [i64; 3],
+    idx: i64,
     t: f64,
     t_end: f64,
     steps_left: usize,
@@ -41,7 +46,20 @@ pub struct Walk {
 impl Walk {
     pub fn new(o: DVec3, dir: DVec3, n: [usize; 3], t_start: f64, t_end: f64) -> Self {
         let p = o + dir * t_start;
-        let mut cell = [0i64; 3];
+        let n = [n[0] as i64, n[1] as i64, n[2] as i64];
+        let mut w = Self {
+            o,
+            inv: DVec3::ONE / dir,
+            cell: [0; 3],
+            n,
+            next: [f64::INFINITY; 3],
+            step: [0; 3],
+            stride: [1, n[0], n[0] * n[1]],
+            idx: 0,
+            t: t_start,
+            t_end,
+            steps_left: (n[0] + n[1] + n[2] + 3) as usize,
+        };
         for a in 0..3 {
             // On a cell boundary the ray belongs to the cell it moves into.
             let c = if dir[a] < 0.0 {
@@ -49,27 +67,26 @@ impl Walk {
             } else {
                 p[a].floor()
             };
-            cell[a] = (c as i64).clamp(0, n[a] as i64 - 1);
+            w.cell[a] = (c as i64).clamp(0, n[a] - 1);
+            w.step[a] = if dir[a] > 0.0 {
+                1
+            } else if dir[a] < 0.0 {
+                -1
+            } else {
+                0
+            };
+            w.next[a] = w.crossing(a);
         }
-        Self {
-            o,
-            dir,
-            cell,
-            n: [n[0] as i64, n[1] as i64, n[2] as i64],
-            t: t_start,
-            t_end,
-            steps_left: n[0] + n[1] + n[2] + 3,
-        }
+        w.idx = w.cell[0] + w.stride[1] * w.cell[1] + w.stride[2] * w.cell[2];
+        w
     }
 
-    fn next_crossing(&self, a: usize) -> f64 {
-        let d = self.dir[a];
-        if d > 0.0 {
-            ((self.cell[a] + 1) as f64 - self.o[a]) / d
-        } else if d < 0.0 {
-            (self.cell[a] as f64 - self.o[a]) / d
-        } else {
-            f64::INFINITY
+    /// Parameter where the ray leaves the current cell along axis `a`.
+    fn crossing(&self, a: usize) -> f64 {
+        match self.step[a] {
+            1 => ((self.cell[a] + 1) as f64 - self.o[a]) * self.inv[a],
+            -1 => (self.cell[a] as f64 - self.o[a]) * self.inv[a],
+            _ => f64::INFINITY,
         }
     }
 }
@@ -82,28 +99,26 @@ impl Iterator for Walk {
             return None;
         }
         self.steps_left -= 1;
-        let tx = self.next_crossing(0);
-        let ty = self.next_crossing(1);
-        let tz = self.next_crossing(2);
-        let (axis, tn) = if tx <= ty && tx <= tz {
-            (0, tx)
+        let [tx, ty, tz] = self.next;
+        let axis = if tx <= ty && tx <= tz {
+            0
         } else if ty <= tz {
-            (1, ty)
+            1
         } else {
-            (2, tz)
+            2
         };
-        let t_exit = tn.min(self.t_end).max(self.t);
-        let [x, y, z] = self.cell;
-        let idx = ((z * self.n[1] + y) * self.n[0] + x) as usize;
-        let dt = t_exit - self.t;
+        let t_exit = self.next[axis].min(self.t_end).max(self.t);
+        let item = (self.idx as usize, t_exit - self.t);
         self.t = t_exit;
         if t_exit < self.t_end {
-            self.cell[axis] += if self.dir[axis] > 0.0 { 1 } else { -1 };
+            self.cell[axis] += self.step[axis];
+            self.idx += self.step[axis] * self.stride[axis];
             if self.cell[axis] < 0 || self.cell[axis] >= self.n[axis] {
                 self.t = self.t_end;
             }
+            self.next[axis] = self.crossing(axis);
         }
-        Some((idx, dt))
+        Some(item)
     }
 }
 

@@ -102,11 +102,7 @@ pub const CAMERA_PARAMS: usize = 12;
 impl Plan {
     pub fn new(scene: &Scene, camera: &Camera, double: bool) -> Self {
         let v = scene.volume;
-        let lmax = scene
-            .stars
-            .iter()
-            .map(|s| s.luminosity)
-            .fold(0.0, f64::max);
+        let lmax = scene.stars.iter().map(|s| s.luminosity).fold(0.0, f64::max);
         let stars = scene
             .stars
             .iter()
@@ -269,12 +265,17 @@ pub fn open_backend(
 ) -> Result<(Box<dyn Backend>, Option<String>)> {
     match choice {
         BackendChoice::Cpu => Ok((Box::new(cpu::CpuBackend::new()), None)),
-        BackendChoice::Opencl => Ok((Box::new(opencl::OpenClBackend::new(device, precision)?), None)),
+        BackendChoice::Opencl => Ok((
+            Box::new(opencl::OpenClBackend::new(device, precision)?),
+            None,
+        )),
         BackendChoice::Auto => match opencl::OpenClBackend::new(device, precision) {
             Ok(b) => Ok((Box::new(b), None)),
             Err(e) => Ok((
                 Box::new(cpu::CpuBackend::new()),
-                Some(format!("no usable OpenCL device ({e:#}); rendering on the CPU")),
+                Some(format!(
+                    "no usable OpenCL device ({e:#}); rendering on the CPU"
+                )),
             )),
         },
     }

@@ -44,7 +44,12 @@ pub struct DeviceInfo {
     pub version: String,
 }
 
+/// OpenCL set-up is serialised: some ICDs (PoCL among them) can report no devices
+/// to threads that enumerate platforms concurrently.
+static SETUP: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 fn all_devices() -> Result<Vec<(DeviceInfo, Device)>> {
+    let _guard = SETUP.lock().unwrap_or_else(|e| e.into_inner());
     let platforms = get_platforms().map_err(|e| anyhow!("no OpenCL platform ({e})"))?;
     let mut out = Vec::new();
     for p in platforms {
@@ -112,7 +117,10 @@ impl OpenClBackend {
         };
         let double = precision == Precision::F64;
         if double && !info.fp64 {
-            bail!("OpenCL device '{}' has no float64 support; use --precision f32", info.name);
+            bail!(
+                "OpenCL device '{}' has no float64 support; use --precision f32",
+                info.name
+            );
         }
         let context = Context::from_device(&device)
             .map_err(|e| anyhow!("cannot create an OpenCL context on '{}': {e}", info.name))?;
@@ -134,10 +142,14 @@ impl OpenClBackend {
 
     fn kernel(&mut self, options: &str, name: &str) -> Result<Kernel> {
         if !self.programs.contains_key(options) {
-            let program = Program::create_and_build_from_source(&self.context, &kernel_source(), options)
-                .map_err(|log| {
-                    anyhow!("OpenCL build failed on '{}' with options {options}: {log}", self.info.name)
-                })?;
+            let program =
+                Program::create_and_build_from_source(&self.context, &kernel_source(), options)
+                    .map_err(|log| {
+                        anyhow!(
+                            "OpenCL build failed on '{}' with options {options}: {log}",
+                            self.info.name
+                        )
+                    })?;
             self.programs.insert(options.to_string(), program);
         }
         Kernel::create(&self.programs[options], name)
@@ -149,7 +161,10 @@ impl OpenClBackend {
             Buffer::<T>::create(&self.context, flags, data.len().max(1), ptr::null_mut())?
         };
         if !data.is_empty() {
-            unsafe { self.queue.enqueue_write_buffer(&mut buf, CL_BLOCKING, 0, data, &[])? };
+            unsafe {
+                self.queue
+                    .enqueue_write_buffer(&mut buf, CL_BLOCKING, 0, data, &[])?
+            };
         }
         Ok(buf)
     }
