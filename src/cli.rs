@@ -49,6 +49,12 @@ pub enum Command {
   nebula3d render vol.h5 --view side --backend cpu --out side.png
   nebula3d render vol.h5 --view 45,20 --size 256 --out tilt.fits")]
     Render(RenderArgs),
+    /// Turn a telescope frame or photograph into the target image the optimizer fits.
+    #[command(after_help = "Examples:
+  nebula3d prepare examples/data/ngc7023.fits --star-radec 315.40383,68.16328 --out prep
+  nebula3d prepare frame.fits.fz --hdu SCI --resolution 64 --out prep
+  nebula3d prepare photo.jpg --star-pixel 812,600 --crop 900 --out prep")]
+    Prepare(PrepareCmd),
     /// List the OpenCL platforms and devices (index for --device).
     Devices,
     /// Write a synthetic nebula volume file (for demos, tests and benchmarks).
@@ -103,6 +109,133 @@ pub struct RenderArgs {
     pub star: Option<String>,
     #[command(flatten)]
     pub backend: BackendArgs,
+}
+
+#[derive(Args, Debug)]
+pub struct PrepareCmd {
+    /// Input frame: FITS (.fits, .fit, .fts, .gz, .fz) or a PNG, JPEG or TIFF picture.
+    pub input: PathBuf,
+    /// Output folder (target.fits, mask.png).
+    #[arg(long, short)]
+    pub out: PathBuf,
+    #[command(flatten)]
+    pub prep: PrepareArgs,
+}
+
+/// The options of `prepare`, shared with `reconstruct`.
+#[derive(Args, Debug, Clone)]
+pub struct PrepareArgs {
+    /// Output side in pixels (default: the crop side).
+    #[arg(long, allow_hyphen_values = true)]
+    pub resolution: Option<i64>,
+    /// HDU to read: a number (0 = primary) or an EXTNAME (default: first image HDU).
+    #[arg(long)]
+    pub hdu: Option<String>,
+    /// Plane of a 3-D cube, from 1 (default: a 3-plane cube becomes luminance).
+    #[arg(long)]
+    pub plane: Option<usize>,
+    /// Illuminating star by sky position RA,DEC in degrees (needs a WCS).
+    #[arg(long, allow_hyphen_values = true, conflicts_with = "star_pixel")]
+    pub star_radec: Option<String>,
+    /// Illuminating star by FITS 1-based pixel X,Y.
+    #[arg(long, allow_hyphen_values = true)]
+    pub star_pixel: Option<String>,
+    /// Mask foreground stars, saturation and the central glare: on or off.
+    #[arg(long, default_value = "on")]
+    pub mask_stars: String,
+    /// Multiplies every automatic mask radius.
+    #[arg(long, default_value_t = 1.0)]
+    pub mask_radius_scale: f64,
+    /// Your own mask (FITS or picture of the frame's size; non-zero = masked).
+    #[arg(long)]
+    pub mask: Option<PathBuf>,
+    /// Crop side in frame pixels (default: the largest square around the star).
+    #[arg(long, allow_hyphen_values = true)]
+    pub crop: Option<i64>,
+    /// PSF FWHM in pixels (default: measured on the frame's stars).
+    #[arg(long)]
+    pub psf_fwhm: Option<f64>,
+    /// Detection threshold for foreground stars, in sigma.
+    #[arg(long, default_value_t = 5.0)]
+    pub detect_sigma: f64,
+    /// Sky model: constant, plane or none.
+    #[arg(long, default_value = "constant", value_parser = clap::value_parser!(crate::prepare::Background))]
+    pub background: crate::prepare::Background,
+}
+
+fn parse_pair(s: &str, what: &str) -> Result<(f64, f64)> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|p| p.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| anyhow!("{what} '{s}' is not two numbers"))?;
+    if v.len() != 2 || v.iter().any(|x| !x.is_finite()) {
+        bail!("{what} '{s}' is not two finite numbers");
+    }
+    Ok((v[0], v[1]))
+}
+
+impl PrepareArgs {
+    pub fn options(&self) -> Result<crate::prepare::PrepareOptions> {
+        use crate::ingest::{HduChoice, PlaneChoice, ReadOptions};
+        use crate::prepare::{PrepareOptions, StarLocator};
+        let positive = |v: Option<i64>, what: &str| -> Result<Option<usize>> {
+            match v {
+                Some(n) if n < 1 => bail!("{what} must be at least 1 pixel (got {n})"),
+                Some(n) => Ok(Some(n as usize)),
+                None => Ok(None),
+            }
+        };
+        let star = match (&self.star_radec, &self.star_pixel) {
+            (Some(s), _) => {
+                let (ra, dec) = parse_pair(s, "--star-radec")?;
+                if !(-90.0..=90.0).contains(&dec) {
+                    bail!("--star-radec: declination {dec} is outside [-90, 90]");
+                }
+                StarLocator::RaDec(ra, dec)
+            }
+            (None, Some(p)) => {
+                let (x, y) = parse_pair(p, "--star-pixel")?;
+                StarLocator::Pixel(x, y)
+            }
+            (None, None) => StarLocator::Auto,
+        };
+        let mask_stars = match self.mask_stars.as_str() {
+            "on" => true,
+            "off" => false,
+            other => bail!("--mask-stars '{other}' is not on or off"),
+        };
+        if !(self.detect_sigma.is_finite() && self.detect_sigma > 0.0) {
+            bail!("--detect-sigma must be positive");
+        }
+        if let Some(f) = self.psf_fwhm
+            && !(f.is_finite() && f > 0.0)
+        {
+            bail!("--psf-fwhm must be positive");
+        }
+        Ok(PrepareOptions {
+            read: ReadOptions {
+                hdu: match &self.hdu {
+                    Some(h) => h.parse::<HduChoice>().map_err(|e| anyhow!("--hdu: {e}"))?,
+                    None => HduChoice::FirstImage,
+                },
+                plane: match self.plane {
+                    Some(0) => bail!("--plane counts from 1"),
+                    Some(k) => PlaneChoice::Plane(k),
+                    None => PlaneChoice::Auto,
+                },
+            },
+            star,
+            mask_stars,
+            mask_radius_scale: self.mask_radius_scale,
+            user_mask: self.mask.clone(),
+            crop: positive(self.crop, "--crop")?,
+            resolution: positive(self.resolution, "--resolution")?,
+            psf_fwhm: self.psf_fwhm,
+            detect_sigma: self.detect_sigma,
+            background: self.background,
+        })
+    }
 }
 
 #[derive(Args, Debug)]
@@ -176,6 +309,7 @@ pub fn main() -> Result<()> {
     };
     match cli.command {
         Command::Render(a) => render(&a, &rep),
+        Command::Prepare(a) => prepare_cmd(&a, &rep),
         Command::Devices => devices(&rep),
         Command::Synth(a) => synth_cmd(&a, &rep),
         Command::Bench(a) => match a.what.as_str() {
@@ -387,6 +521,51 @@ pub fn wcs_cards(text: &str) -> Header {
         out.push(card(key, parsed, ""));
     }
     out
+}
+
+fn prepare_cmd(a: &PrepareCmd, rep: &Reporter) -> Result<()> {
+    use crate::prepare::{MASK_GLARE, MASK_SATURATED, MASK_STAR};
+    let opts = a.prep.options()?;
+    let t0 = Instant::now();
+    let p = crate::prepare::prepare(&a.input, &opts)?;
+    crate::prepare::write_outputs(&p, &a.out)?;
+    let (tx, ty) = p.star_target();
+    rep.say(format!("{}: {} ({}x{})", a.input.display(), p.frame_origin, p.frame_size.0, p.frame_size.1));
+    rep.say(&p.star_note);
+    rep.say(format!(
+        "sky {:.6e} +- {:.3e} {} per pixel subtracted; PSF FWHM {:.2} px; masked {} foreground stars, {} saturated, {} central glare",
+        p.sky,
+        p.sky_sigma,
+        p.unit,
+        p.psf_fwhm,
+        p.count(MASK_STAR),
+        p.count(MASK_SATURATED),
+        p.count(MASK_GLARE)
+    ));
+    let kept = p.target.variance.iter().filter(|v| v.is_finite()).count();
+    rep.say(format!(
+        "crop {} px at ({}, {}) resampled to {}x{} ({:.1}% of pixels kept); star at ({tx:.2}, {ty:.2}) in the target; wrote {} and {} in {:.1} s",
+        p.fine.side,
+        p.crop_origin.0 + 1,
+        p.crop_origin.1 + 1,
+        p.target.side,
+        p.target.side,
+        100.0 * kept as f64 / (p.target.side * p.target.side) as f64,
+        a.out.join("target.fits").display(),
+        a.out.join("mask.png").display(),
+        t0.elapsed().as_secs_f64()
+    ));
+    rep.json(serde_json::json!({
+        "command": "prepare",
+        "input": a.input,
+        "star_frame": [p.star_frame.0, p.star_frame.1],
+        "star_target": [tx, ty],
+        "sky": p.sky, "sky_sigma": p.sky_sigma, "psf_fwhm": p.psf_fwhm,
+        "stars_masked": p.count(MASK_STAR), "saturated_masked": p.count(MASK_SATURATED),
+        "crop": [p.crop_origin.0 + 1, p.crop_origin.1 + 1, p.fine.side],
+        "resolution": p.target.side,
+    }));
+    Ok(())
 }
 
 fn devices(rep: &Reporter) -> Result<()> {

@@ -9,11 +9,14 @@ pub mod atomic;
 pub mod bench;
 pub mod cli;
 pub mod dust;
+pub mod ingest;
 pub mod output;
+pub mod prepare;
 pub mod render;
 pub mod scene;
 pub mod synth;
 pub mod volume;
+pub mod wcs;
 
 /// "nebula3d X.Y.Z", recorded in every file the program writes.
 pub fn version_string() -> String {

@@ -88,6 +88,54 @@ pub fn write_fits(path: &Path, planes: &[&Image], header: &Header) -> Result<()>
     .with_context(|| format!("{}: cannot write FITS file", path.display()))
 }
 
+/// Pixel data of one HDU.
+pub enum HduData<'a> {
+    F32(&'a [f32]),
+    U8(&'a [u8]),
+}
+
+/// One image HDU: `dims` in C order (slowest first, e.g. `[ny, nx]`).
+pub struct HduSpec<'a> {
+    pub name: &'a str,
+    pub dims: Vec<usize>,
+    pub data: HduData<'a>,
+    pub header: Header,
+}
+
+/// Writes a multi-extension FITS file: the first spec is the primary HDU, the others
+/// image extensions named by EXTNAME.
+pub fn write_fits_hdus(path: &Path, hdus: &[HduSpec]) -> Result<()> {
+    atomic::write_with(path, |tmp| {
+        let mut f: Option<FitsFile> = None;
+        for (k, spec) in hdus.iter().enumerate() {
+            let kind = match spec.data {
+                HduData::F32(_) => ImageType::Float,
+                HduData::U8(_) => ImageType::UnsignedByte,
+            };
+            let desc = ImageDescription {
+                data_type: kind,
+                dimensions: &spec.dims,
+            };
+            let hdu = if k == 0 {
+                let mut file = FitsFile::create(tmp).with_custom_primary(&desc).open()?;
+                let hdu = file.primary_hdu()?;
+                f = Some(file);
+                hdu
+            } else {
+                f.as_mut().expect("primary written").create_image(spec.name, &desc)?
+            };
+            let file = f.as_mut().expect("file open");
+            match spec.data {
+                HduData::F32(d) => hdu.write_image(file, d)?,
+                HduData::U8(d) => hdu.write_image(file, d)?,
+            }
+            write_cards(file, &hdu, &spec.header)?;
+        }
+        Ok(())
+    })
+    .with_context(|| format!("{}: cannot write FITS file", path.display()))
+}
+
 /// The asinh stretch of a PNG preview: `asinh(v / soft) / asinh(white / soft)` with
 /// white at the 99.9th percentile of the lit pixels and the softening at 2% of it,
 /// so faint dust stays visible next to the bright core.
