@@ -530,7 +530,13 @@ fn prepare_cmd(a: &PrepareCmd, rep: &Reporter) -> Result<()> {
     let p = crate::prepare::prepare(&a.input, &opts)?;
     crate::prepare::write_outputs(&p, &a.out)?;
     let (tx, ty) = p.star_target();
-    rep.say(format!("{}: {} ({}x{})", a.input.display(), p.frame_origin, p.frame_size.0, p.frame_size.1));
+    rep.say(format!(
+        "{}: {} ({}x{})",
+        a.input.display(),
+        p.frame_origin,
+        p.frame_size.0,
+        p.frame_size.1
+    ));
     rep.say(&p.star_note);
     rep.say(format!(
         "sky {:.6e} +- {:.3e} {} per pixel subtracted; PSF FWHM {:.2} px; masked {} foreground stars, {} saturated, {} central glare",

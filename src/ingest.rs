@@ -159,9 +159,10 @@ fn read_photo(path: &Path) -> Result<Frame> {
     let (w, h) = (img.width() as usize, img.height() as usize);
     // Keep the picture's own units: 0..255 for 8-bit, 0..65535 for 16-bit.
     let (full, depth) = match img.color() {
-        image::ColorType::L8 | image::ColorType::La8 | image::ColorType::Rgb8 | image::ColorType::Rgba8 => {
-            (255.0, "8-bit")
-        }
+        image::ColorType::L8
+        | image::ColorType::La8
+        | image::ColorType::Rgb8
+        | image::ColorType::Rgba8 => (255.0, "8-bit"),
         image::ColorType::L16
         | image::ColorType::La16
         | image::ColorType::Rgb16
@@ -171,7 +172,8 @@ fn read_photo(path: &Path) -> Result<Frame> {
     let rgb = img.to_rgb32f();
     let mut data = vec![0f32; w * h];
     for (x, y, p) in rgb.enumerate_pixels() {
-        let l = LUMINANCE[0] * p[0] as f64 + LUMINANCE[1] * p[1] as f64 + LUMINANCE[2] * p[2] as f64;
+        let l =
+            LUMINANCE[0] * p[0] as f64 + LUMINANCE[1] * p[1] as f64 + LUMINANCE[2] * p[2] as f64;
         // Pictures store the top row first; frames keep row 0 at the bottom.
         data[(h - 1 - y as usize) * w + x as usize] = (l * full) as f32;
     }
@@ -198,7 +200,9 @@ impl Drop for Fits {
 fn cfitsio_error(status: c_int) -> String {
     let mut buf = [0 as c_char; 32];
     unsafe { sys::ffgerr(status, buf.as_mut_ptr()) };
-    let text = unsafe { CStr::from_ptr(buf.as_ptr()) }.to_string_lossy().into_owned();
+    let text = unsafe { CStr::from_ptr(buf.as_ptr()) }
+        .to_string_lossy()
+        .into_owned();
     format!("{text} (cfitsio status {status})")
 }
 
@@ -233,7 +237,11 @@ fn hdu_info(f: &Fits) -> Result<HduInfo> {
         let mut buf = [0 as c_char; 81];
         unsafe { sys::ffgrec(f.0, i, buf.as_mut_ptr(), &mut status) };
         check(status, "reading a header card")?;
-        cards.push(unsafe { CStr::from_ptr(buf.as_ptr()) }.to_string_lossy().into_owned());
+        cards.push(
+            unsafe { CStr::from_ptr(buf.as_ptr()) }
+                .to_string_lossy()
+                .into_owned(),
+        );
     }
     let (mut dims, mut bitpix) = (vec![], 0);
     if kind == IMAGE_HDU {
@@ -282,7 +290,8 @@ fn read_fits(path: &Path, opts: &ReadOptions) -> Result<Frame> {
         check(status, &format!("moving to HDU {i}"))?;
         hdu_info(&f)
     };
-    let is_image = |h: &HduInfo| h.kind == IMAGE_HDU && h.dims.len() >= 2 && h.dims.iter().all(|&d| d > 0);
+    let is_image =
+        |h: &HduInfo| h.kind == IMAGE_HDU && h.dims.len() >= 2 && h.dims.iter().all(|&d| d > 0);
     let (index, info) = match &opts.hdu {
         HduChoice::Index(i) => {
             if *i >= nhdu as usize {
@@ -317,7 +326,10 @@ fn read_fits(path: &Path, opts: &ReadOptions) -> Result<Frame> {
         bail!("HDU {index} is a table, not an image; choose an image HDU with --hdu");
     }
     if !is_image(&info) {
-        bail!("HDU {index} holds no 2-D image (NAXIS = {})", info.dims.len());
+        bail!(
+            "HDU {index} holds no 2-D image (NAXIS = {})",
+            info.dims.len()
+        );
     }
     let (w, h) = (info.dims[0] as usize, info.dims[1] as usize);
     let planes: usize = info.dims[2..].iter().product::<i64>() as usize;
@@ -329,7 +341,16 @@ fn read_fits(path: &Path, opts: &ReadOptions) -> Result<Frame> {
     let mut anynul: c_int = 0;
     // nulval = NaN: cfitsio writes NaN for BLANK pixels (and keeps IEEE NaNs).
     unsafe {
-        sys::ffgpvd(f.0, 1, 1, n as i64, f64::NAN, all.as_mut_ptr(), &mut anynul, &mut status)
+        sys::ffgpvd(
+            f.0,
+            1,
+            1,
+            n as i64,
+            f64::NAN,
+            all.as_mut_ptr(),
+            &mut anynul,
+            &mut status,
+        )
     };
     check(status, "reading the pixels (is the file truncated?)")?;
     let plane_len = w * h;
@@ -351,7 +372,10 @@ fn read_fits(path: &Path, opts: &ReadOptions) -> Result<Frame> {
                 bail!("plane {k} does not exist (the cube has {total}, numbered from 1)");
             }
             let s = &all[(k - 1) * plane_len..k * plane_len];
-            (s.iter().map(|&v| v as f32).collect(), format!(", plane {k} of {total}"))
+            (
+                s.iter().map(|&v| v as f32).collect(),
+                format!(", plane {k} of {total}"),
+            )
         }
     };
     let extname = header_value(&info.cards, "EXTNAME")

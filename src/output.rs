@@ -122,7 +122,9 @@ pub fn write_fits_hdus(path: &Path, hdus: &[HduSpec]) -> Result<()> {
                 f = Some(file);
                 hdu
             } else {
-                f.as_mut().expect("primary written").create_image(spec.name, &desc)?
+                f.as_mut()
+                    .expect("primary written")
+                    .create_image(spec.name, &desc)?
             };
             let file = f.as_mut().expect("file open");
             match spec.data {

@@ -115,7 +115,13 @@ impl WeightedImage {
     pub fn weight(&self) -> Vec<f32> {
         self.variance
             .iter()
-            .map(|&v| if v.is_finite() && v > 0.0 { 1.0 / v } else { 0.0 })
+            .map(|&v| {
+                if v.is_finite() && v > 0.0 {
+                    1.0 / v
+                } else {
+                    0.0
+                }
+            })
             .collect()
     }
 
@@ -259,7 +265,8 @@ impl Prepared {
 pub fn checksum(path: &Path) -> Result<String> {
     use sha2::{Digest, Sha256};
     use std::io::Read;
-    let mut f = std::fs::File::open(path).with_context(|| format!("{}: cannot open", path.display()))?;
+    let mut f =
+        std::fs::File::open(path).with_context(|| format!("{}: cannot open", path.display()))?;
     let mut h = Sha256::new();
     let mut buf = vec![0u8; 1 << 20];
     loop {
@@ -283,7 +290,11 @@ pub fn clipped_stats(values: &mut Vec<f32>) -> Option<(f64, f64, f64)> {
     let mut hi = f32::INFINITY;
     let mut stats = (0.0, 0.0, 0.0);
     for _ in 0..20 {
-        let mut kept: Vec<f32> = values.iter().copied().filter(|v| *v >= lo && *v <= hi).collect();
+        let mut kept: Vec<f32> = values
+            .iter()
+            .copied()
+            .filter(|v| *v >= lo && *v <= hi)
+            .collect();
         if kept.is_empty() {
             break;
         }
@@ -339,7 +350,8 @@ pub fn box_mean(data: &[f32], w: usize, h: usize, r: usize) -> Vec<f32> {
             let (x0, x1) = (x.saturating_sub(r), (x + r + 1).min(w));
             let at = |yy: usize, xx: usize| yy * (w + 1) + xx;
             let s = sum[at(y1, x1)] - sum[at(y0, x1)] - sum[at(y1, x0)] + sum[at(y0, x0)];
-            let c = cnt[at(y1, x1)] as i64 - cnt[at(y0, x1)] as i64 - cnt[at(y1, x0)] as i64 + cnt[at(y0, x0)] as i64;
+            let c = cnt[at(y1, x1)] as i64 - cnt[at(y0, x1)] as i64 - cnt[at(y1, x0)] as i64
+                + cnt[at(y0, x0)] as i64;
             if c > 0 {
                 out[y * w + x] = (s / c as f64) as f32;
             }
@@ -352,7 +364,9 @@ pub fn box_mean(data: &[f32], w: usize, h: usize, r: usize) -> Vec<f32> {
 /// kernel renormalised over what is present).
 pub fn gaussian(data: &[f32], w: usize, h: usize, sigma: f64) -> Vec<f32> {
     let r = (3.0 * sigma).ceil().max(1.0) as isize;
-    let k: Vec<f64> = (-r..=r).map(|i| (-(i * i) as f64 / (2.0 * sigma * sigma)).exp()).collect();
+    let k: Vec<f64> = (-r..=r)
+        .map(|i| (-(i * i) as f64 / (2.0 * sigma * sigma)).exp())
+        .collect();
     let pass = |src: &[f32], horizontal: bool| -> Vec<f32> {
         let mut out = vec![f32::NAN; w * h];
         for y in 0..h {
@@ -360,7 +374,11 @@ pub fn gaussian(data: &[f32], w: usize, h: usize, sigma: f64) -> Vec<f32> {
                 let (mut s, mut ws) = (0.0, 0.0);
                 for (j, kv) in k.iter().enumerate() {
                     let d = j as isize - r;
-                    let (xx, yy) = if horizontal { (x as isize + d, y as isize) } else { (x as isize, y as isize + d) };
+                    let (xx, yy) = if horizontal {
+                        (x as isize + d, y as isize)
+                    } else {
+                        (x as isize, y as isize + d)
+                    };
                     if xx < 0 || yy < 0 || xx >= w as isize || yy >= h as isize {
                         continue;
                     }
@@ -386,12 +404,21 @@ pub fn moffat_radius(peak: f64, floor: f64, fwhm: f64) -> f64 {
     if peak <= floor || floor <= 0.0 {
         return 0.0;
     }
-    alpha * ((peak / floor).powf(1.0 / MOFFAT_BETA) - 1.0).max(0.0).sqrt()
+    alpha
+        * ((peak / floor).powf(1.0 / MOFFAT_BETA) - 1.0)
+            .max(0.0)
+            .sqrt()
 }
 
 fn paint_disc(mask: &mut [u8], w: usize, h: usize, cx: f64, cy: f64, r: f64, bit: u8) {
-    let (x0, x1) = ((cx - r).floor().max(0.0) as usize, ((cx + r).ceil() as usize).min(w.saturating_sub(1)));
-    let (y0, y1) = ((cy - r).floor().max(0.0) as usize, ((cy + r).ceil() as usize).min(h.saturating_sub(1)));
+    let (x0, x1) = (
+        (cx - r).floor().max(0.0) as usize,
+        ((cx + r).ceil() as usize).min(w.saturating_sub(1)),
+    );
+    let (y0, y1) = (
+        (cy - r).floor().max(0.0) as usize,
+        ((cy + r).ceil() as usize).min(h.saturating_sub(1)),
+    );
     if cx + r < 0.0 || cy + r < 0.0 {
         return;
     }
@@ -443,15 +470,44 @@ fn components(on: &[bool], w: usize, h: usize) -> Vec<Vec<usize>> {
 /// so extended nebulosity does not raise the sky.
 fn sky_level(frame: &Frame) -> Result<(f64, f64, Vec<bool>)> {
     let (w, h) = (frame.width, frame.height);
-    let (m1, med1, s1) = clipped_stats(&mut frame.data.clone()).ok_or_else(|| anyhow!("no valid pixel"))?;
-    let sky1 = mode(m1, med1, s1);
-    let k = 2usize;
-    let smooth = box_mean(&frame.data, w, h, k);
-    let thresh = sky1 + 3.0 * s1 / (2 * k + 1) as f64;
-    let source: Vec<f32> = smooth.iter().map(|&v| if v.is_finite() && v as f64 > thresh { 1.0 } else { 0.0 }).collect();
-    // Dilate by the box size again: a pixel near a source counts as source.
-    let grown = box_mean(&source, w, h, 2 * k);
-    let is_source: Vec<bool> = grown.iter().map(|&v| v > 0.0).collect();
+    let (m1, med1, s1) =
+        clipped_stats(&mut frame.data.clone()).ok_or_else(|| anyhow!("no valid pixel"))?;
+    let mut sky1 = mode(m1, med1, s1);
+    // Sources at two scales: compact (5×5 box) and faint extended wings (13×13 box),
+    // each above 4 sigma of its smoothed noise (rarely reached by noise alone, which
+    // would bias the sky low), then dilated; iterated twice so the
+    // threshold rests on the cleaner sky.
+    let small = box_mean(&frame.data, w, h, 2);
+    let large = box_mean(&frame.data, w, h, 6);
+    let mut is_source = vec![false; w * h];
+    for _ in 0..2 {
+        let (t_small, t_large) = (sky1 + 4.0 * s1 / 5.0, sky1 + 4.0 * s1 / 13.0);
+        let source: Vec<f32> = small
+            .iter()
+            .zip(&large)
+            .map(|(&a, &b)| {
+                if (a.is_finite() && a as f64 > t_small) || (b.is_finite() && b as f64 > t_large) {
+                    1.0
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let grown = box_mean(&source, w, h, 6);
+        is_source = grown.iter().map(|&v| v > 0.0).collect();
+        let mut free: Vec<f32> = frame
+            .data
+            .iter()
+            .zip(&is_source)
+            .filter(|(v, s)| v.is_finite() && !**s)
+            .map(|(v, _)| *v)
+            .collect();
+        if free.len() < 16 {
+            break;
+        }
+        let (m, med, sd) = clipped_stats(&mut free).expect("non-empty");
+        sky1 = mode(m, med, sd);
+    }
     let mut free: Vec<f32> = frame
         .data
         .iter()
@@ -487,7 +543,11 @@ fn sky_plane(frame: &Frame, is_source: &[bool], fallback: f64) -> [f64; 3] {
             if v.len() > bw * bh / 2
                 && let Some((mean, med, sd)) = clipped_stats(&mut v)
             {
-                pts.push((((bx as f64 + 0.5) * bw as f64), ((by as f64 + 0.5) * bh as f64), mode(mean, med, sd)));
+                pts.push((
+                    ((bx as f64 + 0.5) * bw as f64),
+                    ((by as f64 + 0.5) * bh as f64),
+                    mode(mean, med, sd),
+                ));
             }
         }
     }
@@ -503,12 +563,15 @@ fn sky_plane(frame: &Frame, is_source: &[bool], fallback: f64) -> [f64; 3] {
             b[i] += r[i] * z;
         }
     }
-    solve3(a, b).filter(|_| pts.len() >= 6).unwrap_or([fallback, 0.0, 0.0])
+    solve3(a, b)
+        .filter(|_| pts.len() >= 6)
+        .unwrap_or([fallback, 0.0, 0.0])
 }
 
 fn solve3(a: [[f64; 3]; 3], b: [f64; 3]) -> Option<[f64; 3]> {
     let det = |m: [[f64; 3]; 3]| {
-        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
             + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
     };
     let d = det(a);
@@ -528,7 +591,13 @@ fn solve3(a: [[f64; 3]; 3], b: [f64; 3]) -> Option<[f64; 3]> {
 
 /// Peaks of the matched-filtered, high-passed frame: (x, y) 0-based, filtered value,
 /// high-passed peak value.
-fn find_peaks(hp: &[f32], filt: &[f32], w: usize, h: usize, thresh: f64) -> Vec<(usize, usize, f64, f64)> {
+fn find_peaks(
+    hp: &[f32],
+    filt: &[f32],
+    w: usize,
+    h: usize,
+    thresh: f64,
+) -> Vec<(usize, usize, f64, f64)> {
     let mut peaks = vec![];
     for y in 1..h.saturating_sub(1) {
         for x in 1..w.saturating_sub(1) {
@@ -559,6 +628,51 @@ fn find_peaks(hp: &[f32], filt: &[f32], w: usize, h: usize, thresh: f64) -> Vec<
     peaks
 }
 
+/// Medians of two images over the annulus r_in..r_out around (x, y).
+#[allow(clippy::too_many_arguments)]
+fn annulus_medians(
+    a: &[f32],
+    b: &[f32],
+    w: usize,
+    h: usize,
+    x: usize,
+    y: usize,
+    r_in: f64,
+    r_out: f64,
+) -> (f64, f64) {
+    let r = r_out.ceil() as isize;
+    let (mut va, mut vb) = (vec![], vec![]);
+    for dy in -r..=r {
+        for dx in -r..=r {
+            let d2 = (dx * dx + dy * dy) as f64;
+            let (xx, yy) = (x as isize + dx, y as isize + dy);
+            if d2 < r_in * r_in
+                || d2 > r_out * r_out
+                || xx < 0
+                || yy < 0
+                || xx >= w as isize
+                || yy >= h as isize
+            {
+                continue;
+            }
+            let i = yy as usize * w + xx as usize;
+            if a[i].is_finite() && b[i].is_finite() {
+                va.push(a[i]);
+                vb.push(b[i]);
+            }
+        }
+    }
+    let med = |v: &mut Vec<f32>| {
+        if v.is_empty() {
+            0.0
+        } else {
+            let m = v.len() / 2;
+            *v.select_nth_unstable_by(m, f32::total_cmp).1 as f64
+        }
+    };
+    (med(&mut va), med(&mut vb))
+}
+
 /// Robust sigma from the median absolute deviation.
 fn mad_sigma(values: &[f32]) -> f64 {
     let mut v: Vec<f32> = values.iter().copied().filter(|x| x.is_finite()).collect();
@@ -573,8 +687,15 @@ fn mad_sigma(values: &[f32]) -> f64 {
 }
 
 /// FWHM from the half-maximum radius of the brightest isolated, unsaturated peaks.
-fn measure_fwhm(hp: &[f32], w: usize, h: usize, peaks: &[(usize, usize, f64, f64)], saturated: &[bool]) -> f64 {
-    let mut cands: Vec<&(usize, usize, f64, f64)> = peaks.iter().filter(|p| !saturated[p.1 * w + p.0]).collect();
+fn measure_fwhm(
+    hp: &[f32],
+    w: usize,
+    h: usize,
+    peaks: &[(usize, usize, f64, f64)],
+    saturated: &[bool],
+) -> f64 {
+    let mut cands: Vec<&(usize, usize, f64, f64)> =
+        peaks.iter().filter(|p| !saturated[p.1 * w + p.0]).collect();
     cands.sort_by(|a, b| b.3.total_cmp(&a.3));
     let mut fwhms = vec![];
     for &&(x, y, _, peak) in cands.iter().take(30) {
@@ -586,7 +707,12 @@ fn measure_fwhm(hp: &[f32], w: usize, h: usize, peaks: &[(usize, usize, f64, f64
         for dy in -10isize..=10 {
             for dx in -10isize..=10 {
                 let (xx, yy) = (x as isize + dx, y as isize + dy);
-                if xx < 0 || yy < 0 || xx >= w as isize || yy >= h as isize || dx * dx + dy * dy > 100 {
+                if xx < 0
+                    || yy < 0
+                    || xx >= w as isize
+                    || yy >= h as isize
+                    || dx * dx + dy * dy > 100
+                {
                     continue;
                 }
                 if hp[yy as usize * w + xx as usize] as f64 >= 0.5 * peak {
@@ -628,21 +754,42 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
         Background::Plane => {
             for y in 0..h {
                 for x in 0..w {
-                    data[y * w + x] -= (plane[0] + plane[1] * x as f64 + plane[2] * y as f64) as f32;
+                    data[y * w + x] -=
+                        (plane[0] + plane[1] * x as f64 + plane[2] * y as f64) as f32;
                 }
             }
         }
     }
-    let sky_sigma = if sky_sigma > 0.0 { sky_sigma } else { 1e-12_f64.max(mad_sigma(&data)) };
+    let sky_sigma = if sky_sigma > 0.0 {
+        sky_sigma
+    } else {
+        1e-12_f64.max(mad_sigma(&data))
+    };
 
     // Saturation: plateaus at the frame's maximum (or SATURATE).
-    let max = frame.data.iter().copied().filter(|v| v.is_finite()).fold(f32::MIN, f32::max) as f64;
+    let max = frame
+        .data
+        .iter()
+        .copied()
+        .filter(|v| v.is_finite())
+        .fold(f32::MIN, f32::max) as f64;
     // With SATURATE the header says where; without it, pixels within 3% of the
     // frame's maximum (photographs and processed frames saturate softly).
     let sat_level = frame.key_f64("SATURATE").unwrap_or(max);
-    let sat_cut = if frame.key_f64("SATURATE").is_some() { sat_level } else { sat_level - 0.03 * sat_level.abs() };
-    let saturated: Vec<bool> = frame.data.iter().map(|&v| v.is_finite() && v as f64 >= sat_cut).collect();
-    let sat_components: Vec<Vec<usize>> = components(&saturated, w, h).into_iter().filter(|c| c.len() >= 2).collect();
+    let sat_cut = if frame.key_f64("SATURATE").is_some() {
+        sat_level
+    } else {
+        sat_level - 0.03 * sat_level.abs()
+    };
+    let saturated: Vec<bool> = frame
+        .data
+        .iter()
+        .map(|&v| v.is_finite() && v as f64 >= sat_cut)
+        .collect();
+    let sat_components: Vec<Vec<usize>> = components(&saturated, w, h)
+        .into_iter()
+        .filter(|c| c.len() >= 2)
+        .collect();
 
     // Foreground stars: high-pass (remove the nebula at scales of many PSFs), matched
     // filter, threshold in sigma of the filtered noise.
@@ -653,7 +800,13 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
         let clipped: Vec<f32> = data
             .iter()
             .zip(&b1)
-            .map(|(&v, &b)| if v.is_finite() && b.is_finite() && (v as f64) > b as f64 + 3.0 * sky_sigma { b } else { v })
+            .map(|(&v, &b)| {
+                if v.is_finite() && b.is_finite() && (v as f64) > b as f64 + 3.0 * sky_sigma {
+                    b
+                } else {
+                    v
+                }
+            })
             .collect();
         box_mean(&clipped, w, h, 8)
     };
@@ -661,17 +814,31 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
     let pre = gaussian(&hp, w, h, 1.0);
     let prelim_sigma = mad_sigma(&pre).max(1e-30);
     let prelim = find_peaks(&hp, &pre, w, h, 10.0 * prelim_sigma);
-    let fwhm = opts.psf_fwhm.unwrap_or_else(|| measure_fwhm(&hp, w, h, &prelim, &saturated));
+    let fwhm = opts
+        .psf_fwhm
+        .unwrap_or_else(|| measure_fwhm(&hp, w, h, &prelim, &saturated));
     let sig_psf = fwhm / 2.3548;
     let filt = gaussian(&hp, w, h, sig_psf);
     // Noise of the filtered frame: the sky noise through the kernel (Σk² = 1/(4π σ²)),
     // or more where the frame's own structure says so.
-    let filt_sigma = (sky_sigma / (2.0 * sig_psf * std::f64::consts::PI.sqrt())).max(mad_sigma(&filt)).max(1e-30);
+    let filt_sigma = (sky_sigma / (2.0 * sig_psf * std::f64::consts::PI.sqrt()))
+        .max(mad_sigma(&filt))
+        .max(1e-30);
     // A point source filtered at its own width keeps about half its peak; extended
     // nebulosity keeps nearly all of it and a single hot pixel far less.
+    // Candidates are measured against the median of an annulus (2.5 to 4 FWHM) around
+    // them, so smooth nebulosity under a star neither hides it nor fakes one. A point
+    // source filtered at its own width keeps about half its peak; extended structure
+    // keeps nearly all of it and a single hot pixel far less.
+    let (r_in, r_out) = (2.5 * fwhm, 4.0 * fwhm);
     let peaks: Vec<_> = find_peaks(&hp, &filt, w, h, opts.detect_sigma * filt_sigma)
         .into_iter()
-        .filter(|p| p.3 > 0.0 && (0.25..=0.85).contains(&(p.2 / p.3)))
+        .filter_map(|(x, y, f, a)| {
+            let (fb, ab) = annulus_medians(&filt, &hp, w, h, x, y, r_in, r_out);
+            let (f, a) = (f - fb, a - ab);
+            (f > opts.detect_sigma * filt_sigma && a > 0.0 && (0.25..=0.85).contains(&(f / a)))
+                .then_some((x, y, f, a))
+        })
         .collect();
 
     // The illuminating star.
@@ -679,14 +846,20 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
         StarLocator::Pixel(x, y) => ((x, y), format!("star at pixel ({x:.2}, {y:.2}) as given")),
         StarLocator::RaDec(ra, dec) => {
             let wcs = wcs.as_ref().ok_or_else(|| ctx("--star-radec needs a celestial WCS, and this frame has none; give --star-pixel X,Y".into()))?;
-            let (x, y) = wcs
-                .world_to_pixel(ra, dec)
-                .ok_or_else(|| ctx(format!("RA {ra}, Dec {dec} lies on the far side of the frame's projection")))?;
-            ((x, y), format!("star at RA {ra}, Dec {dec} -> pixel ({x:.2}, {y:.2})"))
+            let (x, y) = wcs.world_to_pixel(ra, dec).ok_or_else(|| {
+                ctx(format!(
+                    "RA {ra}, Dec {dec} lies on the far side of the frame's projection"
+                ))
+            })?;
+            (
+                (x, y),
+                format!("star at RA {ra}, Dec {dec} -> pixel ({x:.2}, {y:.2})"),
+            )
         }
         StarLocator::Auto => {
             let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
-            let near = |x: f64, y: f64| (x - cx).abs() < w as f64 / 4.0 && (y - cy).abs() < h as f64 / 4.0;
+            let near =
+                |x: f64, y: f64| (x - cx).abs() < w as f64 / 4.0 && (y - cy).abs() < h as f64 / 4.0;
             let mut best: Option<(f64, f64, f64)> = None;
             for c in &sat_components {
                 let (sx, sy) = centroid(c, w);
@@ -697,89 +870,29 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
             }
             for &(x, y, _, peak) in &peaks {
                 let flux = peak * fwhm * fwhm;
-                if near(x as f64, y as f64) && best.is_none_or(|b| flux > b.2) && !saturated[y * w + x] {
+                if near(x as f64, y as f64)
+                    && best.is_none_or(|b| flux > b.2)
+                    && !saturated[y * w + x]
+                {
                     best = Some((x as f64, y as f64, flux));
                 }
             }
             let (x, y, _) = best.ok_or_else(|| ctx("found no compact source near the frame's centre; give --star-pixel X,Y or --star-radec RA,DEC".into()))?;
             let (x, y) = (x + 1.0, y + 1.0);
-            ((x, y), format!("found the illuminating star at pixel ({x:.1}, {y:.1}), the brightest compact source near the centre"))
+            (
+                (x, y),
+                format!(
+                    "found the illuminating star at pixel ({x:.1}, {y:.1}), the brightest compact source near the centre"
+                ),
+            )
         }
     };
     let (sx, sy) = star_frame;
     if !(sx >= 0.5 && sx <= w as f64 + 0.5 && sy >= 0.5 && sy <= h as f64 + 0.5) {
-        bail!("{}: the star at pixel ({sx:.1}, {sy:.1}) is outside the {w}x{h} frame", input.display());
-    }
-
-    // Masks.
-    let mut mask = vec![0u8; w * h];
-    for (m, v) in mask.iter_mut().zip(&frame.data) {
-        if !v.is_finite() {
-            *m |= MASK_BLANK;
-        }
-    }
-    let mut sources = vec![];
-    let (s0x, s0y) = (sx - 1.0, sy - 1.0); // 0-based pixel centre
-    let floor = sky_sigma;
-    if opts.mask_stars {
-        for c in &sat_components {
-            let (cx, cy) = centroid(c, w);
-            let r_sat = (c.len() as f64 / std::f64::consts::PI).sqrt();
-            let contains_star = c.iter().any(|&i| ((i % w) as f64 - s0x).abs() <= 1.5 && ((i / w) as f64 - s0y).abs() <= 1.5);
-            let level = (sat_level - sky).max(floor);
-            // The profile reaches saturation at r_sat: scale a Moffat to that.
-            let alpha = fwhm / (2.0 * (2f64.powf(1.0 / MOFFAT_BETA) - 1.0).sqrt());
-            let peak = level * (1.0 + (r_sat / alpha).powi(2)).powf(MOFFAT_BETA);
-            let r = moffat_radius(peak, floor, fwhm).max(r_sat + fwhm) * opts.mask_radius_scale;
-            let grow = (r - r_sat).max(fwhm);
-            let kind = if contains_star { MASK_GLARE } else { MASK_SATURATED };
-            for &i in c {
-                mask[i] |= kind;
-            }
-            // Bleed trails are long: grow the component itself, then cover the core.
-            for &i in c.iter().filter(|&&i| is_edge(&saturated, i, w, h)) {
-                paint_disc(&mut mask, w, h, (i % w) as f64, (i / w) as f64, grow.min(r), kind);
-            }
-            paint_disc(&mut mask, w, h, cx, cy, r, kind);
-            sources.push(Source { x: cx + 1.0, y: cy + 1.0, peak, radius: r, kind });
-        }
-        let glare_found = sources.iter().any(|s| s.kind == MASK_GLARE);
-        let star_peak_excl = 1.5 * fwhm;
-        for &(x, y, _, peak) in &peaks {
-            if saturated[y * w + x] || mask[y * w + x] & (MASK_SATURATED | MASK_GLARE) != 0 {
-                continue;
-            }
-            let is_central = ((x as f64 - s0x).powi(2) + (y as f64 - s0y).powi(2)).sqrt() <= star_peak_excl;
-            let kind = if is_central { MASK_GLARE } else { MASK_STAR };
-            if is_central && glare_found {
-                continue;
-            }
-            let r = moffat_radius(peak, floor, fwhm).max(1.5 * fwhm) * opts.mask_radius_scale;
-            paint_disc(&mut mask, w, h, x as f64, y as f64, r, kind);
-            sources.push(Source { x: x as f64 + 1.0, y: y as f64 + 1.0, peak, radius: r, kind });
-        }
-    }
-    if opts.mask_stars {
-        // The central star's glare: where its azimuthal median profile stops falling
-        // faster than the noise, plus one FWHM (at least the PSF-based radius).
-        let r_prof = glare_radius(&data, w, h, s0x, s0y, sky_sigma, fwhm);
-        let r_psf = sources.iter().filter(|s| s.kind == MASK_GLARE).map(|s| s.radius).fold(0.0, f64::max);
-        let r = r_prof.max(r_psf) * opts.mask_radius_scale;
-        sources.retain(|s| s.kind != MASK_GLARE);
-        let peak = data[(s0y.round().clamp(0.0, (h - 1) as f64) as usize) * w + s0x.round().clamp(0.0, (w - 1) as f64) as usize] as f64;
-        paint_disc(&mut mask, w, h, s0x, s0y, r, MASK_GLARE);
-        sources.push(Source { x: sx, y: sy, peak, radius: r, kind: MASK_GLARE });
-    }
-    if let Some(mpath) = &opts.user_mask {
-        let m = read_frame(mpath, &ReadOptions::default())?;
-        if (m.width, m.height) != (w, h) {
-            bail!("{}: the mask is {}x{} but the frame is {w}x{h}", mpath.display(), m.width, m.height);
-        }
-        for (o, v) in mask.iter_mut().zip(&m.data) {
-            if !v.is_finite() || *v != 0.0 {
-                *o |= MASK_USER;
-            }
-        }
+        bail!(
+            "{}: the star at pixel ({sx:.1}, {sy:.1}) is outside the {w}x{h} frame",
+            input.display()
+        );
     }
 
     // Crop: a square centred on the star, the largest inside the frame by default.
@@ -791,7 +904,10 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
         None => ((2.0 * room).floor() as usize).max(1),
     };
     if side > w.min(h) {
-        bail!("{}: a crop of {side} pixels is larger than the {w}x{h} frame", input.display());
+        bail!(
+            "{}: a crop of {side} pixels is larger than the {w}x{h} frame",
+            input.display()
+        );
     }
     let place = |p: f64, n: usize, side: usize| -> Option<usize> {
         let o = (p - side as f64 / 2.0).round();
@@ -811,8 +927,126 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
     };
     let resolution = opts.resolution.unwrap_or(side);
     if resolution > side {
-        bail!("{}: resolution {resolution} exceeds the crop of {side} pixels", input.display());
+        bail!(
+            "{}: resolution {resolution} exceeds the crop of {side} pixels",
+            input.display()
+        );
     }
+    // Masks grow until a star's light is below the noise of the target pixel, which
+    // averages (crop / resolution)² frame pixels.
+    let binning = (side as f64 / resolution as f64).max(1.0);
+    // Masks.
+    let mut mask = vec![0u8; w * h];
+    for (m, v) in mask.iter_mut().zip(&frame.data) {
+        if !v.is_finite() {
+            *m |= MASK_BLANK;
+        }
+    }
+    let mut sources = vec![];
+    let (s0x, s0y) = (sx - 1.0, sy - 1.0); // 0-based pixel centre
+    let floor = sky_sigma / binning;
+    if opts.mask_stars {
+        for c in &sat_components {
+            let (cx, cy) = centroid(c, w);
+            let r_sat = (c.len() as f64 / std::f64::consts::PI).sqrt();
+            let contains_star = c.iter().any(|&i| {
+                ((i % w) as f64 - s0x).abs() <= 1.5 && ((i / w) as f64 - s0y).abs() <= 1.5
+            });
+            let level = (sat_level - sky).max(floor);
+            // The profile reaches saturation at r_sat: scale a Moffat to that.
+            let alpha = fwhm / (2.0 * (2f64.powf(1.0 / MOFFAT_BETA) - 1.0).sqrt());
+            let peak = level * (1.0 + (r_sat / alpha).powi(2)).powf(MOFFAT_BETA);
+            let r = moffat_radius(peak, floor, fwhm).max(r_sat + fwhm) * opts.mask_radius_scale;
+            let grow = (r - r_sat).max(fwhm);
+            let kind = if contains_star {
+                MASK_GLARE
+            } else {
+                MASK_SATURATED
+            };
+            for &i in c {
+                mask[i] |= kind;
+            }
+            // Bleed trails are long: grow the component itself, then cover the core.
+            for &i in c.iter().filter(|&&i| is_edge(&saturated, i, w, h)) {
+                paint_disc(
+                    &mut mask,
+                    w,
+                    h,
+                    (i % w) as f64,
+                    (i / w) as f64,
+                    grow.min(r),
+                    kind,
+                );
+            }
+            paint_disc(&mut mask, w, h, cx, cy, r, kind);
+            sources.push(Source {
+                x: cx + 1.0,
+                y: cy + 1.0,
+                peak,
+                radius: r,
+                kind,
+            });
+        }
+        let glare_found = sources.iter().any(|s| s.kind == MASK_GLARE);
+        let star_peak_excl = 1.5 * fwhm;
+        for &(x, y, _, peak) in &peaks {
+            if saturated[y * w + x] || mask[y * w + x] & (MASK_SATURATED | MASK_GLARE) != 0 {
+                continue;
+            }
+            let is_central =
+                ((x as f64 - s0x).powi(2) + (y as f64 - s0y).powi(2)).sqrt() <= star_peak_excl;
+            let kind = if is_central { MASK_GLARE } else { MASK_STAR };
+            if is_central && glare_found {
+                continue;
+            }
+            let r = moffat_radius(peak, floor, fwhm).max(1.5 * fwhm) * opts.mask_radius_scale;
+            paint_disc(&mut mask, w, h, x as f64, y as f64, r, kind);
+            sources.push(Source {
+                x: x as f64 + 1.0,
+                y: y as f64 + 1.0,
+                peak,
+                radius: r,
+                kind,
+            });
+        }
+    }
+    if opts.mask_stars {
+        let r = central_glare_radius(&data, w, h, s0x, s0y, floor, fwhm);
+        let r_psf = sources
+            .iter()
+            .filter(|s| s.kind == MASK_GLARE)
+            .map(|s| s.radius)
+            .fold(0.0, f64::max);
+        let r = (r * opts.mask_radius_scale).max(r_psf);
+        sources.retain(|s| s.kind != MASK_GLARE);
+        let peak = data[(s0y.round().clamp(0.0, (h - 1) as f64) as usize) * w
+            + s0x.round().clamp(0.0, (w - 1) as f64) as usize] as f64;
+        paint_disc(&mut mask, w, h, s0x, s0y, r, MASK_GLARE);
+        sources.push(Source {
+            x: sx,
+            y: sy,
+            peak,
+            radius: r,
+            kind: MASK_GLARE,
+        });
+    }
+    if let Some(mpath) = &opts.user_mask {
+        let m = read_frame(mpath, &ReadOptions::default())?;
+        if (m.width, m.height) != (w, h) {
+            bail!(
+                "{}: the mask is {}x{} but the frame is {w}x{h}",
+                mpath.display(),
+                m.width,
+                m.height
+            );
+        }
+        for (o, v) in mask.iter_mut().zip(&m.data) {
+            if !v.is_finite() || *v != 0.0 {
+                *o |= MASK_USER;
+            }
+        }
+    }
+
     let mut fine = WeightedImage {
         side,
         value: vec![0.0; side * side],
@@ -835,12 +1069,19 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
         }
     }
     if fine.variance.iter().all(|v| !v.is_finite()) {
-        bail!("{}: every pixel of the crop is masked; loosen the masks (--mask-radius-scale, --mask-stars off)", input.display());
+        bail!(
+            "{}: every pixel of the crop is masked; loosen the masks (--mask-radius-scale, --mask-stars off)",
+            input.display()
+        );
     }
     let target = fine.resample(resolution)?;
     let f = side as f64 / resolution as f64;
-    let wcs_fine = wcs.as_ref().map(|w| w.crop_resample(x0 as f64, y0 as f64, 1.0));
-    let wcs_target = wcs.as_ref().map(|w| w.crop_resample(x0 as f64, y0 as f64, f));
+    let wcs_fine = wcs
+        .as_ref()
+        .map(|w| w.crop_resample(x0 as f64, y0 as f64, 1.0));
+    let wcs_target = wcs
+        .as_ref()
+        .map(|w| w.crop_resample(x0 as f64, y0 as f64, f));
     Ok(Prepared {
         frame_path: input.to_path_buf(),
         frame_origin: frame.origin.clone(),
@@ -864,50 +1105,87 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
     })
 }
 
-/// Radius of the central star's glare from its azimuthal median profile: the first
-/// radius (in 1-px annuli) where the profile falls by less than the noise of an
-/// annulus median over two pixels, plus one FWHM.
-fn glare_radius(data: &[f32], w: usize, h: usize, cx: f64, cy: f64, sky_sigma: f64, fwhm: f64) -> f64 {
-    let r_max = (w.min(h) as f64 / 4.0).max(4.0);
-    let nb = r_max.ceil() as usize + 1;
-    let mut rings: Vec<Vec<f32>> = vec![vec![]; nb];
-    let (x0, x1) = ((cx - r_max).floor().max(0.0) as usize, ((cx + r_max).ceil() as usize).min(w - 1));
-    let (y0, y1) = ((cy - r_max).floor().max(0.0) as usize, ((cy + r_max).ceil() as usize).min(h - 1));
-    for y in y0..=y1 {
-        for x in x0..=x1 {
-            let r = ((x as f64 - cx).powi(2) + (y as f64 - cy).powi(2)).sqrt();
-            let v = data[y * w + x];
-            if r < r_max && v.is_finite() {
-                rings[r as usize].push(v);
+/// Radius of the central star's glare: where its light falls below the noise. A flat
+/// top (pixels joined to the star within 3% of its value, as a softly saturated
+/// photograph has) is treated like saturation: the Moffat profile that reaches that
+/// level at the plateau's edge. Otherwise the peak above the annulus median at
+/// 2.5–4 FWHM sets the Moffat amplitude. Smooth nebulosity centred on the star thus
+/// does not count as glare.
+fn central_glare_radius(
+    data: &[f32],
+    w: usize,
+    h: usize,
+    cx: f64,
+    cy: f64,
+    sky_sigma: f64,
+    fwhm: f64,
+) -> f64 {
+    let (ix, iy) = (
+        cx.round().clamp(0.0, (w - 1) as f64) as usize,
+        cy.round().clamp(0.0, (h - 1) as f64) as usize,
+    );
+    // Brightest pixel within 1.5 px of the star.
+    let mut best = (ix, iy, f32::MIN);
+    for dy in -1isize..=1 {
+        for dx in -1isize..=1 {
+            let (x, y) = (ix as isize + dx, iy as isize + dy);
+            if x >= 0 && y >= 0 && (x as usize) < w && (y as usize) < h {
+                let v = data[y as usize * w + x as usize];
+                if v.is_finite() && v > best.2 {
+                    best = (x as usize, y as usize, v);
+                }
             }
         }
     }
-    let prof: Vec<f64> = rings
-        .iter_mut()
-        .map(|r| {
-            if r.is_empty() {
-                f64::NAN
-            } else {
-                let m = r.len() / 2;
-                *r.select_nth_unstable_by(m, f32::total_cmp).1 as f64
-            }
-        })
-        .collect();
-    let mut edge = 1.0;
-    for r in 1..nb.saturating_sub(2) {
-        let noise = sky_sigma / (rings[r].len().max(1) as f64).sqrt() * 3.0;
-        if !(prof[r].is_finite() && prof[r + 2].is_finite()) || prof[r] - prof[r + 2] < noise {
-            edge = r as f64;
+    let (bx, by, top) = best;
+    let (fb, _) = annulus_medians(data, data, w, h, bx, by, 2.5 * fwhm, 4.0 * fwhm);
+    let peak = top as f64 - fb;
+    if peak <= sky_sigma {
+        return 1.5 * fwhm;
+    }
+    // Flat top: flood fill from the peak over pixels within 3% of the peak above fb.
+    let cut = fb + 0.97 * peak;
+    let mut seen = std::collections::HashSet::new();
+    let mut stack = vec![(bx, by)];
+    seen.insert((bx, by));
+    while let Some((x, y)) = stack.pop() {
+        if seen.len() > 100_000 {
             break;
         }
-        edge = r as f64;
+        for (dx, dy) in [(-1isize, 0isize), (1, 0), (0, -1), (0, 1)] {
+            let (nx, ny) = (x as isize + dx, y as isize + dy);
+            if nx < 0 || ny < 0 || nx as usize >= w || ny as usize >= h {
+                continue;
+            }
+            let q = (nx as usize, ny as usize);
+            let v = data[q.1 * w + q.0];
+            if v.is_finite() && v as f64 >= cut && seen.insert(q) {
+                stack.push(q);
+            }
+        }
     }
-    edge + fwhm
+    let r_flat = (seen.len() as f64 / std::f64::consts::PI).sqrt();
+    let amplitude = if seen.len() >= 7 {
+        let alpha = fwhm / (2.0 * (2f64.powf(1.0 / MOFFAT_BETA) - 1.0).sqrt());
+        peak * (1.0 + (r_flat / alpha).powi(2)).powf(MOFFAT_BETA)
+    } else {
+        peak
+    };
+    moffat_radius(amplitude, sky_sigma, fwhm)
+        .max(r_flat + fwhm)
+        .max(1.5 * fwhm)
 }
 
 fn is_edge(on: &[bool], i: usize, w: usize, h: usize) -> bool {
     let (x, y) = (i % w, i / w);
-    x == 0 || y == 0 || x + 1 == w || y + 1 == h || !on[i - 1] || !on[i + 1] || !on[i - w] || !on[i + w]
+    x == 0
+        || y == 0
+        || x + 1 == w
+        || y + 1 == h
+        || !on[i - 1]
+        || !on[i + 1]
+        || !on[i - w]
+        || !on[i + w]
 }
 
 fn centroid(c: &[usize], w: usize) -> (f64, f64) {
@@ -921,25 +1199,93 @@ fn centroid(c: &[usize], w: usize) -> (f64, f64) {
 pub fn provenance_cards(p: &Prepared) -> crate::output::Header {
     use crate::output::{Card, card};
     let (tx, ty) = p.star_target();
-    let name = p.frame_path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = p
+        .frame_path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let mut h = vec![
-        card("BUNIT", Card::Text(p.unit.clone()), "unit of the input frame"),
-        card("FRAME", Card::Text(name.chars().take(68).collect()), "input frame"),
-        card("FRAMESUM", Card::Text(p.checksum.chars().take(68).collect()), "checksum of the input frame"),
-        card("SKY", Card::Real(p.sky), "sky level subtracted (frame units)"),
-        card("SKYSIG", Card::Real(p.sky_sigma), "sky noise per frame pixel"),
+        card(
+            "BUNIT",
+            Card::Text(p.unit.clone()),
+            "unit of the input frame",
+        ),
+        card(
+            "FRAME",
+            Card::Text(name.chars().take(68).collect()),
+            "input frame",
+        ),
+        card(
+            "FRAMESUM",
+            Card::Text(p.checksum.chars().take(68).collect()),
+            "checksum of the input frame",
+        ),
+        card(
+            "SKY",
+            Card::Real(p.sky),
+            "sky level subtracted (frame units)",
+        ),
+        card(
+            "SKYSIG",
+            Card::Real(p.sky_sigma),
+            "sky noise per frame pixel",
+        ),
         card("PSFFWHM", Card::Real(p.psf_fwhm), "PSF FWHM, frame pixels"),
-        card("STARX", Card::Real(tx), "illuminating star, this image, 1-based"),
-        card("STARY", Card::Real(ty), "illuminating star, this image, 1-based"),
-        card("STARFX", Card::Real(p.star_frame.0), "illuminating star, input frame, 1-based"),
-        card("STARFY", Card::Real(p.star_frame.1), "illuminating star, input frame, 1-based"),
-        card("CROPX0", Card::Int(p.crop_origin.0 as i64 + 1), "first frame column of the crop, 1-based"),
-        card("CROPY0", Card::Int(p.crop_origin.1 as i64 + 1), "first frame row of the crop, 1-based"),
-        card("CROPSIZE", Card::Int(p.fine.side as i64), "crop side, frame pixels"),
-        card("RESAMPLE", Card::Real(p.fine.side as f64 / p.target.side as f64), "frame pixels per pixel"),
-        card("NSTARS", Card::Int(p.count(MASK_STAR) as i64), "foreground stars masked"),
-        card("NSAT", Card::Int(p.count(MASK_SATURATED) as i64), "saturated stars and trails masked"),
-        card("NGLARE", Card::Int(p.count(MASK_GLARE) as i64), "central star glare masks"),
+        card(
+            "STARX",
+            Card::Real(tx),
+            "illuminating star, this image, 1-based",
+        ),
+        card(
+            "STARY",
+            Card::Real(ty),
+            "illuminating star, this image, 1-based",
+        ),
+        card(
+            "STARFX",
+            Card::Real(p.star_frame.0),
+            "illuminating star, input frame, 1-based",
+        ),
+        card(
+            "STARFY",
+            Card::Real(p.star_frame.1),
+            "illuminating star, input frame, 1-based",
+        ),
+        card(
+            "CROPX0",
+            Card::Int(p.crop_origin.0 as i64 + 1),
+            "first frame column of the crop, 1-based",
+        ),
+        card(
+            "CROPY0",
+            Card::Int(p.crop_origin.1 as i64 + 1),
+            "first frame row of the crop, 1-based",
+        ),
+        card(
+            "CROPSIZE",
+            Card::Int(p.fine.side as i64),
+            "crop side, frame pixels",
+        ),
+        card(
+            "RESAMPLE",
+            Card::Real(p.fine.side as f64 / p.target.side as f64),
+            "frame pixels per pixel",
+        ),
+        card(
+            "NSTARS",
+            Card::Int(p.count(MASK_STAR) as i64),
+            "foreground stars masked",
+        ),
+        card(
+            "NSAT",
+            Card::Int(p.count(MASK_SATURATED) as i64),
+            "saturated stars and trails masked",
+        ),
+        card(
+            "NGLARE",
+            Card::Int(p.count(MASK_GLARE) as i64),
+            "central star glare masks",
+        ),
     ];
     if let Some(g) = p.gain {
         h.push(card("GAIN", Card::Real(g), "e-/ADU used for Poisson noise"));
@@ -950,15 +1296,24 @@ pub fn provenance_cards(p: &Prepared) -> crate::output::Header {
 /// Writes DIR/target.fits (target, WEIGHT, MASK) and DIR/mask.png.
 pub fn write_outputs(p: &Prepared, dir: &Path) -> Result<()> {
     use crate::output::{Card, HduData, HduSpec, card, write_fits_hdus};
-    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create the folder", dir.display()))?;
+    std::fs::create_dir_all(dir)
+        .with_context(|| format!("{}: cannot create the folder", dir.display()))?;
     let n = p.target.side;
     let mut header = provenance_cards(p);
     if let Some(w) = &p.wcs {
         header.extend(w.cards());
     }
     let weight = p.target.weight();
-    let mut wh = vec![card("BUNIT", Card::Text(format!("1/({})^2", p.unit)), "1/sigma^2; 0 = no information")];
-    let mut mh = vec![card("MASKBITS", Card::Text("1 blank 2 star 4 saturated 8 glare 16 user".into()), "mask bit meanings")];
+    let mut wh = vec![card(
+        "BUNIT",
+        Card::Text(format!("1/({})^2", p.unit)),
+        "1/sigma^2; 0 = no information",
+    )];
+    let mut mh = vec![card(
+        "MASKBITS",
+        Card::Text("1 blank 2 star 4 saturated 8 glare 16 user".into()),
+        "mask bit meanings",
+    )];
     if let Some(w) = &p.wcs {
         wh.extend(w.cards());
         mh.extend(w.cards());
@@ -966,9 +1321,24 @@ pub fn write_outputs(p: &Prepared, dir: &Path) -> Result<()> {
     write_fits_hdus(
         &dir.join("target.fits"),
         &[
-            HduSpec { name: "TARGET", dims: vec![n, n], data: HduData::F32(&p.target.value), header },
-            HduSpec { name: "WEIGHT", dims: vec![n, n], data: HduData::F32(&weight), header: wh },
-            HduSpec { name: "MASK", dims: vec![n, n], data: HduData::U8(&p.target.mask), header: mh },
+            HduSpec {
+                name: "TARGET",
+                dims: vec![n, n],
+                data: HduData::F32(&p.target.value),
+                header,
+            },
+            HduSpec {
+                name: "WEIGHT",
+                dims: vec![n, n],
+                data: HduData::F32(&weight),
+                header: wh,
+            },
+            HduSpec {
+                name: "MASK",
+                dims: vec![n, n],
+                data: HduData::U8(&p.target.mask),
+                header: mh,
+            },
         ],
     )?;
     write_mask_png(p, &dir.join("mask.png"))
@@ -991,7 +1361,11 @@ pub fn write_mask_png(p: &Prepared, path: &Path) -> Result<()> {
         for ox in 0..ow {
             let (x, y) = (ox * step, oy * step);
             let v = frame.data[y * w + x];
-            let g = if v.is_finite() { (stretch.apply(v - sky) * 255.0) as u8 } else { 0 };
+            let g = if v.is_finite() {
+                (stretch.apply(v - sky) * 255.0) as u8
+            } else {
+                0
+            };
             let m = mask[y * w + x];
             let tint: Option<[u8; 3]> = if m & MASK_GLARE != 0 {
                 Some([0, 220, 255])
@@ -1019,11 +1393,19 @@ pub fn write_mask_png(p: &Prepared, path: &Path) -> Result<()> {
         }
     };
     for k in 0..s {
-        for (x, y) in [(x0 + k, y0), (x0 + k, y0 + s - 1), (x0, y0 + k), (x0 + s - 1, y0 + k)] {
+        for (x, y) in [
+            (x0 + k, y0),
+            (x0 + k, y0 + s - 1),
+            (x0, y0 + k),
+            (x0 + s - 1, y0 + k),
+        ] {
             put(x, y, [0, 255, 0]);
         }
     }
-    let (cx, cy) = ((p.star_frame.0 - 1.0).round() as isize, (p.star_frame.1 - 1.0).round() as isize);
+    let (cx, cy) = (
+        (p.star_frame.0 - 1.0).round() as isize,
+        (p.star_frame.1 - 1.0).round() as isize,
+    );
     for d in -6isize..=6 {
         for (x, y) in [(cx + d, cy), (cx, cy + d)] {
             if x >= 0 && y >= 0 {
