@@ -55,6 +55,12 @@ pub enum Command {
   nebula3d prepare frame.fits.fz --hdu SCI --resolution 64 --out prep
   nebula3d prepare photo.jpg --star-pixel 812,600 --crop 900 --out prep")]
     Prepare(PrepareCmd),
+    /// Export a volume for other tools: FITS cube, RADMC-3D input, or VTK ImageData.
+    #[command(after_help = "Examples:
+  nebula3d export vol.h5 --format fits --out density.fits
+  nebula3d export vol.h5 --format radmc3d --out radmc/
+  nebula3d export vol.h5 --format vtk --out density.vti")]
+    Export(ExportArgs),
     /// List the OpenCL platforms and devices (index for --device).
     Devices,
     /// Write a synthetic nebula volume file (for demos, tests and benchmarks).
@@ -107,8 +113,47 @@ pub struct RenderArgs {
     /// Override the star position X,Y,Z (length units, box centred on the origin).
     #[arg(long, allow_hyphen_values = true)]
     pub star: Option<String>,
+    /// Render these bands (e.g. B,V,R): a FITS cube and a colour PNG.
+    #[arg(long, value_delimiter = ',')]
+    pub bands: Vec<String>,
+    /// Dust model for --bands (default: the volume's /bands, else catalogs/dust/mw_rv31_d03.toml).
+    #[arg(long)]
+    pub dust: Option<PathBuf>,
+    /// Band the volume was fitted in (its kappa and luminosity are for this band).
+    #[arg(long, default_value = "V")]
+    pub input_band: String,
+    /// Star temperature in kelvin for its colour (default: the volume's star_teff).
+    #[arg(long)]
+    pub teff: Option<f64>,
+    /// Write the bands' dust into the volume file under /bands/<name>.
+    #[arg(long)]
+    pub record_bands: bool,
+    /// N frames around the vertical axis into the folder given by --out.
+    #[arg(long)]
+    pub turntable: Option<usize>,
+    /// Add N artificial background stars to PNG pictures (dimmed by the dust in front).
+    #[arg(long, default_value_t = 0)]
+    pub starfield: usize,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
     #[command(flatten)]
     pub backend: BackendArgs,
+}
+
+#[derive(Args, Debug)]
+pub struct ExportArgs {
+    /// Volume file (HDF5).
+    pub volume: PathBuf,
+    /// fits, radmc3d or vtk.
+    #[arg(long)]
+    pub format: String,
+    /// Output file (fits: .fits; vtk: .vti) or folder (radmc3d).
+    #[arg(long, short)]
+    pub out: PathBuf,
+    /// RADMC-3D: dust opacity in cm^2/g in the fitted band (default: Draine's MW dust
+    /// at V, 2.1e4 cm^2 per gram of dust).
+    #[arg(long, default_value_t = 2.1e4)]
+    pub opacity: f64,
 }
 
 #[derive(Args, Debug)]
@@ -262,6 +307,9 @@ pub struct SynthArgs {
     pub g: f64,
     #[arg(long, default_value_t = 1.0)]
     pub luminosity: f64,
+    /// Star temperature in kelvin (for spectral renders).
+    #[arg(long)]
+    pub teff: Option<f64>,
 }
 
 #[derive(Args, Debug)]
@@ -310,6 +358,7 @@ pub fn main() -> Result<()> {
     match cli.command {
         Command::Render(a) => render(&a, &rep),
         Command::Prepare(a) => prepare_cmd(&a, &rep),
+        Command::Export(a) => export_cmd(&a, &rep),
         Command::Devices => devices(&rep),
         Command::Synth(a) => synth_cmd(&a, &rep),
         Command::Bench(a) => match a.what.as_str() {
@@ -333,8 +382,33 @@ pub fn parse_vec3(s: &str, what: &str) -> Result<DVec3> {
 }
 
 fn render(a: &RenderArgs, rep: &Reporter) -> Result<()> {
-    let formats: Vec<ImageFormat> = a
-        .out
+    use crate::spectral::{band_setups, render_bands, rgb_order};
+    // Outputs and views are checked before any work.
+    let (outs, views): (Vec<PathBuf>, Vec<ViewSpec>) = match a.turntable {
+        Some(0) => bail!("--turntable needs at least 1 frame"),
+        Some(n) => {
+            if a.out.len() != 1 {
+                bail!("--turntable writes frames into one folder: give a single --out DIR");
+            }
+            let dir = &a.out[0];
+            if dir.exists() && !dir.is_dir() {
+                bail!("{}: --turntable needs a folder", dir.display());
+            }
+            let el = match a.view {
+                ViewSpec::AzEl(_, el) => el,
+                _ => 0.0,
+            };
+            let views = (0..n)
+                .map(|k| ViewSpec::AzEl(360.0 * k as f64 / n as f64, el))
+                .collect::<Vec<_>>();
+            let outs = (0..n)
+                .map(|k| dir.join(format!("frame_{k:04}.png")))
+                .collect();
+            (outs, views)
+        }
+        None => (a.out.clone(), vec![a.view]),
+    };
+    let formats: Vec<ImageFormat> = outs
         .iter()
         .map(|p| ImageFormat::from_path(p))
         .collect::<Result<_>>()?;
@@ -351,28 +425,138 @@ fn render(a: &RenderArgs, rep: &Reporter) -> Result<()> {
         vf.star_position = parse_vec3(s, "--star")?;
     }
     let stars = [vf.star()?];
+    let setups = if a.bands.is_empty() {
+        None
+    } else {
+        let model = match &a.dust {
+            Some(p) => crate::catalog::DustModel::load(p)?,
+            None => crate::catalog::DustModel::default_model(),
+        };
+        let teff = a.teff.or(vf.star_teff).ok_or_else(|| {
+            anyhow!("--bands needs the star's temperature: give --teff KELVIN (the volume file has no star_teff)")
+        })?;
+        let s = band_setups(
+            &model,
+            &a.bands,
+            &a.input_band,
+            vf.dust.kappa,
+            vf.star_luminosity,
+            teff,
+        )?;
+        if formats.contains(&ImageFormat::Png) && s.len() < 3 {
+            bail!("a colour PNG needs at least 3 bands (e.g. --bands B,V,R)");
+        }
+        Some(s)
+    };
     let scene = Scene::new(&vf.volume, vf.dust, &stars)?;
-    let camera = Camera::new(a.view, &vf.volume, a.size, a.oversample)?;
     let (mut backend, note) =
         open_backend(a.backend.backend, a.backend.device, a.backend.precision)?;
     if let Some(n) = note {
         rep.say(n);
     }
-    let t0 = Instant::now();
-    let image = backend.render(&scene, &camera)?;
-    let seconds = t0.elapsed().as_secs_f64();
-    let header = image_header(&vf, &stars[0], &camera, &a.volume, &backend.describe());
-    for (path, fmt) in a.out.iter().zip(&formats) {
-        match fmt {
-            ImageFormat::Fits => output::write_fits(path, &[&image], &header)?,
-            ImageFormat::Png => output::write_png(path, &image)?,
-        }
+    if a.turntable.is_some() {
+        std::fs::create_dir_all(&a.out[0])
+            .with_context(|| format!("{}: cannot create the folder", a.out[0].display()))?;
     }
+    let bar = progress_bar(rep, views.len() as u64, "rendering");
+    let t0 = Instant::now();
+    let mut last = None;
+    for (k, view) in views.iter().enumerate() {
+        let camera = if a.turntable.is_some() {
+            Camera::turntable(*view, &vf.volume, a.size, a.oversample)?
+        } else {
+            Camera::new(*view, &vf.volume, a.size, a.oversample)?
+        };
+        let images = match &setups {
+            Some(s) => render_bands(backend.as_mut(), &vf.volume, vf.star_position, s, &camera)?,
+            None => vec![backend.render(&scene, &camera)?],
+        };
+        let mut header = image_header(&vf, &stars[0], &camera, &a.volume, &backend.describe());
+        if let Some(s) = &setups {
+            for (i, b) in s.iter().enumerate() {
+                header.push(card(
+                    &format!("BAND{}", i + 1),
+                    Card::Text(b.name.clone()),
+                    &format!("plane {} band", i + 1),
+                ));
+                header.push(card(
+                    &format!("WAVE{}", i + 1),
+                    Card::Real(b.wavelength_um),
+                    "um",
+                ));
+                header.push(card(
+                    &format!("LSTAR{}", i + 1),
+                    Card::Real(b.luminosity),
+                    "star luminosity in band",
+                ));
+            }
+        }
+        let files: Vec<(&PathBuf, &ImageFormat)> = if a.turntable.is_some() {
+            vec![(&outs[k], &formats[k])]
+        } else {
+            outs.iter().zip(&formats).collect()
+        };
+        for (path, fmt) in files {
+            match fmt {
+                ImageFormat::Fits => {
+                    let planes: Vec<&crate::render::Image> = images.iter().collect();
+                    output::write_fits(path, &planes, &header)?
+                }
+                ImageFormat::Png => {
+                    let mut shown = images.clone();
+                    if a.starfield > 0 {
+                        let wl: Vec<f64> = match &setups {
+                            Some(s) => s.iter().map(|b| b.wavelength_um).collect(),
+                            None => vec![0.55],
+                        };
+                        add_starfield(&mut shown, &wl, &scene, &camera, a.starfield, a.seed);
+                    }
+                    if let Some(s) = &setups {
+                        let [r, g, b] = rgb_order(s);
+                        output::write_rgb_png(path, [&shown[r], &shown[g], &shown[b]])?
+                    } else {
+                        output::write_png(path, &shown[0])?
+                    }
+                }
+            }
+        }
+        bar.inc(1);
+        last = Some((camera, images));
+    }
+    bar.finish_and_clear();
+    let seconds = t0.elapsed().as_secs_f64();
+    if a.record_bands
+        && let Some(s) = &setups
+    {
+        vf.bands = s
+            .iter()
+            .map(|b| crate::volume::BandDust {
+                name: b.name.clone(),
+                dust: b.dust,
+            })
+            .collect();
+        // The file as read, plus /bands (CLI overrides are not written back).
+        let mut original = VolumeFile::read(&a.volume)?;
+        original.bands = vf.bands.clone();
+        original.write(&a.volume)?;
+    }
+    let (camera, images) = last.expect("at least one view");
+    let image = &images[0];
     let v = &vf.volume;
+    let what = match &setups {
+        Some(s) => format!(
+            "bands {}",
+            s.iter()
+                .map(|b| b.name.as_str())
+                .collect::<Vec<_>>()
+                .join(",")
+        ),
+        None => "grayscale".into(),
+    };
     rep.say(format!(
-        "rendered the {} view ({}x{} px, {} ray(s)/px) of the {}x{}x{} volume on {} in {:.1} ms; \
+        "rendered {} view(s), {what}, {}x{} px, {} ray(s)/px, of the {}x{}x{} volume on {} in {:.1} ms; \
          peak {:.4e} {}; wrote {}",
-        camera.view,
+        views.len(),
         image.width,
         image.height,
         camera.oversample * camera.oversample,
@@ -383,23 +567,110 @@ fn render(a: &RenderArgs, rep: &Reporter) -> Result<()> {
         seconds * 1e3,
         image.max(),
         vf.image_unit,
-        a.out
-            .iter()
-            .map(|p| p.display().to_string())
-            .collect::<Vec<_>>()
-            .join(", ")
+        if a.turntable.is_some() {
+            format!("{} frames in {}", views.len(), a.out[0].display())
+        } else {
+            outs.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
+        }
     ));
     rep.json(serde_json::json!({
         "command": "render",
         "view": camera.view.to_string(),
+        "views": views.len(),
         "width": image.width,
         "height": image.height,
         "backend": backend.describe(),
         "seconds": seconds,
         "peak": image.max(),
         "sum": image.sum(),
-        "outputs": a.out,
+        "outputs": outs,
     }));
+    Ok(())
+}
+
+/// A progress bar on a terminal; hidden with --quiet or when stderr is not a terminal.
+pub fn progress_bar(rep: &Reporter, len: u64, what: &str) -> indicatif::ProgressBar {
+    use std::io::IsTerminal;
+    if rep.quiet || !std::io::stderr().is_terminal() || len < 2 {
+        return indicatif::ProgressBar::hidden();
+    }
+    let bar = indicatif::ProgressBar::new(len);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} ETA {eta}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_message(what.to_string());
+    bar
+}
+
+/// Artificial background stars for final pictures (as the paper's results had): each
+/// is dimmed by exp(-tau) of the whole column in front of it, so dust shows as dark
+/// lanes. Only the displayed copies change; FITS outputs stay physical.
+fn add_starfield(
+    images: &mut [crate::render::Image],
+    wavelengths: &[f64],
+    scene: &Scene,
+    camera: &Camera,
+    n: usize,
+    seed: u64,
+) {
+    let mut rng = crate::synth::Rng::new(seed);
+    let plan = crate::render::Plan::new(scene, camera, true);
+    let tau = crate::render::cpu::column_depth(&plan, &scene.volume.density);
+    let peak = images
+        .iter()
+        .map(|i| i.max())
+        .fold(0.0, f32::max)
+        .max(f32::MIN_POSITIVE) as f64;
+    let (w, h) = (camera.width, camera.height);
+    let v_a = 1.0; // extinction scales with 1/lambda roughly across the optical
+    for _ in 0..n {
+        let (x, y) = (rng.range(0.0, w as f64), rng.range(0.0, h as f64));
+        let amp = peak * 10f64.powf(-3.0 * rng.uniform()) * 0.3;
+        let teff = rng.range(3500.0, 12000.0);
+        let t_pix = tau[(y as usize).min(h - 1) * w + (x as usize).min(w - 1)];
+        for (img, &wl) in images.iter_mut().zip(wavelengths) {
+            let colour = crate::catalog::planck(wl, teff) / crate::catalog::planck(0.55, teff);
+            let dim = (-t_pix * v_a * (0.55 / wl)).exp();
+            for dy in -2i64..=2 {
+                for dx in -2i64..=2 {
+                    let (px, py) = (x as i64 + dx, y as i64 + dy);
+                    if px < 0 || py < 0 || px >= w as i64 || py >= h as i64 {
+                        continue;
+                    }
+                    let r2 = (px as f64 + 0.5 - x).powi(2) + (py as f64 + 0.5 - y).powi(2);
+                    let i = py as usize * w + px as usize;
+                    img.data[i] += (amp * colour * dim * (-r2 / 0.4).exp()) as f32;
+                }
+            }
+        }
+    }
+}
+
+fn export_cmd(a: &ExportArgs, rep: &Reporter) -> Result<()> {
+    let vf = VolumeFile::read(&a.volume)?;
+    let note = match a.format.as_str() {
+        "fits" => {
+            crate::export::write_fits(&vf, &a.out)?;
+            format!(
+                "density cube {}x{}x{} with axes in {}",
+                vf.volume.nx, vf.volume.ny, vf.volume.nz, vf.length_unit
+            )
+        }
+        "radmc3d" => crate::export::write_radmc3d(&vf, &a.out, a.opacity)?,
+        "vtk" => {
+            crate::export::write_vtk(&vf, &a.out)?;
+            "VTK ImageData with cell data 'density'".into()
+        }
+        other => bail!("unknown export format '{other}'; use fits, radmc3d or vtk"),
+    };
+    rep.say(format!(
+        "exported {} as {} to {}: {note}",
+        a.volume.display(),
+        a.format,
+        a.out.display()
+    ));
     Ok(())
 }
 
@@ -624,6 +895,7 @@ fn synth_cmd(a: &SynthArgs, rep: &Reporter) -> Result<()> {
         star_position: star.position,
         star_luminosity: star.luminosity,
         image_unit: "arbitrary".into(),
+        star_teff: a.teff,
         provenance: Provenance {
             input_file: format!("synthetic (seed {}, tau {})", a.seed, a.tau),
             optimizer_settings: "{}".into(),

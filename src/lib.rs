@@ -7,13 +7,16 @@
 
 pub mod atomic;
 pub mod bench;
+pub mod catalog;
 pub mod cli;
 pub mod dust;
+pub mod export;
 pub mod ingest;
 pub mod output;
 pub mod prepare;
 pub mod render;
 pub mod scene;
+pub mod spectral;
 pub mod synth;
 pub mod volume;
 pub mod wcs;

@@ -142,6 +142,34 @@ impl Camera {
         size: Option<usize>,
         oversample: Option<u32>,
     ) -> Result<Self> {
+        Self::framed(view, volume, None, size, oversample)
+    }
+
+    /// Like `new`, but every view gets the same frame: a square of the box diagonal
+    /// (in voxel edges), so that turntable frames share their size and scale.
+    pub fn turntable(
+        view: ViewSpec,
+        volume: &Volume,
+        size: Option<usize>,
+        oversample: Option<u32>,
+    ) -> Result<Self> {
+        let n = DVec3::new(volume.nx as f64, volume.ny as f64, volume.nz as f64);
+        Self::framed(
+            view,
+            volume,
+            Some((n.length(), n.length())),
+            size,
+            oversample,
+        )
+    }
+
+    fn framed(
+        view: ViewSpec,
+        volume: &Volume,
+        frame: Option<(f64, f64)>,
+        size: Option<usize>,
+        oversample: Option<u32>,
+    ) -> Result<Self> {
         let (d, r) = match view {
             ViewSpec::Front => (DVec3::Z, DVec3::X),
             ViewSpec::Side => (DVec3::X, DVec3::NEG_Z),
@@ -155,8 +183,7 @@ impl Camera {
         let u = d.cross(r);
         let u = DVec3::new(snap(u.x), snap(u.y), snap(u.z));
         let n = DVec3::new(volume.nx as f64, volume.ny as f64, volume.nz as f64);
-        let extent_w = r.abs().dot(n);
-        let extent_h = u.abs().dot(n);
+        let (extent_w, extent_h) = frame.unwrap_or((r.abs().dot(n), u.abs().dot(n)));
         let longest = extent_w.max(extent_h);
         let pixel_grid = match size {
             None => 1.0,

@@ -150,6 +150,9 @@ pub struct VolumeFile {
     /// Unit of the image the volume reproduces (FITS BUNIT); L_star is in this unit
     /// times length².
     pub image_unit: String,
+    /// Effective temperature of the star in kelvin, when known (sets its colour in
+    /// spectral renders).
+    pub star_teff: Option<f64>,
     pub provenance: Provenance,
     pub bands: Vec<BandDust>,
 }
@@ -251,6 +254,9 @@ impl VolumeFile {
             .create("shape_xyz")?;
         write_f64(root, "star_luminosity", self.star_luminosity)?;
         write_str(root, "image_unit", &self.image_unit)?;
+        if let Some(t) = self.star_teff {
+            write_f64(root, "star_teff", t)?;
+        }
         write_str(root, "axis_order", AXIS_ORDER)?;
         write_str(root, "view_axis", VIEW_AXIS)?;
         let p = &self.provenance;
@@ -341,6 +347,9 @@ impl VolumeFile {
             star_position: DVec3::new(star[0], star[1], star[2]),
             star_luminosity,
             image_unit: read_str(root, "image_unit").unwrap_or_else(|_| "arbitrary".into()),
+            star_teff: read_f64(root, "star_teff")
+                .ok()
+                .filter(|t| t.is_finite() && *t > 0.0),
             provenance,
             bands,
         })

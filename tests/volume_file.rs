@@ -18,6 +18,7 @@ fn sample() -> VolumeFile {
         star_position: DVec3::new(0.1, -0.2, 0.05),
         star_luminosity: 3.5e3,
         image_unit: "MJy/sr".into(),
+        star_teff: Some(18600.0),
         provenance: Provenance {
             program_version: "nebula3d test".into(),
             input_file: "frame.fits".into(),

@@ -117,6 +117,31 @@ pub fn project(plan: &Plan, density: &[f32], src: &[f64]) -> Vec<f64> {
     out
 }
 
+/// Optical depth of the whole box along each pixel's central ray (in the plan's
+/// extinction), for dimming background stars in pictures.
+pub fn column_depth(plan: &Plan, density: &[f32]) -> Vec<f64> {
+    let spec = &plan.spec;
+    let cam = &plan.camera;
+    let n = [spec.nx, spec.ny, spec.nz];
+    let centre = plan.box_centre();
+    let dir = -cam.toward_observer;
+    let (w, h) = (cam.width, cam.height);
+    (0..w * h)
+        .into_par_iter()
+        .map(|i| {
+            let fu = (i % w) as f64 + 0.5 - w as f64 / 2.0;
+            let fv = (i / w) as f64 + 0.5 - h as f64 / 2.0;
+            let o = centre + cam.right * (fu * cam.pixel_grid) + cam.up * (fv * cam.pixel_grid);
+            match clip_to_box(o, dir, n, f64::NEG_INFINITY, f64::INFINITY) {
+                Some((t0, t1)) => Walk::new(o, dir, n, t0, t1)
+                    .map(|(idx, dt)| spec.kh * density[idx] as f64 * dt)
+                    .sum(),
+                None => 0.0,
+            }
+        })
+        .collect()
+}
+
 impl Backend for CpuBackend {
     fn describe(&self) -> String {
         format!(

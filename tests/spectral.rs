@@ -1,0 +1,339 @@
+//! Spectral renders, catalogs and exports.
+
+mod common;
+
+use common::random_volume;
+use fitsio::FitsFile;
+use glam::DVec3;
+use nebula3d::catalog::{DustModel, find_nebula, nebulae};
+use nebula3d::dust::Dust;
+use nebula3d::render::cpu::CpuBackend;
+use nebula3d::scene::{Camera, ViewSpec};
+use nebula3d::spectral::{band_setups, render_bands};
+use nebula3d::volume::{Provenance, Volume, VolumeFile};
+use std::process::Command;
+
+fn volume_file(vol: Volume) -> VolumeFile {
+    VolumeFile {
+        volume: vol,
+        length_unit: "pc".into(),
+        dust: Dust::new(0.6, 0.6, 1.5).unwrap(),
+        star_position: DVec3::new(0.01, -0.02, 0.0),
+        star_luminosity: 2.0,
+        image_unit: "adu".into(),
+        star_teff: Some(15000.0),
+        provenance: Provenance {
+            final_error: f64::NAN,
+            ..Default::default()
+        },
+        bands: vec![],
+    }
+}
+
+fn nebula3d(args: &[&str]) -> std::process::Output {
+    let o = Command::new(env!("CARGO_BIN_EXE_nebula3d"))
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    o
+}
+
+fn read_fits(path: &std::path::Path) -> Vec<f32> {
+    let mut f = FitsFile::open(path).unwrap();
+    let hdu = f.primary_hdu().unwrap();
+    hdu.read_image(&mut f).unwrap()
+}
+
+#[test]
+fn each_band_is_the_grayscale_render_with_that_bands_dust() {
+    let dir = tempfile::tempdir().unwrap();
+    let vol_path = dir.path().join("v.h5");
+    let vf = volume_file(random_volume(12, 10, 9, 4, 0.4));
+    vf.write(&vol_path).unwrap();
+    let v = vol_path.to_str().unwrap();
+    let cube = dir.path().join("cube.fits");
+    nebula3d(&[
+        "render",
+        v,
+        "--bands",
+        "B,V,R",
+        "--backend",
+        "cpu",
+        "--out",
+        cube.to_str().unwrap(),
+        "-q",
+    ]);
+    let planes = read_fits(&cube);
+    let n = 12 * 10;
+    assert_eq!(planes.len(), 3 * n);
+    let model = DustModel::default_model();
+    let setups = band_setups(
+        &model,
+        &["B".into(), "V".into(), "R".into()],
+        "V",
+        1.5,
+        2.0,
+        15000.0,
+    )
+    .unwrap();
+    for (k, s) in setups.iter().enumerate() {
+        let out = dir.path().join(format!("{}.fits", s.name));
+        let (a, g, kappa, l) = (
+            s.dust.albedo.to_string(),
+            s.dust.g().to_string(),
+            s.dust.kappa.to_string(),
+            s.luminosity.to_string(),
+        );
+        nebula3d(&[
+            "render",
+            v,
+            "--albedo",
+            &a,
+            "--g",
+            &g,
+            "--kappa",
+            &kappa,
+            "--luminosity",
+            &l,
+            "--backend",
+            "cpu",
+            "--out",
+            out.to_str().unwrap(),
+            "-q",
+        ]);
+        assert_eq!(
+            &planes[k * n..(k + 1) * n],
+            &read_fits(&out)[..],
+            "band {}",
+            s.name
+        );
+    }
+    // V is the input band: its kappa and luminosity are the fit's.
+    assert_eq!((setups[1].dust.kappa, setups[1].luminosity), (1.5, 2.0));
+    let band = model.band("B").unwrap();
+    assert_eq!((band.albedo, band.g, band.a_over_av), (0.653, 0.565, 1.310));
+}
+
+/// Blue-to-red ratio of the total scattered light.
+fn blue_red(vol: &Volume, lum: f64) -> (f64, f64) {
+    let model = DustModel::default_model();
+    let setups = band_setups(
+        &model,
+        &["B".into(), "V".into(), "R".into()],
+        "V",
+        1.0,
+        lum,
+        15000.0,
+    )
+    .unwrap();
+    let cam = Camera::new(ViewSpec::Front, vol, None, None).unwrap();
+    let imgs = render_bands(&mut CpuBackend::new(), vol, DVec3::ZERO, &setups, &cam).unwrap();
+    (imgs[0].sum() / imgs[2].sum(), imgs[1].sum())
+}
+
+fn sphere(n: usize, rho: f32) -> Volume {
+    let mut v = Volume::new(n, n, n, 1.0 / n as f64).unwrap();
+    for z in 0..n {
+        for y in 0..n {
+            for x in 0..n {
+                let c = v.voxel_centre(x, y, z);
+                if c.length() < 0.45 {
+                    let i = v.index(x, y, z);
+                    v.density[i] = rho;
+                }
+            }
+        }
+    }
+    v
+}
+
+#[test]
+fn more_dust_is_redder() {
+    let mut last = f64::INFINITY;
+    for rho in [0.01f32, 0.3, 1.0, 3.0, 10.0] {
+        let (ratio, _) = blue_red(&sphere(16, rho), 1.0);
+        assert!(ratio < last, "rho {rho}: B/R {ratio} not below {last}");
+        last = ratio;
+    }
+}
+
+#[test]
+fn brighter_star_with_less_dust_is_bluer_at_the_same_brightness() {
+    // Fig. 7: fit the same V brightness with a 10x brighter star and less dust.
+    let (r1, v1) = blue_red(&sphere(16, 3.0), 1.0);
+    let (mut lo, mut hi) = (1e-4f32, 3.0f32);
+    for _ in 0..50 {
+        let mid = (lo * hi).sqrt();
+        let (_, v) = blue_red(&sphere(16, mid), 10.0);
+        if v > v1 { hi = mid } else { lo = mid }
+    }
+    let rho2 = (lo * hi).sqrt();
+    let (r2, v2) = blue_red(&sphere(16, rho2), 10.0);
+    assert!((v2 / v1 - 1.0).abs() < 1e-3, "V not matched: {v2} vs {v1}");
+    assert!(rho2 < 3.0);
+    assert!(
+        r2 > r1,
+        "brighter star, less dust: B/R {r2} should exceed {r1}"
+    );
+}
+
+#[test]
+fn catalogs_parse_and_are_in_range() {
+    let all = nebulae().unwrap();
+    for name in [
+        "NGC 7023", "NGC 1999", "NGC 2023", "IC 5146", "M78", "NGC 1333", "NGC 7129", "vdB 152",
+        "IC 2118",
+    ] {
+        assert!(all.iter().any(|n| n.name == name), "{name} missing");
+    }
+    let iris = find_nebula("iris nebula").unwrap();
+    assert_eq!((iris.ra_deg, iris.dec_deg), (315.40383, 68.16328));
+    assert!(find_nebula("ngc7023").is_ok() && find_nebula("nowhere").is_err());
+    let m = DustModel::default_model();
+    for b in ["U", "B", "V", "R", "I", "J"] {
+        let d = m.dust_for(b, 1.0).unwrap();
+        assert!(d.kappa > 0.0);
+    }
+    assert!(DustModel::load(std::path::Path::new("catalogs/dust/mw_rv31_d03.toml")).is_ok());
+    assert!(DustModel::parse("name='x'\nsource='y'\nreference_band='V'\n[[band]]\nname='V'\nwavelength_um=0.55\nalbedo=1.2\ng=0.5\na_over_av=1", "t").is_err());
+}
+
+#[test]
+fn exports_read_back_equal_the_volume() {
+    let dir = tempfile::tempdir().unwrap();
+    let vol_path = dir.path().join("v.h5");
+    let vf = volume_file(random_volume(5, 4, 3, 8, 0.5));
+    vf.write(&vol_path).unwrap();
+    let v = vol_path.to_str().unwrap();
+    // FITS
+    let fits = dir.path().join("d.fits");
+    nebula3d(&[
+        "export",
+        v,
+        "--format",
+        "fits",
+        "--out",
+        fits.to_str().unwrap(),
+        "-q",
+    ]);
+    let mut f = FitsFile::open(&fits).unwrap();
+    let hdu = f.primary_hdu().unwrap();
+    let data: Vec<f32> = hdu.read_image(&mut f).unwrap();
+    assert_eq!(data, vf.volume.density);
+    let cdelt: f64 = hdu.read_key(&mut f, "CDELT3").unwrap();
+    assert_eq!(cdelt, vf.volume.voxel_size);
+    let n3: i64 = hdu.read_key(&mut f, "NAXIS3").unwrap();
+    assert_eq!(n3, 3);
+    // RADMC-3D
+    let rdir = dir.path().join("radmc");
+    nebula3d(&[
+        "export",
+        v,
+        "--format",
+        "radmc3d",
+        "--opacity",
+        "2e4",
+        "--out",
+        rdir.to_str().unwrap(),
+        "-q",
+    ]);
+    let grid = std::fs::read_to_string(rdir.join("amr_grid.inp")).unwrap();
+    let lines: Vec<&str> = grid.lines().collect();
+    assert_eq!(&lines[..6], &["1", "0", "0", "0", "1 1 1", "5 4 3"]);
+    let xw: Vec<f64> = lines[6]
+        .split_whitespace()
+        .map(|t| t.parse().unwrap())
+        .collect();
+    let pc = 3.085_677_581e18;
+    assert_eq!(xw.len(), 6);
+    assert!(
+        (xw[0] / pc + 2.5 * vf.volume.voxel_size).abs() < 1e-9
+            && (xw[5] / pc - 2.5 * vf.volume.voxel_size).abs() < 1e-9
+    );
+    let dens = std::fs::read_to_string(rdir.join("dust_density.inp")).unwrap();
+    let vals: Vec<f64> = dens.lines().skip(3).map(|t| t.parse().unwrap()).collect();
+    assert_eq!(vals.len(), vf.volume.len());
+    let factor = vf.dust.kappa / pc / 2e4;
+    for (a, b) in vals.iter().zip(&vf.volume.density) {
+        assert!(
+            (a / factor - *b as f64).abs() <= 1e-8 * (*b as f64).abs().max(1e-30),
+            "{a} vs {b}"
+        );
+    }
+    // VTK
+    let vti = dir.path().join("d.vti");
+    nebula3d(&[
+        "export",
+        v,
+        "--format",
+        "vtk",
+        "--out",
+        vti.to_str().unwrap(),
+        "-q",
+    ]);
+    let text = std::fs::read_to_string(&vti).unwrap();
+    assert!(text.contains(r#"WholeExtent="0 5 0 4 0 3""#));
+    let b64 = text
+        .lines()
+        .skip_while(|l| !l.contains("<DataArray"))
+        .nth(1)
+        .unwrap()
+        .trim();
+    let bytes = decode_base64(b64);
+    let len = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    assert_eq!(len, 4 * vf.volume.len());
+    let back: Vec<f32> = bytes[8..8 + len]
+        .chunks(4)
+        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+        .collect();
+    assert_eq!(back, vf.volume.density);
+}
+
+fn decode_base64(s: &str) -> Vec<u8> {
+    let val = |c: u8| match c {
+        b'A'..=b'Z' => c - b'A',
+        b'a'..=b'z' => c - b'a' + 26,
+        b'0'..=b'9' => c - b'0' + 52,
+        b'+' => 62,
+        b'/' => 63,
+        _ => 0,
+    };
+    let mut out = vec![];
+    for chunk in s.as_bytes().chunks(4) {
+        let n = chunk.iter().fold(0u32, |acc, &c| acc << 6 | val(c) as u32);
+        let pad = chunk.iter().filter(|&&c| c == b'=').count();
+        let b = [(n >> 16) as u8, (n >> 8) as u8, n as u8];
+        out.extend_from_slice(&b[..3 - pad]);
+    }
+    out
+}
+
+#[test]
+fn turntable_frames_share_one_size() {
+    let dir = tempfile::tempdir().unwrap();
+    let vol_path = dir.path().join("v.h5");
+    volume_file(random_volume(8, 6, 10, 2, 0.3))
+        .write(&vol_path)
+        .unwrap();
+    let out = dir.path().join("turn");
+    nebula3d(&[
+        "render",
+        vol_path.to_str().unwrap(),
+        "--turntable",
+        "6",
+        "--backend",
+        "cpu",
+        "--out",
+        out.to_str().unwrap(),
+        "-q",
+    ]);
+    let sizes: Vec<(u32, u32)> = (0..6)
+        .map(|k| image::image_dimensions(out.join(format!("frame_{k:04}.png"))).unwrap())
+        .collect();
+    assert!(sizes.iter().all(|s| *s == sizes[0]), "{sizes:?}");
+}
