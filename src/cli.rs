@@ -55,6 +55,19 @@ pub enum Command {
   nebula3d prepare frame.fits.fz --hdu SCI --resolution 64 --out prep
   nebula3d prepare photo.jpg --star-pixel 812,600 --crop 900 --out prep")]
     Prepare(PrepareCmd),
+    /// Reconstruct the 3D dust density from one image (prepare + multiresolution fit).
+    #[command(after_help = "Examples:
+  nebula3d reconstruct examples/data/ngc7023.fits --star-radec 315.40383,68.16328 --star-luminosity 2e6 --resolution 32 --out ngc7023-out
+  nebula3d reconstruct frame.fits --target 'NGC 2023' --preset accurate --max-time 3600 --checkpoint-every 300 --out run/
+  nebula3d resume run/")]
+    Reconstruct(ReconstructCmd),
+    /// Run a pipeline file (pipelines/NAME.toml); flags given here override it.
+    #[command(
+        after_help = "Example:\n  nebula3d run pipelines/ngc7023.toml\n  nebula3d run pipelines/ngc7023.toml --preset fast --out quick/"
+    )]
+    Run(RunCmd),
+    /// Continue a reconstruction from DIR/checkpoint.h5 (refused if the input changed).
+    Resume(ResumeCmd),
     /// Export a volume for other tools: FITS cube, RADMC-3D input, or VTK ImageData.
     #[command(after_help = "Examples:
   nebula3d export vol.h5 --format fits --out density.fits
@@ -141,6 +154,266 @@ pub struct RenderArgs {
 }
 
 #[derive(Args, Debug)]
+pub struct ReconstructCmd {
+    /// Input frame (FITS or picture).
+    pub input: PathBuf,
+    /// Output folder: volume.h5, front.fits, target.fits, mask.png, report.png, log.jsonl, checkpoint.h5.
+    #[arg(long, short)]
+    pub out: PathBuf,
+    #[command(flatten)]
+    pub prep: PrepareArgs,
+    #[command(flatten)]
+    pub rec: ReconstructArgs,
+}
+
+#[derive(Args, Debug)]
+pub struct RunCmd {
+    /// Pipeline file (TOML: input, out, [prepare], [reconstruct]).
+    pub pipeline: PathBuf,
+    /// Override the pipeline's input.
+    #[arg(long)]
+    pub input: Option<PathBuf>,
+    /// Override the pipeline's output folder.
+    #[arg(long, short)]
+    pub out: Option<PathBuf>,
+    #[command(flatten)]
+    pub prep: PrepareArgs,
+    #[command(flatten)]
+    pub rec: ReconstructArgs,
+}
+
+#[derive(Args, Debug)]
+pub struct ResumeCmd {
+    /// The run's output folder (holds checkpoint.h5).
+    pub dir: PathBuf,
+}
+
+/// A pipeline file: `input`, `out` (relative to the file's folder), `[prepare]` and
+/// `[reconstruct]` with the same names as the command-line options.
+#[derive(Debug, Default, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PipelineFile {
+    pub input: Option<PathBuf>,
+    pub out: Option<PathBuf>,
+    pub prepare: PrepareArgs,
+    pub reconstruct: ReconstructArgs,
+}
+
+/// Options of `reconstruct` beyond `prepare`'s (also the [reconstruct] table of a pipeline).
+#[derive(Args, Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ReconstructArgs {
+    /// Multiresolution levels (default: halving down to 8³).
+    #[arg(long)]
+    pub levels: Option<usize>,
+    /// Star luminosity, image units × length² (default 1; the run says when it cannot fit).
+    #[arg(long)]
+    pub star_luminosity: Option<f64>,
+    /// Dust albedo (default 0.6).
+    #[arg(long)]
+    pub albedo: Option<f64>,
+    /// Henyey-Greenstein g (default 0.6).
+    #[arg(long, allow_hyphen_values = true)]
+    pub g: Option<f64>,
+    /// Extinction per density and length (default 1).
+    #[arg(long)]
+    pub kappa: Option<f64>,
+    /// Side of the cube in length units (default 1).
+    #[arg(long)]
+    pub cube_side: Option<f64>,
+    /// Length unit name (default "cube"; pc, au, ly, km, m or cm make exports physical).
+    #[arg(long)]
+    pub length_unit: Option<String>,
+    /// Visiting order: shells (default) or scanline.
+    #[arg(long, value_parser = clap::value_parser!(crate::optimize::Order))]
+    pub order: Option<crate::optimize::Order>,
+    /// fast, balanced (default) or accurate.
+    #[arg(long, value_parser = clap::value_parser!(crate::reconstruct::Preset))]
+    pub preset: Option<crate::reconstruct::Preset>,
+    /// Stop after this many seconds (a checkpoint lets `resume` go on).
+    #[arg(long)]
+    pub max_time: Option<f64>,
+    /// Renderer for full re-renders and outputs: auto (default), cpu or opencl.
+    #[arg(long)]
+    pub backend: Option<String>,
+    #[arg(long)]
+    pub device: Option<usize>,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Seconds between checkpoints (at sweep boundaries; 0 = every sweep; default 60).
+    #[arg(long)]
+    pub checkpoint_every: Option<f64>,
+    /// A nebula of catalogs/nebulae.toml: fills in the star's position and temperature.
+    #[arg(long)]
+    pub target: Option<String>,
+    /// Star temperature in kelvin (recorded for spectral renders).
+    #[arg(long)]
+    pub teff: Option<f64>,
+}
+
+impl ReconstructArgs {
+    fn over(&self, b: &Self) -> Self {
+        Self {
+            levels: self.levels.or(b.levels),
+            star_luminosity: self.star_luminosity.or(b.star_luminosity),
+            albedo: self.albedo.or(b.albedo),
+            g: self.g.or(b.g),
+            kappa: self.kappa.or(b.kappa),
+            cube_side: self.cube_side.or(b.cube_side),
+            length_unit: self.length_unit.clone().or(b.length_unit.clone()),
+            order: self.order.or(b.order),
+            preset: self.preset.or(b.preset),
+            max_time: self.max_time.or(b.max_time),
+            backend: self.backend.clone().or(b.backend.clone()),
+            device: self.device.or(b.device),
+            seed: self.seed.or(b.seed),
+            checkpoint_every: self.checkpoint_every.or(b.checkpoint_every),
+            target: self.target.clone().or(b.target.clone()),
+            teff: self.teff.or(b.teff),
+        }
+    }
+}
+
+/// Merges flags over a pipeline file over defaults, and checks every value.
+fn settings(
+    input: &Path,
+    out: &Path,
+    prep: &PrepareArgs,
+    rec: &ReconstructArgs,
+    file: &PipelineFile,
+) -> Result<crate::reconstruct::Settings> {
+    use crate::reconstruct::{Preset, Settings, level_sizes};
+    let mut prep = prep.over(&file.prepare);
+    let rec = rec.over(&file.reconstruct);
+    let mut teff = rec.teff;
+    if let Some(name) = &rec.target {
+        let neb = crate::catalog::find_nebula(name)?;
+        if prep.star_radec.is_none() && prep.star_pixel.is_none() {
+            prep.star_radec = Some(format!("{},{}", neb.ra_deg, neb.dec_deg));
+        }
+        teff = teff.or(Some(neb.teff_k));
+    }
+    let resolution = match prep.resolution {
+        Some(n) if n < 1 => bail!("--resolution must be at least 1 (got {n})"),
+        Some(n) => n as usize,
+        None => 64,
+    };
+    let positive = |v: Option<f64>, d: f64, what: &str| -> Result<f64> {
+        let v = v.unwrap_or(d);
+        if !(v.is_finite() && v > 0.0) {
+            bail!("{what} must be a positive number (got {v})");
+        }
+        Ok(v)
+    };
+    let s = Settings {
+        input: input.to_path_buf(),
+        out: out.to_path_buf(),
+        prepare: prep,
+        resolution,
+        levels: level_sizes(resolution, rec.levels)?,
+        star_luminosity: positive(rec.star_luminosity, 1.0, "--star-luminosity")?,
+        albedo: rec.albedo.unwrap_or(DEFAULT_ALBEDO),
+        g: rec.g.unwrap_or(DEFAULT_G),
+        kappa: positive(rec.kappa, DEFAULT_KAPPA, "--kappa")?,
+        cube_side: positive(rec.cube_side, 1.0, "--cube-side")?,
+        length_unit: rec.length_unit.unwrap_or_else(|| "cube".into()),
+        order: rec.order.unwrap_or(crate::optimize::Order::Shells),
+        preset: rec.preset.unwrap_or(Preset::Balanced),
+        max_time: match rec.max_time {
+            Some(t) if !(t.is_finite() && t > 0.0) => {
+                bail!("--max-time must be a positive number of seconds")
+            }
+            t => t,
+        },
+        backend: rec.backend.unwrap_or_else(|| "auto".into()),
+        device: rec.device,
+        seed: rec.seed.unwrap_or(1),
+        checkpoint_every: match rec.checkpoint_every {
+            Some(t) if !(t.is_finite() && t >= 0.0) => {
+                bail!("--checkpoint-every must be >= 0 seconds")
+            }
+            t => t.unwrap_or(60.0),
+        },
+        teff,
+        target_name: rec.target,
+    };
+    s.dust()?;
+    s.backend
+        .parse::<BackendChoice>()
+        .map_err(|e| anyhow!("--backend: {e}"))?;
+    s.prepare_options()?;
+    Ok(s)
+}
+
+/// Terminal progress for a reconstruction: one bar per level, a line per level.
+struct TermProgress<'a> {
+    rep: &'a Reporter,
+    bar: Option<indicatif::ProgressBar>,
+}
+
+impl crate::reconstruct::Progress for TermProgress<'_> {
+    fn level_start(&mut self, level: usize, n: usize, max_sweeps: usize) {
+        let bar = progress_bar(
+            self.rep,
+            max_sweeps as u64,
+            &format!("level {} ({n}³)", level + 1),
+        );
+        self.bar = Some(bar);
+    }
+    fn sweep(&mut self, l: &crate::reconstruct::LogLine) {
+        if let Some(b) = &self.bar {
+            b.set_message(format!(
+                "level {} ({}³) sweep {} Err {:.4e} rms {:.2e} change {:.1e}",
+                l.level + 1,
+                l.n,
+                l.sweep + 1,
+                l.err,
+                l.relative_rms,
+                l.relative_change
+            ));
+            b.inc(1);
+        }
+        self.rep.json(serde_json::to_value(l).unwrap_or_default());
+    }
+    fn level_end(&mut self) {
+        if let Some(b) = self.bar.take() {
+            b.finish_and_clear();
+        }
+    }
+    fn note(&mut self, msg: &str) {
+        self.rep.say(msg);
+    }
+}
+
+fn reconstruct_cmd(
+    s: &crate::reconstruct::Settings,
+    resume: Option<crate::reconstruct::Checkpoint>,
+    rep: &Reporter,
+) -> Result<()> {
+    let t0 = Instant::now();
+    let mut progress = TermProgress { rep, bar: None };
+    let o = crate::reconstruct::run(s, resume, &mut progress)?;
+    let n = o.volume_file.volume.nx;
+    rep.say(format!(
+        "{} {}³ reconstruction in {:.1} s: image relative rms {:.4e} over {} sweeps; outputs in {}: volume.h5, front.fits, target.fits, mask.png, report.png, log.jsonl, checkpoint.h5",
+        if o.complete { "finished the" } else { "stopped (--max-time) the" },
+        n,
+        t0.elapsed().as_secs_f64(),
+        o.relative_rms,
+        o.log.len(),
+        s.out.display()
+    ));
+    if o.luminosity_scale > 1.2 {
+        rep.say(format!(
+            "warning: the fit stays {:.0}% fainter than the target overall; a star luminosity of about {:.3e} would fit these densities better",
+            100.0 * (1.0 - 1.0 / o.luminosity_scale),
+            s.star_luminosity * o.luminosity_scale
+        ));
+    }
+    Ok(())
+}
+
+#[derive(Args, Debug)]
 pub struct ExportArgs {
     /// Volume file (HDF5).
     pub volume: PathBuf,
@@ -167,10 +440,11 @@ pub struct PrepareCmd {
     pub prep: PrepareArgs,
 }
 
-/// The options of `prepare`, shared with `reconstruct`.
-#[derive(Args, Debug, Clone)]
+/// The options of `prepare`, shared with `reconstruct` and pipeline files ([prepare]).
+#[derive(Args, Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct PrepareArgs {
-    /// Output side in pixels (default: the crop side).
+    /// Output side in pixels (prepare: default the crop side; reconstruct: the final n, default 64).
     #[arg(long, allow_hyphen_values = true)]
     pub resolution: Option<i64>,
     /// HDU to read: a number (0 = primary) or an EXTNAME (default: first image HDU).
@@ -185,12 +459,12 @@ pub struct PrepareArgs {
     /// Illuminating star by FITS 1-based pixel X,Y.
     #[arg(long, allow_hyphen_values = true)]
     pub star_pixel: Option<String>,
-    /// Mask foreground stars, saturation and the central glare: on or off.
-    #[arg(long, default_value = "on")]
-    pub mask_stars: String,
-    /// Multiplies every automatic mask radius.
-    #[arg(long, default_value_t = 1.0)]
-    pub mask_radius_scale: f64,
+    /// Mask foreground stars, saturation and the central glare: on (default) or off.
+    #[arg(long)]
+    pub mask_stars: Option<String>,
+    /// Multiplies every automatic mask radius (default 1).
+    #[arg(long)]
+    pub mask_radius_scale: Option<f64>,
     /// Your own mask (FITS or picture of the frame's size; non-zero = masked).
     #[arg(long)]
     pub mask: Option<PathBuf>,
@@ -200,12 +474,40 @@ pub struct PrepareArgs {
     /// PSF FWHM in pixels (default: measured on the frame's stars).
     #[arg(long)]
     pub psf_fwhm: Option<f64>,
-    /// Detection threshold for foreground stars, in sigma.
-    #[arg(long, default_value_t = 5.0)]
-    pub detect_sigma: f64,
-    /// Sky model: constant, plane or none.
-    #[arg(long, default_value = "constant", value_parser = clap::value_parser!(crate::prepare::Background))]
-    pub background: crate::prepare::Background,
+    /// Detection threshold for foreground stars, in sigma (default 5).
+    #[arg(long)]
+    pub detect_sigma: Option<f64>,
+    /// Sky model: constant (default), plane or none.
+    #[arg(long, value_parser = clap::value_parser!(crate::prepare::Background))]
+    pub background: Option<crate::prepare::Background>,
+}
+
+impl PrepareArgs {
+    /// These options where given, else `base`'s (command-line flags over a pipeline file).
+    pub fn over(&self, base: &Self) -> Self {
+        Self {
+            resolution: self.resolution.or(base.resolution),
+            hdu: self.hdu.clone().or(base.hdu.clone()),
+            plane: self.plane.or(base.plane),
+            star_radec: self.star_radec.clone().or(if self.star_pixel.is_some() {
+                None
+            } else {
+                base.star_radec.clone()
+            }),
+            star_pixel: self.star_pixel.clone().or(if self.star_radec.is_some() {
+                None
+            } else {
+                base.star_pixel.clone()
+            }),
+            mask_stars: self.mask_stars.clone().or(base.mask_stars.clone()),
+            mask_radius_scale: self.mask_radius_scale.or(base.mask_radius_scale),
+            mask: self.mask.clone().or(base.mask.clone()),
+            crop: self.crop.or(base.crop),
+            psf_fwhm: self.psf_fwhm.or(base.psf_fwhm),
+            detect_sigma: self.detect_sigma.or(base.detect_sigma),
+            background: self.background.or(base.background),
+        }
+    }
 }
 
 fn parse_pair(s: &str, what: &str) -> Result<(f64, f64)> {
@@ -245,12 +547,13 @@ impl PrepareArgs {
             }
             (None, None) => StarLocator::Auto,
         };
-        let mask_stars = match self.mask_stars.as_str() {
+        let mask_stars = match self.mask_stars.as_deref().unwrap_or("on") {
             "on" => true,
             "off" => false,
             other => bail!("--mask-stars '{other}' is not on or off"),
         };
-        if !(self.detect_sigma.is_finite() && self.detect_sigma > 0.0) {
+        let detect_sigma = self.detect_sigma.unwrap_or(5.0);
+        if !(detect_sigma.is_finite() && detect_sigma > 0.0) {
             bail!("--detect-sigma must be positive");
         }
         if let Some(f) = self.psf_fwhm
@@ -272,13 +575,15 @@ impl PrepareArgs {
             },
             star,
             mask_stars,
-            mask_radius_scale: self.mask_radius_scale,
+            mask_radius_scale: self.mask_radius_scale.unwrap_or(1.0),
             user_mask: self.mask.clone(),
             crop: positive(self.crop, "--crop")?,
             resolution: positive(self.resolution, "--resolution")?,
             psf_fwhm: self.psf_fwhm,
-            detect_sigma: self.detect_sigma,
-            background: self.background,
+            detect_sigma,
+            background: self
+                .background
+                .unwrap_or(crate::prepare::Background::Constant),
         })
     }
 }
@@ -358,6 +663,52 @@ pub fn main() -> Result<()> {
     match cli.command {
         Command::Render(a) => render(&a, &rep),
         Command::Prepare(a) => prepare_cmd(&a, &rep),
+        Command::Reconstruct(a) => {
+            let s = settings(&a.input, &a.out, &a.prep, &a.rec, &PipelineFile::default())?;
+            reconstruct_cmd(&s, None, &rep)
+        }
+        Command::Run(a) => {
+            let text = std::fs::read_to_string(&a.pipeline).with_context(|| {
+                format!("{}: cannot read the pipeline file", a.pipeline.display())
+            })?;
+            let file: PipelineFile = toml::from_str(&text).map_err(|e| {
+                anyhow!(
+                    "{}: {}",
+                    a.pipeline.display(),
+                    e.to_string().replace('\n', " ")
+                )
+            })?;
+            let base = a.pipeline.parent().unwrap_or(Path::new("."));
+            let rel = |p: &Path| {
+                if p.is_absolute() {
+                    p.to_path_buf()
+                } else {
+                    base.join(p)
+                }
+            };
+            let input = a
+                .input
+                .clone()
+                .or(file.input.as_deref().map(rel))
+                .ok_or_else(|| anyhow!("{}: no input", a.pipeline.display()))?;
+            let out = a
+                .out
+                .clone()
+                .or(file.out.as_deref().map(rel))
+                .ok_or_else(|| anyhow!("{}: no out", a.pipeline.display()))?;
+            let mut file = file;
+            if let Some(m) = &file.prepare.mask {
+                file.prepare.mask = Some(rel(m));
+            }
+            let s = settings(&input, &out, &a.prep, &a.rec, &file)?;
+            reconstruct_cmd(&s, None, &rep)
+        }
+        Command::Resume(a) => {
+            let c = crate::reconstruct::Checkpoint::read(&a.dir.join("checkpoint.h5"))?;
+            let mut s = c.settings.clone();
+            s.out = a.dir.clone();
+            reconstruct_cmd(&s, Some(c), &rep)
+        }
         Command::Export(a) => export_cmd(&a, &rep),
         Command::Devices => devices(&rep),
         Command::Synth(a) => synth_cmd(&a, &rep),

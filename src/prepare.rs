@@ -31,7 +31,8 @@ pub enum StarLocator {
 }
 
 /// Sky model subtracted from the frame.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Background {
     /// A constant: the sigma-clipped mode of the pixels outside every source.
     Constant,

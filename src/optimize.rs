@@ -1,0 +1,698 @@
+//! Optimize: the paper's per-voxel Powell search (Section 5). One voxel at a time, a
+//! bracketing and Brent line search over its density minimises
+//! `Err = Σ w (I - I_target)²`, visiting voxels in shells from the star outward.
+//!
+//! Footprints make each candidate cheap: a voxel `v` changes only its own column and
+//! the columns of the voxels in its shadow as seen from the star. The shadow lists
+//! (which voxels `u` the star's ray to `u` crosses `v` on, and for how long) depend on
+//! geometry alone and are built once per level. The state kept per voxel is the
+//! optical depth from the star outside the voxel itself (`tau_ext`), its emission `J`
+//! and its transmission to the observer `T`; MODEL.md's front view is `I = Σ_z T J`.
+//!
+//! The state is a pure function of the densities and is rebuilt from them at the
+//! start of every sweep, so a run resumed from a checkpoint (always written at a sweep
+//! boundary) continues bit for bit like an uninterrupted one.
+
+use crate::dust::Dust;
+use crate::render::cpu::source;
+use crate::render::grid::{Walk, clip_to_box};
+use crate::render::{Plan, relative_l2};
+use crate::scene::{Camera, Scene, Star, ViewSpec};
+use crate::volume::Volume;
+use anyhow::{Result, bail};
+use glam::DVec3;
+use std::time::Instant;
+
+/// Order in which voxels are visited.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Order {
+    /// Concentric shells from the star outward (the paper's Fig. 4).
+    Shells,
+    /// x fastest, then y, then z (the paper's Fig. 3, for comparison).
+    Scanline,
+}
+
+impl std::str::FromStr for Order {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "shells" => Ok(Self::Shells),
+            "scanline" => Ok(Self::Scanline),
+            _ => Err(format!("'{s}' is not shells or scanline")),
+        }
+    }
+}
+
+/// One level's fitting problem: a cube of `n³` voxels of edge `h` and its target.
+#[derive(Debug, Clone)]
+pub struct Problem {
+    pub n: usize,
+    pub h: f64,
+    pub dust: Dust,
+    pub star: Star,
+    /// Target surface brightness, `n × n`, row 0 at the bottom.
+    pub target: Vec<f64>,
+    /// 1/sigma² per pixel; 0 where the pixel carries no information.
+    pub weight: Vec<f64>,
+}
+
+/// Geometry of one level: shadow lists and the unattenuated source per voxel.
+struct Geometry {
+    kh: f64,
+    /// albedo · P · L / (4π r²) per voxel (physical units): the source before extinction.
+    g: Vec<f64>,
+    /// Path from where the star's ray enters the voxel to its centre (grid units).
+    l_self: Vec<f32>,
+    /// CSR: for voxel v, entries `start[v]..start[v+1]` of (u, l): the voxels whose
+    /// star ray crosses v, grouped by pixel (u's column).
+    start: Vec<u64>,
+    shadow_u: Vec<u32>,
+    shadow_l: Vec<f32>,
+}
+
+impl Geometry {
+    fn build(p: &Problem) -> Result<Self> {
+        let n = p.n;
+        let vol = Volume::new(n, n, n, p.h)?;
+        let stars = [p.star];
+        let scene = Scene::new(&vol, p.dust, &stars)?;
+        let cam = Camera::new(ViewSpec::Front, &vol, None, Some(1))?;
+        let plan = Plan::new(&scene, &cam, true);
+        // With no dust, the CPU oracle's source is exactly albedo·P/(4π r²).
+        let g: Vec<f64> = source(&plan, &vol.density, DVec3::Z)
+            .iter()
+            .map(|s| s * plan.scale)
+            .collect();
+        let s = vol.to_grid(p.star.position);
+        let dims = [n, n, n];
+        let nn = n * n * n;
+        let centre = |u: usize| {
+            DVec3::new(
+                (u % n) as f64 + 0.5,
+                ((u / n) % n) as f64 + 0.5,
+                (u / (n * n)) as f64 + 0.5,
+            )
+        };
+        let walk = |u: usize, f: &mut dyn FnMut(usize, f64)| {
+            let d = centre(u) - s;
+            let len = d.length();
+            if len == 0.0 {
+                return;
+            }
+            if let Some((a, b)) = clip_to_box(s, d, dims, 0.0, 1.0) {
+                for (v, dt) in Walk::new(s, d, dims, a, b) {
+                    if dt > 0.0 {
+                        f(v, dt * len);
+                    }
+                }
+            }
+        };
+        // Visit voxels pixel by pixel (then z), so each shadow list comes grouped by pixel.
+        let pixel_major = |k: usize| -> usize {
+            let (p, z) = (k / n, k % n);
+            z * n * n + p
+        };
+        let mut count = vec![0u64; nn + 1];
+        let mut l_self = vec![0f32; nn];
+        for k in 0..nn {
+            let u = pixel_major(k);
+            walk(u, &mut |v, l| {
+                if v == u {
+                    l_self[u] += l as f32;
+                } else {
+                    count[v + 1] += 1;
+                }
+            });
+        }
+        for v in 0..nn {
+            count[v + 1] += count[v];
+        }
+        let total = count[nn] as usize;
+        let mut shadow_u = vec![0u32; total];
+        let mut shadow_l = vec![0f32; total];
+        let mut fill = count.clone();
+        for k in 0..nn {
+            let u = pixel_major(k);
+            walk(u, &mut |v, l| {
+                if v != u {
+                    let i = fill[v] as usize;
+                    shadow_u[i] = u as u32;
+                    shadow_l[i] = l as f32;
+                    fill[v] += 1;
+                }
+            });
+        }
+        Ok(Self {
+            kh: p.dust.kappa * p.h,
+            g,
+            l_self,
+            start: count,
+            shadow_u,
+            shadow_l,
+        })
+    }
+
+    fn entries(&self, v: usize) -> std::ops::Range<usize> {
+        self.start[v] as usize..self.start[v + 1] as usize
+    }
+}
+
+/// What one sweep did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SweepStats {
+    pub err_before: f64,
+    pub err_after: f64,
+    /// |I_incremental − I_full| / |I_full| at the end of the sweep (bookkeeping drift).
+    pub drift: f64,
+    pub evaluations: u64,
+    pub seconds: f64,
+    /// False when the deadline stopped the sweep early.
+    pub complete: bool,
+}
+
+pub struct Optimizer {
+    pub problem: Problem,
+    geo: Geometry,
+    pub rho: Vec<f32>,
+    tau_ext: Vec<f64>,
+    j: Vec<f64>,
+    t: Vec<f64>,
+    image: Vec<f64>,
+    err: f64,
+    order: Vec<u32>,
+    /// Smallest density step (the initial fill), per length unit.
+    pub rho_step: f64,
+    /// Relative tolerance of each line search.
+    pub line_tol: f64,
+}
+
+const GOLD: f64 = 1.618_033_988_749_895;
+
+impl Optimizer {
+    pub fn new(
+        problem: Problem,
+        rho: Vec<f32>,
+        order: Order,
+        rho_step: f64,
+        line_tol: f64,
+    ) -> Result<Self> {
+        let n = problem.n;
+        if rho.len() != n * n * n || problem.target.len() != n * n || problem.weight.len() != n * n
+        {
+            bail!("internal: problem sizes disagree");
+        }
+        let geo = Geometry::build(&problem)?;
+        let s = Volume::new(n, n, n, problem.h)?.to_grid(problem.star.position);
+        let mut idx: Vec<u32> = (0..(n * n * n) as u32).collect();
+        if order == Order::Shells {
+            let d2 = |u: u32| {
+                let u = u as usize;
+                let c = DVec3::new(
+                    (u % n) as f64 + 0.5,
+                    ((u / n) % n) as f64 + 0.5,
+                    (u / (n * n)) as f64 + 0.5,
+                );
+                (c - s).length_squared()
+            };
+            idx.sort_by(|&a, &b| d2(a).total_cmp(&d2(b)).then(a.cmp(&b)));
+        }
+        let nn = n * n * n;
+        let mut o = Self {
+            problem,
+            geo,
+            rho,
+            tau_ext: vec![0.0; nn],
+            j: vec![0.0; nn],
+            t: vec![0.0; nn],
+            image: vec![0.0; n * n],
+            err: 0.0,
+            order: idx,
+            rho_step,
+            line_tol,
+        };
+        o.rebuild();
+        Ok(o)
+    }
+
+    pub fn n(&self) -> usize {
+        self.problem.n
+    }
+
+    pub fn err(&self) -> f64 {
+        self.err
+    }
+
+    pub fn image(&self) -> &[f64] {
+        &self.image
+    }
+
+    /// sqrt(Σ w (I − t)² / Σ w t²): the image error relative to the target.
+    pub fn relative_rms(&self) -> f64 {
+        let den: f64 = self
+            .problem
+            .weight
+            .iter()
+            .zip(&self.problem.target)
+            .map(|(w, t)| w * t * t)
+            .sum();
+        if den > 0.0 {
+            (self.err / den).sqrt()
+        } else {
+            0.0
+        }
+    }
+
+    fn emission(&self, u: usize, rho: f32) -> f64 {
+        let kr = self.geo.kh * rho as f64;
+        self.geo.g[u] * (-self.tau_ext[u] - kr * self.geo.l_self[u] as f64).exp() * -(-kr).exp_m1()
+    }
+
+    fn column(&mut self, p: usize) {
+        let n = self.n();
+        let mut trans = 1.0;
+        let mut sum = 0.0;
+        for z in (0..n).rev() {
+            let u = z * n * n + p;
+            self.t[u] = trans;
+            sum += trans * self.j[u];
+            trans *= (-self.geo.kh * self.rho[u] as f64).exp();
+        }
+        self.image[p] = sum;
+    }
+
+    fn total_err(&self) -> f64 {
+        let p = &self.problem;
+        self.image
+            .iter()
+            .zip(&p.target)
+            .zip(&p.weight)
+            .map(|((i, t), w)| w * (i - t) * (i - t))
+            .sum()
+    }
+
+    /// Recomputes the whole state from the densities (deterministic order).
+    fn rebuild(&mut self) {
+        let n = self.n();
+        let nn = n * n * n;
+        self.tau_ext.iter_mut().for_each(|t| *t = 0.0);
+        for v in 0..nn {
+            let kr = self.geo.kh * self.rho[v] as f64;
+            if kr == 0.0 {
+                continue;
+            }
+            for k in self.geo.entries(v) {
+                self.tau_ext[self.geo.shadow_u[k] as usize] += kr * self.geo.shadow_l[k] as f64;
+            }
+        }
+        for u in 0..nn {
+            self.j[u] = self.emission(u, self.rho[u]);
+        }
+        for p in 0..n * n {
+            self.column(p);
+        }
+        self.err = self.total_err();
+    }
+
+    /// Change of Err if voxel v had density `rho_new`. `behind` is Σ T J over the
+    /// voxels behind v in its column, excluding those in v's shadow.
+    fn delta_err(&self, v: usize, rho_new: f32, behind: f64) -> f64 {
+        let n = self.n();
+        let nxy = n * n;
+        let pv = v % nxy;
+        let zv = v / nxy;
+        let d = self.geo.kh * (rho_new as f64 - self.rho[v] as f64);
+        let (tgt, wgt) = (&self.problem.target, &self.problem.weight);
+        let mut derr = 0.0;
+        let mut own = 0.0; // change of I[pv] from shadow voxels in v's column
+        let mut cur = usize::MAX;
+        let mut di = 0.0;
+        let flush = |p: usize, di: f64, derr: &mut f64| {
+            if p != usize::MAX && wgt[p] > 0.0 {
+                let r = self.image[p] - tgt[p];
+                *derr += wgt[p] * ((r + di) * (r + di) - r * r);
+            }
+        };
+        let absorb_behind = (-d).exp();
+        for k in self.geo.entries(v) {
+            let u = self.geo.shadow_u[k] as usize;
+            let p = u % nxy;
+            let f = (-d * self.geo.shadow_l[k] as f64).exp();
+            if p == pv {
+                let behind_factor = if u / nxy < zv { absorb_behind } else { 1.0 };
+                own += self.t[u] * self.j[u] * (f * behind_factor - 1.0);
+                continue;
+            }
+            if p != cur {
+                flush(cur, di, &mut derr);
+                cur = p;
+                di = 0.0;
+            }
+            di += self.t[u] * self.j[u] * (f - 1.0);
+        }
+        flush(cur, di, &mut derr);
+        if wgt[pv] > 0.0 {
+            let j_new = self.emission(v, rho_new);
+            let di_own = own + self.t[v] * (j_new - self.j[v]) + behind * (absorb_behind - 1.0);
+            let r = self.image[pv] - tgt[pv];
+            derr += wgt[pv] * ((r + di_own) * (r + di_own) - r * r);
+        }
+        derr
+    }
+
+    /// Σ T J behind v in its column, excluding v's own shadow there.
+    fn behind_sum(&self, v: usize) -> f64 {
+        let n = self.n();
+        let nxy = n * n;
+        let (pv, zv) = (v % nxy, v / nxy);
+        let mut sum: f64 = (0..zv)
+            .map(|z| self.t[z * nxy + pv] * self.j[z * nxy + pv])
+            .sum();
+        for k in self.geo.entries(v) {
+            let u = self.geo.shadow_u[k] as usize;
+            if u % nxy == pv && u / nxy < zv {
+                sum -= self.t[u] * self.j[u];
+            }
+        }
+        sum
+    }
+
+    /// Sets voxel v's density and updates the state (its shadow, its column).
+    fn accept(&mut self, v: usize, rho_new: f32) {
+        let n = self.n();
+        let nxy = n * n;
+        let pv = v % nxy;
+        let d = self.geo.kh * (rho_new as f64 - self.rho[v] as f64);
+        let old_err_px = |s: &Self, p: usize| {
+            let r = s.image[p] - s.problem.target[p];
+            s.problem.weight[p] * r * r
+        };
+        let mut derr = 0.0;
+        let mut cur = usize::MAX;
+        let mut old_cur = 0.0;
+        for k in self.geo.entries(v) {
+            let u = self.geo.shadow_u[k] as usize;
+            let p = u % nxy;
+            self.tau_ext[u] += d * self.geo.shadow_l[k] as f64;
+            let j_new = self.emission(u, self.rho[u]);
+            if p != pv {
+                if p != cur {
+                    if cur != usize::MAX {
+                        derr += old_err_px(self, cur) - old_cur;
+                    }
+                    cur = p;
+                    old_cur = old_err_px(self, p);
+                }
+                self.image[p] += self.t[u] * (j_new - self.j[u]);
+            }
+            self.j[u] = j_new;
+        }
+        if cur != usize::MAX {
+            derr += old_err_px(self, cur) - old_cur;
+        }
+        let before = old_err_px(self, pv);
+        self.rho[v] = rho_new;
+        self.j[v] = self.emission(v, rho_new);
+        self.column(pv);
+        derr += old_err_px(self, pv) - before;
+        self.err += derr;
+    }
+
+    /// Bracketing then Brent's method on f(rho) = ΔErr, rho >= 0. Returns the best
+    /// density found and its ΔErr (<= 0), and the number of evaluations.
+    fn line_search(&self, v: usize) -> (f32, f64, u64) {
+        let behind = self.behind_sum(v);
+        let mut evals = 0u64;
+        let mut f = |x: f64| -> f64 {
+            evals += 1;
+            self.delta_err(v, x as f32, behind)
+        };
+        let x0 = self.rho[v] as f64;
+        let step = (0.5 * x0).max(self.rho_step);
+        let (mut best_x, mut best_f) = (x0, 0.0);
+        let consider = |x: f64, fx: f64, bx: &mut f64, bf: &mut f64| {
+            if fx < *bf {
+                *bx = x;
+                *bf = fx;
+            }
+        };
+        // Bracket (a, b, c) with f(b) below both ends.
+        let up = x0 + step;
+        let fup = f(up);
+        consider(up, fup, &mut best_x, &mut best_f);
+        let (mut a, mut b, mut c, mut fb);
+        if fup < 0.0 {
+            (a, b, fb) = (x0, up, fup);
+            let mut k = 0;
+            loop {
+                c = b + GOLD * (b - a);
+                let fc = f(c);
+                consider(c, fc, &mut best_x, &mut best_f);
+                k += 1;
+                if fc > fb || k > 60 {
+                    break;
+                }
+                (a, b, fb) = (b, c, fc);
+            }
+        } else {
+            let down = (x0 - step).max(0.0);
+            if down == x0 {
+                // Already at zero and going up is worse: the minimum is in [0, up].
+                (a, b, c, fb) = (0.0, 0.0, up, 0.0);
+            } else {
+                let fdown = f(down);
+                consider(down, fdown, &mut best_x, &mut best_f);
+                if fdown >= 0.0 {
+                    (a, b, c, fb) = (down, x0, up, 0.0);
+                } else {
+                    (a, b, fb) = (x0, down, fdown);
+                    let mut k = 0;
+                    loop {
+                        c = (b - GOLD * (a - b)).max(0.0);
+                        if c == b {
+                            break; // reached zero: the best is at the boundary or inside [0, a]
+                        }
+                        let fc = f(c);
+                        consider(c, fc, &mut best_x, &mut best_f);
+                        k += 1;
+                        if fc > fb || k > 60 {
+                            break;
+                        }
+                        (a, b, fb) = (b, c, fc);
+                    }
+                }
+            }
+        }
+        let (lo, hi) = (a.min(c), a.max(c));
+        // Brent (Numerical Recipes) on [lo, hi] starting from the bracket's middle.
+        let (mut x, mut fx) = (b, fb);
+        let (mut w, mut fw, mut vv, mut fv) = (x, fx, x, fx);
+        let (mut lo, mut hi) = (lo, hi);
+        let (mut d, mut e) = (0.0f64, 0.0f64);
+        for _ in 0..30 {
+            let xm = 0.5 * (lo + hi);
+            let tol1 = self.line_tol * x.abs() + 1e-3 * self.rho_step;
+            let tol2 = 2.0 * tol1;
+            if (x - xm).abs() <= tol2 - 0.5 * (hi - lo) {
+                break;
+            }
+            let mut golden = true;
+            if e.abs() > tol1 {
+                let r = (x - w) * (fx - fv);
+                let mut q = (x - vv) * (fx - fw);
+                let mut p = (x - vv) * q - (x - w) * r;
+                q = 2.0 * (q - r);
+                if q > 0.0 {
+                    p = -p;
+                }
+                q = q.abs();
+                let etemp = e;
+                e = d;
+                if !(p.abs() >= (0.5 * q * etemp).abs() || p <= q * (lo - x) || p >= q * (hi - x)) {
+                    d = p / q;
+                    let u = x + d;
+                    if u - lo < tol2 || hi - u < tol2 {
+                        d = tol1.copysign(xm - x);
+                    }
+                    golden = false;
+                }
+            }
+            if golden {
+                e = if x >= xm { lo - x } else { hi - x };
+                d = (1.0 - 1.0 / GOLD) * e;
+            }
+            let u = if d.abs() >= tol1 {
+                x + d
+            } else {
+                x + tol1.copysign(d)
+            };
+            let u = u.max(0.0);
+            let fu = f(u);
+            consider(u, fu, &mut best_x, &mut best_f);
+            if fu <= fx {
+                if u >= x {
+                    lo = x
+                } else {
+                    hi = x
+                }
+                (vv, fv, w, fw, x, fx) = (w, fw, x, fx, u, fu);
+            } else {
+                if u < x {
+                    lo = u
+                } else {
+                    hi = u
+                }
+                if fu <= fw || w == x {
+                    (vv, fv, w, fw) = (w, fw, u, fu);
+                } else if fu <= fv || vv == x || vv == w {
+                    (vv, fv) = (u, fu);
+                }
+            }
+        }
+        if f(0.0) < best_f && x0 > 0.0 {
+            // Zero is always a candidate: dust can be removed entirely.
+            return (0.0, self.delta_err(v, 0.0, behind), evals + 1);
+        }
+        (best_x as f32, best_f, evals)
+    }
+
+    /// One sweep over the visiting order from position `from`; stops early (at a voxel,
+    /// incomplete) once `deadline` passes. Returns where it stopped. The state is
+    /// rebuilt from the densities at the end, and the drift of the incremental image
+    /// against that rebuild is reported.
+    pub fn sweep(&mut self, from: usize, deadline: Option<Instant>) -> (SweepStats, usize) {
+        let t0 = Instant::now();
+        // The state is a pure function of the densities here: `new` and the end of
+        // every sweep rebuild it.
+        let err_before = self.err;
+        let mut evals = 0;
+        let mut pos = from;
+        let mut complete = true;
+        while pos < self.order.len() {
+            if pos.is_multiple_of(256)
+                && let Some(dl) = deadline
+                && Instant::now() >= dl
+            {
+                complete = false;
+                break;
+            }
+            let v = self.order[pos] as usize;
+            let (x, df, k) = self.line_search(v);
+            evals += k;
+            if df < 0.0 && x != self.rho[v] {
+                self.accept(v, x);
+            }
+            pos += 1;
+        }
+        let incremental = self.image.clone();
+        self.rebuild();
+        let drift = relative_l2_f64(&incremental, &self.image);
+        (
+            SweepStats {
+                err_before,
+                err_after: self.err,
+                drift,
+                evaluations: evals,
+                seconds: t0.elapsed().as_secs_f64(),
+                complete,
+            },
+            pos,
+        )
+    }
+
+    /// The densities as a volume of this level.
+    pub fn volume(&self) -> Volume {
+        let n = self.n();
+        Volume::from_density(n, n, n, self.problem.h, self.rho.clone())
+            .expect("densities stay valid")
+    }
+
+    /// Relative L2 between the state's image and a full render by `backend`.
+    pub fn check_against(&self, backend: &mut dyn crate::render::Backend) -> Result<f64> {
+        let vol = self.volume();
+        let stars = [self.problem.star];
+        let scene = Scene::new(&vol, self.problem.dust, &stars)?;
+        let cam = Camera::new(ViewSpec::Front, &vol, None, Some(1))?;
+        let img = backend.render(&scene, &cam)?;
+        let mine = crate::render::Image {
+            width: img.width,
+            height: img.height,
+            data: self.image.iter().map(|&v| v as f32).collect(),
+        };
+        Ok(relative_l2(&mine, &img))
+    }
+}
+
+fn relative_l2_f64(a: &[f64], b: &[f64]) -> f64 {
+    let num: f64 = a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum();
+    let den: f64 = b.iter().map(|y| y * y).sum();
+    if den > 0.0 {
+        (num / den).sqrt()
+    } else {
+        num.sqrt()
+    }
+}
+
+/// Upper bound of the front view's brightness per pixel for any densities: a column
+/// gives at most the largest unattenuated source along it, since Σ T (1 - e^{-σh})
+/// telescopes to 1 - T_total <= 1.
+pub fn brightness_bound(p: &Problem) -> Result<Vec<f64>> {
+    let n = p.n;
+    let vol = Volume::new(n, n, n, p.h)?;
+    let stars = [p.star];
+    let scene = Scene::new(&vol, p.dust, &stars)?;
+    let cam = Camera::new(ViewSpec::Front, &vol, None, Some(1))?;
+    let plan = Plan::new(&scene, &cam, true);
+    let g = source(&plan, &vol.density, DVec3::Z);
+    Ok((0..n * n)
+        .map(|px| (0..n).map(|z| g[z * n * n + px]).fold(0.0, f64::max) * plan.scale)
+        .collect())
+}
+
+/// Splits every voxel into 8 and smooths with a 3D Gaussian (sigma in new voxels),
+/// the paper's step between levels; for sizes that are not double, nearest voxel.
+pub fn upsample(rho: &[f32], n_old: usize, n_new: usize, sigma: f64) -> Vec<f32> {
+    let mut out = vec![0f32; n_new * n_new * n_new];
+    for z in 0..n_new {
+        for y in 0..n_new {
+            for x in 0..n_new {
+                let m =
+                    |i: usize| ((i as f64 + 0.5) * n_old as f64 / n_new as f64).floor() as usize;
+                out[(z * n_new + y) * n_new + x] = rho[(m(z) * n_old + m(y)) * n_old + m(x)];
+            }
+        }
+    }
+    if sigma <= 0.0 {
+        return out;
+    }
+    let r = (3.0 * sigma).ceil() as isize;
+    let k: Vec<f64> = (-r..=r)
+        .map(|i| (-(i * i) as f64 / (2.0 * sigma * sigma)).exp())
+        .collect();
+    let n = n_new as isize;
+    for axis in 0..3 {
+        let src = out.clone();
+        for z in 0..n {
+            for y in 0..n {
+                for x in 0..n {
+                    let (mut s, mut ws) = (0.0, 0.0);
+                    for (j, kv) in k.iter().enumerate() {
+                        let d = j as isize - r;
+                        let (xx, yy, zz) = match axis {
+                            0 => (x + d, y, z),
+                            1 => (x, y + d, z),
+                            _ => (x, y, z + d),
+                        };
+                        if xx < 0 || yy < 0 || zz < 0 || xx >= n || yy >= n || zz >= n {
+                            continue;
+                        }
+                        s += kv * src[((zz * n + yy) * n + xx) as usize] as f64;
+                        ws += kv;
+                    }
+                    out[((z * n + y) * n + x) as usize] = (s / ws) as f32;
+                }
+            }
+        }
+    }
+    out
+}
