@@ -369,6 +369,14 @@ pub fn run(
         .max_time
         .map(|t| t_start + std::time::Duration::from_secs_f64((t - elapsed0).max(0.0)));
     let mut log = resume.as_ref().map(|c| c.log.clone()).unwrap_or_default();
+    // log.jsonl restarts from what the checkpoint knew: sweeps after it are redone.
+    atomic::write_with(&out.join("log.jsonl"), |tmp| {
+        let text: String = log
+            .iter()
+            .map(|l| serde_json::to_string(l).map(|s| s + "\n"))
+            .collect::<Result<_, _>>()?;
+        Ok(std::fs::write(tmp, text)?)
+    })?;
     let (mut level, mut sweep0, mut density, mut level_done) = match &resume {
         Some(c) => (c.level, c.sweep, Some(c.density.clone()), c.level_done),
         None => (0, 0, None, false),

@@ -9,7 +9,12 @@ use nebula3d::scene::{Camera, Scene, Star, ViewSpec};
 use nebula3d::synth;
 
 fn own_image_problem(n: usize) -> Problem {
-    let truth = synth::nebula(n, n, n, 3, 1.0, 1.0).unwrap();
+    image_problem(n, 1.0)
+}
+
+/// The front view of a synthetic nebula of mean optical depth `tau` from the star.
+fn image_problem(n: usize, tau: f64) -> Problem {
+    let truth = synth::nebula(n, n, n, 3, tau, 1.0).unwrap();
     let dust = Dust::default();
     let star = Star::new(DVec3::ZERO, 1.0).unwrap();
     let scene = Scene::new(&truth, dust, std::slice::from_ref(&star)).unwrap();
@@ -54,4 +59,35 @@ fn round_trip_reaches_one_percent_and_bookkeeping_matches_full_renders() {
         }
     }
     assert!(opt.relative_rms() < 0.01, "rel rms {}", opt.relative_rms());
+}
+
+#[test]
+fn shells_beat_scanline_after_the_same_sweeps() {
+    // An optically thick nebula: dust near the star shadows the rest, which is what
+    // punishes fitting outer voxels before inner ones.
+    for n in [16, 24] {
+        let mut errs = vec![];
+        for order in [Order::Shells, Order::Scanline] {
+            let p = image_problem(n, 4.0);
+            let step = 1e-3;
+            let mut opt =
+                Optimizer::new(p, vec![step as f32; n * n * n], order, step, 3e-3).unwrap();
+            let mut e = vec![];
+            for _ in 0..3 {
+                opt.sweep(0, None);
+                e.push(opt.err());
+            }
+            errs.push(e);
+        }
+        eprintln!("n {n}: shells {:?}, scanline {:?}", errs[0], errs[1]);
+        for k in 0..3 {
+            assert!(
+                errs[0][k] < errs[1][k],
+                "n {n} after {} sweeps: shells {} vs scanline {}",
+                k + 1,
+                errs[0][k],
+                errs[1][k]
+            );
+        }
+    }
 }

@@ -1,0 +1,182 @@
+//! Whole reconstructions through the binary: the bundled example, exact resume after
+//! kill -9, and refusals.
+
+use std::path::Path;
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+const EXAMPLE: &str = "examples/data/ngc7023.fits";
+const STAR: &str = "315.40383,68.16328";
+
+fn cmd(args: &[&str]) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_nebula3d"));
+    c.args(args);
+    c
+}
+
+fn run(args: &[&str]) -> Output {
+    cmd(args).output().unwrap()
+}
+
+fn density(path: &Path) -> Vec<f32> {
+    let f = hdf5_metno::File::open(path).unwrap();
+    f.dataset("density").unwrap().read_raw().unwrap()
+}
+
+#[test]
+fn bundled_example_reconstructs_at_32() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let o = run(&[
+        "run",
+        "pipelines/ngc7023.toml",
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    for f in [
+        "volume.h5",
+        "front.fits",
+        "target.fits",
+        "mask.png",
+        "report.png",
+        "log.jsonl",
+        "checkpoint.h5",
+    ] {
+        assert!(out.join(f).exists(), "{f} missing");
+    }
+    let vf = nebula3d::volume::VolumeFile::read(&out.join("volume.h5")).unwrap();
+    assert_eq!((vf.volume.nx, vf.volume.ny, vf.volume.nz), (32, 32, 32));
+    assert!(vf.provenance.input_checksum.starts_with("sha256:"));
+    assert!(vf.provenance.wcs.contains("RA---TAN"));
+    let log = std::fs::read_to_string(out.join("log.jsonl")).unwrap();
+    let last: serde_json::Value = serde_json::from_str(log.lines().last().unwrap()).unwrap();
+    assert_eq!(last["n"], 32);
+    assert!(last["relative_rms"].as_f64().unwrap() < 0.05, "{last}");
+}
+
+#[test]
+fn kill_and_resume_gives_the_same_volume() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = dir.path().join("a");
+    let b = dir.path().join("b");
+    let args = |out: &Path| {
+        vec![
+            "reconstruct".to_string(),
+            EXAMPLE.into(),
+            "--star-radec".into(),
+            STAR.into(),
+            "--star-luminosity".into(),
+            "1e4".into(),
+            "--resolution".into(),
+            "32".into(),
+            "--preset".into(),
+            "accurate".into(),
+            "--checkpoint-every".into(),
+            "0".into(),
+            "--backend".into(),
+            "cpu".into(),
+            "--out".into(),
+            out.display().to_string(),
+            "-q".into(),
+        ]
+    };
+    let sa: Vec<String> = args(&a);
+    let mut child = cmd(&sa.iter().map(String::as_str).collect::<Vec<_>>())
+        .spawn()
+        .unwrap();
+    // Wait for a checkpoint inside the last level, then kill -9.
+    let t0 = Instant::now();
+    loop {
+        std::thread::sleep(Duration::from_millis(20));
+        let log = std::fs::read_to_string(a.join("log.jsonl")).unwrap_or_default();
+        if log.lines().filter(|l| l.contains("\"n\":32")).count() >= 2 {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "no checkpoint came"
+        );
+        if let Some(st) = child.try_wait().unwrap() {
+            panic!("finished before it could be killed ({st}); make the problem bigger");
+        }
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    assert!(
+        !a.join("volume.h5").exists(),
+        "the run finished before the kill"
+    );
+    let o = run(&["resume", a.to_str().unwrap(), "-q"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let sb: Vec<String> = args(&b);
+    let o = run(&sb.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (da, db) = (density(&a.join("volume.h5")), density(&b.join("volume.h5")));
+    assert_eq!(da.len(), 32 * 32 * 32);
+    assert!(
+        da.iter().zip(&db).all(|(x, y)| x.to_bits() == y.to_bits()),
+        "resumed volume differs"
+    );
+    let la = std::fs::read_to_string(a.join("log.jsonl"))
+        .unwrap()
+        .lines()
+        .count();
+    let lb = std::fs::read_to_string(b.join("log.jsonl"))
+        .unwrap()
+        .lines()
+        .count();
+    assert_eq!(la, lb, "log lines");
+}
+
+#[test]
+fn resume_refuses_a_changed_input_and_unreachable_targets_are_explained() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("frame.fits");
+    std::fs::copy(EXAMPLE, &input).unwrap();
+    let out = dir.path().join("run");
+    let o = run(&[
+        "reconstruct",
+        input.to_str().unwrap(),
+        "--star-radec",
+        STAR,
+        "--star-luminosity",
+        "1e4",
+        "--resolution",
+        "16",
+        "--preset",
+        "fast",
+        "--backend",
+        "cpu",
+        "--out",
+        out.to_str().unwrap(),
+        "-q",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Change one pixel of the input.
+    let mut bytes = std::fs::read(&input).unwrap();
+    bytes[2880 * 2 + 100] ^= 0x40;
+    std::fs::write(&input, bytes).unwrap();
+    let o = run(&["resume", out.to_str().unwrap()]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("input changed"), "{e}");
+    // A photograph in 0..255 with a star far too faint: say so, with the luminosity.
+    let o = run(&[
+        "reconstruct",
+        EXAMPLE,
+        "--star-radec",
+        STAR,
+        "--resolution",
+        "16",
+        "--out",
+        dir.path().join("x").to_str().unwrap(),
+    ]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && e.contains("too faint") && e.contains("--star-luminosity"),
+        "{e}"
+    );
+    assert!(!dir.path().join("x").exists());
+}
