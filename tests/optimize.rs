@@ -80,13 +80,11 @@ fn shells_beat_scanline_after_the_same_sweeps() {
             errs.push(e);
         }
         eprintln!("n {n}: shells {:?}, scanline {:?}", errs[0], errs[1]);
-        for k in 0..3 {
+        for (k, (sh, sc)) in errs[0].iter().zip(&errs[1]).enumerate() {
             assert!(
-                errs[0][k] < errs[1][k],
-                "n {n} after {} sweeps: shells {} vs scanline {}",
-                k + 1,
-                errs[0][k],
-                errs[1][k]
+                sh < sc,
+                "n {n} after {} sweeps: shells {sh} vs scanline {sc}",
+                k + 1
             );
         }
     }
