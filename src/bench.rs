@@ -126,3 +126,161 @@ pub fn render(
     }
     Ok(())
 }
+
+/// A synthetic frame for the reconstruction benchmark: the front view of a 64³
+/// synthetic nebula at `side` pixels, plus sky, foreground stars and noise; returns
+/// the path written and the truth volume.
+pub fn synthetic_frame(path: &std::path::Path, side: usize, seed: u64) -> Result<(Volume, f64)> {
+    use crate::output::{Card, card, write_fits};
+    let dust = Dust::default();
+    let truth = synth::nebula(64, 64, 64, seed, 1.0, dust.kappa)?;
+    let stars = [Star::new(DVec3::ZERO, 1.0)?];
+    let scene = Scene::new(&truth, dust, &stars)?;
+    let cam = Camera::new(ViewSpec::Front, &truth, Some(side), None)?;
+    let mut img = crate::render::cpu::CpuBackend::new().render(&scene, &cam)?;
+    let peak = img.max() as f64;
+    // Noise per frame pixel: 0.1% of the brightest (star-adjacent) nebula pixel.
+    let sigma = 1e-3 * peak;
+    let mut rng = synth::Rng::new(seed ^ 0xABCD);
+    let sky = 10.0 * sigma;
+    let fwhm = 3.0;
+    let alpha = fwhm / (2.0 * (2f64.powf(1.0 / 2.5) - 1.0).sqrt());
+    // The illuminating star itself, unsaturated, as real frames show it.
+    let mut fg: Vec<(f64, f64, f64)> = vec![(side as f64 / 2.0, side as f64 / 2.0, 5.0 * peak)];
+    fg.extend((0..(side * side / 2000).max(10))
+        .map(|_| (rng.range(0.0, side as f64), rng.range(0.0, side as f64), peak * 10f64.powf(rng.range(-1.5, 0.5)))));
+    for y in 0..side {
+        for x in 0..side {
+            let mut v = img.data[y * side + x] as f64 + sky + sigma * rng.normal();
+            for &(sx, sy, a) in &fg {
+                let r2 = (x as f64 + 0.5 - sx).powi(2) + (y as f64 + 0.5 - sy).powi(2);
+                if r2 < 400.0 {
+                    v += a * (1.0 + r2 / (alpha * alpha)).powf(-2.5);
+                }
+            }
+            img.data[y * side + x] = v as f32;
+        }
+    }
+    write_fits(path, &[&img], &vec![card("BUNIT", Card::Text("unit".into()), "")])?;
+    Ok((truth, sigma))
+}
+
+/// `nebula3d bench reconstruct`: time and image error per level and per variant.
+pub fn reconstruct(sizes: &[usize], rep: &Reporter) -> Result<()> {
+    use crate::reconstruct::{Preset, Silent, run};
+    let dir = tempfile::tempdir()?;
+    let frame = dir.path().join("synthetic.fits");
+    let side = 512;
+    let (truth, sigma) = synthetic_frame(&frame, side, 7)?;
+    if let Ok(d) = std::env::var("NEBULA3D_BENCH_KEEP") {
+        std::fs::copy(&frame, std::path::Path::new(&d).join("synthetic.fits"))?;
+        crate::volume::VolumeFile {
+            volume: truth.clone(),
+            length_unit: "cube".into(),
+            dust: Dust::default(),
+            star_position: DVec3::ZERO,
+            star_luminosity: 1.0,
+            image_unit: "unit".into(),
+            star_teff: None,
+            provenance: Default::default(),
+            bands: vec![],
+        }
+        .write(&std::path::Path::new(&d).join("truth.h5"))?;
+    }
+    let dust = Dust::default();
+    let stars = [Star::new(DVec3::ZERO, 1.0)?];
+    let scene = Scene::new(&truth, dust, &stars)?;
+    println!("synthetic nebula 64³, frame {side}² with {} sky noise per pixel and foreground stars", sigma);
+    println!(
+        "| n | levels | order | preset | seconds | sweeps | fit rms (vs target) | rms vs noise-free, all px | rms vs noise-free, unmasked px | target vs noise-free, unmasked px |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|");
+    for &n in sizes {
+        let clean_cam = Camera::new(ViewSpec::Front, &truth, Some(n), None)?;
+        let clean = crate::render::cpu::CpuBackend::new().render(&scene, &clean_cam)?;
+        use crate::optimize::Order::{Scanline, Shells};
+        let mut variants = vec![(None, Shells, Preset::Balanced, 0.0)];
+        if n <= 64 {
+            variants.push((Some(1), Shells, Preset::Balanced, 0.0));
+            variants.push((None, Shells, Preset::Balanced, 0.75));
+            variants.push((None, Scanline, Preset::Balanced, 0.0));
+            variants.push((None, Shells, Preset::Fast, 0.0));
+            variants.push((None, Shells, Preset::Accurate, 0.0));
+        }
+        for (levels, order, preset, smooth) in variants {
+            let out = match std::env::var("NEBULA3D_BENCH_KEEP") {
+                Ok(d) => std::path::PathBuf::from(d).join(format!("run{n}-{levels:?}-{order:?}-{preset:?}")),
+                Err(_) => dir.path().join(format!("run{n}")),
+            };
+            let _ = std::fs::remove_dir_all(&out);
+            let prep = crate::cli::PrepareArgs {
+                star_pixel: Some(format!("{},{}", side as f64 / 2.0 + 0.5, side as f64 / 2.0 + 0.5)),
+                ..Default::default()
+            };
+            let settings = crate::reconstruct::Settings {
+                input: frame.clone(),
+                out: out.clone(),
+                prepare: prep,
+                resolution: n,
+                levels: crate::reconstruct::level_sizes(n, levels)?,
+                star_luminosity: 1.0,
+                albedo: dust.albedo,
+                g: dust.g(),
+                kappa: dust.kappa,
+                cube_side: 1.0,
+                length_unit: "cube".into(),
+                order,
+                preset,
+                max_time: None,
+                backend: "cpu".into(),
+                device: None,
+                seed: 1,
+                checkpoint_every: 1e9,
+                smooth,
+                teff: None,
+                target_name: None,
+            };
+            let t0 = Instant::now();
+            let o = run(&settings, None, &mut Silent)?;
+            let secs = t0.elapsed().as_secs_f64();
+            let prepared = crate::prepare::prepare(&frame, &settings.prepare_options()?)?;
+            // Pixels none of whose frame pixels is masked: there the target is the
+            // noise-free image plus noise, so the comparison is fair.
+            let valid = crate::prepare::WeightedImage {
+                side: prepared.fine.side,
+                value: prepared.fine.variance.iter().map(|v| if v.is_finite() { 1.0 } else { 0.0 }).collect(),
+                variance: vec![1.0; prepared.fine.variance.len()],
+                mask: vec![0; prepared.fine.variance.len()],
+            }
+            .resample(n)?;
+            let target = prepared.target;
+            let (mut num, mut den, mut numk, mut denk, mut numt) = (0.0, 0.0, 0.0, 0.0, 0.0);
+            for i in 0..n * n {
+                if valid.value[i] > 0.999 && target.variance[i].is_finite() {
+                    numt += (target.value[i] as f64 - clean.data[i] as f64).powi(2);
+                }
+                let (a, b) = (o.front.data[i] as f64, clean.data[i] as f64);
+                num += (a - b).powi(2);
+                den += b * b;
+                if valid.value[i] > 0.999 {
+                    numk += (a - b).powi(2);
+                    denk += b * b;
+                }
+            }
+            println!(
+                "| {n}³ | {}{} | {:?} | {:?} | {secs:.1} | {} | {:.4} | {:.4} | {:.4} | {:.4} |",
+                settings.levels.iter().map(|l| l.to_string()).collect::<Vec<_>>().join("→"),
+                if smooth > 0.0 { format!(" (smooth {smooth})") } else { String::new() },
+                order,
+                preset,
+                o.log.len(),
+                o.relative_rms,
+                (num / den).sqrt(),
+                (numk / denk).sqrt(),
+                (numt / denk).sqrt()
+            );
+        }
+    }
+    let _ = rep;
+    Ok(())
+}

@@ -243,6 +243,11 @@ pub struct ReconstructArgs {
     /// Seconds between checkpoints (at sweep boundaries; 0 = every sweep; default 60).
     #[arg(long)]
     pub checkpoint_every: Option<f64>,
+    /// Gaussian sigma (new voxels) after splitting each voxel into 8 between levels
+    /// (default 0: plain split; the paper smoothed, which converges slower here, see
+    /// docs/BENCHMARKS.md).
+    #[arg(long)]
+    pub smooth: Option<f64>,
     /// A nebula of catalogs/nebulae.toml: fills in the star's position and temperature.
     #[arg(long)]
     pub target: Option<String>,
@@ -268,6 +273,7 @@ impl ReconstructArgs {
             device: self.device.or(b.device),
             seed: self.seed.or(b.seed),
             checkpoint_every: self.checkpoint_every.or(b.checkpoint_every),
+            smooth: self.smooth.or(b.smooth),
             target: self.target.clone().or(b.target.clone()),
             teff: self.teff.or(b.teff),
         }
@@ -333,6 +339,10 @@ fn settings(
                 bail!("--checkpoint-every must be >= 0 seconds")
             }
             t => t.unwrap_or(60.0),
+        },
+        smooth: match rec.smooth {
+            Some(v) if !(v.is_finite() && v >= 0.0) => bail!("--smooth must be >= 0 voxels"),
+            v => v.unwrap_or(0.0),
         },
         teff,
         target_name: rec.target,
@@ -619,7 +629,7 @@ pub struct SynthArgs {
 
 #[derive(Args, Debug)]
 pub struct BenchArgs {
-    /// What to time: render.
+    /// What to time: render or reconstruct.
     pub what: String,
     /// Cube sizes.
     #[arg(long, default_value = "32,64,128,256", value_delimiter = ',')]
@@ -714,7 +724,8 @@ pub fn main() -> Result<()> {
         Command::Synth(a) => synth_cmd(&a, &rep),
         Command::Bench(a) => match a.what.as_str() {
             "render" => bench::render(&a.sizes, a.runs, &a.backends, a.device, &rep),
-            other => bail!("unknown benchmark '{other}'; available: render"),
+            "reconstruct" => bench::reconstruct(&a.sizes, &rep),
+            other => bail!("unknown benchmark '{other}'; available: render, reconstruct"),
         },
     }
 }

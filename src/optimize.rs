@@ -651,7 +651,10 @@ pub fn brightness_bound(p: &Problem) -> Result<Vec<f64>> {
 
 /// Splits every voxel into 8 and smooths with a 3D Gaussian (sigma in new voxels),
 /// the paper's step between levels; for sizes that are not double, nearest voxel.
-pub fn upsample(rho: &[f32], n_old: usize, n_new: usize, sigma: f64) -> Vec<f32> {
+/// Voxels within `keep` new voxels of `star` (grid units of the new level) keep their
+/// split value: the star's light falls as 1/r², so smoothing the dust right next to it
+/// changes the image far more than anywhere else (measured in docs/BENCHMARKS.md).
+pub fn upsample(rho: &[f32], n_old: usize, n_new: usize, sigma: f64, star: DVec3, keep: f64) -> Vec<f32> {
     let mut out = vec![0f32; n_new * n_new * n_new];
     for z in 0..n_new {
         for y in 0..n_new {
@@ -665,6 +668,7 @@ pub fn upsample(rho: &[f32], n_old: usize, n_new: usize, sigma: f64) -> Vec<f32>
     if sigma <= 0.0 {
         return out;
     }
+    let split = out.clone();
     let r = (3.0 * sigma).ceil() as isize;
     let k: Vec<f64> = (-r..=r)
         .map(|i| (-(i * i) as f64 / (2.0 * sigma * sigma)).exp())
@@ -690,6 +694,17 @@ pub fn upsample(rho: &[f32], n_old: usize, n_new: usize, sigma: f64) -> Vec<f32>
                         ws += kv;
                     }
                     out[((z * n + y) * n + x) as usize] = (s / ws) as f32;
+                }
+            }
+        }
+    }
+    for z in 0..n_new {
+        for y in 0..n_new {
+            for x in 0..n_new {
+                let c = DVec3::new(x as f64 + 0.5, y as f64 + 0.5, z as f64 + 0.5);
+                if (c - star).length() <= keep {
+                    let i = (z * n_new + y) * n_new + x;
+                    out[i] = split[i];
                 }
             }
         }

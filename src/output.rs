@@ -6,7 +6,6 @@ use crate::atomic;
 use crate::render::Image;
 use anyhow::{Context, Result, bail};
 use fitsio::FitsFile;
-use fitsio::images::{ImageDescription, ImageType};
 use std::path::Path;
 
 /// A FITS header value, typed so that fitsio writes it as the right kind of card.
@@ -68,24 +67,21 @@ pub fn write_fits(path: &Path, planes: &[&Image], header: &Header) -> Result<()>
     {
         bail!("planes of a FITS cube must share one size");
     }
-    atomic::write_with(path, |tmp| {
-        let dims: Vec<usize> = if planes.len() == 1 {
-            vec![first.height, first.width]
-        } else {
-            vec![planes.len(), first.height, first.width]
-        };
-        let desc = ImageDescription {
-            data_type: ImageType::Float,
-            dimensions: &dims,
-        };
-        let mut f = FitsFile::create(tmp).with_custom_primary(&desc).open()?;
-        let hdu = f.primary_hdu()?;
-        let data: Vec<f32> = planes.iter().flat_map(|p| p.data.iter().copied()).collect();
-        hdu.write_image(&mut f, &data)?;
-        write_cards(&mut f, &hdu, header)?;
-        Ok(())
-    })
-    .with_context(|| format!("{}: cannot write FITS file", path.display()))
+    let dims: Vec<usize> = if planes.len() == 1 {
+        vec![first.height, first.width]
+    } else {
+        vec![planes.len(), first.height, first.width]
+    };
+    let data: Vec<f32> = planes.iter().flat_map(|p| p.data.iter().copied()).collect();
+    write_fits_hdus(
+        path,
+        &[HduSpec {
+            name: "",
+            dims,
+            data: HduData::F32(&data),
+            header: header.clone(),
+        }],
+    )
 }
 
 /// Pixel data of one HDU.
@@ -102,36 +98,46 @@ pub struct HduSpec<'a> {
     pub header: Header,
 }
 
+/// A new FITS file at exactly `path`: cfitsio's disk-file create, which does not
+/// parse brackets or parentheses in the name as extended file-name syntax.
+fn create_fits(path: &Path) -> Result<FitsFile> {
+    use std::ffi::CString;
+    let c = CString::new(path.to_string_lossy().as_bytes()).context("file name contains NUL")?;
+    let mut ptr: *mut fitsio_sys::fitsfile = std::ptr::null_mut();
+    let mut status = 0;
+    unsafe { fitsio_sys::ffdkinit(&mut ptr, c.as_ptr(), &mut status) };
+    if status != 0 || ptr.is_null() {
+        bail!("cannot create a FITS file (cfitsio status {status})");
+    }
+    Ok(unsafe { FitsFile::from_raw(ptr, fitsio::FileOpenMode::READWRITE)? })
+}
+
 /// Writes a multi-extension FITS file: the first spec is the primary HDU, the others
 /// image extensions named by EXTNAME.
 pub fn write_fits_hdus(path: &Path, hdus: &[HduSpec]) -> Result<()> {
     atomic::write_with(path, |tmp| {
-        let mut f: Option<FitsFile> = None;
+        let mut f = create_fits(tmp)?;
         for (k, spec) in hdus.iter().enumerate() {
-            let kind = match spec.data {
-                HduData::F32(_) => ImageType::Float,
-                HduData::U8(_) => ImageType::UnsignedByte,
+            let bitpix = match spec.data {
+                HduData::F32(_) => -32,
+                HduData::U8(_) => 8,
             };
-            let desc = ImageDescription {
-                data_type: kind,
-                dimensions: &spec.dims,
-            };
-            let hdu = if k == 0 {
-                let mut file = FitsFile::create(tmp).with_custom_primary(&desc).open()?;
-                let hdu = file.primary_hdu()?;
-                f = Some(file);
-                hdu
-            } else {
-                f.as_mut()
-                    .expect("primary written")
-                    .create_image(spec.name, &desc)?
-            };
-            let file = f.as_mut().expect("file open");
-            match spec.data {
-                HduData::F32(d) => hdu.write_image(file, d)?,
-                HduData::U8(d) => hdu.write_image(file, d)?,
+            // FITS axes run fastest first.
+            let mut naxes: Vec<std::os::raw::c_long> = spec.dims.iter().rev().map(|&d| d as std::os::raw::c_long).collect();
+            let mut status = 0;
+            unsafe { fitsio_sys::ffcrim(f.as_raw(), bitpix, naxes.len() as i32, naxes.as_mut_ptr(), &mut status) };
+            if status != 0 {
+                bail!("cannot create HDU {k} (cfitsio status {status})");
             }
-            write_cards(file, &hdu, &spec.header)?;
+            let hdu = f.hdu(k)?;
+            match spec.data {
+                HduData::F32(d) => hdu.write_image(&mut f, d)?,
+                HduData::U8(d) => hdu.write_image(&mut f, d)?,
+            }
+            if k > 0 && !spec.name.is_empty() {
+                hdu.write_key(&mut f, "EXTNAME", spec.name)?;
+            }
+            write_cards(&mut f, &hdu, &spec.header)?;
         }
         Ok(())
     })

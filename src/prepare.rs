@@ -592,27 +592,23 @@ fn solve3(a: [[f64; 3]; 3], b: [f64; 3]) -> Option<[f64; 3]> {
 
 /// Peaks of the matched-filtered, high-passed frame: (x, y) 0-based, filtered value,
 /// high-passed peak value.
-fn find_peaks(
-    hp: &[f32],
-    filt: &[f32],
-    w: usize,
-    h: usize,
-    thresh: f64,
-) -> Vec<(usize, usize, f64, f64)> {
+fn find_peaks(hp: &[f32], filt: &[f32], w: usize, h: usize, thresh: f64) -> Vec<(usize, usize, f64, f64)> {
     let mut peaks = vec![];
-    for y in 1..h.saturating_sub(1) {
-        for x in 1..w.saturating_sub(1) {
+    for y in 0..h {
+        for x in 0..w {
             let v = filt[y * w + x];
             if !(v.is_finite() && v as f64 > thresh) {
                 continue;
             }
+            // Edge pixels count too: a star cut by the frame's edge peaks there.
             let mut is_max = true;
             'n: for dy in -1isize..=1 {
                 for dx in -1isize..=1 {
-                    if dx == 0 && dy == 0 {
+                    let (nx, ny) = (x as isize + dx, y as isize + dy);
+                    if (dx == 0 && dy == 0) || nx < 0 || ny < 0 || nx >= w as isize || ny >= h as isize {
                         continue;
                     }
-                    let j = (y as isize + dy) as usize * w + (x as isize + dx) as usize;
+                    let j = ny as usize * w + nx as usize;
                     let u = filt[j];
                     // Ties go to the first pixel in scan order, so a plateau gives one peak.
                     if u > v || (u == v && j < y * w + x) {
@@ -991,7 +987,9 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
         let glare_found = sources.iter().any(|s| s.kind == MASK_GLARE);
         let star_peak_excl = 1.5 * fwhm;
         for &(x, y, _, peak) in &peaks {
-            if saturated[y * w + x] || mask[y * w + x] & (MASK_SATURATED | MASK_GLARE) != 0 {
+            // Peaks inside a masked saturated component are covered already; a lone
+            // pixel near the maximum is still a star.
+            if mask[y * w + x] & (MASK_SATURATED | MASK_GLARE) != 0 {
                 continue;
             }
             let is_central =

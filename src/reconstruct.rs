@@ -49,6 +49,10 @@ impl Preset {
     }
 }
 
+/// Voxels this close to the star (in voxels of the new level) are not smoothed when
+/// a level is split (see `optimize::upsample`).
+pub const SMOOTH_KEEP_RADIUS: f64 = 4.0;
+
 /// Everything that determines a run's result; stored in the checkpoint and the
 /// volume file. Paths are as given.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -71,6 +75,9 @@ pub struct Settings {
     pub device: Option<usize>,
     pub seed: u64,
     pub checkpoint_every: f64,
+    /// Gaussian sigma (voxels of the new level) applied after splitting each voxel
+    /// into 8 between levels; 0 = plain split.
+    pub smooth: f64,
     pub teff: Option<f64>,
     pub target_name: Option<String>,
 }
@@ -399,7 +406,8 @@ pub fn run(
             Some(d) if d.len() == n * n * n => d,
             Some(d) => {
                 let prev = settings.levels[level - 1];
-                upsample(&d, prev, n, 0.75)
+                let star = crate::volume::Volume::new(n, n, n, problem.h)?.to_grid(problem.star.position);
+                upsample(&d, prev, n, settings.smooth, star, SMOOTH_KEEP_RADIUS)
             }
             None => vec![rho_step as f32; n * n * n],
         };
