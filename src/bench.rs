@@ -147,8 +147,13 @@ pub fn synthetic_frame(path: &std::path::Path, side: usize, seed: u64) -> Result
     let alpha = fwhm / (2.0 * (2f64.powf(1.0 / 2.5) - 1.0).sqrt());
     // The illuminating star itself, unsaturated, as real frames show it.
     let mut fg: Vec<(f64, f64, f64)> = vec![(side as f64 / 2.0, side as f64 / 2.0, 5.0 * peak)];
-    fg.extend((0..(side * side / 2000).max(10))
-        .map(|_| (rng.range(0.0, side as f64), rng.range(0.0, side as f64), peak * 10f64.powf(rng.range(-1.5, 0.5)))));
+    fg.extend((0..(side * side / 2000).max(10)).map(|_| {
+        (
+            rng.range(0.0, side as f64),
+            rng.range(0.0, side as f64),
+            peak * 10f64.powf(rng.range(-1.5, 0.5)),
+        )
+    }));
     for y in 0..side {
         for x in 0..side {
             let mut v = img.data[y * side + x] as f64 + sky + sigma * rng.normal();
@@ -161,7 +166,11 @@ pub fn synthetic_frame(path: &std::path::Path, side: usize, seed: u64) -> Result
             img.data[y * side + x] = v as f32;
         }
     }
-    write_fits(path, &[&img], &vec![card("BUNIT", Card::Text("unit".into()), "")])?;
+    write_fits(
+        path,
+        &[&img],
+        &vec![card("BUNIT", Card::Text("unit".into()), "")],
+    )?;
     Ok((truth, sigma))
 }
 
@@ -190,7 +199,10 @@ pub fn reconstruct(sizes: &[usize], rep: &Reporter) -> Result<()> {
     let dust = Dust::default();
     let stars = [Star::new(DVec3::ZERO, 1.0)?];
     let scene = Scene::new(&truth, dust, &stars)?;
-    println!("synthetic nebula 64³, frame {side}² with {} sky noise per pixel and foreground stars", sigma);
+    println!(
+        "synthetic nebula 64³, frame {side}² with {} sky noise per pixel and foreground stars",
+        sigma
+    );
     println!(
         "| n | levels | order | preset | seconds | sweeps | fit rms (vs target) | rms vs noise-free, all px | rms vs noise-free, unmasked px | target vs noise-free, unmasked px |"
     );
@@ -209,12 +221,17 @@ pub fn reconstruct(sizes: &[usize], rep: &Reporter) -> Result<()> {
         }
         for (levels, order, preset, smooth) in variants {
             let out = match std::env::var("NEBULA3D_BENCH_KEEP") {
-                Ok(d) => std::path::PathBuf::from(d).join(format!("run{n}-{levels:?}-{order:?}-{preset:?}")),
+                Ok(d) => std::path::PathBuf::from(d)
+                    .join(format!("run{n}-{levels:?}-{order:?}-{preset:?}")),
                 Err(_) => dir.path().join(format!("run{n}")),
             };
             let _ = std::fs::remove_dir_all(&out);
             let prep = crate::cli::PrepareArgs {
-                star_pixel: Some(format!("{},{}", side as f64 / 2.0 + 0.5, side as f64 / 2.0 + 0.5)),
+                star_pixel: Some(format!(
+                    "{},{}",
+                    side as f64 / 2.0 + 0.5,
+                    side as f64 / 2.0 + 0.5
+                )),
                 ..Default::default()
             };
             let settings = crate::reconstruct::Settings {
@@ -248,7 +265,12 @@ pub fn reconstruct(sizes: &[usize], rep: &Reporter) -> Result<()> {
             // noise-free image plus noise, so the comparison is fair.
             let valid = crate::prepare::WeightedImage {
                 side: prepared.fine.side,
-                value: prepared.fine.variance.iter().map(|v| if v.is_finite() { 1.0 } else { 0.0 }).collect(),
+                value: prepared
+                    .fine
+                    .variance
+                    .iter()
+                    .map(|v| if v.is_finite() { 1.0 } else { 0.0 })
+                    .collect(),
                 variance: vec![1.0; prepared.fine.variance.len()],
                 mask: vec![0; prepared.fine.variance.len()],
             }
@@ -269,8 +291,17 @@ pub fn reconstruct(sizes: &[usize], rep: &Reporter) -> Result<()> {
             }
             println!(
                 "| {n}³ | {}{} | {:?} | {:?} | {secs:.1} | {} | {:.4} | {:.4} | {:.4} | {:.4} |",
-                settings.levels.iter().map(|l| l.to_string()).collect::<Vec<_>>().join("→"),
-                if smooth > 0.0 { format!(" (smooth {smooth})") } else { String::new() },
+                settings
+                    .levels
+                    .iter()
+                    .map(|l| l.to_string())
+                    .collect::<Vec<_>>()
+                    .join("→"),
+                if smooth > 0.0 {
+                    format!(" (smooth {smooth})")
+                } else {
+                    String::new()
+                },
                 order,
                 preset,
                 o.log.len(),

@@ -654,7 +654,14 @@ pub fn brightness_bound(p: &Problem) -> Result<Vec<f64>> {
 /// Voxels within `keep` new voxels of `star` (grid units of the new level) keep their
 /// split value: the star's light falls as 1/r², so smoothing the dust right next to it
 /// changes the image far more than anywhere else (measured in docs/BENCHMARKS.md).
-pub fn upsample(rho: &[f32], n_old: usize, n_new: usize, sigma: f64, star: DVec3, keep: f64) -> Vec<f32> {
+pub fn upsample(
+    rho: &[f32],
+    n_old: usize,
+    n_new: usize,
+    sigma: f64,
+    star: DVec3,
+    keep: f64,
+) -> Vec<f32> {
     let mut out = vec![0f32; n_new * n_new * n_new];
     for z in 0..n_new {
         for y in 0..n_new {

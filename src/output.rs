@@ -123,9 +123,22 @@ pub fn write_fits_hdus(path: &Path, hdus: &[HduSpec]) -> Result<()> {
                 HduData::U8(_) => 8,
             };
             // FITS axes run fastest first.
-            let mut naxes: Vec<std::os::raw::c_long> = spec.dims.iter().rev().map(|&d| d as std::os::raw::c_long).collect();
+            let mut naxes: Vec<std::os::raw::c_long> = spec
+                .dims
+                .iter()
+                .rev()
+                .map(|&d| d as std::os::raw::c_long)
+                .collect();
             let mut status = 0;
-            unsafe { fitsio_sys::ffcrim(f.as_raw(), bitpix, naxes.len() as i32, naxes.as_mut_ptr(), &mut status) };
+            unsafe {
+                fitsio_sys::ffcrim(
+                    f.as_raw(),
+                    bitpix,
+                    naxes.len() as i32,
+                    naxes.as_mut_ptr(),
+                    &mut status,
+                )
+            };
             if status != 0 {
                 bail!("cannot create HDU {k} (cfitsio status {status})");
             }

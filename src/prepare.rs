@@ -592,7 +592,13 @@ fn solve3(a: [[f64; 3]; 3], b: [f64; 3]) -> Option<[f64; 3]> {
 
 /// Peaks of the matched-filtered, high-passed frame: (x, y) 0-based, filtered value,
 /// high-passed peak value.
-fn find_peaks(hp: &[f32], filt: &[f32], w: usize, h: usize, thresh: f64) -> Vec<(usize, usize, f64, f64)> {
+fn find_peaks(
+    hp: &[f32],
+    filt: &[f32],
+    w: usize,
+    h: usize,
+    thresh: f64,
+) -> Vec<(usize, usize, f64, f64)> {
     let mut peaks = vec![];
     for y in 0..h {
         for x in 0..w {
@@ -605,7 +611,12 @@ fn find_peaks(hp: &[f32], filt: &[f32], w: usize, h: usize, thresh: f64) -> Vec<
             'n: for dy in -1isize..=1 {
                 for dx in -1isize..=1 {
                     let (nx, ny) = (x as isize + dx, y as isize + dy);
-                    if (dx == 0 && dy == 0) || nx < 0 || ny < 0 || nx >= w as isize || ny >= h as isize {
+                    if (dx == 0 && dy == 0)
+                        || nx < 0
+                        || ny < 0
+                        || nx >= w as isize
+                        || ny >= h as isize
+                    {
                         continue;
                     }
                     let j = ny as usize * w + nx as usize;

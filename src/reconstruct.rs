@@ -406,7 +406,8 @@ pub fn run(
             Some(d) if d.len() == n * n * n => d,
             Some(d) => {
                 let prev = settings.levels[level - 1];
-                let star = crate::volume::Volume::new(n, n, n, problem.h)?.to_grid(problem.star.position);
+                let star =
+                    crate::volume::Volume::new(n, n, n, problem.h)?.to_grid(problem.star.position);
                 upsample(&d, prev, n, settings.smooth, star, SMOOTH_KEEP_RADIUS)
             }
             None => vec![rho_step as f32; n * n * n],
