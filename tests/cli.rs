@@ -173,3 +173,16 @@ fn bad_input_is_refused_without_output() {
     names.sort();
     assert_eq!(names, vec!["junk.h5", "v.h5"], "left behind: {names:?}");
 }
+
+#[test]
+fn output_names_with_brackets_and_parentheses_are_taken_literally() {
+    let dir = tempfile::tempdir().unwrap();
+    let sub = dir.path().join("run (1) [a]");
+    std::fs::create_dir(&sub).unwrap();
+    let vol = synth(&sub, "6");
+    let fits = sub.join("view[0](x).fits");
+    let o = nebula3d(&["render", &vol, "--backend", "cpu", "--out", fits.to_str().unwrap(), "-q"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let f = nebula3d::ingest::read_frame(&fits, &Default::default()).unwrap();
+    assert_eq!((f.width, f.height), (6, 6));
+}

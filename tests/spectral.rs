@@ -337,3 +337,20 @@ fn turntable_frames_share_one_size() {
         .collect();
     assert!(sizes.iter().all(|s| *s == sizes[0]), "{sizes:?}");
 }
+
+#[test]
+fn record_bands_stores_the_dust_per_band_in_the_volume() {
+    let dir = tempfile::tempdir().unwrap();
+    let vol_path = dir.path().join("v.h5");
+    let vf = volume_file(random_volume(6, 6, 6, 3, 0.2));
+    vf.write(&vol_path).unwrap();
+    let out = dir.path().join("c.fits");
+    nebula3d(&["render", vol_path.to_str().unwrap(), "--bands", "B,R", "--record-bands", "--backend", "cpu", "--out", out.to_str().unwrap(), "-q"]);
+    let back = VolumeFile::read(&vol_path).unwrap();
+    assert_eq!(back.volume, vf.volume, "densities must be untouched");
+    let names: Vec<&str> = back.bands.iter().map(|b| b.name.as_str()).collect();
+    assert_eq!(names, vec!["B", "R"]);
+    let b = &back.bands[0].dust;
+    assert_eq!((b.albedo, b.g()), (0.653, 0.565));
+    assert!((b.kappa - 1.5 * 1.31).abs() < 1e-12);
+}
