@@ -181,6 +181,8 @@ pub struct Optimizer {
     image: Vec<f64>,
     err: f64,
     order: Vec<u32>,
+    /// Starts of the runs of independent voxels in `order` (see `independent_runs`).
+    runs: Vec<usize>,
     /// Smallest density step (the initial fill), per length unit.
     pub rho_step: f64,
     /// Relative tolerance of each line search.
@@ -188,6 +190,10 @@ pub struct Optimizer {
 }
 
 const GOLD: f64 = 1.618_033_988_749_895;
+/// Footprint entries per chunk when one voxel's ΔErr is summed on all threads.
+const CHUNK: usize = 8192;
+/// Footprint entries (summed over a run) above which a run is searched on all threads.
+const PARALLEL_WORK: u64 = 2000;
 
 impl Optimizer {
     pub fn new(
@@ -228,10 +234,12 @@ impl Optimizer {
             image: vec![0.0; n * n],
             err: 0.0,
             order: idx,
+            runs: vec![],
             rho_step,
             line_tol,
         };
         o.rebuild();
+        o.runs = o.independent_runs();
         Ok(o)
     }
 
@@ -315,26 +323,67 @@ impl Optimizer {
     }
 
     /// Change of Err if voxel v had density `rho_new`. `behind` is Σ T J over the
-    /// voxels behind v in its column, excluding those in v's shadow.
+    /// voxels behind v in its column, excluding those in v's shadow. Large footprints
+    /// (the voxels next to the star shadow a good part of the volume) are summed in
+    /// fixed chunks on all threads; the chunks and their order depend only on the
+    /// footprint, so the result is the same on every run.
     fn delta_err(&self, v: usize, rho_new: f32, behind: f64) -> f64 {
-        let n = self.n();
-        let nxy = n * n;
+        use rayon::prelude::*;
+        let nxy = self.n() * self.n();
         let pv = v % nxy;
-        let zv = v / nxy;
         let d = self.geo.kh * (rho_new as f64 - self.rho[v] as f64);
+        let range = self.geo.entries(v);
+        let (mut derr, own) = if range.len() > 2 * CHUNK {
+            // Chunk boundaries at pixel changes, so no pixel is split between chunks.
+            let mut bounds = vec![range.start];
+            let mut k = range.start + CHUNK;
+            while k < range.end {
+                while k < range.end
+                    && self.geo.shadow_u[k] as usize % nxy
+                        == self.geo.shadow_u[k - 1] as usize % nxy
+                {
+                    k += 1;
+                }
+                if k < range.end {
+                    bounds.push(k);
+                }
+                k += CHUNK;
+            }
+            bounds.push(range.end);
+            let parts: Vec<(f64, f64)> = bounds
+                .par_windows(2)
+                .map(|w| self.shadow_part(v, d, w[0]..w[1]))
+                .collect();
+            parts.iter().fold((0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1))
+        } else {
+            self.shadow_part(v, d, range)
+        };
         let (tgt, wgt) = (&self.problem.target, &self.problem.weight);
-        let mut derr = 0.0;
-        let mut own = 0.0; // change of I[pv] from shadow voxels in v's column
+        if wgt[pv] > 0.0 {
+            let j_new = self.emission(v, rho_new);
+            let di_own = own + self.t[v] * (j_new - self.j[v]) + behind * ((-d).exp() - 1.0);
+            let r = self.image[pv] - tgt[pv];
+            derr += wgt[pv] * ((r + di_own) * (r + di_own) - r * r);
+        }
+        derr
+    }
+
+    /// ΔErr over the pixels of shadow entries `range` other than v's own column, and
+    /// the change those entries make to v's own pixel.
+    fn shadow_part(&self, v: usize, d: f64, range: std::ops::Range<usize>) -> (f64, f64) {
+        let nxy = self.n() * self.n();
+        let (pv, zv) = (v % nxy, v / nxy);
+        let (tgt, wgt) = (&self.problem.target, &self.problem.weight);
+        let absorb_behind = (-d).exp();
+        let (mut derr, mut own, mut di) = (0.0, 0.0, 0.0);
         let mut cur = usize::MAX;
-        let mut di = 0.0;
         let flush = |p: usize, di: f64, derr: &mut f64| {
             if p != usize::MAX && wgt[p] > 0.0 {
                 let r = self.image[p] - tgt[p];
                 *derr += wgt[p] * ((r + di) * (r + di) - r * r);
             }
         };
-        let absorb_behind = (-d).exp();
-        for k in self.geo.entries(v) {
+        for k in range {
             let u = self.geo.shadow_u[k] as usize;
             let p = u % nxy;
             let f = (-d * self.geo.shadow_l[k] as f64).exp();
@@ -351,13 +400,7 @@ impl Optimizer {
             di += self.t[u] * self.j[u] * (f - 1.0);
         }
         flush(cur, di, &mut derr);
-        if wgt[pv] > 0.0 {
-            let j_new = self.emission(v, rho_new);
-            let di_own = own + self.t[v] * (j_new - self.j[v]) + behind * (absorb_behind - 1.0);
-            let r = self.image[pv] - tgt[pv];
-            derr += wgt[pv] * ((r + di_own) * (r + di_own) - r * r);
-        }
-        derr
+        (derr, own)
     }
 
     /// Σ T J behind v in its column, excluding v's own shadow there.
@@ -549,41 +592,89 @@ impl Optimizer {
                 }
             }
         }
-        if f(0.0) < best_f && x0 > 0.0 {
+        if x0 > 0.0 && f(0.0) < best_f {
             // Zero is always a candidate: dust can be removed entirely.
             return (0.0, self.delta_err(v, 0.0, behind), evals + 1);
         }
         (best_x as f32, best_f, evals)
     }
 
-    /// One sweep over the visiting order from position `from`; stops early (at a voxel,
-    /// incomplete) once `deadline` passes. Returns where it stopped. The state is
-    /// rebuilt from the densities at the end, and the drift of the incremental image
-    /// against that rebuild is reported.
+    /// One sweep over the visiting order from position `from`; stops early (at a run
+    /// boundary, incomplete) once `deadline` passes. Returns where it stopped. Runs of
+    /// voxels with disjoint footprints (`independent_runs`) are searched in parallel and
+    /// accepted in order, which gives the same result, bit for bit, as visiting them
+    /// one by one (`sweep_in_order`). The state is rebuilt from the densities at the
+    /// end, and the drift of the incremental image against that rebuild is reported.
     pub fn sweep(&mut self, from: usize, deadline: Option<Instant>) -> (SweepStats, usize) {
+        use rayon::prelude::*;
         let t0 = Instant::now();
         // The state is a pure function of the densities here: `new` and the end of
         // every sweep rebuild it.
         let err_before = self.err;
         let mut evals = 0;
-        let mut pos = from;
         let mut complete = true;
-        while pos < self.order.len() {
-            if pos.is_multiple_of(256)
-                && let Some(dl) = deadline
-                && Instant::now() >= dl
-            {
-                complete = false;
-                break;
+        let runs = std::mem::take(&mut self.runs);
+        let mut pos = from;
+        // The loop runs on a pool thread: parallel iterators started from there are
+        // cheap work-stealing jobs, not wake-ups of sleeping threads from outside.
+        let me = &mut *self;
+        rayon::scope(|_| {
+            for w in runs.windows(2).filter(|w| w[0] >= from) {
+                if let Some(dl) = deadline
+                    && Instant::now() >= dl
+                {
+                    complete = false;
+                    break;
+                }
+                let voxels: Vec<usize> = me.order[w[0]..w[1]].iter().map(|&v| v as usize).collect();
+                // Threads pay off only for enough work.
+                let work: u64 = voxels
+                    .iter()
+                    .map(|&v| me.geo.start[v + 1] - me.geo.start[v] + me.n() as u64)
+                    .sum();
+                let found: Vec<(f32, f64, u64)> = if voxels.len() > 1 && work > PARALLEL_WORK {
+                    voxels.par_iter().map(|&v| me.line_search(v)).collect()
+                } else {
+                    voxels.iter().map(|&v| me.line_search(v)).collect()
+                };
+                for (&v, (x, df, k)) in voxels.iter().zip(found) {
+                    evals += k;
+                    if df < 0.0 && x != me.rho[v] {
+                        me.accept(v, x);
+                    }
+                }
+                pos = w[1];
             }
+        });
+        self.runs = runs;
+        self.finish_sweep(t0, err_before, evals, complete, pos)
+    }
+
+    /// The plain sequential sweep, one voxel after another (the reference for `sweep`).
+    pub fn sweep_in_order(&mut self) -> SweepStats {
+        let t0 = Instant::now();
+        let err_before = self.err;
+        let mut evals = 0;
+        for pos in 0..self.order.len() {
             let v = self.order[pos] as usize;
             let (x, df, k) = self.line_search(v);
             evals += k;
             if df < 0.0 && x != self.rho[v] {
                 self.accept(v, x);
             }
-            pos += 1;
         }
+        let len = self.order.len();
+        self.finish_sweep(t0, err_before, evals, true, len).0
+    }
+
+    fn finish_sweep(
+        &mut self,
+        t0: Instant,
+        err_before: f64,
+        evals: u64,
+        complete: bool,
+        pos: usize,
+    ) -> (SweepStats, usize) {
         let incremental = self.image.clone();
         self.rebuild();
         let drift = relative_l2_f64(&incremental, &self.image);
@@ -598,6 +689,84 @@ impl Optimizer {
             },
             pos,
         )
+    }
+
+    /// Splits the visiting order into maximal runs of consecutive voxels whose pixel
+    /// footprints (own column and shadow columns) are pairwise disjoint: within a run
+    /// the line searches are independent, so processing a run at once equals processing
+    /// it in order. Returns the start of each run (and the order's length at the end).
+    pub fn independent_runs(&self) -> Vec<usize> {
+        let n = self.n();
+        let nxy = n * n;
+        let mut stamp = vec![usize::MAX; nxy];
+        let mut starts = vec![0];
+        let mut run = 0usize;
+        let mut pixels: Vec<usize> = vec![];
+        for (pos, &v) in self.order.iter().enumerate() {
+            let v = v as usize;
+            pixels.clear();
+            pixels.push(v % nxy);
+            let mut last = usize::MAX;
+            for k in self.geo.entries(v) {
+                let p = self.geo.shadow_u[k] as usize % nxy;
+                if p != last {
+                    pixels.push(p);
+                    last = p;
+                }
+            }
+            if pixels.iter().any(|&p| stamp[p] == run) {
+                run += 1;
+                starts.push(pos);
+            }
+            for &p in &pixels {
+                stamp[p] = run;
+            }
+        }
+        starts.push(self.order.len());
+        starts
+    }
+
+    /// One sweep with the line searches on an OpenCL device (`kernels/optimize.cl`, a
+    /// line-for-line port of `line_search` and `accept`): one launch per run of
+    /// independent voxels, one work-item per voxel. The rebuild and drift check at the
+    /// end are the same as `sweep`'s.
+    pub fn sweep_opencl(
+        &mut self,
+        cl: &mut crate::render::opencl::OpenClBackend,
+        deadline: Option<Instant>,
+    ) -> Result<(SweepStats, usize)> {
+        let t0 = Instant::now();
+        let err_before = self.err;
+        let n = self.n();
+        let vol = Volume::new(n, n, n, self.problem.h)?;
+        let stars = [self.problem.star];
+        let scene = Scene::new(&vol, self.problem.dust, &stars)?;
+        let cam = Camera::new(ViewSpec::Front, &vol, None, Some(1))?;
+        let options = Plan::new(&scene, &cam, cl.is_double()).spec.build_options();
+        let job = crate::render::opencl::OptimizeJob {
+            options: &options,
+            rho: &self.rho,
+            tau_ext: &self.tau_ext,
+            j: &self.j,
+            t: &self.t,
+            image: &self.image,
+            target: &self.problem.target,
+            weight: &self.problem.weight,
+            g: &self.geo.g,
+            l_self: &self.geo.l_self,
+            start: &self.geo.start,
+            shadow_u: &self.geo.shadow_u,
+            shadow_l: &self.geo.shadow_l,
+            order: &self.order,
+            runs: &self.runs,
+            rho_step: self.rho_step,
+            line_tol: self.line_tol,
+            deadline,
+        };
+        let r = cl.optimize_sweep(&job)?;
+        self.rho = r.rho;
+        self.image = r.image;
+        Ok(self.finish_sweep(t0, err_before, r.evaluations, r.complete, r.position))
     }
 
     /// The densities as a volume of this level.

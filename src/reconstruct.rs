@@ -333,6 +333,22 @@ fn check_reachable(problem: &Problem, unit: &str) -> Result<()> {
     Ok(())
 }
 
+/// Where the line searches run: OpenCL for `--backend opencl`, and for `auto` when the
+/// device is a GPU (on a CPU OpenCL driver the Rust optimizer is as fast and uses no
+/// driver); float64 where the device has it.
+fn optimizer_device(s: &Settings) -> Result<Option<crate::render::opencl::OpenClBackend>> {
+    use crate::render::opencl::OpenClBackend;
+    let open = || {
+        OpenClBackend::new(s.device, Precision::F64)
+            .or_else(|_| OpenClBackend::new(s.device, Precision::F32))
+    };
+    match s.backend.as_str() {
+        "opencl" => Ok(Some(open()?)),
+        "auto" => Ok(open().ok().filter(|d| d.info().kind == "GPU")),
+        _ => Ok(None),
+    }
+}
+
 fn open(s: &Settings) -> Result<Box<dyn Backend>> {
     let choice: BackendChoice = s.backend.parse().map_err(|e: String| anyhow!(e))?;
     Ok(open_backend(choice, s.device, Precision::F32)?.0)
@@ -367,7 +383,15 @@ pub fn run(
         .with_context(|| format!("{}: cannot create the folder", out.display()))?;
     crate::prepare::write_outputs(&prepared, out)?;
     let mut backend = open(settings)?;
-    progress.note(&format!("full re-renders on {}", backend.describe()));
+    let mut device_opt = optimizer_device(settings)?;
+    progress.note(&format!(
+        "optimizer on {}; full re-renders on {}",
+        device_opt
+            .as_ref()
+            .map(|d| d.describe())
+            .unwrap_or_else(|| format!("the CPU ({} threads)", rayon::current_num_threads())),
+        backend.describe()
+    ));
 
     let (line_tol, sweep_tol, max_sweeps) = settings.preset.tolerances();
     let rho_step = 1e-3 / (settings.kappa.max(1e-300) * settings.cube_side);
@@ -418,7 +442,10 @@ pub fn run(
         sweep0 = 0;
         let mut boundary = opt.rho.clone();
         while sweep < max_sweeps {
-            let (s, _) = opt.sweep(0, deadline);
+            let (s, _) = match device_opt.as_mut() {
+                Some(cl) => opt.sweep_opencl(cl, deadline)?,
+                None => opt.sweep(0, deadline),
+            };
             let change = if s.err_before > 0.0 {
                 (s.err_before - s.err_after) / s.err_before
             } else {

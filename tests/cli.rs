@@ -181,7 +181,15 @@ fn output_names_with_brackets_and_parentheses_are_taken_literally() {
     std::fs::create_dir(&sub).unwrap();
     let vol = synth(&sub, "6");
     let fits = sub.join("view[0](x).fits");
-    let o = nebula3d(&["render", &vol, "--backend", "cpu", "--out", fits.to_str().unwrap(), "-q"]);
+    let o = nebula3d(&[
+        "render",
+        &vol,
+        "--backend",
+        "cpu",
+        "--out",
+        fits.to_str().unwrap(),
+        "-q",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let f = nebula3d::ingest::read_frame(&fits, &Default::default()).unwrap();
     assert_eq!((f.width, f.height), (6, 6));

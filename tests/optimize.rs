@@ -89,3 +89,144 @@ fn shells_beat_scanline_after_the_same_sweeps() {
         }
     }
 }
+
+#[test]
+fn independent_runs_cover_the_order() {
+    let p = own_image_problem(if std::env::var("NEB_N").is_ok() {
+        64
+    } else {
+        32
+    });
+    let n = p.n;
+    let opt = Optimizer::new(p, vec![1e-3; n * n * n], Order::Shells, 1e-3, 1e-3).unwrap();
+    let runs = opt.independent_runs();
+    assert_eq!(*runs.first().unwrap(), 0);
+    assert_eq!(*runs.last().unwrap(), n * n * n);
+    let lens: Vec<usize> = runs.windows(2).map(|w| w[1] - w[0]).collect();
+    let mean = lens.iter().sum::<usize>() as f64 / lens.len() as f64;
+    eprintln!(
+        "{} runs, mean length {mean:.1}, longest {}",
+        lens.len(),
+        lens.iter().max().unwrap()
+    );
+}
+
+#[test]
+fn parallel_runs_equal_the_sequential_sweep_bit_for_bit() {
+    let p = image_problem(20, 2.0);
+    let n = p.n;
+    let mut a =
+        Optimizer::new(p.clone(), vec![1e-3; n * n * n], Order::Shells, 1e-3, 3e-3).unwrap();
+    let mut b = Optimizer::new(p, vec![1e-3; n * n * n], Order::Shells, 1e-3, 3e-3).unwrap();
+    for _ in 0..2 {
+        a.sweep(0, None);
+        b.sweep_in_order();
+    }
+    assert!(
+        a.rho
+            .iter()
+            .zip(&b.rho)
+            .all(|(x, y)| x.to_bits() == y.to_bits())
+    );
+    assert_eq!(a.err().to_bits(), b.err().to_bits());
+}
+
+#[test]
+fn opencl_sweeps_match_the_cpu_reference() {
+    use nebula3d::render::Precision;
+    use nebula3d::render::opencl::OpenClBackend;
+    let Ok(mut cl) = OpenClBackend::new(None, Precision::F64) else {
+        assert_eq!(
+            std::env::var("NEBULA3D_SKIP_OPENCL").as_deref(),
+            Ok("1"),
+            "no OpenCL device with float64"
+        );
+        return;
+    };
+    let p = image_problem(16, 2.0);
+    let n = p.n;
+    let mut cpu =
+        Optimizer::new(p.clone(), vec![1e-3; n * n * n], Order::Shells, 1e-3, 3e-3).unwrap();
+    let mut dev = Optimizer::new(p, vec![1e-3; n * n * n], Order::Shells, 1e-3, 3e-3).unwrap();
+    for sweep in 0..3 {
+        let (a, _) = cpu.sweep(0, None);
+        let (b, _) = dev.sweep_opencl(&mut cl, None).unwrap();
+        assert!(b.drift < 1e-5, "device bookkeeping drifted by {}", b.drift);
+        let (mut num, mut den) = (0.0, 0.0);
+        for (x, y) in cpu.rho.iter().zip(&dev.rho) {
+            num += ((x - y) as f64).powi(2);
+            den += (*x as f64).powi(2);
+        }
+        let rel = (num / den).sqrt();
+        eprintln!(
+            "sweep {sweep}: cpu err {:.6e} ({} evals), opencl err {:.6e} ({} evals), density rel L2 {rel:.2e}",
+            a.err_after, a.evaluations, b.err_after, b.evaluations
+        );
+        assert!(rel < 1e-4, "densities differ by {rel}");
+        assert!(
+            (a.err_after - b.err_after).abs() <= 1e-4 * a.err_after.max(1e-30) + 1e-12,
+            "{} vs {}",
+            a.err_after,
+            b.err_after
+        );
+    }
+}
+
+#[test]
+fn opencl_float32_sweeps_fit_as_well() {
+    use nebula3d::render::Precision;
+    use nebula3d::render::opencl::OpenClBackend;
+    let Ok(mut cl) = OpenClBackend::new(None, Precision::F32) else {
+        assert_eq!(
+            std::env::var("NEBULA3D_SKIP_OPENCL").as_deref(),
+            Ok("1"),
+            "no OpenCL device"
+        );
+        return;
+    };
+    let p = image_problem(16, 2.0);
+    let n = p.n;
+    let mut cpu =
+        Optimizer::new(p.clone(), vec![1e-3; n * n * n], Order::Shells, 1e-3, 3e-3).unwrap();
+    let mut dev = Optimizer::new(p, vec![1e-3; n * n * n], Order::Shells, 1e-3, 3e-3).unwrap();
+    for _ in 0..3 {
+        cpu.sweep(0, None);
+        let (b, _) = dev.sweep_opencl(&mut cl, None).unwrap();
+        assert!(
+            b.drift < 1e-4,
+            "float32 device bookkeeping drifted by {}",
+            b.drift
+        );
+    }
+    eprintln!(
+        "relative rms: cpu {:.3e}, opencl f32 {:.3e}",
+        cpu.relative_rms(),
+        dev.relative_rms()
+    );
+    // float32 rounds the state, so the path differs; the fit must be as good to 1e-3.
+    assert!(
+        dev.relative_rms() < cpu.relative_rms() + 1e-3,
+        "{} vs {}",
+        dev.relative_rms(),
+        cpu.relative_rms()
+    );
+}
+
+#[test]
+#[ignore]
+fn time_parallel_against_sequential() {
+    let p = image_problem(64, 1.0);
+    let n = p.n;
+    let mut a =
+        Optimizer::new(p.clone(), vec![1e-3; n * n * n], Order::Shells, 1e-3, 3e-3).unwrap();
+    let mut b = Optimizer::new(p, vec![1e-3; n * n * n], Order::Shells, 1e-3, 3e-3).unwrap();
+    for _ in 0..2 {
+        let t0 = std::time::Instant::now();
+        a.sweep(0, None);
+        let ta = t0.elapsed().as_secs_f64();
+        let t0 = std::time::Instant::now();
+        b.sweep_in_order();
+        let tb = t0.elapsed().as_secs_f64();
+        eprintln!("parallel runs {ta:.3}s, in order {tb:.3}s");
+    }
+}

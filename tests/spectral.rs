@@ -345,7 +345,18 @@ fn record_bands_stores_the_dust_per_band_in_the_volume() {
     let vf = volume_file(random_volume(6, 6, 6, 3, 0.2));
     vf.write(&vol_path).unwrap();
     let out = dir.path().join("c.fits");
-    nebula3d(&["render", vol_path.to_str().unwrap(), "--bands", "B,R", "--record-bands", "--backend", "cpu", "--out", out.to_str().unwrap(), "-q"]);
+    nebula3d(&[
+        "render",
+        vol_path.to_str().unwrap(),
+        "--bands",
+        "B,R",
+        "--record-bands",
+        "--backend",
+        "cpu",
+        "--out",
+        out.to_str().unwrap(),
+        "-q",
+    ]);
     let back = VolumeFile::read(&vol_path).unwrap();
     assert_eq!(back.volume, vf.volume, "densities must be untouched");
     let names: Vec<&str> = back.bands.iter().map(|b| b.name.as_str()).collect();

@@ -17,11 +17,43 @@ use std::collections::HashMap;
 use std::ptr;
 
 /// The kernel sources, in the order they are concatenated.
-pub const KERNEL_SOURCES: [(&str, &str); 3] = [
+pub const KERNEL_SOURCES: [(&str, &str); 4] = [
     ("common.cl", include_str!("../../kernels/common.cl")),
     ("illuminate.cl", include_str!("../../kernels/illuminate.cl")),
     ("project.cl", include_str!("../../kernels/project.cl")),
+    ("optimize.cl", include_str!("../../kernels/optimize.cl")),
 ];
+
+/// Everything `optimize_run` needs for one sweep (see `Optimizer::sweep_opencl`).
+pub struct OptimizeJob<'a> {
+    pub options: &'a str,
+    pub rho: &'a [f32],
+    pub tau_ext: &'a [f64],
+    pub j: &'a [f64],
+    pub t: &'a [f64],
+    pub image: &'a [f64],
+    pub target: &'a [f64],
+    pub weight: &'a [f64],
+    pub g: &'a [f64],
+    pub l_self: &'a [f32],
+    pub start: &'a [u64],
+    pub shadow_u: &'a [u32],
+    pub shadow_l: &'a [f32],
+    pub order: &'a [u32],
+    pub runs: &'a [usize],
+    pub rho_step: f64,
+    pub line_tol: f64,
+    pub deadline: Option<std::time::Instant>,
+}
+
+/// What a device sweep returns.
+pub struct OptimizeResult {
+    pub rho: Vec<f32>,
+    pub image: Vec<f64>,
+    pub evaluations: u64,
+    pub complete: bool,
+    pub position: usize,
+}
 
 /// The kernels as one program text. (opencl3 0.12's multi-source create passes the
 /// sources in a way PoCL 3.1 reads past, so they are joined here.)
@@ -230,6 +262,100 @@ impl OpenClBackend {
         let src = if self.double { go!(f64) } else { go!(f32) };
         self.queue.finish()?;
         Ok((src, unit.into_iter().map(f64::from).collect()))
+    }
+}
+
+impl OpenClBackend {
+    pub fn is_double(&self) -> bool {
+        self.double
+    }
+
+    /// Runs one optimizer sweep on the device: a launch per run of independent voxels.
+    pub fn optimize_sweep(&mut self, job: &OptimizeJob) -> Result<OptimizeResult> {
+        let kernel = self.kernel(job.options, "optimize_run")?;
+        let nn = job.rho.len();
+        let mut rho = self.upload(job.rho, CL_MEM_READ_WRITE)?;
+        let geo_l = self.upload(job.l_self, CL_MEM_READ_ONLY)?;
+        let geo_start = self.upload(job.start, CL_MEM_READ_ONLY)?;
+        let geo_u = self.upload(job.shadow_u, CL_MEM_READ_ONLY)?;
+        let geo_sl = self.upload(job.shadow_l, CL_MEM_READ_ONLY)?;
+        let order = self.upload(job.order, CL_MEM_READ_ONLY)?;
+        let evals = self.upload(&vec![0u32; nn], CL_MEM_READ_WRITE)?;
+        let mut complete = true;
+        let mut position = 0;
+        macro_rules! go {
+            ($t:ty) => {{
+                let conv = |v: &[f64]| -> Vec<$t> { v.iter().map(|&x| x as $t).collect() };
+                let tau = self.upload(&conv(job.tau_ext), CL_MEM_READ_WRITE)?;
+                let jb = self.upload(&conv(job.j), CL_MEM_READ_WRITE)?;
+                let tb = self.upload(&conv(job.t), CL_MEM_READ_WRITE)?;
+                let img = self.upload(&conv(job.image), CL_MEM_READ_WRITE)?;
+                let tgt = self.upload(&conv(job.target), CL_MEM_READ_ONLY)?;
+                let wgt = self.upload(&conv(job.weight), CL_MEM_READ_ONLY)?;
+                let g = self.upload(&conv(job.g), CL_MEM_READ_ONLY)?;
+                let (step, tol) = (job.rho_step as $t, job.line_tol as $t);
+                for (k, w) in job.runs.windows(2).enumerate() {
+                    if k % 64 == 0
+                        && let Some(dl) = job.deadline
+                    {
+                        self.queue.finish()?;
+                        if std::time::Instant::now() >= dl {
+                            complete = false;
+                            break;
+                        }
+                    }
+                    let (start, len) = (w[0] as i32, (w[1] - w[0]) as i32);
+                    unsafe {
+                        ExecuteKernel::new(&kernel)
+                            .set_arg(&rho)
+                            .set_arg(&tau)
+                            .set_arg(&jb)
+                            .set_arg(&tb)
+                            .set_arg(&img)
+                            .set_arg(&tgt)
+                            .set_arg(&wgt)
+                            .set_arg(&g)
+                            .set_arg(&geo_l)
+                            .set_arg(&geo_start)
+                            .set_arg(&geo_u)
+                            .set_arg(&geo_sl)
+                            .set_arg(&order)
+                            .set_arg(&start)
+                            .set_arg(&len)
+                            .set_arg(&step)
+                            .set_arg(&tol)
+                            .set_arg(&evals)
+                            .set_global_work_size(len as usize)
+                            .enqueue_nd_range(&self.queue)?;
+                    }
+                    position = w[1];
+                }
+                self.queue.finish()?;
+                let mut image = vec![0 as $t; job.image.len()];
+                unsafe {
+                    self.queue
+                        .enqueue_read_buffer(&img, CL_BLOCKING, 0, &mut image, &[])?
+                };
+                image.into_iter().map(|v| v as f64).collect::<Vec<f64>>()
+            }};
+        }
+        let image = if self.double { go!(f64) } else { go!(f32) };
+        let mut out = vec![0f32; nn];
+        let mut ev = vec![0u32; nn];
+        unsafe {
+            self.queue
+                .enqueue_read_buffer(&rho, CL_BLOCKING, 0, &mut out, &[])?;
+            self.queue
+                .enqueue_read_buffer(&evals, CL_BLOCKING, 0, &mut ev, &[])?;
+        }
+        let _ = &mut rho;
+        Ok(OptimizeResult {
+            rho: out,
+            image,
+            evaluations: ev.iter().map(|&e| e as u64).sum(),
+            complete,
+            position,
+        })
     }
 }
 
