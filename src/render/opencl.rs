@@ -16,13 +16,23 @@ use opencl3::types::{CL_BLOCKING, cl_float};
 use std::collections::HashMap;
 use std::ptr;
 
-/// The kernel sources, in the order they are concatenated.
+/// The kernel sources, in the order they are concatenated; a program holds the
+/// common definitions and one stage's kernels, so a render does not compile the
+/// optimizer and the other way round.
 pub const KERNEL_SOURCES: [(&str, &str); 4] = [
     ("common.cl", include_str!("../../kernels/common.cl")),
     ("illuminate.cl", include_str!("../../kernels/illuminate.cl")),
     ("project.cl", include_str!("../../kernels/project.cl")),
     ("optimize.cl", include_str!("../../kernels/optimize.cl")),
 ];
+
+/// The files of the program that holds kernel `name`.
+fn program_files(name: &str) -> &'static [&'static str] {
+    match name {
+        "optimize_run" => &["common.cl", "optimize.cl"],
+        _ => &["common.cl", "illuminate.cl", "project.cl"],
+    }
+}
 
 /// Everything `optimize_run` needs for one sweep (see `Optimizer::sweep_opencl`).
 pub struct OptimizeJob<'a> {
@@ -55,12 +65,14 @@ pub struct OptimizeResult {
     pub position: usize,
 }
 
-/// The kernels as one program text. (opencl3 0.12's multi-source create passes the
-/// sources in a way PoCL 3.1 reads past, so they are joined here.)
-pub fn kernel_source() -> String {
+/// The program text for kernel `name`. (opencl3 0.12's multi-source create passes
+/// the sources in a way PoCL 3.1 reads past, so they are joined here.)
+pub fn kernel_source(name: &str) -> String {
+    let files = program_files(name);
     KERNEL_SOURCES
         .iter()
-        .map(|(name, text)| format!("/* ---- {name} ---- */\n{text}\n"))
+        .filter(|(file, _)| files.contains(file))
+        .map(|(file, text)| format!("/* ---- {file} ---- */\n{text}\n"))
         .collect()
 }
 
@@ -173,18 +185,19 @@ impl OpenClBackend {
     }
 
     fn kernel(&mut self, options: &str, name: &str) -> Result<Kernel> {
-        if !self.programs.contains_key(options) {
+        let key = format!("{}|{options}", program_files(name).join(","));
+        if !self.programs.contains_key(&key) {
             let program =
-                Program::create_and_build_from_source(&self.context, &kernel_source(), options)
+                Program::create_and_build_from_source(&self.context, &kernel_source(name), options)
                     .map_err(|log| {
                         anyhow!(
                             "OpenCL build failed on '{}' with options {options}: {log}",
                             self.info.name
                         )
                     })?;
-            self.programs.insert(options.to_string(), program);
+            self.programs.insert(key.clone(), program);
         }
-        Kernel::create(&self.programs[options], name)
+        Kernel::create(&self.programs[&key], name)
             .map_err(|e| anyhow!("OpenCL kernel '{name}': {e}"))
     }
 
