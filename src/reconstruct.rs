@@ -420,6 +420,23 @@ pub fn run(
     }
     let _ = level_done;
     let ckpt_path = out.join("checkpoint.h5");
+    // Checkpoints are taken between sweeps only (position 0), see `Checkpoint`.
+    let checkpoint =
+        |level: usize, sweep: usize, level_done: bool, density: &[f32], log: &[LogLine]| {
+            Checkpoint {
+                settings: settings.clone(),
+                input_checksum: sum.clone(),
+                level,
+                sweep,
+                position: 0,
+                level_done,
+                density: density.to_vec(),
+                log: log.to_vec(),
+                elapsed: elapsed0 + t_start.elapsed().as_secs_f64(),
+                finished: level_done && level + 1 == settings.levels.len(),
+            }
+            .write(&ckpt_path)
+        };
     let mut last_ckpt = Instant::now();
     let mut complete = true;
     let mut final_opt: Option<Optimizer> = None;
@@ -481,19 +498,7 @@ pub fn run(
             boundary = opt.rho.clone();
             let done = change < sweep_tol || sweep >= max_sweeps;
             if !done && last_ckpt.elapsed().as_secs_f64() >= settings.checkpoint_every {
-                Checkpoint {
-                    settings: settings.clone(),
-                    input_checksum: sum.clone(),
-                    level,
-                    sweep,
-                    position: 0,
-                    level_done: false,
-                    density: boundary.clone(),
-                    log: log.clone(),
-                    elapsed: elapsed0 + t_start.elapsed().as_secs_f64(),
-                    finished: false,
-                }
-                .write(&ckpt_path)?;
+                checkpoint(level, sweep, false, &boundary, &log)?;
                 last_ckpt = Instant::now();
             }
             if done {
@@ -503,19 +508,7 @@ pub fn run(
         progress.level_end();
         if !complete {
             // Keep the last sweep boundary in the checkpoint so a resume is exact.
-            Checkpoint {
-                settings: settings.clone(),
-                input_checksum: sum.clone(),
-                level,
-                sweep,
-                position: 0,
-                level_done: false,
-                density: boundary,
-                log: log.clone(),
-                elapsed: elapsed0 + t_start.elapsed().as_secs_f64(),
-                finished: false,
-            }
-            .write(&ckpt_path)?;
+            checkpoint(level, sweep, false, &boundary, &log)?;
             final_opt = Some(opt);
             break;
         }
@@ -527,19 +520,7 @@ pub fn run(
             backend.describe(),
             check
         ));
-        Checkpoint {
-            settings: settings.clone(),
-            input_checksum: sum.clone(),
-            level,
-            sweep,
-            position: 0,
-            level_done: true,
-            density: opt.rho.clone(),
-            log: log.clone(),
-            elapsed: elapsed0 + t_start.elapsed().as_secs_f64(),
-            finished: level + 1 == settings.levels.len(),
-        }
-        .write(&ckpt_path)?;
+        checkpoint(level, sweep, true, &opt.rho, &log)?;
         last_ckpt = Instant::now();
         density = Some(opt.rho.clone());
         level += 1;
