@@ -256,6 +256,8 @@ pub fn reconstruct(sizes: &[usize], rep: &Reporter) -> Result<()> {
                 smooth,
                 teff: None,
                 target_name: None,
+                masked_weight: 0.05,
+                luminosity_default: false,
             };
             let t0 = Instant::now();
             let o = run(&settings, None, &mut Silent)?;

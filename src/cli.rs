@@ -248,6 +248,10 @@ pub struct ReconstructArgs {
     /// docs/BENCHMARKS.md).
     #[arg(long)]
     pub smooth: Option<f64>,
+    /// Weight of masked pixels after they are filled in from their neighbours, as a
+    /// fraction of the median weight (default 0.05; 0 = masked pixels do not count).
+    #[arg(long)]
+    pub masked_weight: Option<f64>,
     /// A nebula of catalogs/nebulae.toml: fills in the star's position and temperature.
     #[arg(long)]
     pub target: Option<String>,
@@ -274,6 +278,7 @@ impl ReconstructArgs {
             seed: self.seed.or(b.seed),
             checkpoint_every: self.checkpoint_every.or(b.checkpoint_every),
             smooth: self.smooth.or(b.smooth),
+            masked_weight: self.masked_weight.or(b.masked_weight),
             target: self.target.clone().or(b.target.clone()),
             teff: self.teff.or(b.teff),
         }
@@ -346,6 +351,13 @@ fn settings(
         },
         teff,
         target_name: rec.target,
+        masked_weight: match rec.masked_weight {
+            Some(v) if !(v.is_finite() && (0.0..=1.0).contains(&v)) => {
+                bail!("--masked-weight must be in [0, 1]")
+            }
+            v => v.unwrap_or(0.05),
+        },
+        luminosity_default: rec.star_luminosity.is_none(),
     };
     s.dust()?;
     s.backend

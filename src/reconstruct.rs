@@ -80,6 +80,12 @@ pub struct Settings {
     pub smooth: f64,
     pub teff: Option<f64>,
     pub target_name: Option<String>,
+    /// Weight of masked pixels, as a fraction of the median weight, after they are
+    /// filled in from their neighbours (0: masked pixels do not count at all).
+    pub masked_weight: f64,
+    /// True when the star luminosity is the default (the run says so).
+    #[serde(default)]
+    pub luminosity_default: bool,
 }
 
 impl Settings {
@@ -292,14 +298,74 @@ fn star_position(p: &Prepared, side: f64) -> DVec3 {
 fn problem_at(p: &Prepared, s: &Settings, n: usize) -> Result<Problem> {
     let (img, _) = p.at_resolution(n)?;
     let star = Star::new(star_position(p, s.cube_side), s.star_luminosity)?;
+    let mut target: Vec<f64> = img.value.iter().map(|&v| v as f64).collect();
+    let mut weight: Vec<f64> = img.weight().iter().map(|&w| w as f64).collect();
+    if s.masked_weight > 0.0 {
+        fill_masked(&mut target, &mut weight, n, s.masked_weight);
+    }
     Ok(Problem {
         n,
         h: s.cube_side / n as f64,
         dust: s.dust()?,
         star,
-        target: img.value.iter().map(|&v| v as f64).collect(),
-        weight: img.weight().iter().map(|&w| w as f64).collect(),
+        target,
+        weight,
     })
+}
+
+/// Fills masked pixels (weight 0) from their neighbours, ring by ring inward (the
+/// mean of the 8 neighbours already known), and gives them `fraction` of the median
+/// weight: a weak prior that keeps masked columns from staying empty, as the paper's
+/// hand-retouched inputs did, without letting guesses compete with measurements.
+pub fn fill_masked(target: &mut [f64], weight: &mut [f64], n: usize, fraction: f64) {
+    let mut known: Vec<bool> = weight.iter().map(|&w| w > 0.0).collect();
+    if known.iter().all(|&k| k) || !known.iter().any(|&k| k) {
+        return;
+    }
+    let mut valid: Vec<f64> = weight.iter().copied().filter(|&w| w > 0.0).collect();
+    let mid = valid.len() / 2;
+    let median = *valid.select_nth_unstable_by(mid, f64::total_cmp).1;
+    let filled_weight = fraction * median;
+    loop {
+        let mut newly = vec![];
+        for y in 0..n {
+            for x in 0..n {
+                let i = y * n + x;
+                if known[i] {
+                    continue;
+                }
+                let (mut s, mut c) = (0.0, 0);
+                for dy in -1i64..=1 {
+                    for dx in -1i64..=1 {
+                        let (xx, yy) = (x as i64 + dx, y as i64 + dy);
+                        if (dx, dy) != (0, 0)
+                            && xx >= 0
+                            && yy >= 0
+                            && xx < n as i64
+                            && yy < n as i64
+                        {
+                            let j = yy as usize * n + xx as usize;
+                            if known[j] {
+                                s += target[j];
+                                c += 1;
+                            }
+                        }
+                    }
+                }
+                if c > 0 {
+                    newly.push((i, s / c as f64));
+                }
+            }
+        }
+        if newly.is_empty() {
+            break;
+        }
+        for (i, v) in newly {
+            target[i] = v;
+            weight[i] = filled_weight;
+            known[i] = true;
+        }
+    }
 }
 
 /// Refuses a target that no dust can reach with this star: the brightest possible
@@ -376,6 +442,11 @@ pub fn run(
     }
     let prepared = prepare(&settings.input, &settings.prepare_options()?)?;
     progress.note(&prepared.star_note);
+    if settings.luminosity_default {
+        progress.note(
+            "star luminosity 1 (the default; --star-luminosity sets it, in image units x length^2)",
+        );
+    }
     let last_n = *settings.levels.last().context("no levels")?;
     let final_problem = problem_at(&prepared, settings, last_n)?;
     check_reachable(&final_problem, &prepared.unit)?;
@@ -611,7 +682,20 @@ fn finish(
         &scene,
         &Camera::new(ViewSpec::Side, &vf.volume, None, Some(1))?,
     )?;
-    write_report(&out.join("report.png"), &opt.problem, &front, &side)?;
+    let masked: Vec<bool> = prepared
+        .at_resolution(n)?
+        .0
+        .variance
+        .iter()
+        .map(|v| !v.is_finite())
+        .collect();
+    write_report(
+        &out.join("report.png"),
+        &opt.problem,
+        &front,
+        &side,
+        &masked,
+    )?;
     // The luminosity that would fit these densities best (the image is linear in L).
     let (mut ti, mut ii) = (0.0, 0.0);
     for ((t, w), i) in opt
@@ -637,8 +721,15 @@ fn finish(
 
 /// The paper's Fig. 5: input, reconstruction (same stretch), side view, and the
 /// difference colour-coded (blue: model too faint, red: too bright; full scale at
-/// ±25% of the target's peak).
-pub fn write_report(path: &Path, p: &Problem, front: &Image, side: &Image) -> Result<()> {
+/// ±25% of the target's peak). Masked pixels are magenta in the input and grey in the
+/// difference (their target was filled in, not measured).
+pub fn write_report(
+    path: &Path,
+    p: &Problem,
+    front: &Image,
+    side: &Image,
+    masked: &[bool],
+) -> Result<()> {
     let n = p.n;
     let panel = (256 / n).max(1) * n;
     let scale = panel / n;
@@ -669,10 +760,10 @@ pub fn write_report(path: &Path, p: &Problem, front: &Image, side: &Image) -> Re
                 let g = (v * 255.0).round() as u8;
                 [g, g, g]
             };
-            let t = if p.weight[i] > 0.0 {
-                grey(stretch.apply(p.target[i] as f32))
-            } else {
+            let t = if masked[i] {
                 [90, 0, 90]
+            } else {
+                grey(stretch.apply(p.target[i] as f32))
             };
             put(0, 0, x, y, t);
             put(panel + gap, 0, x, y, grey(stretch.apply(front.data[i])));
@@ -683,12 +774,10 @@ pub fn write_report(path: &Path, p: &Problem, front: &Image, side: &Image) -> Re
                 y,
                 grey(side_stretch.apply(side.data[i.min(side.data.len() - 1)])),
             );
-            let d = if p.weight[i] > 0.0 {
-                ((front.data[i] as f64 - p.target[i]) / (0.25 * peak)).clamp(-1.0, 1.0)
-            } else {
-                0.0
-            };
-            let c = if d >= 0.0 {
+            let d = ((front.data[i] as f64 - p.target[i]) / (0.25 * peak)).clamp(-1.0, 1.0);
+            let c = if masked[i] {
+                [128, 128, 128]
+            } else if d >= 0.0 {
                 [255, (255.0 * (1.0 - d)) as u8, (255.0 * (1.0 - d)) as u8]
             } else {
                 [(255.0 * (1.0 + d)) as u8, (255.0 * (1.0 + d)) as u8, 255]

@@ -180,3 +180,33 @@ fn resume_refuses_a_changed_input_and_unreachable_targets_are_explained() {
     );
     assert!(!dir.path().join("x").exists());
 }
+
+#[test]
+fn masked_pixels_are_filled_from_their_neighbours_with_a_weak_weight() {
+    use nebula3d::reconstruct::fill_masked;
+    let n = 5;
+    let mut target: Vec<f64> = (0..n * n).map(|i| (i % n) as f64 + 1.0).collect();
+    let mut weight = vec![4.0; n * n];
+    // A 3x3 hole in the middle: filled ring by ring, the centre last.
+    for y in 1..4 {
+        for x in 1..4 {
+            weight[y * n + x] = 0.0;
+            target[y * n + x] = 1e9;
+        }
+    }
+    fill_masked(&mut target, &mut weight, n, 0.05);
+    for y in 1..4 {
+        for x in 1..4 {
+            let i = y * n + x;
+            assert!((weight[i] - 0.2).abs() < 1e-12, "weight {}", weight[i]);
+            assert!(target[i] >= 1.0 && target[i] <= 5.0, "filled {}", target[i]);
+        }
+    }
+    // Symmetric about x = 2, so the centre is the frame's value there.
+    assert!(
+        (target[2 * n + 2] - 3.0).abs() < 1e-9,
+        "{}",
+        target[2 * n + 2]
+    );
+    assert_eq!(weight[0], 4.0);
+}
