@@ -207,6 +207,7 @@ pub fn reconstruct(sizes: &[usize], rep: &Reporter) -> Result<()> {
         "| n | levels | order | preset | seconds | sweeps | fit rms (vs target) | rms vs noise-free, all px | rms vs noise-free, unmasked px | target vs noise-free, unmasked px |"
     );
     println!("|---|---|---|---|---|---|---|---|---|---|");
+    let mut per_level: Vec<(usize, Vec<crate::reconstruct::LogLine>)> = vec![];
     for &n in sizes {
         let clean_cam = Camera::new(ViewSpec::Front, &truth, Some(n), None)?;
         let clean = crate::render::cpu::CpuBackend::new().render(&scene, &clean_cam)?;
@@ -262,6 +263,9 @@ pub fn reconstruct(sizes: &[usize], rep: &Reporter) -> Result<()> {
             let t0 = Instant::now();
             let o = run(&settings, None, &mut Silent)?;
             let secs = t0.elapsed().as_secs_f64();
+            if levels.is_none() && order == Shells && preset == Preset::Balanced && smooth == 0.0 {
+                per_level.push((n, o.log.clone()));
+            }
             let prepared = crate::prepare::prepare(&frame, &settings.prepare_options()?)?;
             // Pixels none of whose frame pixels is masked: there the target is the
             // noise-free image plus noise, so the comparison is fair.
@@ -311,6 +315,26 @@ pub fn reconstruct(sizes: &[usize], rep: &Reporter) -> Result<()> {
                 (num / den).sqrt(),
                 (numk / denk).sqrt(),
                 (numt / denk).sqrt()
+            );
+        }
+    }
+    println!("\nPer level, default settings (multiresolution, shells, balanced):\n");
+    println!("| final n | level | sweeps | seconds in sweeps | fit rms at end of level |");
+    println!("|---|---|---|---|---|");
+    for (n, log) in &per_level {
+        for level in log
+            .iter()
+            .map(|l| l.level)
+            .collect::<std::collections::BTreeSet<_>>()
+        {
+            let lines: Vec<_> = log.iter().filter(|l| l.level == level).collect();
+            let secs: f64 = lines.iter().map(|l| l.seconds).sum();
+            let last = lines.last().expect("non-empty");
+            println!(
+                "| {n}³ | {}³ | {} | {secs:.2} | {:.4e} |",
+                last.n,
+                lines.len(),
+                last.relative_rms
             );
         }
     }

@@ -142,6 +142,9 @@ pub struct LogLine {
     pub relative_rms: f64,
     pub relative_change: f64,
     pub drift: f64,
+    /// Relative L2 between the optimizer's image and a full render by the backend.
+    #[serde(default)]
+    pub render_check: f64,
     pub evaluations: u64,
     pub seconds: f64,
     pub elapsed: f64,
@@ -547,10 +550,24 @@ pub fn run(
                 relative_rms: opt.relative_rms(),
                 relative_change: change,
                 drift: s.drift,
+                // Every sweep ends with a full render by the backend: the incremental
+                // bookkeeping must agree with the renderer, not only with itself.
+                render_check: if s.complete {
+                    opt.check_against(backend.as_mut())?
+                } else {
+                    0.0
+                },
                 evaluations: s.evaluations,
                 seconds: s.seconds,
                 elapsed: elapsed0 + t_start.elapsed().as_secs_f64(),
             };
+            if line.render_check > 1e-5 {
+                bail!(
+                    "internal: the optimizer's image differs from a full render on {} by {:e}",
+                    backend.describe(),
+                    line.render_check
+                );
+            }
             if s.drift > 1e-5 {
                 bail!(
                     "internal: footprint bookkeeping drifted by {:e} from a full rebuild",
