@@ -212,13 +212,13 @@ pub fn reconstruct(sizes: &[usize], rep: &Reporter) -> Result<()> {
         let clean_cam = Camera::new(ViewSpec::Front, &truth, Some(n), None)?;
         let clean = crate::render::cpu::CpuBackend::new().render(&scene, &clean_cam)?;
         use crate::optimize::Order::{Scanline, Shells};
-        let mut variants = vec![(None, Shells, Preset::Balanced, 0.0)];
+        let mut variants = vec![(None, Shells, Preset::Balanced, 0.75)];
         if n <= 64 {
-            variants.push((Some(1), Shells, Preset::Balanced, 0.0));
-            variants.push((None, Shells, Preset::Balanced, 0.75));
-            variants.push((None, Scanline, Preset::Balanced, 0.0));
-            variants.push((None, Shells, Preset::Fast, 0.0));
-            variants.push((None, Shells, Preset::Accurate, 0.0));
+            variants.push((Some(1), Shells, Preset::Balanced, 0.75));
+            variants.push((None, Shells, Preset::Balanced, 0.0));
+            variants.push((None, Scanline, Preset::Balanced, 0.75));
+            variants.push((None, Shells, Preset::Fast, 0.75));
+            variants.push((None, Shells, Preset::Accurate, 0.75));
         }
         for (levels, order, preset, smooth) in variants {
             let out = match std::env::var("NEBULA3D_BENCH_KEEP") {
@@ -263,7 +263,7 @@ pub fn reconstruct(sizes: &[usize], rep: &Reporter) -> Result<()> {
             let t0 = Instant::now();
             let o = run(&settings, None, &mut Silent)?;
             let secs = t0.elapsed().as_secs_f64();
-            if levels.is_none() && order == Shells && preset == Preset::Balanced && smooth == 0.0 {
+            if levels.is_none() && order == Shells && preset == Preset::Balanced && smooth > 0.0 {
                 per_level.push((n, o.log.clone()));
             }
             let prepared = crate::prepare::prepare(&frame, &settings.prepare_options()?)?;

@@ -243,9 +243,8 @@ pub struct ReconstructArgs {
     /// Seconds between checkpoints (at sweep boundaries; 0 = every sweep; default 60).
     #[arg(long)]
     pub checkpoint_every: Option<f64>,
-    /// Gaussian sigma (new voxels) after splitting each voxel into 8 between levels
-    /// (default 0: plain split; the paper smoothed, which converges slower here, see
-    /// docs/BENCHMARKS.md).
+    /// Gaussian sigma (new voxels) after splitting each voxel into 8 between levels,
+    /// as the paper did (default 0.75; voxels within 4 of the star are kept; 0 = plain split).
     #[arg(long)]
     pub smooth: Option<f64>,
     /// Weight of masked pixels after they are filled in from their neighbours, as a
@@ -347,7 +346,7 @@ fn settings(
         },
         smooth: match rec.smooth {
             Some(v) if !(v.is_finite() && v >= 0.0) => bail!("--smooth must be >= 0 voxels"),
-            v => v.unwrap_or(0.0),
+            v => v.unwrap_or(0.75),
         },
         teff,
         target_name: rec.target,
