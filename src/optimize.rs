@@ -599,13 +599,13 @@ impl Optimizer {
         (best_x as f32, best_f, evals)
     }
 
-    /// One sweep over the visiting order from position `from`; stops early (at a run
-    /// boundary, incomplete) once `deadline` passes. Returns where it stopped. Runs of
+    /// One sweep over the visiting order; stops early (at a run boundary, incomplete)
+    /// once `deadline` passes, and returns where it stopped. Runs of
     /// voxels with disjoint footprints (`independent_runs`) are searched in parallel and
     /// accepted in order, which gives the same result, bit for bit, as visiting them
     /// one by one (`sweep_in_order`). The state is rebuilt from the densities at the
     /// end, and the drift of the incremental image against that rebuild is reported.
-    pub fn sweep(&mut self, from: usize, deadline: Option<Instant>) -> (SweepStats, usize) {
+    pub fn sweep(&mut self, deadline: Option<Instant>) -> (SweepStats, usize) {
         use rayon::prelude::*;
         let t0 = Instant::now();
         // The state is a pure function of the densities here: `new` and the end of
@@ -614,12 +614,12 @@ impl Optimizer {
         let mut evals = 0;
         let mut complete = true;
         let runs = std::mem::take(&mut self.runs);
-        let mut pos = from;
+        let mut pos = 0;
         // The loop runs on a pool thread: parallel iterators started from there are
         // cheap work-stealing jobs, not wake-ups of sleeping threads from outside.
         let me = &mut *self;
         rayon::scope(|_| {
-            for w in runs.windows(2).filter(|w| w[0] >= from) {
+            for w in runs.windows(2) {
                 if let Some(dl) = deadline
                     && Instant::now() >= dl
                 {

@@ -482,17 +482,12 @@ pub fn run(
             .collect::<Result<_, _>>()?;
         Ok(std::fs::write(tmp, text)?)
     })?;
-    let (mut level, mut sweep0, mut density, mut level_done) = match &resume {
-        Some(c) => (c.level, c.sweep, Some(c.density.clone()), c.level_done),
-        None => (0, 0, None, false),
-    };
-    if level_done {
+    let (mut level, mut sweep0, mut density) = match &resume {
         // The checkpoint closed a level: start the next from its densities.
-        level += 1;
-        sweep0 = 0;
-        level_done = false;
-    }
-    let _ = level_done;
+        Some(c) if c.level_done => (c.level + 1, 0, Some(c.density.clone())),
+        Some(c) => (c.level, c.sweep, Some(c.density.clone())),
+        None => (0, 0, None),
+    };
     let ckpt_path = out.join("checkpoint.h5");
     // Checkpoints are taken between sweeps only (position 0), see `Checkpoint`.
     let checkpoint =
@@ -535,7 +530,7 @@ pub fn run(
         while sweep < max_sweeps {
             let (s, _) = match device_opt.as_mut() {
                 Some(cl) => opt.sweep_opencl(cl, deadline)?,
-                None => opt.sweep(0, deadline),
+                None => opt.sweep(deadline),
             };
             let change = if s.err_before > 0.0 {
                 (s.err_before - s.err_after) / s.err_before

@@ -40,7 +40,7 @@ fn round_trip_reaches_one_percent_and_bookkeeping_matches_full_renders() {
         Optimizer::new(p, vec![step as f32; n * n * n], Order::Shells, step, 1e-3).unwrap();
     let mut cpu = CpuBackend::new();
     for sweep in 0..40 {
-        let (s, _) = opt.sweep(0, None);
+        let (s, _) = opt.sweep(None);
         let check = opt.check_against(&mut cpu).unwrap();
         eprintln!(
             "sweep {sweep}: err {:.4e} -> {:.4e}, rel rms {:.4e}, drift {:.2e}, full-render check {:.2e}, {} evals, {:.2}s",
@@ -74,7 +74,7 @@ fn shells_beat_scanline_after_the_same_sweeps() {
                 Optimizer::new(p, vec![step as f32; n * n * n], order, step, 3e-3).unwrap();
             let mut e = vec![];
             for _ in 0..3 {
-                opt.sweep(0, None);
+                opt.sweep(None);
                 e.push(opt.err());
             }
             errs.push(e);
@@ -119,7 +119,7 @@ fn parallel_runs_equal_the_sequential_sweep_bit_for_bit() {
         Optimizer::new(p.clone(), vec![1e-3; n * n * n], Order::Shells, 1e-3, 3e-3).unwrap();
     let mut b = Optimizer::new(p, vec![1e-3; n * n * n], Order::Shells, 1e-3, 3e-3).unwrap();
     for _ in 0..2 {
-        a.sweep(0, None);
+        a.sweep(None);
         b.sweep_in_order();
     }
     assert!(
@@ -149,7 +149,7 @@ fn opencl_sweeps_match_the_cpu_reference() {
         Optimizer::new(p.clone(), vec![1e-3; n * n * n], Order::Shells, 1e-3, 3e-3).unwrap();
     let mut dev = Optimizer::new(p, vec![1e-3; n * n * n], Order::Shells, 1e-3, 3e-3).unwrap();
     for sweep in 0..3 {
-        let (a, _) = cpu.sweep(0, None);
+        let (a, _) = cpu.sweep(None);
         let (b, _) = dev.sweep_opencl(&mut cl, None).unwrap();
         assert!(b.drift < 1e-5, "device bookkeeping drifted by {}", b.drift);
         let (mut num, mut den) = (0.0, 0.0);
@@ -190,7 +190,7 @@ fn opencl_float32_sweeps_fit_as_well() {
         Optimizer::new(p.clone(), vec![1e-3; n * n * n], Order::Shells, 1e-3, 3e-3).unwrap();
     let mut dev = Optimizer::new(p, vec![1e-3; n * n * n], Order::Shells, 1e-3, 3e-3).unwrap();
     for _ in 0..3 {
-        cpu.sweep(0, None);
+        cpu.sweep(None);
         let (b, _) = dev.sweep_opencl(&mut cl, None).unwrap();
         assert!(
             b.drift < 1e-4,
@@ -222,7 +222,7 @@ fn time_parallel_against_sequential() {
     let mut b = Optimizer::new(p, vec![1e-3; n * n * n], Order::Shells, 1e-3, 3e-3).unwrap();
     for _ in 0..2 {
         let t0 = std::time::Instant::now();
-        a.sweep(0, None);
+        a.sweep(None);
         let ta = t0.elapsed().as_secs_f64();
         let t0 = std::time::Instant::now();
         b.sweep_in_order();
