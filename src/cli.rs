@@ -424,6 +424,16 @@ fn reconstruct_cmd(
         o.log.len(),
         s.out.display()
     ));
+    rep.json(serde_json::json!({
+        "command": "reconstruct",
+        "complete": o.complete,
+        "n": n,
+        "relative_rms": o.relative_rms,
+        "sweeps": o.log.len(),
+        "seconds": t0.elapsed().as_secs_f64(),
+        "luminosity_scale": o.luminosity_scale,
+        "out": s.out,
+    }));
     if o.luminosity_scale > 1.2 {
         rep.say(format!(
             "warning: the fit stays {:.0}% fainter than the target overall; a star luminosity of about {:.3e} would fit these densities better",
@@ -1219,7 +1229,15 @@ fn prepare_cmd(a: &PrepareCmd, rep: &Reporter) -> Result<()> {
 }
 
 fn devices(rep: &Reporter) -> Result<()> {
-    let list = crate::render::opencl::list_devices()?;
+    let list = match crate::render::opencl::list_devices() {
+        Ok(l) => l,
+        Err(e) => {
+            println!(
+                "{e:#}; the CPU backend will be used (install an OpenCL driver, e.g. pocl-opencl-icd)"
+            );
+            return Ok(());
+        }
+    };
     if list.is_empty() {
         println!("no OpenCL devices; the CPU backend will be used");
     }
