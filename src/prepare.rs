@@ -516,7 +516,9 @@ fn sky_level(frame: &Frame) -> Result<(f64, f64, Vec<bool>)> {
         .filter(|(v, s)| v.is_finite() && !**s)
         .map(|(v, _)| *v)
         .collect();
-    let (mean, median, std) = if free.len() >= frame.valid_count() / 20 && free.len() >= 16 {
+    // A frame filled by the nebula leaves few source-free pixels; they are still the
+    // best sky there is (a threshold on their share would make the estimate jump).
+    let (mean, median, std) = if free.len() >= (frame.valid_count() / 200).max(16) {
         clipped_stats(&mut free).expect("non-empty")
     } else {
         (m1, med1, s1)

@@ -443,3 +443,47 @@ fn sky_of_pure_noise_is_unbiased() {
     // N² = 1e5 pixels: the standard error of the mean is 0.003 sigma.
     assert!(errs.iter().all(|e| e.abs() < 0.02), "{errs:?}");
 }
+
+/// A cube whose planes differ from the bundled frame by rounding-sized noise becomes
+/// a luminance that differs as little; the sky estimate must not jump on that.
+#[test]
+fn sky_is_stable_under_rounding_of_the_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let lum =
+        nebula3d::ingest::read_frame(Path::new("examples/data/ngc7023.fits"), &Default::default())
+            .unwrap();
+    let cube = dir.path().join("rgb.fits");
+    {
+        let desc = ImageDescription {
+            data_type: ImageType::Float,
+            dimensions: &[3, lum.height, lum.width],
+        };
+        let mut f = FitsFile::create(&cube)
+            .with_custom_primary(&desc)
+            .open()
+            .unwrap();
+        // Rounding-sized differences, as a real RGB cube has against its luminance.
+        let mut rng = Rng::new(4);
+        let planes: Vec<f32> = (0..3)
+            .flat_map(|_| lum.data.clone())
+            .map(|v| v + 3e-5 * rng.normal() as f32)
+            .collect();
+        f.primary_hdu()
+            .unwrap()
+            .write_image(&mut f, &planes)
+            .unwrap();
+    }
+    let opts = PrepareOptions {
+        star: StarLocator::Pixel(255.0, 258.0),
+        resolution: Some(64),
+        ..Default::default()
+    };
+    let a = prepare(Path::new("examples/data/ngc7023.fits"), &opts).unwrap();
+    let b = prepare(&cube, &opts).unwrap();
+    assert!(
+        (a.sky - b.sky).abs() <= 1e-3 * a.sky_sigma,
+        "sky {} vs {}",
+        a.sky,
+        b.sky
+    );
+}
