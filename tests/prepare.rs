@@ -487,3 +487,50 @@ fn sky_is_stable_under_rounding_of_the_frame() {
         b.sky
     );
 }
+
+#[test]
+fn a_users_mask_is_applied_and_a_mismatched_one_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let frame = dir.path().join("f.fits");
+    synthetic_frame(&frame, 3);
+    let mut m = vec![0f32; N * N];
+    for y in 20..40 {
+        for x in 200..230 {
+            m[y * N + x] = 1.0;
+        }
+    }
+    let mask = dir.path().join("mask.fits");
+    write_frame(&mask, &m, false, &[]);
+    let opts = PrepareOptions {
+        star: StarLocator::Pixel(STAR.0, STAR.1),
+        mask_stars: false,
+        user_mask: Some(mask),
+        ..Default::default()
+    };
+    let p = prepare(&frame, &opts).unwrap();
+    for y in 0..N {
+        for x in 0..N {
+            let user = p.frame_mask[y * N + x] & nebula3d::prepare::MASK_USER != 0;
+            assert_eq!(user, m[y * N + x] != 0.0, "pixel ({x}, {y})");
+        }
+    }
+    // Those pixels carry no weight in the target.
+    let (x0, y0) = p.crop_origin;
+    let side = p.fine.side;
+    let i = (30 - y0) * side + (210 - x0);
+    assert!(!p.fine.variance[i].is_finite());
+    let small = dir.path().join("small.png");
+    image::GrayImage::new(10, 10).save(&small).unwrap();
+    let e = format!(
+        "{:#}",
+        prepare(
+            &frame,
+            &PrepareOptions {
+                user_mask: Some(small),
+                ..opts
+            }
+        )
+        .unwrap_err()
+    );
+    assert!(e.contains("10x10") && e.contains("320x320"), "{e}");
+}
