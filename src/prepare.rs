@@ -841,9 +841,12 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
     // source filtered at its own width keeps about half its peak; extended structure
     // keeps nearly all of it and a single hot pixel far less.
     let (r_in, r_out) = (2.5 * fwhm, 4.0 * fwhm);
-    let peaks: Vec<_> = find_peaks(&hp, &filt, w, h, opts.detect_sigma * filt_sigma)
+    // Peaks are found on the lightly smoothed frame (sigma 1 px), which keeps close
+    // pairs apart, and judged on the matched filter at the same pixel.
+    let peaks: Vec<_> = find_peaks(&hp, &pre, w, h, 0.0)
         .into_iter()
-        .filter_map(|(x, y, f, a)| {
+        .filter_map(|(x, y, _, a)| {
+            let f = filt[y * w + x] as f64;
             let (fb, ab) = annulus_medians(&filt, &hp, w, h, x, y, r_in, r_out);
             let (f, a) = (f - fb, a - ab);
             (f > opts.detect_sigma * filt_sigma && a > 0.0 && (0.25..=0.85).contains(&(f / a)))

@@ -534,3 +534,39 @@ fn a_users_mask_is_applied_and_a_mismatched_one_refused() {
     );
     assert!(e.contains("10x10") && e.contains("320x320"), "{e}");
 }
+
+#[test]
+fn close_pairs_are_deblended() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("pair.fits");
+    let mut rng = Rng::new(8);
+    let pair = [(100.0, 100.0), (105.0, 101.0)]; // 5 px apart, FWHM 3
+    let mut data = vec![0f32; N * N];
+    for yi in 0..N {
+        for xi in 0..N {
+            let (x, y) = (xi as f64 + 1.0, yi as f64 + 1.0);
+            let mut v = SKY + moffat(5000.0, x - STAR.0, y - STAR.1) + SIGMA * rng.normal();
+            for (sx, sy) in pair {
+                v += moffat(400.0, x - sx, y - sy);
+            }
+            data[yi * N + xi] = v as f32;
+        }
+    }
+    write_frame(&path, &data, false, &[]);
+    let p = prepare(
+        &path,
+        &PrepareOptions {
+            star: StarLocator::Pixel(STAR.0, STAR.1),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    for (sx, sy) in pair {
+        let near = p
+            .sources
+            .iter()
+            .filter(|s| s.kind == MASK_STAR && (s.x - sx).abs() <= 1.0 && (s.y - sy).abs() <= 1.0)
+            .count();
+        assert_eq!(near, 1, "star at ({sx}, {sy}): {:?}", p.sources);
+    }
+}
