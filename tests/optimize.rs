@@ -1,10 +1,14 @@
 //! The optimizer on problems whose answer is known.
 
+mod common;
+
 use glam::DVec3;
 use nebula3d::dust::Dust;
 use nebula3d::optimize::{Optimizer, Order, Problem};
 use nebula3d::render::Backend;
+use nebula3d::render::Precision;
 use nebula3d::render::cpu::CpuBackend;
+use nebula3d::render::opencl::OpenClBackend;
 use nebula3d::scene::{Camera, Scene, Star, ViewSpec};
 use nebula3d::synth;
 
@@ -131,23 +135,22 @@ fn parallel_runs_equal_the_sequential_sweep_bit_for_bit() {
     assert_eq!(a.err().to_bits(), b.err().to_bits());
 }
 
-#[test]
-fn opencl_sweeps_match_the_cpu_reference() {
-    use nebula3d::render::Precision;
-    use nebula3d::render::opencl::OpenClBackend;
-    let Ok(mut cl) = OpenClBackend::new(None, Precision::F64) else {
-        assert_eq!(
-            std::env::var("NEBULA3D_SKIP_OPENCL").as_deref(),
-            Ok("1"),
-            "no OpenCL device with float64"
-        );
-        return;
-    };
+/// The OpenCL device (see `common::opencl`) and two optimizers on the same thick
+/// nebula, one for the CPU and one for the device.
+fn cpu_and_device(precision: Precision) -> Option<(OpenClBackend, Optimizer, Optimizer)> {
+    let cl = common::opencl(precision)?;
     let p = image_problem(16, 2.0);
     let n = p.n;
-    let mut cpu =
-        Optimizer::new(p.clone(), vec![1e-3; n * n * n], Order::Shells, 1e-3, 3e-3).unwrap();
-    let mut dev = Optimizer::new(p, vec![1e-3; n * n * n], Order::Shells, 1e-3, 3e-3).unwrap();
+    let cpu = Optimizer::new(p.clone(), vec![1e-3; n * n * n], Order::Shells, 1e-3, 3e-3).unwrap();
+    let dev = Optimizer::new(p, vec![1e-3; n * n * n], Order::Shells, 1e-3, 3e-3).unwrap();
+    Some((cl, cpu, dev))
+}
+
+#[test]
+fn opencl_sweeps_match_the_cpu_reference() {
+    let Some((mut cl, mut cpu, mut dev)) = cpu_and_device(Precision::F64) else {
+        return;
+    };
     for sweep in 0..3 {
         let (a, _) = cpu.sweep(None);
         let (b, _) = dev.sweep_opencl(&mut cl, None).unwrap();
@@ -174,21 +177,9 @@ fn opencl_sweeps_match_the_cpu_reference() {
 
 #[test]
 fn opencl_float32_sweeps_fit_as_well() {
-    use nebula3d::render::Precision;
-    use nebula3d::render::opencl::OpenClBackend;
-    let Ok(mut cl) = OpenClBackend::new(None, Precision::F32) else {
-        assert_eq!(
-            std::env::var("NEBULA3D_SKIP_OPENCL").as_deref(),
-            Ok("1"),
-            "no OpenCL device"
-        );
+    let Some((mut cl, mut cpu, mut dev)) = cpu_and_device(Precision::F32) else {
         return;
     };
-    let p = image_problem(16, 2.0);
-    let n = p.n;
-    let mut cpu =
-        Optimizer::new(p.clone(), vec![1e-3; n * n * n], Order::Shells, 1e-3, 3e-3).unwrap();
-    let mut dev = Optimizer::new(p, vec![1e-3; n * n * n], Order::Shells, 1e-3, 3e-3).unwrap();
     for _ in 0..3 {
         cpu.sweep(None);
         let (b, _) = dev.sweep_opencl(&mut cl, None).unwrap();
