@@ -658,7 +658,7 @@ fn finish(
     let out = &settings.out;
     let vol = opt.volume();
     let n = vol.nx;
-    let wcs = prepared.at_resolution(n)?.1;
+    let (target, wcs) = prepared.at_resolution(n)?;
     let vf = VolumeFile {
         volume: vol,
         length_unit: settings.length_unit.clone(),
@@ -694,13 +694,7 @@ fn finish(
         &scene,
         &Camera::new(ViewSpec::Side, &vf.volume, None, Some(1))?,
     )?;
-    let masked: Vec<bool> = prepared
-        .at_resolution(n)?
-        .0
-        .variance
-        .iter()
-        .map(|v| !v.is_finite())
-        .collect();
+    let masked: Vec<bool> = target.variance.iter().map(|v| !v.is_finite()).collect();
     write_report(
         &out.join("report.png"),
         &opt.problem,
