@@ -600,12 +600,12 @@ impl Optimizer {
     }
 
     /// One sweep over the visiting order; stops early (at a run boundary, incomplete)
-    /// once `deadline` passes, and returns where it stopped. Runs of
+    /// once `deadline` passes. Runs of
     /// voxels with disjoint footprints (`independent_runs`) are searched in parallel and
     /// accepted in order, which gives the same result, bit for bit, as visiting them
     /// one by one (`sweep_in_order`). The state is rebuilt from the densities at the
     /// end, and the drift of the incremental image against that rebuild is reported.
-    pub fn sweep(&mut self, deadline: Option<Instant>) -> (SweepStats, usize) {
+    pub fn sweep(&mut self, deadline: Option<Instant>) -> SweepStats {
         use rayon::prelude::*;
         let t0 = Instant::now();
         // The state is a pure function of the densities here: `new` and the end of
@@ -614,7 +614,6 @@ impl Optimizer {
         let mut evals = 0;
         let mut complete = true;
         let runs = std::mem::take(&mut self.runs);
-        let mut pos = 0;
         // The loop runs on a pool thread: parallel iterators started from there are
         // cheap work-stealing jobs, not wake-ups of sleeping threads from outside.
         let me = &mut *self;
@@ -643,11 +642,10 @@ impl Optimizer {
                         me.accept(v, x);
                     }
                 }
-                pos = w[1];
             }
         });
         self.runs = runs;
-        self.finish_sweep(t0, err_before, evals, complete, pos)
+        self.finish_sweep(t0, err_before, evals, complete)
     }
 
     /// The plain sequential sweep, one voxel after another (the reference for `sweep`).
@@ -663,8 +661,7 @@ impl Optimizer {
                 self.accept(v, x);
             }
         }
-        let len = self.order.len();
-        self.finish_sweep(t0, err_before, evals, true, len).0
+        self.finish_sweep(t0, err_before, evals, true)
     }
 
     fn finish_sweep(
@@ -673,22 +670,18 @@ impl Optimizer {
         err_before: f64,
         evals: u64,
         complete: bool,
-        pos: usize,
-    ) -> (SweepStats, usize) {
+    ) -> SweepStats {
         let incremental = self.image.clone();
         self.rebuild();
         let drift = relative_l2_f64(&incremental, &self.image);
-        (
-            SweepStats {
-                err_before,
-                err_after: self.err,
-                drift,
-                evaluations: evals,
-                seconds: t0.elapsed().as_secs_f64(),
-                complete,
-            },
-            pos,
-        )
+        SweepStats {
+            err_before,
+            err_after: self.err,
+            drift,
+            evaluations: evals,
+            seconds: t0.elapsed().as_secs_f64(),
+            complete,
+        }
     }
 
     /// Splits the visiting order into maximal runs of consecutive voxels whose pixel
@@ -734,7 +727,7 @@ impl Optimizer {
         &mut self,
         cl: &mut crate::render::opencl::OpenClBackend,
         deadline: Option<Instant>,
-    ) -> Result<(SweepStats, usize)> {
+    ) -> Result<SweepStats> {
         let t0 = Instant::now();
         let err_before = self.err;
         let n = self.n();
@@ -766,7 +759,7 @@ impl Optimizer {
         let r = cl.optimize_sweep(&job)?;
         self.rho = r.rho;
         self.image = r.image;
-        Ok(self.finish_sweep(t0, err_before, r.evaluations, r.complete, r.position))
+        Ok(self.finish_sweep(t0, err_before, r.evaluations, r.complete))
     }
 
     /// The densities as a volume of this level.

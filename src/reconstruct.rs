@@ -528,7 +528,7 @@ pub fn run(
         sweep0 = 0;
         let mut boundary = opt.rho.clone();
         while sweep < max_sweeps {
-            let (s, _) = match device_opt.as_mut() {
+            let s = match device_opt.as_mut() {
                 Some(cl) => opt.sweep_opencl(cl, deadline)?,
                 None => opt.sweep(deadline),
             };

@@ -44,7 +44,7 @@ fn round_trip_reaches_one_percent_and_bookkeeping_matches_full_renders() {
         Optimizer::new(p, vec![step as f32; n * n * n], Order::Shells, step, 1e-3).unwrap();
     let mut cpu = CpuBackend::new();
     for sweep in 0..40 {
-        let (s, _) = opt.sweep(None);
+        let s = opt.sweep(None);
         let check = opt.check_against(&mut cpu).unwrap();
         eprintln!(
             "sweep {sweep}: err {:.4e} -> {:.4e}, rel rms {:.4e}, drift {:.2e}, full-render check {:.2e}, {} evals, {:.2}s",
@@ -152,8 +152,8 @@ fn opencl_sweeps_match_the_cpu_reference() {
         return;
     };
     for sweep in 0..3 {
-        let (a, _) = cpu.sweep(None);
-        let (b, _) = dev.sweep_opencl(&mut cl, None).unwrap();
+        let a = cpu.sweep(None);
+        let b = dev.sweep_opencl(&mut cl, None).unwrap();
         assert!(b.drift < 1e-5, "device bookkeeping drifted by {}", b.drift);
         let (mut num, mut den) = (0.0, 0.0);
         for (x, y) in cpu.rho.iter().zip(&dev.rho) {
@@ -182,7 +182,7 @@ fn opencl_float32_sweeps_fit_as_well() {
     };
     for _ in 0..3 {
         cpu.sweep(None);
-        let (b, _) = dev.sweep_opencl(&mut cl, None).unwrap();
+        let b = dev.sweep_opencl(&mut cl, None).unwrap();
         assert!(
             b.drift < 1e-4,
             "float32 device bookkeeping drifted by {}",

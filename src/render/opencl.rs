@@ -62,7 +62,6 @@ pub struct OptimizeResult {
     pub image: Vec<f64>,
     pub evaluations: u64,
     pub complete: bool,
-    pub position: usize,
 }
 
 /// The program text for kernel `name`. (opencl3 0.12's multi-source create passes
@@ -295,7 +294,6 @@ impl OpenClBackend {
         let order = self.upload(job.order, CL_MEM_READ_ONLY)?;
         let evals = self.upload(&vec![0u32; nn], CL_MEM_READ_WRITE)?;
         let mut complete = true;
-        let mut position = 0;
         macro_rules! go {
             ($t:ty) => {{
                 let conv = |v: &[f64]| -> Vec<$t> { v.iter().map(|&x| x as $t).collect() };
@@ -341,7 +339,6 @@ impl OpenClBackend {
                             .set_global_work_size(len as usize)
                             .enqueue_nd_range(&self.queue)?;
                     }
-                    position = w[1];
                 }
                 self.queue.finish()?;
                 let mut image = vec![0 as $t; job.image.len()];
@@ -367,7 +364,6 @@ impl OpenClBackend {
             image,
             evaluations: ev.iter().map(|&e| e as u64).sum(),
             complete,
-            position,
         })
     }
 }
