@@ -25,17 +25,39 @@ impl CpuBackend {
     }
 }
 
+/// A density the traversals read: the renderer's float32 volumes, and the gradient
+/// fit's float64 optical depths (so its finite-difference checks see no rounding).
+pub trait Density: Copy + Into<f64> + Send + Sync {}
+impl Density for f32 {}
+impl Density for f64 {}
+
 /// Optical depth in units of density × grid length along `s + t·d`, t in [0, 1]
 /// (from the star to a voxel centre), exact for piecewise-constant density.
-pub fn column_to(density: &[f32], n: [usize; 3], s: DVec3, d: DVec3) -> f64 {
+pub fn column_to<D: Density>(density: &[D], n: [usize; 3], s: DVec3, d: DVec3) -> f64 {
     let Some((a, b)) = clip_to_box(s, d, n, 0.0, 1.0) else {
         return 0.0;
     };
     let len = d.length();
     Walk::new(s, d, n, a, b)
-        .map(|(idx, dt)| density[idx] as f64 * dt)
+        .map(|(idx, dt)| density[idx].into() * dt)
         .sum::<f64>()
         * len
+}
+
+/// The transpose of `column_to`: adds `weight ×` (path length in grid units) to
+/// `out[idx]` for every voxel the segment crosses. `out` covers the box `lo..lo+dims`
+/// of the grid (the walk never leaves the box spanned by the star's cell and the
+/// voxel, see `tau_adjoint`).
+fn column_to_transpose(n: [usize; 3], s: DVec3, d: DVec3, weight: f64, out: &mut OctantBuffer) {
+    let Some((a, b)) = clip_to_box(s, d, n, 0.0, 1.0) else {
+        return;
+    };
+    let len = d.length();
+    for (idx, dt) in Walk::new(s, d, n, a, b) {
+        if dt > 0.0 {
+            out.add(idx, weight * dt * len);
+        }
+    }
 }
 
 /// The grid cell of a star, clamped to [-1, n] per axis (a star further outside acts
@@ -68,33 +90,33 @@ pub fn exact_cell(i: [i64; 3], star: [i64; 3], n: [usize; 3], radius: i64) -> bo
 
 /// What every step of one star's sweep shares.
 #[derive(Clone, Copy)]
-struct SweepGeometry<'a> {
-    density: &'a [f32],
+struct SweepGeometry {
     n: [usize; 3],
-    kh: f64,
     /// The star (grid units) and its cell (`star_cell`).
     s: DVec3,
     sc: [i64; 3],
     step: i64,
 }
 
+/// One fast-sweep voxel's dependence on the others: `tau_star` is
+/// `Σ w[k] tau_star(node[k])` plus `kh ×` the optical depth of the segment `p .. p + seg`.
+struct Stencil {
+    node: [usize; 4],
+    w: [f64; 4],
+    p: DVec3,
+    seg: DVec3,
+}
+
 /// Short-characteristics step for voxel `i` (not an `exact_cell`): `tau_star` of the
 /// point `p` where the ray from the voxel's centre toward the star `s` crosses the
 /// plane of voxel centres `m` planes back along its dominant axis, bilinear in the
-/// four centres around `p` (`tau`, already computed), plus the exact optical depth
+/// four centres around `p` (already computed), plus the exact optical depth
 /// from `p` to the centre. `m` is `step`, or less where fewer planes lie between the
 /// voxel and the star's cell (or the box's face) on some axis, so the four centres
 /// never leave the voxel's octant around the star. Mirrored by `sweep_cell` in
-/// `kernels/illuminate.cl`.
-fn sweep_cell(g: &SweepGeometry, i: [i64; 3], tau: impl Fn(usize) -> f64) -> f64 {
-    let SweepGeometry {
-        density,
-        n,
-        kh,
-        s,
-        sc,
-        step,
-    } = *g;
+/// `kernels/illuminate.cl`; the forward sweep and its transpose both use it.
+fn stencil(g: &SweepGeometry, i: [i64; 3]) -> Stencil {
+    let SweepGeometry { n, s, sc, step } = *g;
     let c = DVec3::new(i[0] as f64 + 0.5, i[1] as f64 + 0.5, i[2] as f64 + 0.5);
     let d = c - s;
     let ad = d.abs();
@@ -135,16 +157,32 @@ fn sweep_cell(g: &SweepGeometry, i: [i64; 3], tau: impl Fn(usize) -> f64) -> f64
         let mut j = node;
         j[b] = jb;
         j[e] = je;
-        tau(j[0] as usize + n[0] * (j[1] as usize + n[1] * j[2] as usize))
+        j[0] as usize + n[0] * (j[1] as usize + n[1] * j[2] as usize)
     };
-    let upwind = (1.0 - u) * (1.0 - v) * at(b0, e0)
-        + u * (1.0 - v) * at(b1, e0)
-        + (1.0 - u) * v * at(b0, e1)
-        + u * v * at(b1, e1);
-    let local: f64 = Walk::new(p, seg, n, 0.0, 1.0)
-        .map(|(idx, dt)| density[idx] as f64 * dt)
+    Stencil {
+        node: [at(b0, e0), at(b1, e0), at(b0, e1), at(b1, e1)],
+        w: [(1.0 - u) * (1.0 - v), u * (1.0 - v), (1.0 - u) * v, u * v],
+        p,
+        seg,
+    }
+}
+
+/// `tau_star` of a fast-sweep voxel from its stencil and the upwind values.
+fn sweep_cell<D: Density>(
+    st: &Stencil,
+    density: &[D],
+    n: [usize; 3],
+    kh: f64,
+    tau: impl Fn(usize) -> f64,
+) -> f64 {
+    let upwind = st.w[0] * tau(st.node[0])
+        + st.w[1] * tau(st.node[1])
+        + st.w[2] * tau(st.node[2])
+        + st.w[3] * tau(st.node[3]);
+    let local: f64 = Walk::new(st.p, st.seg, n, 0.0, 1.0)
+        .map(|(idx, dt)| density[idx].into() * dt)
         .sum::<f64>()
-        * seg.length();
+        * st.seg.length();
     upwind + kh * local
 }
 
@@ -153,10 +191,28 @@ struct Shared(*mut f64);
 unsafe impl Sync for Shared {}
 unsafe impl Send for Shared {}
 
+/// The eight octants around the star's cell, as signs per axis.
+fn octant_signs() -> Vec<[i64; 3]> {
+    (0..8)
+        .map(|o| [1 - 2 * (o & 1), 1 - (o & 2), 1 - ((o & 4) >> 1)])
+        .collect()
+}
+
+/// The voxel indices of one octant along axis `a`, from the star's cell outward:
+/// beyond the cell for `sign > 0`, before it for `sign < 0` (the cell's own plane
+/// belongs to neither: its voxels are exact).
+fn octant_range(sc: [i64; 3], n: [usize; 3], a: usize, sign: i64) -> Vec<i64> {
+    if sign > 0 {
+        ((sc[a] + 1).max(0)..n[a] as i64).collect()
+    } else {
+        (0..sc[a].min(n[a] as i64)).rev().collect()
+    }
+}
+
 /// `tau_star` of every voxel for star `s` (grid units), as the plan's illumination
 /// says: exact traversal, or the short-characteristics sweep (`Illumination::Fast`).
 /// Zero everywhere when the plan sees no extinction.
-pub fn tau_field(plan: &Plan, density: &[f32], s: DVec3) -> Vec<f64> {
+pub fn tau_field<D: Density>(plan: &Plan, density: &[D], s: DVec3) -> Vec<f64> {
     let spec = &plan.spec;
     let n = [spec.nx, spec.ny, spec.nz];
     let mut tau = vec![0.0f64; density.len()];
@@ -190,28 +246,13 @@ pub fn tau_field(plan: &Plan, density: &[f32], s: DVec3) -> Vec<f64> {
     // voxel's upwind centres are no further from the star's cell on any axis and
     // closer on one, so they lie earlier in its octant's loops or on the exact
     // planes; octants write disjoint voxels and read only their own or pass 1's.
-    let geometry = SweepGeometry {
-        density,
-        n,
-        kh: spec.kh,
-        s,
-        sc,
-        step,
-    };
+    let geometry = SweepGeometry { n, s, sc, step };
     let ptr = Shared(tau.as_mut_ptr());
     let ptr = &ptr;
-    let range = |a: usize, sign: i64| -> Vec<i64> {
-        if sign > 0 {
-            ((sc[a] + 1).max(0)..n[a] as i64).collect()
-        } else {
-            (0..sc[a].min(n[a] as i64)).rev().collect()
-        }
-    };
-    let octants: Vec<[i64; 3]> = (0..8)
-        .map(|o| [1 - 2 * (o & 1), 1 - (o & 2), 1 - ((o & 4) >> 1)])
-        .collect();
-    octants.par_iter().for_each(|sign| {
-        let (rx, ry, rz) = (range(0, sign[0]), range(1, sign[1]), range(2, sign[2]));
+    octant_signs().par_iter().for_each(|sign| {
+        let rx = octant_range(sc, n, 0, sign[0]);
+        let ry = octant_range(sc, n, 1, sign[1]);
+        let rz = octant_range(sc, n, 2, sign[2]);
         for &z in &rz {
             for &y in &ry {
                 for &x in &rx {
@@ -219,9 +260,10 @@ pub fn tau_field(plan: &Plan, density: &[f32], s: DVec3) -> Vec<f64> {
                     if exact_cell(i, sc, n, radius) {
                         continue;
                     }
+                    let st = stencil(&geometry, i);
                     // SAFETY: reads and writes stay in this octant's voxels or the
                     // exact ones, which no octant writes (see above).
-                    let v = sweep_cell(&geometry, i, |j| unsafe { *ptr.0.add(j) });
+                    let v = sweep_cell(&st, density, n, spec.kh, |j| unsafe { *ptr.0.add(j) });
                     let idx = x as usize + n[0] * (y as usize + n[1] * z as usize);
                     unsafe { *ptr.0.add(idx) = v };
                 }
@@ -229,6 +271,199 @@ pub fn tau_field(plan: &Plan, density: &[f32], s: DVec3) -> Vec<f64> {
         }
     });
     tau
+}
+
+/// A dense accumulator over one octant's closed box of voxels (the octant and the
+/// planes through the star's cell that bound it): rays from the star to the
+/// octant's voxels, and the fast sweep's stencils there, touch only this box, so
+/// each octant accumulates alone and the boxes are summed in a fixed order.
+struct OctantBuffer {
+    lo: [usize; 3],
+    dims: [usize; 3],
+    n: [usize; 3],
+    data: Vec<f64>,
+}
+
+impl OctantBuffer {
+    fn new(sc: [i64; 3], n: [usize; 3], sign: [i64; 3]) -> Self {
+        let mut lo = [0usize; 3];
+        let mut dims = [0usize; 3];
+        for a in 0..3 {
+            let last = n[a] as i64 - 1;
+            let (l, h) = if sign[a] > 0 {
+                (sc[a].clamp(0, last), last)
+            } else {
+                (0, sc[a].clamp(0, last))
+            };
+            lo[a] = l as usize;
+            dims[a] = (h - l + 1) as usize;
+        }
+        Self {
+            lo,
+            dims,
+            n,
+            data: vec![0.0; dims[0] * dims[1] * dims[2]],
+        }
+    }
+
+    fn local(&self, idx: usize) -> usize {
+        let (x, y, z) = (
+            idx % self.n[0],
+            (idx / self.n[0]) % self.n[1],
+            idx / (self.n[0] * self.n[1]),
+        );
+        let (lx, ly, lz) = (x - self.lo[0], y - self.lo[1], z - self.lo[2]);
+        debug_assert!(lx < self.dims[0] && ly < self.dims[1] && lz < self.dims[2]);
+        lx + self.dims[0] * (ly + self.dims[1] * lz)
+    }
+
+    fn add(&mut self, idx: usize, v: f64) {
+        let l = self.local(idx);
+        self.data[l] += v;
+    }
+
+    fn get(&self, idx: usize) -> f64 {
+        self.data[self.local(idx)]
+    }
+
+    /// Adds the box into a full grid.
+    fn add_into(&self, out: &mut [f64]) {
+        let [dx, dy, dz] = self.dims;
+        for z in 0..dz {
+            for y in 0..dy {
+                let g = self.lo[0] + self.n[0] * (self.lo[1] + y + self.n[1] * (self.lo[2] + z));
+                let l = dx * (y + dy * z);
+                for x in 0..dx {
+                    out[g + x] += self.data[l + x];
+                }
+            }
+        }
+    }
+}
+
+/// Which octant's closed box a voxel's ray from the star lies in: `+` on an axis
+/// where the voxel is at or beyond the star's cell.
+fn octant_of(i: [i64; 3], sc: [i64; 3]) -> usize {
+    let mut o = 0;
+    for a in 0..3 {
+        if i[a] < sc[a] {
+            o |= 1 << a;
+        }
+    }
+    o
+}
+
+/// The transpose of `tau_field`: given `lambda[v]` = ∂E/∂tau_star(v) for every voxel,
+/// returns ∂E/∂density(u) = Σ_v lambda[v] ∂tau_star(v)/∂density(u) (the fast sweep run
+/// backwards, then the exact traversals scattered). The same work as one
+/// `tau_field`, O(n³) memory; deterministic: every octant accumulates in its own
+/// box, summed in a fixed order.
+pub fn tau_adjoint(plan: &Plan, mut lambda: Vec<f64>, s: DVec3) -> Vec<f64> {
+    let spec = &plan.spec;
+    let n = [spec.nx, spec.ny, spec.nz];
+    let total = n[0] * n[1] * n[2];
+    let mut grad = vec![0.0f64; total];
+    if !spec.extinction {
+        return grad;
+    }
+    let fast = spec.fast();
+    let sc = star_cell(s, n);
+    let (radius, step) = (spec.sweep_radius as i64, spec.sweep_step.max(1) as i64);
+    let signs = octant_signs();
+    let index = |i: [i64; 3]| i[0] as usize + n[0] * (i[1] as usize + n[1] * i[2] as usize);
+    if fast {
+        // The sweep backwards: each octant's voxels in reverse order hand their
+        // lambda to their stencil's upwind nodes (lambda) and segment (grad).
+        let geometry = SweepGeometry { n, s, sc, step };
+        let lam = &lambda;
+        let parts: Vec<(OctantBuffer, OctantBuffer)> = signs
+            .par_iter()
+            .map(|&sign| {
+                let mut up = OctantBuffer::new(sc, n, sign);
+                let mut g = OctantBuffer::new(sc, n, sign);
+                let rx = octant_range(sc, n, 0, sign[0]);
+                let ry = octant_range(sc, n, 1, sign[1]);
+                let rz = octant_range(sc, n, 2, sign[2]);
+                for &z in rz.iter().rev() {
+                    for &y in ry.iter().rev() {
+                        for &x in rx.iter().rev() {
+                            let i = [x, y, z];
+                            if exact_cell(i, sc, n, radius) {
+                                continue;
+                            }
+                            let idx = index(i);
+                            let l = lam[idx] + up.get(idx);
+                            if l == 0.0 {
+                                continue;
+                            }
+                            let st = stencil(&geometry, i);
+                            for k in 0..4 {
+                                up.add(st.node[k], st.w[k] * l);
+                            }
+                            let w = spec.kh * l * st.seg.length();
+                            for (j, dt) in Walk::new(st.p, st.seg, n, 0.0, 1.0) {
+                                if dt > 0.0 {
+                                    g.add(j, w * dt);
+                                }
+                            }
+                        }
+                    }
+                }
+                (up, g)
+            })
+            .collect();
+        // What reached the exact voxels joins their own lambda; the others' lambda
+        // is spent.
+        let mut exact_lambda = vec![0.0f64; total];
+        for (up, g) in &parts {
+            up.add_into(&mut exact_lambda);
+            g.add_into(&mut grad);
+        }
+        for (k, l) in lambda.iter_mut().enumerate() {
+            let i = [
+                (k % n[0]) as i64,
+                ((k / n[0]) % n[1]) as i64,
+                (k / (n[0] * n[1])) as i64,
+            ];
+            *l = if exact_cell(i, sc, n, radius) {
+                *l + exact_lambda[k]
+            } else {
+                0.0
+            };
+        }
+    }
+    // The exact traversals, transposed: each voxel's lambda along its ray.
+    let lam = &lambda;
+    let parts: Vec<OctantBuffer> = signs
+        .par_iter()
+        .enumerate()
+        .map(|(o, &sign)| {
+            let mut g = OctantBuffer::new(sc, n, sign);
+            for (k, &l) in lam.iter().enumerate() {
+                if l == 0.0 {
+                    continue;
+                }
+                let i = [
+                    (k % n[0]) as i64,
+                    ((k / n[0]) % n[1]) as i64,
+                    (k / (n[0] * n[1])) as i64,
+                ];
+                if octant_of(i, sc) != o {
+                    continue;
+                }
+                let c = DVec3::new(i[0] as f64 + 0.5, i[1] as f64 + 0.5, i[2] as f64 + 0.5);
+                let d = c - s;
+                if d.length_squared() > 0.0 {
+                    column_to_transpose(n, s, d, spec.kh * l, &mut g);
+                }
+            }
+            g
+        })
+        .collect();
+    for g in &parts {
+        g.add_into(&mut grad);
+    }
+    grad
 }
 
 /// The scattered source of every voxel toward `w_out`, for unit luminosity:

@@ -8,6 +8,7 @@
 
 pub mod spectral;
 
+pub mod adjoint;
 pub mod cases;
 pub mod cpu;
 pub mod grid;
