@@ -250,6 +250,23 @@ pub struct ReconstructArgs {
     /// Star temperature in kelvin (recorded for spectral renders).
     #[arg(long)]
     pub teff: Option<f64>,
+    /// Strategy: gradient (L-BFGS on the exact adjoint, every voxel at once) or
+    /// powell (the paper's shell-ordered per-voxel line searches).
+    #[arg(long, value_parser = clap::value_parser!(crate::fit::strategy::OptimizerKind))]
+    pub optimizer: Option<crate::fit::strategy::OptimizerKind>,
+    /// Illumination inside the gradient fit: exact, fast or auto (default: fast from
+    /// 64³ voxels up).
+    #[arg(long = "fit-illumination", value_parser = clap::value_parser!(crate::render::Illumination))]
+    pub fit_illumination: Option<crate::render::Illumination>,
+    /// Fit a residual sky plane (offset and gradient) with the density: on or off
+    /// (default off; gradient fit only).
+    #[arg(long, value_parser = clap::value_parser!(crate::fit::settings::Switch))]
+    pub fit_sky: Option<crate::fit::settings::Switch>,
+    /// Fit the central star's flux on the measured PSF with the density: on, off, or
+    /// auto (default: on where prepare left the star's light in the target; gradient
+    /// fit only).
+    #[arg(long, value_parser = clap::value_parser!(crate::fit::settings::Switch))]
+    pub fit_star_flux: Option<crate::fit::settings::Switch>,
 }
 
 impl ReconstructArgs {
@@ -278,6 +295,10 @@ impl ReconstructArgs {
             masked_weight: self.masked_weight.or(b.masked_weight),
             target: self.target.clone().or(b.target.clone()),
             teff: self.teff.or(b.teff),
+            optimizer: self.optimizer.or(b.optimizer),
+            fit_illumination: self.fit_illumination.or(b.fit_illumination),
+            fit_sky: self.fit_sky.or(b.fit_sky),
+            fit_star_flux: self.fit_star_flux.or(b.fit_star_flux),
         }
     }
 }
@@ -405,6 +426,12 @@ fn settings_checked(
         },
         init: rec.init.unwrap_or(crate::fit::settings::DEFAULT_INIT),
         sweeps: rec.sweeps,
+        optimizer: rec
+            .optimizer
+            .unwrap_or(crate::fit::settings::DEFAULT_OPTIMIZER),
+        fit_illumination: rec.fit_illumination.unwrap_or_default(),
+        fit_sky: rec.fit_sky.unwrap_or(crate::fit::settings::Switch::Off),
+        fit_star_flux: rec.fit_star_flux.unwrap_or(crate::fit::settings::Switch::Auto),
         input_absolute: std::fs::canonicalize(input)
             .or_else(|_| std::path::absolute(input))
             .ok(),

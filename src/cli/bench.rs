@@ -32,7 +32,8 @@ pub struct BenchArgs {
     )]
     pub kinds: Vec<String>,
     /// bench depth: fits to compare (none, smooth, tv, mass: from the flat start;
-    /// prior@init, e.g. smooth@uniform-depth; uniform-depth; default).
+    /// prior@init, e.g. smooth@uniform-depth; uniform-depth; default; each with
+    /// +gradient or +powell for the strategy, e.g. default+gradient).
     #[arg(
         long,
         default_value = "none,smooth,uniform-depth,default",
@@ -620,6 +621,10 @@ fn synthetic_settings(
         prior_weight: None,
         init: crate::fit::settings::DEFAULT_INIT,
         sweeps: None,
+        optimizer: crate::fit::settings::DEFAULT_OPTIMIZER,
+        fit_illumination: Default::default(),
+        fit_sky: crate::fit::settings::Switch::Off,
+        fit_star_flux: crate::fit::settings::Switch::Off,
         input_absolute: None,
     })
 }
@@ -670,6 +675,14 @@ pub fn fit_ideal(
 ) -> Result<(crate::fit::Outcome, f64, f64)> {
     let mut s = ideal_settings(frame, out, n, preset)?;
     let parse_err = |e: String| anyhow::anyhow!(e);
+    // `VARIANT+gradient` / `VARIANT+powell`: the same fit with that strategy.
+    let variant = match variant.rsplit_once('+') {
+        Some((v, strategy)) => {
+            s.optimizer = strategy.parse().map_err(parse_err)?;
+            v
+        }
+        None => variant,
+    };
     if variant == "uniform-depth" {
         s.prior = crate::fit::optimize::Prior::None;
         s.init = crate::fit::Init::UniformDepth;

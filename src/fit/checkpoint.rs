@@ -59,6 +59,10 @@ pub struct Checkpoint {
     pub log: Vec<LogLine>,
     pub elapsed: f64,
     pub finished: bool,
+    /// The gradient fit's state at the sweep boundary (its optical depths in float64
+    /// and the L-BFGS memory), so a resume continues bit for bit; None for Powell,
+    /// whose state is a function of the densities.
+    pub gradient: Option<crate::fit::gradient::GradientState>,
 }
 
 fn attr_str(loc: &hdf5::Location, name: &str, v: &str) -> Result<()> {
@@ -110,6 +114,9 @@ impl Checkpoint {
                 .create("elapsed")?
                 .write_scalar(&self.elapsed)?;
             attr_str(root, "program_version", &crate::version_string())?;
+            if let Some(g) = &self.gradient {
+                write_gradient(&f, g)?;
+            }
             f.flush()?;
             // HDF5 writes its metadata cache at close; dropping would hide that error.
             f.close()?;
@@ -190,7 +197,9 @@ impl Checkpoint {
             if !(elapsed.is_finite() && elapsed >= 0.0) {
                 bail!("'elapsed' is {elapsed}, not a time");
             }
+            let gradient = read_gradient(&f, voxels)?;
             Ok(Self {
+                gradient,
                 input_checksum: read_attr_str(root, "input_checksum")?,
                 level: level as usize,
                 sweep,
@@ -204,4 +213,79 @@ impl Checkpoint {
         };
         inner().with_context(|| format!("{}", path.display()))
     }
+}
+
+/// The gradient fit's state under `/gradient`: `x` (optical depth per voxel, float64,
+/// shaped like the density), `s` and `y` (the L-BFGS pairs, oldest first, float32,
+/// `(pairs, nz, ny, nx)`) and the iteration count.
+fn write_gradient(f: &hdf5::File, g: &crate::fit::gradient::GradientState) -> Result<()> {
+    let grp = f.create_group("gradient")?;
+    let nn = g.x.len();
+    let n = (nn as f64).cbrt().round() as usize;
+    grp.new_dataset_builder()
+        .with_data(&ndarray::Array3::from_shape_vec((n, n, n), g.x.clone())?)
+        .create("x")?;
+    for (name, pairs) in [("s", &g.memory.s), ("y", &g.memory.y)] {
+        if pairs.is_empty() {
+            continue;
+        }
+        let flat: Vec<f32> = pairs.iter().flatten().copied().collect();
+        grp.new_dataset_builder()
+            .with_data(&ndarray::Array4::from_shape_vec(
+                (pairs.len(), n, n, n),
+                flat,
+            )?)
+            .create(name)?;
+    }
+    grp.new_attr::<u64>()
+        .create("iterations")?
+        .write_scalar(&g.memory.iterations)?;
+    Ok(())
+}
+
+fn read_gradient(
+    f: &hdf5::File,
+    voxels: usize,
+) -> Result<Option<crate::fit::gradient::GradientState>> {
+    let Ok(grp) = f.group("gradient") else {
+        return Ok(None);
+    };
+    let x = grp
+        .dataset("x")
+        .map_err(|_| anyhow!("'gradient/x' is missing"))?
+        .read_raw::<f64>()?;
+    if x.len() != voxels {
+        bail!("'gradient/x' holds {} values, the level needs {voxels}", x.len());
+    }
+    if let Some(i) = x.iter().position(|v| !(v.is_finite() && *v >= 0.0)) {
+        bail!(
+            "optical depth {} at voxel {i} of 'gradient/x' is not a finite number >= 0; the checkpoint is damaged",
+            x[i]
+        );
+    }
+    let mut memory = crate::fit::lbfgs::Memory::default();
+    for name in ["s", "y"] {
+        // No dataset: no pairs yet (a memory just reset).
+        let flat = match grp.dataset(name) {
+            Ok(ds) => ds.read_raw::<f32>()?,
+            Err(_) => vec![],
+        };
+        if flat.len() % voxels != 0 || flat.len() / voxels > crate::fit::lbfgs::MEMORY {
+            bail!("'gradient/{name}' does not hold whole pairs of this level");
+        }
+        if flat.iter().any(|v| !v.is_finite()) {
+            bail!("'gradient/{name}' holds non-finite values; the checkpoint is damaged");
+        }
+        let pairs = flat.chunks(voxels).map(|c| c.to_vec()).collect();
+        if name == "s" {
+            memory.s = pairs;
+        } else {
+            memory.y = pairs;
+        }
+    }
+    if memory.s.len() != memory.y.len() {
+        bail!("'gradient/s' and 'gradient/y' hold different numbers of pairs");
+    }
+    memory.iterations = grp.attr("iterations")?.read_scalar()?;
+    Ok(Some(crate::fit::gradient::GradientState { x, memory }))
 }

@@ -3,15 +3,22 @@
 //! batch-queue pre-emption, and write the volume, views and a report figure.
 
 pub mod checkpoint;
+pub mod gradient;
 pub mod interrupt;
+pub mod lbfgs;
 pub mod linesearch;
 pub mod luminosity;
+pub mod objective;
 pub mod optimize;
 pub mod report;
 pub mod settings;
+pub mod strategy;
 pub mod upsample;
 
+use crate::fit::gradient::{Gradient, GradientState};
+use crate::fit::objective::Nuisance;
 use crate::fit::optimize::{Optimizer, Prior, Problem, Rules, SweepStats, brightness_bound};
+use crate::fit::strategy::{NuisanceFit, OptimizerKind, Powell, Strategy};
 use crate::fit::upsample::upsample;
 use crate::io::atomic;
 use crate::io::volume::{Provenance, VolumeFile};
@@ -291,9 +298,17 @@ pub fn run(
         .with_context(|| format!("{}: cannot create the folder", out.display()))?;
     crate::prepare::write_outputs(&prepared, out)?;
     let mut backend = open(settings)?;
-    let mut device_opt = optimizer_device(settings)?;
+    let gradient_fit = settings.optimizer == OptimizerKind::Gradient;
+    // The Powell line searches run on an OpenCL device where one is chosen; the
+    // gradient fit runs on the CPU (rayon).
+    let mut device_opt = if gradient_fit {
+        None
+    } else {
+        optimizer_device(settings)?
+    };
     progress.note(&format!(
-        "optimizer on {}; full re-renders on {}",
+        "{} optimizer on {}; full re-renders on {}",
+        settings.optimizer,
         device_opt
             .as_ref()
             .map(|d| d.describe())
@@ -342,26 +357,36 @@ pub fn run(
         Some(c) => (c.level, c.sweep, Some(c.density.clone())),
         None => (0, 0, None),
     };
+    // A gradient fit resumed mid-level continues from its own state.
+    let mut resume_state = resume
+        .as_ref()
+        .filter(|c| !c.level_done)
+        .and_then(|c| c.gradient.clone());
     let ckpt_path = out.join("checkpoint.h5");
     // Checkpoints are taken between sweeps only (position 0), see `Checkpoint`.
-    let checkpoint =
-        |level: usize, sweep: usize, level_done: bool, density: &[f32], log: &[LogLine]| {
-            Checkpoint {
-                settings: settings.clone(),
-                input_checksum: sum.clone(),
-                level,
-                sweep,
-                level_done,
-                density: density.to_vec(),
-                log: log.to_vec(),
-                elapsed: elapsed0 + t_start.elapsed().as_secs_f64(),
-                finished: level_done && level + 1 == settings.levels.len(),
-            }
-            .write(&ckpt_path)
-        };
+    let checkpoint = |level: usize,
+                      sweep: usize,
+                      level_done: bool,
+                      density: &[f32],
+                      gradient: Option<GradientState>,
+                      log: &[LogLine]| {
+        Checkpoint {
+            settings: settings.clone(),
+            input_checksum: sum.clone(),
+            level,
+            sweep,
+            level_done,
+            density: density.to_vec(),
+            log: log.to_vec(),
+            elapsed: elapsed0 + t_start.elapsed().as_secs_f64(),
+            finished: level_done && level + 1 == settings.levels.len(),
+            gradient: if level_done { None } else { gradient },
+        }
+        .write(&ckpt_path)
+    };
     let mut last_ckpt = Instant::now();
     let mut complete = true;
-    let mut final_opt: Option<Optimizer> = None;
+    let mut final_opt: Option<Box<dyn Strategy>> = None;
     while level < settings.levels.len() {
         let n = settings.levels[level];
         let problem = problem_at(&prepared, settings, n)?;
@@ -375,22 +400,27 @@ pub fn run(
             }
             None => vec![rho_step as f32; n * n * n],
         };
-        let mut opt = Optimizer::new(problem, rho, settings.order, rho_step, line_tol)?;
-        let npix = weighted_pixels(&opt.problem) as f64;
+        let npix = weighted_pixels(&problem) as f64;
         let mut rules = Rules {
             prior: settings.prior,
             prior_weight: lambda.unwrap_or(0.0),
             ..Rules::default()
         };
-        opt.set_rules(rules);
         progress.level_start(level, n, max_sweeps);
         let mut sweep = sweep0;
+        // The uniform-depth fit runs on the Powell optimizer (its column line
+        // searches need the footprints); a gradient fit starts from its densities.
+        let mut powell = None;
         // A level resumed mid-way has its uniform-depth start in its densities already.
-        if settings.init.columns_at(level) && sweep0 == 0 {
+        let rho = if settings.init.columns_at(level) && sweep0 == 0 {
+            let mut columns =
+                Optimizer::new(problem.clone(), rho, settings.order, rho_step, line_tol)?;
+            columns.set_rules(rules);
             for k in 0..preset_sweeps {
-                let s = opt.sweep_columns();
+                let s = columns.sweep_columns();
                 let line = log_line(
-                    &opt,
+                    n,
+                    columns.relative_rms(),
                     &s,
                     level,
                     k,
@@ -408,11 +438,38 @@ pub fn run(
             }
             progress.note(&format!(
                 "uniform-depth fit at {n}³: relative rms {:.4e}, chi² per pixel {:.3}",
-                opt.relative_rms(),
-                opt.err() / npix
+                columns.relative_rms(),
+                columns.err() / npix
             ));
-        }
+            let rho = columns.rho.clone();
+            powell = Some(columns);
+            rho
+        } else {
+            rho
+        };
         sweep0 = 0;
+        let mut opt: Box<dyn Strategy> = match settings.optimizer {
+            OptimizerKind::Powell => {
+                let o = match powell {
+                    Some(o) => o,
+                    None => Optimizer::new(problem, rho, settings.order, rho_step, line_tol)?,
+                };
+                let mut p = Powell(o);
+                p.set_rules(rules);
+                Box::new(p)
+            }
+            OptimizerKind::Gradient => {
+                let nuisance = nuisance_at(&prepared, settings, n)?;
+                Box::new(Gradient::new(
+                    problem,
+                    &rho,
+                    settings.fit_illumination,
+                    nuisance,
+                    rules,
+                    resume_state.take(),
+                )?)
+            }
+        };
         if lambda.is_none() {
             // A function of the densities only, so a resume finds the same λ.
             let sum = opt.prior_sum(settings.prior);
@@ -425,7 +482,7 @@ pub fn run(
             rules.prior_weight = w;
             opt.set_rules(rules);
         }
-        let mut boundary = opt.rho.clone();
+        let mut boundary = opt.density();
         // With λ set from the data and not yet settled, a level may run up to twice
         // the preset's sweeps (not past an explicit --sweeps).
         let adaptive = settings.prior != Prior::None && settings.prior_weight.is_none();
@@ -438,16 +495,14 @@ pub fn run(
         while sweep < max_sweeps || (!settled_now && sweep < sweep_cap) {
             let dl = if swept { deadline } else { None };
             swept = true;
-            let s = match device_opt.as_mut() {
-                Some(cl) => opt.sweep_opencl(cl, dl)?,
-                None => opt.sweep(dl),
-            };
+            let s = opt.sweep(dl, device_opt.as_mut())?;
             let mut line = log_line(
-                &opt,
+                n,
+                opt.relative_rms(),
                 &s,
                 level,
                 sweep,
-                "voxels",
+                opt.stage(),
                 rules.prior_weight,
                 npix,
                 elapsed0 + t_start.elapsed().as_secs_f64(),
@@ -482,7 +537,7 @@ pub fn run(
             append_log(out, &line)?;
             progress.sweep(&line);
             sweep += 1;
-            boundary = opt.rho.clone();
+            boundary = opt.density();
             if adaptive {
                 let w = adapt_prior_weight(rules.prior_weight, line.chi2_per_pixel);
                 lambda = Some(w);
@@ -505,7 +560,8 @@ pub fn run(
                 && (stop.is_some()
                     || last_ckpt.elapsed().as_secs_f64() >= settings.checkpoint_every)
             {
-                checkpoint(level, sweep, false, &boundary, &log)?;
+                // The gradient fit's state after λ moved: a resume rebuilds it exactly.
+                checkpoint(level, sweep, false, &boundary, opt.gradient_state(), &log)?;
                 last_ckpt = Instant::now();
             }
             if let Some(signal) = stop
@@ -525,25 +581,32 @@ pub fn run(
         }
         progress.level_end();
         if !complete {
-            // Keep the last sweep boundary in the checkpoint so a resume is exact.
-            checkpoint(level, sweep, false, &boundary, &log)?;
+            // Keep the last sweep boundary in the checkpoint so a resume is exact
+            // (an incomplete gradient sweep is back at its boundary already).
+            checkpoint(level, sweep, false, &boundary, opt.gradient_state(), &log)?;
             final_opt = Some(opt);
             break;
         }
         let check = opt.check_against(backend.as_mut())?;
         worst_check = worst_check.max(check);
         exceeded |= check > check_bound;
+        let nuisance_note = match opt.nuisance() {
+            Some(f) => nuisance_note(&f, &prepared.unit),
+            None => String::new(),
+        };
         progress.note(&format!(
-            "level {}³ done: relative rms {:.4e}, chi² per pixel {:.3}{}; {} agrees with the optimizer's image to {:.1e}{}",
+            "level {}³ done: relative rms {:.4e}, chi² per pixel {:.3}{}{}; {} agrees with the optimizer's image to {:.1e}{}",
             n,
             opt.relative_rms(),
             opt.err() / npix,
             if rules.prior != Prior::None { format!(", prior {} weight {:.3e}", rules.prior, rules.prior_weight) } else { String::new() },
+            nuisance_note,
             backend.describe(),
             check,
             if check > check_bound { format!(" (above the {check_bound:.0e} its precision allows)") } else { String::new() }
         ));
-        checkpoint(level, sweep, true, &opt.rho, &log)?;
+        let dens = opt.density();
+        checkpoint(level, sweep, true, &dens, None, &log)?;
         last_ckpt = Instant::now();
         // After the last level only the outputs remain: write them rather than stop.
         if let Some(signal) = interrupt::requested()
@@ -557,29 +620,45 @@ pub fn run(
             }
             .into());
         }
-        density = Some(opt.rho.clone());
+        density = Some(dens);
         level += 1;
         final_opt = Some(opt);
     }
-    let opt = match final_opt {
+    let opt: Box<dyn Strategy> = match final_opt {
         Some(o) => o,
         None => {
             // Resumed from a finished checkpoint: rebuild the final level's state.
             let n = last_n;
             let d = density.context("checkpoint has no densities")?;
-            Optimizer::new(
-                problem_at(&prepared, settings, n)?,
-                d,
-                settings.order,
-                rho_step,
-                line_tol,
-            )?
+            let problem = problem_at(&prepared, settings, n)?;
+            let rules = Rules {
+                prior: settings.prior,
+                prior_weight: lambda.unwrap_or(0.0),
+                ..Rules::default()
+            };
+            match settings.optimizer {
+                OptimizerKind::Powell => Box::new(Powell(Optimizer::new(
+                    problem,
+                    d,
+                    settings.order,
+                    rho_step,
+                    line_tol,
+                )?)),
+                OptimizerKind::Gradient => Box::new(Gradient::new(
+                    problem,
+                    &d,
+                    settings.fit_illumination,
+                    nuisance_at(&prepared, settings, n)?,
+                    rules,
+                    None,
+                )?),
+            }
         }
     };
     let mut o = finish(
         settings,
         &prepared,
-        &opt,
+        opt.as_ref(),
         backend.as_mut(),
         &sum,
         log,
@@ -591,10 +670,77 @@ pub fn run(
     Ok(o)
 }
 
+/// The nuisance terms of level `n`: the sky plane where asked for, and the central
+/// star's PSF where asked for (or, with `auto`, where prepare left its light in the
+/// target).
+fn nuisance_at(p: &Prepared, s: &Settings, n: usize) -> Result<Nuisance> {
+    use settings::Switch;
+    let star = match s.fit_star_flux {
+        Switch::On => true,
+        Switch::Off => false,
+        Switch::Auto => star_light_left(p),
+    };
+    Ok(Nuisance {
+        sky: s.fit_sky == Switch::On,
+        star_psf: if star {
+            Some(star_psf_at(p, n))
+        } else {
+            None
+        },
+    })
+}
+
+/// Whether prepare left the central star's light in the target (then `auto` fits
+/// its flux). Prepare subtracts the star's model today.
+fn star_light_left(_p: &Prepared) -> bool {
+    false
+}
+
+/// The central star's image on the level-`n` target for unit total counts: the
+/// measured Moffat PSF at the star, averaged over each level pixel (the target is a
+/// surface brightness in frame units per frame pixel, and resampling averages).
+fn star_psf_at(p: &Prepared, n: usize) -> Vec<f64> {
+    let side = p.fine.side as f64;
+    let (ox, oy) = p.star_offset_fine();
+    let alpha = crate::prepare::psf::moffat_alpha(p.psf_fwhm, p.psf_beta);
+    let beta = p.psf_beta;
+    let norm = (beta - 1.0) / (std::f64::consts::PI * alpha * alpha);
+    let f = side / n as f64;
+    // Sub-samples per level pixel and axis: 4 per fine pixel, at least 4.
+    let k = ((4.0 * f).ceil() as usize).clamp(4, 64);
+    (0..n * n)
+        .map(|q| {
+            let (i, j) = ((q % n) as f64, (q / n) as f64);
+            let mut acc = 0.0;
+            for b in 0..k {
+                for a in 0..k {
+                    let x = (i + (a as f64 + 0.5) / k as f64) * f - side / 2.0 - ox;
+                    let y = (j + (b as f64 + 0.5) / k as f64) * f - side / 2.0 - oy;
+                    acc += norm * (1.0 + (x * x + y * y) / (alpha * alpha)).powf(-beta);
+                }
+            }
+            acc / (k * k) as f64
+        })
+        .collect()
+}
+
+/// ", sky plane a + b x + c y (unit), central star flux F" for a level's line.
+fn nuisance_note(f: &NuisanceFit, unit: &str) -> String {
+    let mut s = String::new();
+    if let Some([a, b, c]) = f.sky {
+        s += &format!(", residual sky {a:.4e} {b:+.3e} x {c:+.3e} y ({unit}; x, y in cube sides)");
+    }
+    if let Some(flux) = f.star_flux {
+        s += &format!(", central star flux {flux:.4e} ({unit} x pixels)");
+    }
+    s
+}
+
 /// The log line of a finished sweep (its render check is filled in by the caller).
 #[allow(clippy::too_many_arguments)]
 fn log_line(
-    opt: &Optimizer,
+    n: usize,
+    relative_rms: f64,
     s: &SweepStats,
     level: usize,
     sweep: usize,
@@ -605,10 +751,10 @@ fn log_line(
 ) -> LogLine {
     LogLine {
         level,
-        n: opt.n(),
+        n,
         sweep,
         err: s.err_after,
-        relative_rms: opt.relative_rms(),
+        relative_rms,
         relative_change: if s.err_before > 0.0 {
             (s.err_before - s.err_after) / s.err_before
         } else {
@@ -643,7 +789,7 @@ fn append_log(out: &Path, line: &LogLine) -> Result<()> {
 fn finish(
     settings: &Settings,
     prepared: &Prepared,
-    opt: &Optimizer,
+    opt: &dyn Strategy,
     backend: &mut dyn Backend,
     sum: &str,
     log: Vec<LogLine>,
@@ -657,7 +803,7 @@ fn finish(
         volume: vol,
         length_unit: settings.length_unit.clone(),
         dust: settings.dust()?,
-        star_position: opt.problem.star.position,
+        star_position: opt.problem().star.position,
         star_luminosity: settings.star_luminosity,
         image_unit: prepared.unit.clone(),
         star_teff: settings.teff,
@@ -691,7 +837,7 @@ fn finish(
     let masked: Vec<bool> = target.variance.iter().map(|v| !v.is_finite()).collect();
     write_report(
         &out.join("report.png"),
-        &opt.problem,
+        opt.problem(),
         &front,
         &side,
         &masked,
@@ -699,10 +845,10 @@ fn finish(
     // The luminosity that would fit these densities best (the image is linear in L).
     let (mut ti, mut ii) = (0.0, 0.0);
     for ((t, w), i) in opt
-        .problem
+        .problem()
         .target
         .iter()
-        .zip(&opt.problem.weight)
+        .zip(&opt.problem().weight)
         .zip(&front.data)
     {
         ti += w * t * *i as f64;

@@ -2,6 +2,8 @@
 //! the presets and the multiresolution schedule.
 
 use crate::fit::optimize::{Order, Prior};
+use crate::fit::strategy::OptimizerKind;
+use crate::render::Illumination;
 use crate::model::dust::Dust;
 use crate::prepare::PrepareOptions;
 use anyhow::{Result, bail};
@@ -149,6 +151,41 @@ pub struct Settings {
     /// uniform-depth`: the uniform-depth fit alone).
     #[serde(default)]
     pub sweeps: Option<usize>,
+    /// The strategy that fits the density.
+    #[serde(default)]
+    pub optimizer: OptimizerKind,
+    /// Illumination inside the gradient fit (`Auto`: fast from 64³ voxels up).
+    #[serde(default)]
+    pub fit_illumination: Illumination,
+    /// Fit a residual sky plane with the density (gradient fit).
+    #[serde(default = "switch_off")]
+    pub fit_sky: Switch,
+    /// Fit the central star's flux on its PSF (gradient fit; `Auto`: where prepare
+    /// left the star's light in the target).
+    #[serde(default = "switch_auto")]
+    pub fit_star_flux: Switch,
+}
+
+/// The strategy the command line uses when `--optimizer` is not given.
+pub const DEFAULT_OPTIMIZER: OptimizerKind = OptimizerKind::Powell;
+
+/// An option that is on, off, or left to the program.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Switch {
+    On,
+    Off,
+    Auto,
+}
+
+crate::keywords!(Switch { On => "on", Off => "off", Auto => "auto" });
+
+fn switch_off() -> Switch {
+    Switch::Off
+}
+
+fn switch_auto() -> Switch {
+    Switch::Auto
 }
 
 impl Settings {

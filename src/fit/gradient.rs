@@ -1,0 +1,229 @@
+//! The `gradient` strategy: projected L-BFGS (`fit::lbfgs`) on the whole objective
+//! (`fit::objective`), every voxel's optical depth at once, the gradient from the
+//! exact adjoint. One "sweep" (the driver's unit of work, logging and checkpoints) is
+//! `ITERATIONS_PER_SWEEP` iterations.
+
+use super::lbfgs::{Memory, Point, projected_gradient_norm};
+use super::objective::{Nuisance, Objective, Terms};
+use super::optimize::{Prior, Problem, Rules, SweepStats};
+use super::strategy::{NuisanceFit, Strategy};
+use crate::model::volume::Volume;
+use crate::render::Illumination;
+use crate::render::adjoint::FrontModel;
+use anyhow::Result;
+use std::time::Instant;
+
+/// L-BFGS iterations per sweep: enough that a sweep moves the fit about as far as a
+/// Powell sweep does at the same cost, few enough that the prior's weight adapts and
+/// checkpoints come often.
+pub const ITERATIONS_PER_SWEEP: usize = 10;
+
+/// Where a gradient fit stands between sweeps: its optical depths (float64) and the
+/// L-BFGS memory (built under the prior weight the log's last sweep records).
+#[derive(Debug, Clone, PartialEq)]
+pub struct GradientState {
+    pub x: Vec<f64>,
+    pub memory: Memory,
+}
+
+pub struct Gradient {
+    pub problem: Problem,
+    objective: Objective,
+    point: Point,
+    terms: Terms,
+    memory: Memory,
+    kh: f64,
+    upper: f64,
+}
+
+impl Gradient {
+    /// A level's fit from densities `rho`, or from `state` where a checkpoint has one.
+    /// `rules.prior_weight` must be the weight `state`'s memory was built with (the
+    /// driver's λ from the log).
+    pub fn new(
+        problem: Problem,
+        rho: &[f32],
+        illumination: Illumination,
+        nuisance: Nuisance,
+        rules: Rules,
+        state: Option<GradientState>,
+    ) -> Result<Self> {
+        let n = problem.n;
+        let kh = problem.dust.kappa * problem.h;
+        let model = FrontModel::new(n, problem.h, problem.dust, &[problem.star], illumination)?;
+        let objective = Objective {
+            model,
+            target: problem.target.clone(),
+            weight: problem.weight.clone(),
+            prior: rules.prior,
+            prior_weight: rules.prior_weight,
+            nuisance,
+        };
+        let upper = rules.tau_max;
+        let (x, memory) = match state {
+            Some(s) if s.x.len() == n * n * n => (s.x, s.memory),
+            _ => (
+                rho.iter()
+                    .map(|&r| (r as f64 * kh).clamp(0.0, upper))
+                    .collect(),
+                Memory::default(),
+            ),
+        };
+        let (terms, g) = objective.evaluate(&x);
+        Ok(Self {
+            problem,
+            objective,
+            point: Point {
+                f: terms.value,
+                x,
+                g,
+            },
+            terms,
+            memory,
+            kh,
+            upper,
+        })
+    }
+
+    fn reevaluate(&mut self) {
+        let (terms, g) = self.objective.evaluate(&self.point.x);
+        self.point.f = terms.value;
+        self.point.g = g;
+        self.terms = terms;
+    }
+
+    /// Optical depth per voxel (the fit's variables).
+    pub fn x(&self) -> &[f64] {
+        &self.point.x
+    }
+}
+
+impl Strategy for Gradient {
+    fn n(&self) -> usize {
+        self.problem.n
+    }
+
+    fn problem(&self) -> &Problem {
+        &self.problem
+    }
+
+    fn stage(&self) -> &'static str {
+        "gradient"
+    }
+
+    fn sweep(
+        &mut self,
+        deadline: Option<Instant>,
+        _device: Option<&mut crate::render::opencl::OpenClBackend>,
+    ) -> Result<SweepStats> {
+        let t0 = Instant::now();
+        let start = (self.point.clone(), self.memory.clone(), self.terms.clone());
+        let err_before = self.terms.chi2;
+        let mut evaluations = 0;
+        let objective = &self.objective;
+        let mut last_terms: Option<Terms> = None;
+        let mut eval = |x: &[f64]| {
+            let (t, g) = objective.evaluate(x);
+            let f = t.value;
+            last_terms = Some(t);
+            (f, g)
+        };
+        let first_step = (0.5 * self.point.x.iter().fold(0.0f64, |a, &b| a.max(b))).clamp(1e-3, 1.0);
+        for _ in 0..ITERATIONS_PER_SWEEP {
+            if let Some(dl) = deadline
+                && Instant::now() >= dl
+            {
+                // Back to the sweep boundary: a checkpoint holds only whole sweeps.
+                (self.point, self.memory, self.terms) = start;
+                return Ok(SweepStats {
+                    err_before,
+                    err_after: self.terms.chi2,
+                    drift: 0.0,
+                    evaluations,
+                    seconds: t0.elapsed().as_secs_f64(),
+                    complete: false,
+                    kept_lower: None,
+                    at_ceiling: 0,
+                });
+            }
+            let step = self
+                .memory
+                .step(&mut self.point, self.upper, first_step, &mut eval);
+            evaluations += step.evaluations;
+            if !step.moved || projected_gradient_norm(&self.point, self.upper) == 0.0 {
+                break;
+            }
+        }
+        drop(eval);
+        // The accepted point was the last one evaluated when the step moved; evaluate
+        // afresh otherwise (a failed line search leaves other trial points behind).
+        match last_terms {
+            Some(t) if t.value == self.point.f && t.image.len() == self.terms.image.len() => {
+                self.terms = t
+            }
+            _ => self.reevaluate(),
+        }
+        let ceiling = self.upper;
+        Ok(SweepStats {
+            err_before,
+            err_after: self.terms.chi2,
+            drift: 0.0,
+            evaluations,
+            seconds: t0.elapsed().as_secs_f64(),
+            complete: true,
+            kept_lower: None,
+            at_ceiling: self.point.x.iter().filter(|&&x| x >= ceiling).count() as u64,
+        })
+    }
+
+    fn err(&self) -> f64 {
+        self.terms.chi2
+    }
+
+    fn image(&self) -> Vec<f64> {
+        self.terms.image.clone()
+    }
+
+    fn density(&self) -> Vec<f32> {
+        self.point.x.iter().map(|&x| (x / self.kh) as f32).collect()
+    }
+
+    fn prior_sum(&self, prior: Prior) -> f64 {
+        let mut o = self.objective.clone();
+        o.prior = prior;
+        o.prior_value_and_gradient(&self.point.x, None)
+    }
+
+    fn set_rules(&mut self, rules: Rules) {
+        let changed = rules.prior != self.objective.prior
+            || rules.prior_weight != self.objective.prior_weight
+            || rules.tau_max != self.upper;
+        if changed {
+            self.objective.prior = rules.prior;
+            self.objective.prior_weight = rules.prior_weight;
+            self.upper = rules.tau_max;
+            // The curvature pairs belong to the old objective.
+            self.memory.reset();
+            self.reevaluate();
+        }
+    }
+
+    fn volume(&self) -> Volume {
+        let n = self.n();
+        Volume::from_density(n, n, n, self.problem.h, self.density()).expect("densities stay valid")
+    }
+
+    fn gradient_state(&self) -> Option<GradientState> {
+        Some(GradientState {
+            x: self.point.x.clone(),
+            memory: self.memory.clone(),
+        })
+    }
+
+    fn nuisance(&self) -> Option<NuisanceFit> {
+        (self.terms.sky.is_some() || self.terms.star_flux.is_some()).then(|| NuisanceFit {
+            sky: self.terms.sky,
+            star_flux: self.terms.star_flux,
+        })
+    }
+}

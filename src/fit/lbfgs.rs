@@ -1,0 +1,280 @@
+//! Bound-constrained limited-memory BFGS (projected L-BFGS): every voxel moves at
+//! once along the quasi-Newton direction of the free variables, and a backtracking
+//! search along the projected path keeps `0 <= x <= upper`.
+//!
+//! Why our own and not a crate: `argmin`'s L-BFGS has no bounds, and the L-BFGS-B
+//! crates wrap the Fortran code (a gfortran build, and a state we could not write to a
+//! checkpoint). Here the whole state is `x` and the correction pairs, stored in
+//! float32 (they only precondition; every dot product is float64), so a checkpoint
+//! holds it exactly and a resumed run continues bit for bit.
+//!
+//! Free variables: those not at a bound with the gradient pushing outward. The
+//! direction is the two-loop recursion on the free components; a direction that is
+//! not a descent one resets the memory to steepest descent.
+
+use std::collections::VecDeque;
+
+/// Correction pairs kept.
+pub const MEMORY: usize = 8;
+
+/// Armijo constant of the sufficient-decrease test.
+const ARMIJO: f64 = 1e-4;
+
+/// Halvings of the step before a line search gives up.
+const MAX_BACKTRACKS: usize = 30;
+
+/// The optimizer's memory: everything beyond `x` that the next step depends on.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Memory {
+    pub s: VecDeque<Vec<f32>>,
+    pub y: VecDeque<Vec<f32>>,
+    pub iterations: u64,
+}
+
+/// A point with its value and gradient.
+#[derive(Debug, Clone)]
+pub struct Point {
+    pub x: Vec<f64>,
+    pub f: f64,
+    pub g: Vec<f64>,
+}
+
+/// What one iteration did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Step {
+    pub evaluations: u64,
+    /// False when no step along the direction (nor steepest descent) lowered `f`.
+    pub moved: bool,
+}
+
+fn dot32(a: &[f32], b: &[f64], free: &[bool]) -> f64 {
+    a.iter()
+        .zip(b)
+        .zip(free)
+        .filter(|(_, f)| **f)
+        .map(|((x, y), _)| *x as f64 * y)
+        .sum()
+}
+
+fn dot32s(a: &[f32], b: &[f32], free: &[bool]) -> f64 {
+    a.iter()
+        .zip(b)
+        .zip(free)
+        .filter(|(_, f)| **f)
+        .map(|((x, y), _)| *x as f64 * *y as f64)
+        .sum()
+}
+
+/// The largest |projected gradient| component: 0 at a bound-constrained stationary point.
+pub fn projected_gradient_norm(p: &Point, upper: f64) -> f64 {
+    p.x.iter()
+        .zip(&p.g)
+        .map(|(&x, &g)| ((x - g).clamp(0.0, upper) - x).abs())
+        .fold(0.0, f64::max)
+}
+
+impl Memory {
+    pub fn reset(&mut self) {
+        self.s.clear();
+        self.y.clear();
+    }
+
+    /// The search direction at `p` (zero on variables held at a bound).
+    fn direction(&self, p: &Point, free: &[bool]) -> Vec<f64> {
+        let mut q: Vec<f64> =
+            p.g.iter()
+                .zip(free)
+                .map(|(g, f)| if *f { *g } else { 0.0 })
+                .collect();
+        let k = self.s.len();
+        let mut alpha = vec![0.0; k];
+        let mut rho = vec![0.0; k];
+        for i in (0..k).rev() {
+            let sy = dot32s(&self.s[i], &self.y[i], free);
+            rho[i] = if sy > 0.0 { 1.0 / sy } else { 0.0 };
+            alpha[i] = rho[i] * dot32(&self.s[i], &q, free);
+            let (yi, a) = (&self.y[i], alpha[i]);
+            q.iter_mut()
+                .zip(yi)
+                .zip(free)
+                .for_each(|((q, y), f)| {
+                    if *f {
+                        *q -= a * *y as f64
+                    }
+                });
+        }
+        if k > 0 {
+            let (s, y) = (&self.s[k - 1], &self.y[k - 1]);
+            let yy = dot32s(y, y, free);
+            let gamma = if yy > 0.0 {
+                dot32s(s, y, free) / yy
+            } else {
+                1.0
+            };
+            q.iter_mut().for_each(|v| *v *= gamma);
+        }
+        for i in 0..k {
+            let beta = rho[i] * dot32(&self.y[i], &q, free);
+            let (si, c) = (&self.s[i], alpha[i] - beta);
+            q.iter_mut()
+                .zip(si)
+                .zip(free)
+                .for_each(|((q, s), f)| {
+                    if *f {
+                        *q += c * *s as f64
+                    }
+                });
+        }
+        q.iter_mut().for_each(|v| *v = -*v);
+        q
+    }
+
+    /// One iteration from `p` (updated in place). `eval` returns (f, ∇f) at a point;
+    /// `first_step` bounds the largest change of a steepest-descent step (used when
+    /// the memory is empty, where the gradient alone has no scale).
+    pub fn step(
+        &mut self,
+        p: &mut Point,
+        upper: f64,
+        first_step: f64,
+        eval: &mut dyn FnMut(&[f64]) -> (f64, Vec<f64>),
+    ) -> Step {
+        let mut evaluations = 0;
+        for attempt in 0..2 {
+            let free: Vec<bool> =
+                p.x.iter()
+                    .zip(&p.g)
+                    .map(|(&x, &g)| !((x <= 0.0 && g > 0.0) || (x >= upper && g < 0.0)))
+                    .collect();
+            let mut d = if self.s.is_empty() {
+                let gmax = p
+                    .g
+                    .iter()
+                    .zip(&free)
+                    .filter(|(_, f)| **f)
+                    .fold(0.0f64, |a, (g, _)| a.max(g.abs()));
+                if gmax == 0.0 {
+                    return Step {
+                        evaluations,
+                        moved: false,
+                    };
+                }
+                let scale = first_step / gmax;
+                p.g.iter()
+                    .zip(&free)
+                    .map(|(g, f)| if *f { -g * scale } else { 0.0 })
+                    .collect()
+            } else {
+                self.direction(p, &free)
+            };
+            let slope: f64 = d.iter().zip(&p.g).map(|(d, g)| d * g).sum();
+            if !(slope < 0.0) {
+                // Not a descent direction: forget the curvature and go downhill.
+                self.reset();
+                if attempt == 0 {
+                    continue;
+                }
+                d.iter_mut().for_each(|v| *v = 0.0);
+            }
+            let mut alpha = 1.0;
+            for _ in 0..MAX_BACKTRACKS {
+                let x_new: Vec<f64> =
+                    p.x.iter()
+                        .zip(&d)
+                        .map(|(x, d)| (x + alpha * d).clamp(0.0, upper))
+                        .collect();
+                let moved: f64 = x_new
+                    .iter()
+                    .zip(&p.x)
+                    .zip(&p.g)
+                    .map(|((a, b), g)| (a - b) * g)
+                    .sum();
+                if moved == 0.0 {
+                    break;
+                }
+                if moved > 0.0 {
+                    // Clipping at the bounds turned the step uphill: shorten it.
+                    alpha *= 0.5;
+                    continue;
+                }
+                let (f_new, g_new) = eval(&x_new);
+                evaluations += 1;
+                if f_new.is_finite() && f_new <= p.f + ARMIJO * moved {
+                    let s: Vec<f32> = x_new.iter().zip(&p.x).map(|(a, b)| (a - b) as f32).collect();
+                    let y: Vec<f32> = g_new.iter().zip(&p.g).map(|(a, b)| (a - b) as f32).collect();
+                    let all = vec![true; s.len()];
+                    let sy = dot32s(&s, &y, &all);
+                    let yy = dot32s(&y, &y, &all);
+                    // Keep the pair only where it carries positive curvature.
+                    if sy > 1e-12 * yy && sy > 0.0 {
+                        if self.s.len() == MEMORY {
+                            self.s.pop_front();
+                            self.y.pop_front();
+                        }
+                        self.s.push_back(s);
+                        self.y.push_back(y);
+                    }
+                    *p = Point {
+                        x: x_new,
+                        f: f_new,
+                        g: g_new,
+                    };
+                    self.iterations += 1;
+                    return Step {
+                        evaluations,
+                        moved: true,
+                    };
+                }
+                alpha *= 0.5;
+            }
+            // The direction failed: retry once from steepest descent.
+            if self.s.is_empty() {
+                break;
+            }
+            self.reset();
+        }
+        Step {
+            evaluations,
+            moved: false,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A bound-constrained quadratic whose minimum has some variables at each bound.
+    #[test]
+    fn finds_the_constrained_minimum_of_a_quadratic() {
+        let n = 50;
+        let centre: Vec<f64> = (0..n).map(|i| (i as f64 - 15.0) * 0.2).collect();
+        let weight: Vec<f64> = (0..n).map(|i| 1.0 + (i % 7) as f64 * 10.0).collect();
+        let upper = 5.0;
+        let mut eval = |x: &[f64]| {
+            let mut f = 0.0;
+            let g: Vec<f64> = (0..n)
+                .map(|i| {
+                    // Coupled: each term also pulls toward its neighbour.
+                    let d = x[i] - centre[i];
+                    let c = if i + 1 < n { x[i] - x[i + 1] } else { 0.0 };
+                    let c_prev = if i > 0 { x[i] - x[i - 1] } else { 0.0 };
+                    f += weight[i] * d * d + 0.5 * c * c;
+                    2.0 * weight[i] * d + c + c_prev
+                })
+                .collect();
+            (f, g)
+        };
+        let x0 = vec![1.0; n];
+        let (f0, g0) = eval(&x0);
+        let mut p = Point { x: x0, f: f0, g: g0 };
+        let mut m = Memory::default();
+        for _ in 0..500 {
+            if !m.step(&mut p, upper, 0.5, &mut eval).moved {
+                break;
+            }
+        }
+        assert!(projected_gradient_norm(&p, upper) < 1e-6, "{}", projected_gradient_norm(&p, upper));
+        assert!(p.x.iter().any(|&v| v == 0.0) && p.x.iter().any(|&v| v == upper));
+    }
+}

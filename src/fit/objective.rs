@@ -1,0 +1,285 @@
+//! The fit's objective, apart from any strategy that minimises it:
+//!
+//! `E(x) = Σ_p w_p (I_p(x) + Σ_j c_j b_j[p] - t_p)² + λ R(x)`
+//!
+//! over the voxels' optical depths `x = kappa rho h`, with `I` MODEL.md's front view
+//! of the scene's stars (`render::adjoint`), `R` the prior, and the nuisance terms
+//! `c_j b_j`: a residual sky plane left by prepare (offset and gradient) and the
+//! central star's light as a free amplitude on its PSF. The nuisance amplitudes enter
+//! linearly, so for every `x` they are solved exactly by weighted least squares
+//! (variable projection); at that optimum `∂E/∂c = 0`, so the gradient in `x` is the
+//! plain chi² gradient with the amplitudes held fixed.
+
+use super::optimize::Prior;
+use crate::render::adjoint::{Forward, FrontModel};
+use rayon::prelude::*;
+
+/// Smoothing of the total-variation prior for a gradient method:
+/// `|d| ≈ sqrt(d² + ε²) - ε`, in optical depth per voxel. 1e-3 is far below any
+/// contrast the image shows and keeps the curvature finite where neighbours agree.
+pub const TV_EPSILON: f64 = 1e-3;
+
+/// Which nuisance terms are fitted with the density.
+#[derive(Debug, Clone, Default)]
+pub struct Nuisance {
+    /// A plane `a + b u + c v` (u, v: pixel centres in cube sides from the centre).
+    pub sky: bool,
+    /// The central star's image for unit flux (n × n), fitted with an amplitude >= 0.
+    pub star_psf: Option<Vec<f64>>,
+}
+
+/// The objective's parts at one point.
+#[derive(Debug, Clone)]
+pub struct Terms {
+    /// Σ w (model − target)², nuisance included.
+    pub chi2: f64,
+    /// The prior's sum R(x) (per unit of λ) and λ R.
+    pub prior_sum: f64,
+    pub prior: f64,
+    /// chi2 + prior.
+    pub value: f64,
+    /// Sky plane (offset, per cube side in u, per cube side in v), in image units.
+    pub sky: Option<[f64; 3]>,
+    /// The central star's fitted flux (the PSF column's amplitude, counts).
+    pub star_flux: Option<f64>,
+    /// The dust's front view (without the nuisance terms).
+    pub image: Vec<f64>,
+}
+
+/// One level's objective.
+#[derive(Debug, Clone)]
+pub struct Objective {
+    pub model: FrontModel,
+    pub target: Vec<f64>,
+    /// 1/sigma² per pixel; 0 where a pixel carries no information.
+    pub weight: Vec<f64>,
+    pub prior: Prior,
+    pub prior_weight: f64,
+    pub nuisance: Nuisance,
+}
+
+impl Objective {
+    pub fn n(&self) -> usize {
+        self.model.n
+    }
+
+    /// Value, parts and gradient ∂E/∂x.
+    pub fn evaluate(&self, x: &[f64]) -> (Terms, Vec<f64>) {
+        let fwd = self.model.forward(x);
+        let (chi2, dimage, sky, star_flux) = self.data_term(&fwd);
+        let mut grad = self.model.gradient(x, &fwd, &dimage);
+        let prior_sum = self.prior_value_and_gradient(x, Some(&mut grad));
+        let prior = self.prior_weight * prior_sum;
+        (
+            Terms {
+                chi2,
+                prior_sum,
+                prior,
+                value: chi2 + prior,
+                sky,
+                star_flux,
+                image: fwd.image,
+            },
+            grad,
+        )
+    }
+
+    /// The nuisance columns in a fixed order: sky offset, u, v, then the star.
+    fn columns(&self) -> Vec<Vec<f64>> {
+        let n = self.n();
+        let mut cols = vec![];
+        if self.nuisance.sky {
+            let coord = |k: usize| (k as f64 + 0.5) / n as f64 - 0.5;
+            cols.push(vec![1.0; n * n]);
+            cols.push((0..n * n).map(|p| coord(p % n)).collect());
+            cols.push((0..n * n).map(|p| coord(p / n)).collect());
+        }
+        if let Some(psf) = &self.nuisance.star_psf {
+            cols.push(psf.clone());
+        }
+        cols
+    }
+
+    /// chi², ∂chi²/∂I, and the nuisance amplitudes that minimise chi² for this image.
+    fn data_term(&self, fwd: &Forward) -> (f64, Vec<f64>, Option<[f64; 3]>, Option<f64>) {
+        let cols = self.columns();
+        let resid0: Vec<f64> = fwd
+            .image
+            .iter()
+            .zip(&self.target)
+            .map(|(i, t)| t - i)
+            .collect();
+        let mut amp = vec![0.0; cols.len()];
+        if !cols.is_empty() {
+            amp = solve_amplitudes(&cols, &self.weight, &resid0);
+            // A star's flux is not negative: without its column the rest is refitted.
+            if self.nuisance.star_psf.is_some() && *amp.last().unwrap() < 0.0 {
+                let k = cols.len() - 1;
+                let mut a = solve_amplitudes(&cols[..k], &self.weight, &resid0);
+                a.push(0.0);
+                amp = a;
+            }
+        }
+        let mut model = fwd.image.clone();
+        for (c, a) in cols.iter().zip(&amp) {
+            if *a != 0.0 {
+                model.iter_mut().zip(c).for_each(|(m, b)| *m += a * b);
+            }
+        }
+        let mut chi2 = 0.0;
+        let dimage: Vec<f64> = model
+            .iter()
+            .zip(&self.target)
+            .zip(&self.weight)
+            .map(|((m, t), w)| {
+                let r = m - t;
+                chi2 += w * r * r;
+                2.0 * w * r
+            })
+            .collect();
+        let sky = self.nuisance.sky.then(|| [amp[0], amp[1], amp[2]]);
+        let star = self.nuisance.star_psf.as_ref().map(|_| *amp.last().unwrap());
+        (chi2, dimage, sky, star)
+    }
+
+    /// R(x) per unit of λ, adding λ ∂R/∂x to `grad` when given. Smooth and tv sum
+    /// over the six-neighbour pairs, each once (as the Powell fit's prior does).
+    pub fn prior_value_and_gradient(&self, x: &[f64], grad: Option<&mut Vec<f64>>) -> f64 {
+        let n = self.n();
+        let lambda = self.prior_weight;
+        match self.prior {
+            Prior::None => 0.0,
+            Prior::Mass => {
+                if let Some(g) = grad {
+                    g.par_iter_mut().for_each(|v| *v += lambda);
+                }
+                x.iter().sum()
+            }
+            Prior::Smooth | Prior::Tv => {
+                let tv = self.prior == Prior::Tv;
+                // (value, derivative) of one pair's term in d = x_a - x_b.
+                let pair = |d: f64| {
+                    if tv {
+                        let s = (d * d + TV_EPSILON * TV_EPSILON).sqrt();
+                        (s - TV_EPSILON, d / s)
+                    } else {
+                        (d * d, 2.0 * d)
+                    }
+                };
+                let nxy = n * n;
+                // Per voxel: the pairs to its +x, +y, +z neighbours (value), and the
+                // derivative of every pair it belongs to (gathered, so it is parallel
+                // and deterministic).
+                let per_voxel: Vec<(f64, f64)> = (0..n * nxy)
+                    .into_par_iter()
+                    .map(|v| {
+                        let (px, py, pz) = (v % n, (v / n) % n, v / nxy);
+                        let (mut val, mut der) = (0.0, 0.0);
+                        let mut with = |u: usize, forward: bool| {
+                            let (p, dp) = pair(x[v] - x[u]);
+                            if forward {
+                                val += p;
+                            }
+                            der += dp;
+                        };
+                        if px + 1 < n {
+                            with(v + 1, true)
+                        }
+                        if py + 1 < n {
+                            with(v + n, true)
+                        }
+                        if pz + 1 < n {
+                            with(v + nxy, true)
+                        }
+                        if px > 0 {
+                            with(v - 1, false)
+                        }
+                        if py > 0 {
+                            with(v - n, false)
+                        }
+                        if pz > 0 {
+                            with(v - nxy, false)
+                        }
+                        (val, der)
+                    })
+                    .collect();
+                if let Some(g) = grad {
+                    g.par_iter_mut()
+                        .zip(per_voxel.par_iter())
+                        .for_each(|(g, (_, d))| *g += lambda * d);
+                }
+                per_voxel.iter().map(|(v, _)| v).sum()
+            }
+        }
+    }
+}
+
+/// Weighted least squares `min_a Σ w (r - Σ a_j c_j)²` for a handful of columns
+/// (normal equations, solved by Gaussian elimination with partial pivoting in f64);
+/// a column that carries no weight gets 0.
+fn solve_amplitudes(cols: &[Vec<f64>], w: &[f64], r: &[f64]) -> Vec<f64> {
+    let k = cols.len();
+    let mut a = vec![vec![0.0f64; k + 1]; k];
+    for i in 0..k {
+        for j in 0..k {
+            a[i][j] = cols[i]
+                .iter()
+                .zip(&cols[j])
+                .zip(w)
+                .map(|((x, y), w)| w * x * y)
+                .sum();
+        }
+        a[i][k] = cols[i].iter().zip(r).zip(w).map(|((x, y), w)| w * x * y).sum();
+    }
+    let scale = (0..k).map(|i| a[i][i].abs()).fold(0.0, f64::max);
+    let mut out = vec![0.0; k];
+    if scale == 0.0 {
+        return out;
+    }
+    let mut live = vec![true; k];
+    for c in 0..k {
+        let p = (c..k)
+            .max_by(|&x, &y| a[x][c].abs().total_cmp(&a[y][c].abs()))
+            .unwrap();
+        if a[p][c].abs() <= 1e-12 * scale {
+            live[c] = false;
+            continue;
+        }
+        a.swap(c, p);
+        for r in 0..k {
+            if r != c {
+                let f = a[r][c] / a[c][c];
+                if f != 0.0 {
+                    for j in c..=k {
+                        a[r][j] -= f * a[c][j];
+                    }
+                }
+            }
+        }
+    }
+    for c in 0..k {
+        if live[c] && a[c][c] != 0.0 {
+            out[c] = a[c][k] / a[c][c];
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn amplitudes_of_an_exact_combination() {
+        let n = 64;
+        let c1: Vec<f64> = (0..n).map(|i| 1.0 + 0.0 * i as f64).collect();
+        let c2: Vec<f64> = (0..n).map(|i| i as f64 / n as f64).collect();
+        let c3: Vec<f64> = (0..n).map(|i| ((i as f64) * 0.3).sin()).collect();
+        let r: Vec<f64> = (0..n).map(|i| 2.0 * c1[i] - 0.5 * c2[i] + 3.0 * c3[i]).collect();
+        let w: Vec<f64> = (0..n).map(|i| 1.0 + (i % 3) as f64).collect();
+        let a = solve_amplitudes(&[c1, c2, c3], &w, &r);
+        for (x, y) in a.iter().zip([2.0, -0.5, 3.0]) {
+            assert!((x - y).abs() < 1e-10, "{a:?}");
+        }
+    }
+}

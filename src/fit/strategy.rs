@@ -1,0 +1,148 @@
+//! The fit's strategies behind one interface. A strategy holds one level's state and
+//! advances it a sweep at a time; the driver (`fit::run`) owns the levels, the prior's
+//! weight schedule, checkpoints and interrupts, and does not know which it drives.
+//!
+//! - `powell`: the paper's shell-ordered per-voxel line searches with footprints
+//!   (`fit::optimize::Optimizer`), on the CPU or an OpenCL device.
+//! - `gradient`: projected L-BFGS on the exact adjoint (`fit::gradient`).
+
+use super::gradient::GradientState;
+use super::optimize::{Optimizer, Prior, Problem, Rules, SweepStats};
+use crate::model::scene::{Camera, Scene, ViewSpec};
+use crate::model::volume::Volume;
+use crate::render::Backend;
+use crate::render::opencl::OpenClBackend;
+use anyhow::Result;
+use std::time::Instant;
+
+/// Which strategy fits the density.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum OptimizerKind {
+    /// Shell-ordered per-voxel Powell line searches (the paper's method).
+    #[default]
+    Powell,
+    /// Projected L-BFGS on the exact gradient of the whole objective.
+    Gradient,
+}
+
+crate::keywords!(OptimizerKind { Powell => "powell", Gradient => "gradient" });
+
+/// The nuisance terms a strategy fitted with the density.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NuisanceFit {
+    /// Residual sky plane: offset, per cube side in x, per cube side in y (image units).
+    pub sky: Option<[f64; 3]>,
+    /// The central star's flux on its PSF (counts).
+    pub star_flux: Option<f64>,
+}
+
+pub trait Strategy {
+    fn n(&self) -> usize;
+    fn problem(&self) -> &Problem;
+    /// The log's name for this strategy's sweeps.
+    fn stage(&self) -> &'static str;
+    /// One sweep; stops early (incomplete, state at the sweep's start for `gradient`,
+    /// at a run boundary for `powell`) once `deadline` passes.
+    fn sweep(
+        &mut self,
+        deadline: Option<Instant>,
+        device: Option<&mut OpenClBackend>,
+    ) -> Result<SweepStats>;
+    /// The data term: Σ w (model − target)².
+    fn err(&self) -> f64;
+    /// The dust's front view (without nuisance terms).
+    fn image(&self) -> Vec<f64>;
+    fn density(&self) -> Vec<f32>;
+    /// The prior's sum for the current densities, per unit of λ.
+    fn prior_sum(&self, prior: Prior) -> f64;
+    fn set_rules(&mut self, rules: Rules);
+    fn volume(&self) -> Volume;
+    /// State beyond the densities that a checkpoint must hold (None: the densities
+    /// determine everything).
+    fn gradient_state(&self) -> Option<GradientState> {
+        None
+    }
+    fn nuisance(&self) -> Option<NuisanceFit> {
+        None
+    }
+
+    /// sqrt(Σ w (I − t)² / Σ w t²): the image error relative to the target.
+    fn relative_rms(&self) -> f64 {
+        let p = self.problem();
+        let den: f64 = p.weight.iter().zip(&p.target).map(|(w, t)| w * t * t).sum();
+        if den > 0.0 {
+            (self.err() / den).sqrt()
+        } else {
+            0.0
+        }
+    }
+
+    /// Relative L2 between the strategy's image and a full render by `backend`.
+    fn check_against(&self, backend: &mut dyn Backend) -> Result<f64> {
+        let vol = self.volume();
+        let p = self.problem();
+        let stars = [p.star];
+        let scene = Scene::new(&vol, p.dust, &stars)?;
+        let cam = Camera::new(ViewSpec::Front, &vol, None, Some(1))?;
+        let img = backend.render(&scene, &cam)?;
+        Ok(crate::render::relative_l2_of(
+            self.image()
+                .iter()
+                .zip(&img.data)
+                .map(|(a, b)| (*a as f32 as f64, *b as f64)),
+        ))
+    }
+}
+
+/// The Powell strategy: the per-voxel optimizer, on an OpenCL device when given one.
+pub struct Powell(pub Optimizer);
+
+impl Strategy for Powell {
+    fn n(&self) -> usize {
+        self.0.n()
+    }
+
+    fn problem(&self) -> &Problem {
+        &self.0.problem
+    }
+
+    fn stage(&self) -> &'static str {
+        "voxels"
+    }
+
+    fn sweep(
+        &mut self,
+        deadline: Option<Instant>,
+        device: Option<&mut OpenClBackend>,
+    ) -> Result<SweepStats> {
+        match device {
+            Some(cl) => self.0.sweep_opencl(cl, deadline),
+            None => Ok(self.0.sweep(deadline)),
+        }
+    }
+
+    fn err(&self) -> f64 {
+        self.0.err()
+    }
+
+    fn image(&self) -> Vec<f64> {
+        self.0.image().to_vec()
+    }
+
+    fn density(&self) -> Vec<f32> {
+        self.0.rho.clone()
+    }
+
+    fn prior_sum(&self, prior: Prior) -> f64 {
+        self.0.prior_sum(prior)
+    }
+
+    fn set_rules(&mut self, rules: Rules) {
+        self.0.set_rules(rules)
+    }
+
+    fn volume(&self) -> Volume {
+        self.0.volume()
+    }
+}
