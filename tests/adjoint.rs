@@ -102,12 +102,9 @@ fn model(case: &Case) -> FrontModel {
     let h = 1.0 / case.n as f64;
     let dust = Dust::new(0.6, case.g, 1.0).unwrap();
     let star = Star::new(case.star, 2.5).unwrap();
-    let mut m = FrontModel::new(case.n, h, dust, &[star], case.illumination).unwrap();
-    if case.illumination == Illumination::Fast {
-        // Small grids are all exact by default: sweep everything beyond one voxel.
-        m.set_sweep(1, 2);
-    }
-    m
+    // Small grids are all exact by default: sweep everything beyond one voxel.
+    let sweep = (case.illumination == Illumination::Fast).then_some((1, 2));
+    FrontModel::with_sweep(case.n, h, dust, &[star], case.illumination, sweep).unwrap()
 }
 
 fn random_tau(rng: &mut Rng, len: usize, tau_max: f64) -> Vec<f64> {

@@ -431,7 +431,9 @@ fn settings_checked(
             .unwrap_or(crate::fit::settings::DEFAULT_OPTIMIZER),
         fit_illumination: rec.fit_illumination.unwrap_or_default(),
         fit_sky: rec.fit_sky.unwrap_or(crate::fit::settings::Switch::Off),
-        fit_star_flux: rec.fit_star_flux.unwrap_or(crate::fit::settings::Switch::Auto),
+        fit_star_flux: rec
+            .fit_star_flux
+            .unwrap_or(crate::fit::settings::Switch::Auto),
         input_absolute: std::fs::canonicalize(input)
             .or_else(|_| std::path::absolute(input))
             .ok(),

@@ -255,7 +255,10 @@ fn read_gradient(
         .map_err(|_| anyhow!("'gradient/x' is missing"))?
         .read_raw::<f64>()?;
     if x.len() != voxels {
-        bail!("'gradient/x' holds {} values, the level needs {voxels}", x.len());
+        bail!(
+            "'gradient/x' holds {} values, the level needs {voxels}",
+            x.len()
+        );
     }
     if let Some(i) = x.iter().position(|v| !(v.is_finite() && *v >= 0.0)) {
         bail!(

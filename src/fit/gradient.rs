@@ -18,6 +18,10 @@ use std::time::Instant;
 /// checkpoints come often.
 pub const ITERATIONS_PER_SWEEP: usize = 10;
 
+/// Relative change of Err per sweep below which the fit counts as converged for the
+/// current prior weight, so the driver may adapt the weight.
+pub const ADAPT_BELOW: f64 = 0.05;
+
 /// Where a gradient fit stands between sweeps: its optical depths (float64) and the
 /// L-BFGS memory (built under the prior weight the log's last sweep records).
 #[derive(Debug, Clone, PartialEq)]
@@ -69,7 +73,7 @@ impl Gradient {
                 Memory::default(),
             ),
         };
-        let (terms, g) = objective.evaluate(&x);
+        let (terms, g, diag) = objective.evaluate_with_curvature(&x, true);
         Ok(Self {
             problem,
             objective,
@@ -77,6 +81,7 @@ impl Gradient {
                 f: terms.value,
                 x,
                 g,
+                diag: diag.unwrap_or_default(),
             },
             terms,
             memory,
@@ -86,9 +91,10 @@ impl Gradient {
     }
 
     fn reevaluate(&mut self) {
-        let (terms, g) = self.objective.evaluate(&self.point.x);
+        let (terms, g, diag) = self.objective.evaluate_with_curvature(&self.point.x, true);
         self.point.f = terms.value;
         self.point.g = g;
+        self.point.diag = diag.unwrap_or_default();
         self.terms = terms;
     }
 
@@ -123,12 +129,13 @@ impl Strategy for Gradient {
         let objective = &self.objective;
         let mut last_terms: Option<Terms> = None;
         let mut eval = |x: &[f64]| {
-            let (t, g) = objective.evaluate(x);
+            let (t, g, diag) = objective.evaluate_with_curvature(x, true);
             let f = t.value;
             last_terms = Some(t);
-            (f, g)
+            (f, g, diag.unwrap_or_default())
         };
-        let first_step = (0.5 * self.point.x.iter().fold(0.0f64, |a, &b| a.max(b))).clamp(1e-3, 1.0);
+        let first_step =
+            (0.5 * self.point.x.iter().fold(0.0f64, |a, &b| a.max(b))).clamp(1e-3, 1.0);
         for _ in 0..ITERATIONS_PER_SWEEP {
             if let Some(dl) = deadline
                 && Instant::now() >= dl
@@ -211,6 +218,10 @@ impl Strategy for Gradient {
     fn volume(&self) -> Volume {
         let n = self.n();
         Volume::from_density(n, n, n, self.problem.h, self.density()).expect("densities stay valid")
+    }
+
+    fn ready_to_adapt(&self, change: f64) -> bool {
+        change.abs() < ADAPT_BELOW
     }
 
     fn gradient_state(&self) -> Option<GradientState> {

@@ -31,12 +31,31 @@ pub struct Memory {
     pub iterations: u64,
 }
 
-/// A point with its value and gradient.
+/// A point with its value, gradient and a diagonal curvature estimate (the
+/// preconditioner: the initial inverse Hessian is `σ / diag`; empty: the identity).
 #[derive(Debug, Clone)]
 pub struct Point {
     pub x: Vec<f64>,
     pub f: f64,
     pub g: Vec<f64>,
+    pub diag: Vec<f64>,
+}
+
+/// What the objective returns at a point: (f, ∇f, diagonal curvature or empty).
+pub type Evaluated = (f64, Vec<f64>, Vec<f64>);
+
+/// The preconditioner's inverse diagonal, floored at 1e-8 of the largest curvature
+/// so that voxels the data cannot see do not take unbounded steps.
+fn inverse_diag(diag: &[f64], len: usize) -> Vec<f64> {
+    if diag.is_empty() {
+        return vec![1.0; len];
+    }
+    let top = diag.iter().fold(0.0f64, |a, &b| a.max(b));
+    if top <= 0.0 {
+        return vec![1.0; len];
+    }
+    let floor = 1e-8 * top;
+    diag.iter().map(|&d| 1.0 / d.max(floor)).collect()
 }
 
 /// What one iteration did.
@@ -94,36 +113,40 @@ impl Memory {
             rho[i] = if sy > 0.0 { 1.0 / sy } else { 0.0 };
             alpha[i] = rho[i] * dot32(&self.s[i], &q, free);
             let (yi, a) = (&self.y[i], alpha[i]);
-            q.iter_mut()
-                .zip(yi)
-                .zip(free)
-                .for_each(|((q, y), f)| {
-                    if *f {
-                        *q -= a * *y as f64
-                    }
-                });
+            q.iter_mut().zip(yi).zip(free).for_each(|((q, y), f)| {
+                if *f {
+                    *q -= a * *y as f64
+                }
+            });
         }
-        if k > 0 {
+        let hinv = inverse_diag(&p.diag, q.len());
+        // H0 = σ D⁻¹, σ fitted to the newest pair in D's metric (1 without pairs).
+        let sigma = if k > 0 {
             let (s, y) = (&self.s[k - 1], &self.y[k - 1]);
-            let yy = dot32s(y, y, free);
-            let gamma = if yy > 0.0 {
-                dot32s(s, y, free) / yy
+            let ydy: f64 = y
+                .iter()
+                .zip(&hinv)
+                .zip(free)
+                .filter(|(_, f)| **f)
+                .map(|((y, h), _)| *y as f64 * *y as f64 * h)
+                .sum();
+            if ydy > 0.0 {
+                dot32s(s, y, free) / ydy
             } else {
                 1.0
-            };
-            q.iter_mut().for_each(|v| *v *= gamma);
-        }
+            }
+        } else {
+            1.0
+        };
+        q.iter_mut().zip(&hinv).for_each(|(v, h)| *v *= sigma * h);
         for i in 0..k {
             let beta = rho[i] * dot32(&self.y[i], &q, free);
             let (si, c) = (&self.s[i], alpha[i] - beta);
-            q.iter_mut()
-                .zip(si)
-                .zip(free)
-                .for_each(|((q, s), f)| {
-                    if *f {
-                        *q += c * *s as f64
-                    }
-                });
+            q.iter_mut().zip(si).zip(free).for_each(|((q, s), f)| {
+                if *f {
+                    *q += c * *s as f64
+                }
+            });
         }
         q.iter_mut().for_each(|v| *v = -*v);
         q
@@ -137,7 +160,7 @@ impl Memory {
         p: &mut Point,
         upper: f64,
         first_step: f64,
-        eval: &mut dyn FnMut(&[f64]) -> (f64, Vec<f64>),
+        eval: &mut dyn FnMut(&[f64]) -> Evaluated,
     ) -> Step {
         let mut evaluations = 0;
         for attempt in 0..2 {
@@ -147,23 +170,23 @@ impl Memory {
                     .map(|(&x, &g)| !((x <= 0.0 && g > 0.0) || (x >= upper && g < 0.0)))
                     .collect();
             let mut d = if self.s.is_empty() {
-                let gmax = p
-                    .g
-                    .iter()
-                    .zip(&free)
-                    .filter(|(_, f)| **f)
-                    .fold(0.0f64, |a, (g, _)| a.max(g.abs()));
-                if gmax == 0.0 {
+                // The preconditioned steepest descent, no change above `first_step`.
+                let hinv = inverse_diag(&p.diag, p.x.len());
+                let d: Vec<f64> =
+                    p.g.iter()
+                        .zip(&free)
+                        .zip(&hinv)
+                        .map(|((g, f), h)| if *f { -g * h } else { 0.0 })
+                        .collect();
+                let dmax = d.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+                if dmax == 0.0 {
                     return Step {
                         evaluations,
                         moved: false,
                     };
                 }
-                let scale = first_step / gmax;
-                p.g.iter()
-                    .zip(&free)
-                    .map(|(g, f)| if *f { -g * scale } else { 0.0 })
-                    .collect()
+                let scale = (first_step / dmax).min(1.0);
+                d.into_iter().map(|v| v * scale).collect()
             } else {
                 self.direction(p, &free)
             };
@@ -197,11 +220,19 @@ impl Memory {
                     alpha *= 0.5;
                     continue;
                 }
-                let (f_new, g_new) = eval(&x_new);
+                let (f_new, g_new, diag_new) = eval(&x_new);
                 evaluations += 1;
                 if f_new.is_finite() && f_new <= p.f + ARMIJO * moved {
-                    let s: Vec<f32> = x_new.iter().zip(&p.x).map(|(a, b)| (a - b) as f32).collect();
-                    let y: Vec<f32> = g_new.iter().zip(&p.g).map(|(a, b)| (a - b) as f32).collect();
+                    let s: Vec<f32> = x_new
+                        .iter()
+                        .zip(&p.x)
+                        .map(|(a, b)| (a - b) as f32)
+                        .collect();
+                    let y: Vec<f32> = g_new
+                        .iter()
+                        .zip(&p.g)
+                        .map(|(a, b)| (a - b) as f32)
+                        .collect();
                     let all = vec![true; s.len()];
                     let sy = dot32s(&s, &y, &all);
                     let yy = dot32s(&y, &y, &all);
@@ -218,6 +249,7 @@ impl Memory {
                         x: x_new,
                         f: f_new,
                         g: g_new,
+                        diag: diag_new,
                     };
                     self.iterations += 1;
                     return Step {
@@ -263,18 +295,27 @@ mod tests {
                     2.0 * weight[i] * d + c + c_prev
                 })
                 .collect();
-            (f, g)
+            (f, g, vec![])
         };
         let x0 = vec![1.0; n];
-        let (f0, g0) = eval(&x0);
-        let mut p = Point { x: x0, f: f0, g: g0 };
+        let (f0, g0, _) = eval(&x0);
+        let mut p = Point {
+            x: x0,
+            f: f0,
+            g: g0,
+            diag: vec![],
+        };
         let mut m = Memory::default();
         for _ in 0..500 {
             if !m.step(&mut p, upper, 0.5, &mut eval).moved {
                 break;
             }
         }
-        assert!(projected_gradient_norm(&p, upper) < 1e-6, "{}", projected_gradient_norm(&p, upper));
+        assert!(
+            projected_gradient_norm(&p, upper) < 1e-6,
+            "{}",
+            projected_gradient_norm(&p, upper)
+        );
         assert!(p.x.iter().any(|&v| v == 0.0) && p.x.iter().any(|&v| v == upper));
     }
 }

@@ -538,7 +538,9 @@ pub fn run(
             progress.sweep(&line);
             sweep += 1;
             boundary = opt.density();
-            if adaptive {
+            // The gradient fit moves λ only once it has converged for the current
+            // one: a fit still far from its optimum would drive λ to its floor.
+            if adaptive && opt.ready_to_adapt(change) {
                 let w = adapt_prior_weight(rules.prior_weight, line.chi2_per_pixel);
                 lambda = Some(w);
                 if w != rules.prior_weight {
@@ -682,11 +684,7 @@ fn nuisance_at(p: &Prepared, s: &Settings, n: usize) -> Result<Nuisance> {
     };
     Ok(Nuisance {
         sky: s.fit_sky == Switch::On,
-        star_psf: if star {
-            Some(star_psf_at(p, n))
-        } else {
-            None
-        },
+        star_psf: if star { Some(star_psf_at(p, n)) } else { None },
     })
 }
 

@@ -65,9 +65,29 @@ impl Objective {
 
     /// Value, parts and gradient ∂E/∂x.
     pub fn evaluate(&self, x: &[f64]) -> (Terms, Vec<f64>) {
+        let (t, g, _) = self.evaluate_with_curvature(x, false);
+        (t, g)
+    }
+
+    /// `evaluate`, and where `curvature` a diagonal estimate of ∂²E/∂x² for
+    /// preconditioning (the data term's Gauss–Newton diagonal on each voxel's own
+    /// column, plus the prior's diagonal).
+    pub fn evaluate_with_curvature(
+        &self,
+        x: &[f64],
+        curvature: bool,
+    ) -> (Terms, Vec<f64>, Option<Vec<f64>>) {
         let fwd = self.model.forward(x);
         let (chi2, dimage, sky, star_flux) = self.data_term(&fwd);
-        let mut grad = self.model.gradient(x, &fwd, &dimage);
+        let (mut grad, mut curv) = self.model.gradient_and_curvature(
+            x,
+            &fwd,
+            &dimage,
+            curvature.then_some(&self.weight[..]),
+        );
+        if let Some(c) = curv.as_mut() {
+            self.prior_curvature(x, c);
+        }
         let prior_sum = self.prior_value_and_gradient(x, Some(&mut grad));
         let prior = self.prior_weight * prior_sum;
         (
@@ -81,7 +101,52 @@ impl Objective {
                 image: fwd.image,
             },
             grad,
+            curv,
         )
+    }
+
+    /// Adds the prior's Hessian diagonal (λ times): smooth 2 per neighbour, tv its
+    /// smoothed curvature ε²/(d²+ε²)^{3/2} per neighbour, mass none.
+    fn prior_curvature(&self, x: &[f64], c: &mut [f64]) {
+        let n = self.n();
+        let lambda = self.prior_weight;
+        if lambda == 0.0 || matches!(self.prior, Prior::None | Prior::Mass) {
+            return;
+        }
+        let tv = self.prior == Prior::Tv;
+        let nxy = n * n;
+        c.par_iter_mut().enumerate().for_each(|(v, c)| {
+            let (px, py, pz) = (v % n, (v / n) % n, v / nxy);
+            let mut acc = 0.0;
+            let mut with = |u: usize| {
+                acc += if tv {
+                    let d = x[v] - x[u];
+                    let e2 = TV_EPSILON * TV_EPSILON;
+                    e2 / (d * d + e2).powf(1.5)
+                } else {
+                    2.0
+                };
+            };
+            if px + 1 < n {
+                with(v + 1)
+            }
+            if py + 1 < n {
+                with(v + n)
+            }
+            if pz + 1 < n {
+                with(v + nxy)
+            }
+            if px > 0 {
+                with(v - 1)
+            }
+            if py > 0 {
+                with(v - n)
+            }
+            if pz > 0 {
+                with(v - nxy)
+            }
+            *c += lambda * acc;
+        });
     }
 
     /// The nuisance columns in a fixed order: sky offset, u, v, then the star.
@@ -138,7 +203,11 @@ impl Objective {
             })
             .collect();
         let sky = self.nuisance.sky.then(|| [amp[0], amp[1], amp[2]]);
-        let star = self.nuisance.star_psf.as_ref().map(|_| *amp.last().unwrap());
+        let star = self
+            .nuisance
+            .star_psf
+            .as_ref()
+            .map(|_| *amp.last().unwrap());
         (chi2, dimage, sky, star)
     }
 
@@ -229,7 +298,12 @@ fn solve_amplitudes(cols: &[Vec<f64>], w: &[f64], r: &[f64]) -> Vec<f64> {
                 .map(|((x, y), w)| w * x * y)
                 .sum();
         }
-        a[i][k] = cols[i].iter().zip(r).zip(w).map(|((x, y), w)| w * x * y).sum();
+        a[i][k] = cols[i]
+            .iter()
+            .zip(r)
+            .zip(w)
+            .map(|((x, y), w)| w * x * y)
+            .sum();
     }
     let scale = (0..k).map(|i| a[i][i].abs()).fold(0.0, f64::max);
     let mut out = vec![0.0; k];
@@ -275,7 +349,9 @@ mod tests {
         let c1: Vec<f64> = (0..n).map(|i| 1.0 + 0.0 * i as f64).collect();
         let c2: Vec<f64> = (0..n).map(|i| i as f64 / n as f64).collect();
         let c3: Vec<f64> = (0..n).map(|i| ((i as f64) * 0.3).sin()).collect();
-        let r: Vec<f64> = (0..n).map(|i| 2.0 * c1[i] - 0.5 * c2[i] + 3.0 * c3[i]).collect();
+        let r: Vec<f64> = (0..n)
+            .map(|i| 2.0 * c1[i] - 0.5 * c2[i] + 3.0 * c3[i])
+            .collect();
         let w: Vec<f64> = (0..n).map(|i| 1.0 + (i % 3) as f64).collect();
         let a = solve_amplitudes(&[c1, c2, c3], &w, &r);
         for (x, y) in a.iter().zip([2.0, -0.5, 3.0]) {

@@ -3,9 +3,9 @@
 
 use crate::fit::optimize::{Order, Prior};
 use crate::fit::strategy::OptimizerKind;
-use crate::render::Illumination;
 use crate::model::dust::Dust;
 use crate::prepare::PrepareOptions;
+use crate::render::Illumination;
 use anyhow::{Result, bail};
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;

@@ -17,7 +17,7 @@
 //! O(n³) memory. Everything is float64 (the fit's sums and its finite-difference
 //! checks need it); the kernels' float32 renders are checked against this.
 
-use super::cpu::{source, tau_adjoint, tau_field};
+use super::cpu::{IlluminationOperator, source};
 use super::{Illumination, Plan};
 use crate::model::dust::Dust;
 use crate::model::scene::{Camera, Scene, Star, ViewSpec};
@@ -30,9 +30,8 @@ use rayon::prelude::*;
 #[derive(Debug, Clone)]
 pub struct FrontModel {
     pub n: usize,
-    /// Per star: a plan in optical-depth units (kh = 1, extinction on) and the star
-    /// in grid units.
-    plans: Vec<(Plan, DVec3)>,
+    /// Per star: the illumination in optical-depth units (kh = 1), precomputed.
+    illumination_ops: Vec<IlluminationOperator>,
     /// Per star, per voxel: the unattenuated source in image units.
     source0: Vec<Vec<f64>>,
     pub illumination: Illumination,
@@ -63,9 +62,23 @@ impl FrontModel {
         stars: &[Star],
         illumination: Illumination,
     ) -> Result<Self> {
+        Self::with_sweep(n, h, dust, stars, illumination, None)
+    }
+
+    /// `new` with the fast sweep's exact radius and step given (the renderer's
+    /// defaults come from the grid's size); for tests that need swept voxels on
+    /// small grids.
+    pub fn with_sweep(
+        n: usize,
+        h: f64,
+        dust: Dust,
+        stars: &[Star],
+        illumination: Illumination,
+        sweep: Option<(u32, u32)>,
+    ) -> Result<Self> {
         let vol = Volume::new(n, n, n, h)?;
         let cam = Camera::new(ViewSpec::Front, &vol, None, Some(1))?;
-        let mut plans = vec![];
+        let mut ops = vec![];
         let mut source0 = vec![];
         let illumination = illumination.resolve(n, n, n);
         for star in stars {
@@ -80,14 +93,30 @@ impl FrontModel {
             source0.push(s);
             plan.spec.kh = 1.0;
             plan.spec.extinction = true;
-            plans.push((plan, vol.to_grid(star.position)));
+            if let Some((r, st)) = sweep {
+                plan.spec.sweep_radius = r;
+                plan.spec.sweep_step = st;
+            }
+            ops.push(IlluminationOperator::new(
+                &plan,
+                vol.to_grid(star.position),
+            )?);
         }
         Ok(Self {
             n,
-            plans,
+            illumination_ops: ops,
             source0,
             illumination,
         })
+    }
+
+    /// Bytes the precomputed illumination holds.
+    pub fn bytes(&self) -> usize {
+        self.illumination_ops
+            .iter()
+            .map(|o| o.bytes())
+            .sum::<usize>()
+            + self.source0.len() * self.len() * 8
     }
 
     /// Voxels in the cube.
@@ -104,11 +133,11 @@ impl FrontModel {
         let n = self.n;
         let nxy = n * n;
         let lit: Vec<Vec<f64>> = self
-            .plans
+            .illumination_ops
             .iter()
             .zip(&self.source0)
-            .map(|((plan, s), s0)| {
-                let tau = tau_field(plan, x, *s);
+            .map(|(op, s0)| {
+                let tau = op.apply(x);
                 s0.par_iter()
                     .zip(tau.par_iter())
                     .map(|(a, t)| a * (-t).exp())
@@ -138,19 +167,37 @@ impl FrontModel {
 
     /// ∂E/∂x for `dimage = ∂E/∂I` (per pixel), at the state `fwd` of `forward(x)`.
     pub fn gradient(&self, x: &[f64], fwd: &Forward, dimage: &[f64]) -> Vec<f64> {
+        self.gradient_and_curvature(x, fwd, dimage, None).0
+    }
+
+    /// `gradient`, and with the pixels' weights `w` of `E = Σ w (I - t)²` also a
+    /// diagonal curvature estimate for preconditioning: the Gauss–Newton diagonal
+    /// `2 w_p (∂I_p/∂x_v)²` of each voxel's own column (its shadow on other
+    /// columns left out).
+    pub fn gradient_and_curvature(
+        &self,
+        x: &[f64],
+        fwd: &Forward,
+        dimage: &[f64],
+        weight: Option<&[f64]>,
+    ) -> (Vec<f64>, Option<Vec<f64>>) {
         let n = self.n;
         let nxy = n * n;
         let nn = n * nxy;
         let mut grad = vec![0.0f64; nn];
-        let mut lambdas: Vec<Vec<f64>> = vec![vec![0.0f64; nn]; self.plans.len()];
+        let mut lambdas: Vec<Vec<f64>> = vec![vec![0.0f64; nn]; self.illumination_ops.len()];
+        let mut curv = weight.map(|_| vec![0.0f64; nn]);
         {
             let gp = Shared(grad.as_mut_ptr());
             let gp = &gp;
+            let cp = curv.as_mut().map(|c| Shared(c.as_mut_ptr()));
+            let cp = &cp;
             let lp: Vec<Shared> = lambdas.iter_mut().map(|l| Shared(l.as_mut_ptr())).collect();
             let lp = &lp;
             (0..nxy).into_par_iter().for_each(|p| {
                 let gpx = dimage[p];
-                if gpx == 0.0 {
+                let wp = weight.map(|w| w[p]).unwrap_or(0.0);
+                if gpx == 0.0 && wp == 0.0 {
                     return;
                 }
                 // Σ T J behind each voxel, from the back of the column forward.
@@ -160,9 +207,12 @@ impl FrontModel {
                     let a = -(-x[v]).exp_m1();
                     let l: f64 = fwd.lit.iter().map(|l| l[v]).sum();
                     let tv = fwd.t[v];
-                    let direct = gpx * (tv * (-x[v]).exp() * l - behind);
+                    let di = tv * (-x[v]).exp() * l - behind;
                     // SAFETY: each column writes its own voxels only.
-                    unsafe { *gp.0.add(v) = direct };
+                    unsafe { *gp.0.add(v) = gpx * di };
+                    if let Some(c) = cp {
+                        unsafe { *c.0.add(v) = 2.0 * wp * di * di };
+                    }
                     for (k, lk) in fwd.lit.iter().enumerate() {
                         unsafe { *lp[k].0.add(v) = -gpx * tv * a * lk[v] };
                     }
@@ -170,23 +220,12 @@ impl FrontModel {
                 }
             });
         }
-        for ((plan, s), lambda) in self.plans.iter().zip(lambdas) {
-            let g = tau_adjoint(plan, lambda, *s);
+        for (op, lambda) in self.illumination_ops.iter().zip(lambdas) {
+            let g = op.transpose(&lambda);
             grad.par_iter_mut()
                 .zip(g.par_iter())
                 .for_each(|(a, b)| *a += b);
         }
-        grad
-    }
-}
-
-impl FrontModel {
-    /// The fast sweep's exact radius and step (the renderer's defaults come from the
-    /// grid's size); for tests that need swept voxels on small grids.
-    pub fn set_sweep(&mut self, radius: u32, step: u32) {
-        for (plan, _) in &mut self.plans {
-            plan.spec.sweep_radius = radius;
-            plan.spec.sweep_step = step;
-        }
+        (grad, curv)
     }
 }

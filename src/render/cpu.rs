@@ -44,22 +44,6 @@ pub fn column_to<D: Density>(density: &[D], n: [usize; 3], s: DVec3, d: DVec3) -
         * len
 }
 
-/// The transpose of `column_to`: adds `weight ×` (path length in grid units) to
-/// `out[idx]` for every voxel the segment crosses. `out` covers the box `lo..lo+dims`
-/// of the grid (the walk never leaves the box spanned by the star's cell and the
-/// voxel, see `tau_adjoint`).
-fn column_to_transpose(n: [usize; 3], s: DVec3, d: DVec3, weight: f64, out: &mut OctantBuffer) {
-    let Some((a, b)) = clip_to_box(s, d, n, 0.0, 1.0) else {
-        return;
-    };
-    let len = d.length();
-    for (idx, dt) in Walk::new(s, d, n, a, b) {
-        if dt > 0.0 {
-            out.add(idx, weight * dt * len);
-        }
-    }
-}
-
 /// The grid cell of a star, clamped to [-1, n] per axis (a star further outside acts
 /// the same in the sweep). The host computes it in float64 and hands it to the
 /// kernels, so both backends treat the same voxels exactly.
@@ -317,13 +301,15 @@ impl OctantBuffer {
         lx + self.dims[0] * (ly + self.dims[1] * lz)
     }
 
-    fn add(&mut self, idx: usize, v: f64) {
-        let l = self.local(idx);
-        self.data[l] += v;
-    }
-
-    fn get(&self, idx: usize) -> f64 {
-        self.data[self.local(idx)]
+    fn contains(&self, idx: usize) -> bool {
+        let (x, y, z) = (
+            idx % self.n[0],
+            (idx / self.n[0]) % self.n[1],
+            idx / (self.n[0] * self.n[1]),
+        );
+        (x >= self.lo[0] && x - self.lo[0] < self.dims[0])
+            && (y >= self.lo[1] && y - self.lo[1] < self.dims[1])
+            && (z >= self.lo[2] && z - self.lo[2] < self.dims[2])
     }
 
     /// Adds the box into a full grid.
@@ -353,117 +339,330 @@ fn octant_of(i: [i64; 3], sc: [i64; 3]) -> usize {
     o
 }
 
-/// The transpose of `tau_field`: given `lambda[v]` = ∂E/∂tau_star(v) for every voxel,
-/// returns ∂E/∂density(u) = Σ_v lambda[v] ∂tau_star(v)/∂density(u) (the fast sweep run
-/// backwards, then the exact traversals scattered). The same work as one
-/// `tau_field`, O(n³) memory; deterministic: every octant accumulates in its own
-/// box, summed in a fixed order.
-pub fn tau_adjoint(plan: &Plan, mut lambda: Vec<f64>, s: DVec3) -> Vec<f64> {
-    let spec = &plan.spec;
-    let n = [spec.nx, spec.ny, spec.nz];
-    let total = n[0] * n[1] * n[2];
-    let mut grad = vec![0.0f64; total];
-    if !spec.extinction {
-        return grad;
-    }
-    let fast = spec.fast();
-    let sc = star_cell(s, n);
-    let (radius, step) = (spec.sweep_radius as i64, spec.sweep_step.max(1) as i64);
-    let signs = octant_signs();
-    let index = |i: [i64; 3]| i[0] as usize + n[0] * (i[1] as usize + n[1] * i[2] as usize);
-    if fast {
-        // The sweep backwards: each octant's voxels in reverse order hand their
-        // lambda to their stencil's upwind nodes (lambda) and segment (grad).
-        let geometry = SweepGeometry { n, s, sc, step };
-        let lam = &lambda;
-        let parts: Vec<(OctantBuffer, OctantBuffer)> = signs
-            .par_iter()
-            .map(|&sign| {
-                let mut up = OctantBuffer::new(sc, n, sign);
-                let mut g = OctantBuffer::new(sc, n, sign);
-                let rx = octant_range(sc, n, 0, sign[0]);
-                let ry = octant_range(sc, n, 1, sign[1]);
-                let rz = octant_range(sc, n, 2, sign[2]);
-                for &z in rz.iter().rev() {
-                    for &y in ry.iter().rev() {
-                        for &x in rx.iter().rev() {
-                            let i = [x, y, z];
-                            if exact_cell(i, sc, n, radius) {
-                                continue;
-                            }
-                            let idx = index(i);
-                            let l = lam[idx] + up.get(idx);
-                            if l == 0.0 {
-                                continue;
-                            }
-                            let st = stencil(&geometry, i);
-                            for k in 0..4 {
-                                up.add(st.node[k], st.w[k] * l);
-                            }
-                            let w = spec.kh * l * st.seg.length();
-                            for (j, dt) in Walk::new(st.p, st.seg, n, 0.0, 1.0) {
-                                if dt > 0.0 {
-                                    g.add(j, w * dt);
-                                }
-                            }
-                        }
-                    }
-                }
-                (up, g)
-            })
-            .collect();
-        // What reached the exact voxels joins their own lambda; the others' lambda
-        // is spent.
-        let mut exact_lambda = vec![0.0f64; total];
-        for (up, g) in &parts {
-            up.add_into(&mut exact_lambda);
-            g.add_into(&mut grad);
+/// Segments of rays in CSR form: entries `start[k]..start[k+1]` of (`cell`, `len`),
+/// `len` in grid units.
+#[derive(Debug, Clone, Default)]
+struct Segments {
+    start: Vec<u64>,
+    cell: Vec<u32>,
+    len: Vec<f32>,
+}
+
+impl Segments {
+    fn push(&mut self, walk: impl Iterator<Item = (usize, f64)>, scale: f64) {
+        if self.start.is_empty() {
+            self.start.push(0);
         }
-        for (k, l) in lambda.iter_mut().enumerate() {
+        for (idx, dt) in walk {
+            if dt > 0.0 {
+                self.cell.push(idx as u32);
+                self.len.push((dt * scale) as f32);
+            }
+        }
+        self.start.push(self.cell.len() as u64);
+    }
+
+    fn range(&self, k: usize) -> std::ops::Range<usize> {
+        self.start[k] as usize..self.start[k + 1] as usize
+    }
+
+    fn dot<D: Density>(&self, k: usize, x: &[D]) -> f64 {
+        self.range(k)
+            .map(|e| x[self.cell[e] as usize].into() * self.len[e] as f64)
+            .sum()
+    }
+
+    fn bytes(&self) -> usize {
+        self.start.len() * 8 + self.cell.len() * 8
+    }
+}
+
+/// One octant's swept voxels in sweep order, with their stencils.
+#[derive(Debug, Clone)]
+struct OctantSweep {
+    sign: [i64; 3],
+    voxel: Vec<u32>,
+    node: Vec<[u32; 4]>,
+    w: Vec<[f32; 4]>,
+    local: Segments,
+    /// The same voxels, nodes and segment cells as indices into the octant's box
+    /// (`OctantBuffer`), for the transpose.
+    voxel_box: Vec<u32>,
+    node_box: Vec<[u32; 4]>,
+    cell_box: Vec<u32>,
+}
+
+/// `tau_field` of one star as a precomputed linear operator `tau = kh · M x`: the
+/// same exact traversals and fast-sweep stencils (geometry only), stored once per
+/// level so that the gradient fit's many evaluations, and their transposes, are
+/// sums over stored segments. Deterministic: the transpose accumulates per octant
+/// box, summed in a fixed order.
+#[derive(Debug, Clone)]
+pub struct IlluminationOperator {
+    n: [usize; 3],
+    sc: [i64; 3],
+    kh: f64,
+    /// Voxels whose `tau_star` is an exact traversal, and their rays.
+    exact: Vec<u32>,
+    rays: Segments,
+    octants: Vec<OctantSweep>,
+    /// Per exact voxel: the octant its ray lies in, and the ray's cells as indices
+    /// into that octant's box.
+    exact_octant: Vec<u8>,
+    ray_cells_box: Vec<u32>,
+    /// Per octant: (exact voxel's position in `exact`, its index in the box) for the
+    /// exact voxels inside the box (where the sweep hands them lambda).
+    exact_in_box: Vec<Vec<(u32, u32)>>,
+}
+
+impl IlluminationOperator {
+    /// The operator of `plan`'s illumination for star `s` (grid units); refused
+    /// before allocating when it would not fit in memory.
+    pub fn new(plan: &Plan, s: DVec3) -> anyhow::Result<Self> {
+        let spec = &plan.spec;
+        let n = [spec.nx, spec.ny, spec.nz];
+        let total = n[0] * n[1] * n[2];
+        let fast = spec.fast();
+        let sc = star_cell(s, n);
+        let (radius, step) = (spec.sweep_radius as i64, spec.sweep_step.max(1) as i64);
+        // Exact rays are about n/2 segments, stencils about 2·step: refuse first.
+        let exact_est = if fast {
+            let r = (2 * radius + 1).min(n[0].max(n[1]).max(n[2]) as i64) as usize;
+            (r * r * r + n[0] * n[1] + n[1] * n[2] + n[0] * n[2]).min(total)
+        } else {
+            total
+        };
+        let nmax = n[0].max(n[1]).max(n[2]);
+        let entries = exact_est * nmax + if fast { total * 3 * step as usize } else { 0 };
+        crate::model::memory::check_items(
+            entries + total * 5,
+            8,
+            &format!("the {}x{}x{} illumination operator", n[0], n[1], n[2]),
+        )?;
+        let centre =
+            |i: [i64; 3]| DVec3::new(i[0] as f64 + 0.5, i[1] as f64 + 0.5, i[2] as f64 + 0.5);
+        let mut exact = vec![];
+        let mut rays = Segments::default();
+        for k in 0..total {
             let i = [
                 (k % n[0]) as i64,
                 ((k / n[0]) % n[1]) as i64,
                 (k / (n[0] * n[1])) as i64,
             ];
-            *l = if exact_cell(i, sc, n, radius) {
-                *l + exact_lambda[k]
-            } else {
-                0.0
-            };
-        }
-    }
-    // The exact traversals, transposed: each voxel's lambda along its ray.
-    let lam = &lambda;
-    let parts: Vec<OctantBuffer> = signs
-        .par_iter()
-        .enumerate()
-        .map(|(o, &sign)| {
-            let mut g = OctantBuffer::new(sc, n, sign);
-            for (k, &l) in lam.iter().enumerate() {
-                if l == 0.0 {
-                    continue;
-                }
-                let i = [
-                    (k % n[0]) as i64,
-                    ((k / n[0]) % n[1]) as i64,
-                    (k / (n[0] * n[1])) as i64,
-                ];
-                if octant_of(i, sc) != o {
-                    continue;
-                }
-                let c = DVec3::new(i[0] as f64 + 0.5, i[1] as f64 + 0.5, i[2] as f64 + 0.5);
-                let d = c - s;
-                if d.length_squared() > 0.0 {
-                    column_to_transpose(n, s, d, spec.kh * l, &mut g);
-                }
+            if fast && !exact_cell(i, sc, n, radius) {
+                continue;
             }
-            g
+            exact.push(k as u32);
+            let d = centre(i) - s;
+            match clip_to_box(s, d, n, 0.0, 1.0) {
+                Some((a, b)) if d.length_squared() > 0.0 => {
+                    rays.push(Walk::new(s, d, n, a, b), d.length())
+                }
+                _ => rays.push(std::iter::empty(), 1.0),
+            }
+        }
+        let mut octants = vec![];
+        if fast {
+            let geometry = SweepGeometry { n, s, sc, step };
+            for sign in octant_signs() {
+                let mut o = OctantSweep {
+                    sign,
+                    voxel: vec![],
+                    node: vec![],
+                    w: vec![],
+                    local: Segments::default(),
+                    voxel_box: vec![],
+                    node_box: vec![],
+                    cell_box: vec![],
+                };
+                let b = OctantBuffer::new(sc, n, sign);
+                let rx = octant_range(sc, n, 0, sign[0]);
+                let ry = octant_range(sc, n, 1, sign[1]);
+                let rz = octant_range(sc, n, 2, sign[2]);
+                for &z in &rz {
+                    for &y in &ry {
+                        for &x in &rx {
+                            let i = [x, y, z];
+                            if exact_cell(i, sc, n, radius) {
+                                continue;
+                            }
+                            let st = stencil(&geometry, i);
+                            o.voxel.push(
+                                (x as usize + n[0] * (y as usize + n[1] * z as usize)) as u32,
+                            );
+                            o.node.push(st.node.map(|v| v as u32));
+                            o.w.push(st.w.map(|v| v as f32));
+                            o.local
+                                .push(Walk::new(st.p, st.seg, n, 0.0, 1.0), st.seg.length());
+                        }
+                    }
+                }
+                o.voxel_box = o
+                    .voxel
+                    .iter()
+                    .map(|&v| b.local(v as usize) as u32)
+                    .collect();
+                o.node_box = o
+                    .node
+                    .iter()
+                    .map(|nd| nd.map(|v| b.local(v as usize) as u32))
+                    .collect();
+                o.cell_box = o
+                    .local
+                    .cell
+                    .iter()
+                    .map(|&v| b.local(v as usize) as u32)
+                    .collect();
+                octants.push(o);
+            }
+        }
+        let ijk = |v: usize| {
+            [
+                (v % n[0]) as i64,
+                ((v / n[0]) % n[1]) as i64,
+                (v / (n[0] * n[1])) as i64,
+            ]
+        };
+        let boxes: Vec<OctantBuffer> = octant_signs()
+            .into_iter()
+            .map(|sign| OctantBuffer::new(sc, n, sign))
+            .collect();
+        let exact_octant: Vec<u8> = exact
+            .iter()
+            .map(|&v| octant_of(ijk(v as usize), sc) as u8)
+            .collect();
+        let mut ray_cells_box = vec![0u32; rays.cell.len()];
+        for (k, &o) in exact_octant.iter().enumerate() {
+            for e in rays.range(k) {
+                ray_cells_box[e] = boxes[o as usize].local(rays.cell[e] as usize) as u32;
+            }
+        }
+        let exact_in_box = if fast {
+            boxes
+                .iter()
+                .map(|b| {
+                    exact
+                        .iter()
+                        .enumerate()
+                        .filter(|(_, v)| b.contains(**v as usize))
+                        .map(|(k, &v)| (k as u32, b.local(v as usize) as u32))
+                        .collect()
+                })
+                .collect()
+        } else {
+            vec![]
+        };
+        Ok(Self {
+            n,
+            sc,
+            kh: spec.kh,
+            exact,
+            rays,
+            octants,
+            exact_octant,
+            ray_cells_box,
+            exact_in_box,
         })
-        .collect();
-    for g in &parts {
-        g.add_into(&mut grad);
     }
-    grad
+
+    /// Bytes the operator holds.
+    pub fn bytes(&self) -> usize {
+        self.exact.len() * 4
+            + self.rays.bytes()
+            + self.ray_cells_box.len() * 4
+            + self
+                .octants
+                .iter()
+                .map(|o| o.voxel.len() * 56 + o.local.bytes() + o.cell_box.len() * 4)
+                .sum::<usize>()
+    }
+
+    /// `tau_star` of every voxel for densities `x` (the plan's `tau_field`, with the
+    /// stencil weights rounded to float32).
+    pub fn apply<D: Density>(&self, x: &[D]) -> Vec<f64> {
+        let total = self.n[0] * self.n[1] * self.n[2];
+        let mut tau = vec![0.0f64; total];
+        let ptr = Shared(tau.as_mut_ptr());
+        let ptr = &ptr;
+        let kh = self.kh;
+        self.exact.par_iter().enumerate().for_each(|(k, &v)| {
+            // SAFETY: every exact voxel is written once.
+            unsafe { *ptr.0.add(v as usize) = kh * self.rays.dot(k, x) };
+        });
+        self.octants.par_iter().for_each(|o| {
+            for k in 0..o.voxel.len() {
+                // SAFETY: octants write their own voxels and read their own or the
+                // exact ones (see `tau_field`).
+                let up: f64 = (0..4)
+                    .map(|j| o.w[k][j] as f64 * unsafe { *ptr.0.add(o.node[k][j] as usize) })
+                    .sum();
+                let v = up + kh * o.local.dot(k, x);
+                unsafe { *ptr.0.add(o.voxel[k] as usize) = v };
+            }
+        });
+        tau
+    }
+
+    /// The transpose: given `lambda[v]` = ∂E/∂tau_star(v), returns ∂E/∂x(u) =
+    /// Σ_v lambda[v] ∂tau_star(v)/∂x(u) (the sweep backwards, then the exact rays).
+    pub fn transpose(&self, lambda: &[f64]) -> Vec<f64> {
+        let (n, sc, kh) = (self.n, self.sc, self.kh);
+        let total = n[0] * n[1] * n[2];
+        let mut grad = vec![0.0f64; total];
+        let mut exact_lambda: Vec<f64> = self.exact.iter().map(|&v| lambda[v as usize]).collect();
+        if !self.octants.is_empty() {
+            let parts: Vec<(OctantBuffer, OctantBuffer)> = self
+                .octants
+                .par_iter()
+                .map(|o| {
+                    let mut up = OctantBuffer::new(sc, n, o.sign);
+                    let mut g = OctantBuffer::new(sc, n, o.sign);
+                    for k in (0..o.voxel.len()).rev() {
+                        let l = lambda[o.voxel[k] as usize] + up.data[o.voxel_box[k] as usize];
+                        if l == 0.0 {
+                            continue;
+                        }
+                        for j in 0..4 {
+                            up.data[o.node_box[k][j] as usize] += o.w[k][j] as f64 * l;
+                        }
+                        let kl = kh * l;
+                        for e in o.local.range(k) {
+                            g.data[o.cell_box[e] as usize] += kl * o.local.len[e] as f64;
+                        }
+                    }
+                    (up, g)
+                })
+                .collect();
+            for (o, (up, g)) in parts.iter().enumerate() {
+                for &(k, l) in &self.exact_in_box[o] {
+                    exact_lambda[k as usize] += up.data[l as usize];
+                }
+                g.add_into(&mut grad);
+            }
+        }
+        let el = &exact_lambda;
+        let parts: Vec<OctantBuffer> = octant_signs()
+            .into_par_iter()
+            .enumerate()
+            .map(|(o, sign)| {
+                let mut g = OctantBuffer::new(sc, n, sign);
+                for (k, &l) in el.iter().enumerate() {
+                    if l == 0.0 || self.exact_octant[k] as usize != o {
+                        continue;
+                    }
+                    let kl = kh * l;
+                    for e in self.rays.range(k) {
+                        g.data[self.ray_cells_box[e] as usize] += kl * self.rays.len[e] as f64;
+                    }
+                }
+                g
+            })
+            .collect();
+        for g in &parts {
+            g.add_into(&mut grad);
+        }
+        grad
+    }
 }
 
 /// The scattered source of every voxel toward `w_out`, for unit luminosity:
