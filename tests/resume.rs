@@ -266,3 +266,56 @@ fn a_second_run_into_a_folder_in_use_is_refused() {
     );
     assert!(err.contains(&format!("pid {}", first.id())), "{err}");
 }
+
+/// The gradient fit through a chain of `--max-time` resumes: its checkpoints hold the
+/// optical depths and the L-BFGS memory mid-level, and the resumed volume is the
+/// uninterrupted one, bit for bit.
+#[test]
+fn gradient_fit_resumes_bit_for_bit() {
+    let root = tempfile::tempdir().unwrap();
+    let with = |out: &Path, extra: &[&str]| -> Vec<String> {
+        let mut e = vec!["--optimizer", "gradient"];
+        e.extend_from_slice(extra);
+        fit_args(EXAMPLE, out, &e)
+            .into_iter()
+            .map(|a| if a == "accurate" { "fast".into() } else { a })
+            .collect()
+    };
+    let reference = root.path().join("reference");
+    let o = run_in(Path::new("."), &with(&reference, &[]));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let want = density(&reference.join("volume.h5"));
+    let out = root.path().join("chain");
+    let o = run_in(Path::new("."), &with(&out, &["--max-time", "0.3"]));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (mut resumes, mut mid_level) = (0, 0);
+    loop {
+        let c = nebula3d::fit::Checkpoint::read(&out.join("checkpoint.h5")).unwrap();
+        if c.finished {
+            break;
+        }
+        if let Some(g) = &c.gradient {
+            mid_level += 1;
+            let n = c.settings.levels[c.level];
+            assert_eq!(g.x.len(), n * n * n);
+        }
+        resumes += 1;
+        assert!(resumes < 80, "resume --max-time makes no progress");
+        let r = run_in(
+            Path::new("."),
+            &[
+                "resume".into(),
+                out.display().to_string(),
+                "--max-time".into(),
+                "0.3".into(),
+                "-q".into(),
+            ],
+        );
+        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    }
+    assert!(mid_level >= 1, "no checkpoint stopped a gradient level mid-way ({resumes} resumes)");
+    assert!(
+        same(&density(&out.join("volume.h5")), &want),
+        "gradient fit after {resumes} --max-time resumes differs from the uninterrupted one"
+    );
+}

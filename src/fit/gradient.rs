@@ -220,10 +220,6 @@ impl Strategy for Gradient {
         Volume::from_density(n, n, n, self.problem.h, self.density()).expect("densities stay valid")
     }
 
-    fn ready_to_adapt(&self, change: f64) -> bool {
-        change.abs() < ADAPT_BELOW
-    }
-
     fn gradient_state(&self) -> Option<GradientState> {
         Some(GradientState {
             x: self.point.x.clone(),

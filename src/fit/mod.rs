@@ -107,6 +107,18 @@ fn adapt_prior_weight(lambda: f64, chi2_per_pixel: f64) -> f64 {
         .clamp(PRIOR_WEIGHT_BOUNDS.0, PRIOR_WEIGHT_BOUNDS.1)
 }
 
+/// λ for the sweep after `line` (data-set λ): adapted to its chi², except that the
+/// gradient fit moves λ only once it has converged for the current one (a fit still
+/// far from its optimum would drive λ to its floor). One rule for the run and for a
+/// resume, which finds λ from the log.
+fn next_prior_weight(line: &LogLine) -> f64 {
+    if line.stage == "gradient" && line.relative_change.abs() >= gradient::ADAPT_BELOW {
+        line.prior_weight
+    } else {
+        adapt_prior_weight(line.prior_weight, line.chi2_per_pixel)
+    }
+}
+
 fn weighted_pixels(p: &Problem) -> usize {
     p.weight.iter().filter(|&&w| w > 0.0).count().max(1)
 }
@@ -329,8 +341,8 @@ pub fn run(
             .as_ref()
             .and_then(|c| c.log.iter().rev().find(|l| l.stage != "uniform-depth"))
             .filter(|l| l.prior_weight > 0.0)
-            // The sweep after it used λ adapted to its chi², as an unbroken run does.
-            .map(|l| adapt_prior_weight(l.prior_weight, l.chi2_per_pixel)),
+            // The sweep after it used λ as an unbroken run left it (`next_prior_weight`).
+            .map(next_prior_weight),
     };
     let rho_step = 1e-3 / (settings.kappa.max(1e-300) * settings.cube_side);
     let elapsed0 = resume.as_ref().map(|c| c.elapsed).unwrap_or(0.0);
@@ -538,10 +550,8 @@ pub fn run(
             progress.sweep(&line);
             sweep += 1;
             boundary = opt.density();
-            // The gradient fit moves λ only once it has converged for the current
-            // one: a fit still far from its optimum would drive λ to its floor.
-            if adaptive && opt.ready_to_adapt(change) {
-                let w = adapt_prior_weight(rules.prior_weight, line.chi2_per_pixel);
+            if adaptive {
+                let w = next_prior_weight(&line);
                 lambda = Some(w);
                 if w != rules.prior_weight {
                     rules.prior_weight = w;

@@ -66,11 +66,6 @@ pub trait Strategy {
     fn nuisance(&self) -> Option<NuisanceFit> {
         None
     }
-    /// Whether the prior's weight may adapt after a sweep that changed Err by
-    /// `change` (relative).
-    fn ready_to_adapt(&self, _change: f64) -> bool {
-        true
-    }
 
     /// sqrt(Σ w (I − t)² / Σ w t²): the image error relative to the target.
     fn relative_rms(&self) -> f64 {
