@@ -8,6 +8,7 @@ use glam::DVec3;
 use hdf5_metno as hdf5;
 use nebula3d::io::volume::{BandDust, Provenance, VolumeFile};
 use nebula3d::model::dust::Dust;
+use nebula3d::model::units::Calibration;
 use std::path::Path;
 
 fn sample() -> VolumeFile {
@@ -26,11 +27,27 @@ fn sample() -> VolumeFile {
             wcs: "CTYPE1  = 'RA---TAN'\nCRPIX1  = 4.0".into(),
             optimizer_settings: "{\"preset\":\"fast\"}".into(),
             final_error: 0.25,
+            date: "2026-01-02T03:04:05".into(),
+            input_as_given: "frame.fits".into(),
+            object: "NGC 7023".into(),
+            star_sky: Some([315.40383, 68.16328]),
+            star_sky_frame: "ICRS".into(),
         },
         bands: vec![BandDust {
             name: "B".into(),
             dust: Dust::new(0.653, 0.565, 1.31).unwrap(),
         }],
+        calibration: Calibration {
+            distance_pc: Some(357.0),
+            zero_point: Some(25.0),
+            zero_point_source: "the header's PHOTZP".into(),
+            band: Some("V".into()),
+            band_source: "--band".into(),
+            opacity_cm2_per_g: 2.1e4,
+            opacity_source: "test".into(),
+            luminosity_guess: false,
+        },
+        frame_pixel: Some(0.5),
     }
 }
 

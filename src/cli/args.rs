@@ -250,6 +250,14 @@ pub struct ReconstructArgs {
     /// Star temperature in kelvin (recorded for spectral renders).
     #[arg(long)]
     pub teff: Option<f64>,
+    /// Distance in pc (default the --target's): lengths in pc from the frame's WCS,
+    /// and with a zero point the star in L_sun and the dust in g cm^-3 and M_sun.
+    #[arg(long, conflicts_with_all = ["cube_side", "length_unit"])]
+    pub distance: Option<f64>,
+    /// The frame's photometric band, U B V R I J H K (default the header's FILTER):
+    /// turns a zero point into L_sun.
+    #[arg(long)]
+    pub band: Option<String>,
     /// Strategy: gradient (L-BFGS on the exact adjoint, every voxel at once) or
     /// powell (the paper's shell-ordered per-voxel line searches).
     #[arg(long, value_parser = clap::value_parser!(crate::fit::strategy::OptimizerKind))]
@@ -295,6 +303,8 @@ impl ReconstructArgs {
             masked_weight: self.masked_weight.or(b.masked_weight),
             target: self.target.clone().or(b.target.clone()),
             teff: self.teff.or(b.teff),
+            distance: self.distance.or(b.distance),
+            band: self.band.clone().or(b.band.clone()),
             optimizer: self.optimizer.or(b.optimizer),
             fit_illumination: self.fit_illumination.or(b.fit_illumination),
             fit_sky: self.fit_sky.or(b.fit_sky),
@@ -343,6 +353,7 @@ fn settings_checked(
     let rec = rec.over(&file.reconstruct);
     let mut teff = rec.teff;
     let mut star_mag = rec.star_mag;
+    let mut distance = rec.distance;
     if let Some(name) = &rec.target {
         let neb = crate::model::catalog::find_nebula(name)?;
         if prep.star_radec.is_none() && prep.star_pixel.is_none() {
@@ -350,6 +361,19 @@ fn settings_checked(
         }
         teff = teff.or(Some(neb.teff_k));
         star_mag = star_mag.or(Some(neb.v_mag));
+        if rec.cube_side.is_none() && rec.length_unit.is_none() && neb.distance_pc > 0.0 {
+            distance = distance.or(Some(neb.distance_pc));
+        }
+    }
+    if distance.is_some() && (rec.cube_side.is_some() || rec.length_unit.is_some()) {
+        bail!(
+            "--distance sets the length unit (pc) and the cube's side; drop --cube-side and --length-unit"
+        );
+    }
+    if let Some(b) = &rec.band
+        && crate::model::units::phot_band(b).is_none()
+    {
+        bail!("--band '{b}' is not one of U, B, V, R, I, J, H, K");
     }
     let preset = rec.preset.unwrap_or(Preset::Balanced);
     let finite = |v: Option<f64>, what: &str| -> Result<Option<f64>> {
@@ -426,6 +450,13 @@ fn settings_checked(
         },
         init: rec.init.unwrap_or(crate::fit::settings::DEFAULT_INIT),
         sweeps: rec.sweeps,
+        distance_pc: match distance {
+            Some(d) if !(d.is_finite() && d > 0.0) => {
+                bail!("--distance must be a positive number of parsecs (got {d})")
+            }
+            d => d,
+        },
+        band: rec.band,
         optimizer: rec
             .optimizer
             .unwrap_or(crate::fit::settings::DEFAULT_OPTIMIZER),

@@ -118,6 +118,8 @@ struct CatalogEntry {
     ra_deg: f64,
     dec_deg: f64,
     teff_k: Option<f64>,
+    /// Parsecs; 0 = unknown.
+    distance_pc: Option<f64>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -179,6 +181,7 @@ fn entries_from_catalog(catalog: &Path, frames: &Path) -> Result<(Tables, Vec<Ta
                 },
                 reconstruct: ReconstructArgs {
                     teff: n.teff_k,
+                    distance: n.distance_pc.filter(|d| *d > 0.0),
                     ..Default::default()
                 },
             });

@@ -381,6 +381,8 @@ pub fn reconstruct(sizes: &[usize], rep: &Reporter) -> Result<()> {
             star_teff: None,
             provenance: Default::default(),
             bands: vec![],
+            calibration: Default::default(),
+            frame_pixel: None,
         }
         .write(&std::path::Path::new(&d).join("truth.h5"))?;
     }
@@ -621,6 +623,8 @@ fn synthetic_settings(
         prior_weight: None,
         init: crate::fit::settings::DEFAULT_INIT,
         sweeps: None,
+        distance_pc: None,
+        band: None,
         optimizer: crate::fit::settings::DEFAULT_OPTIMIZER,
         fit_illumination: Default::default(),
         fit_sky: crate::fit::settings::Switch::Off,

@@ -34,7 +34,8 @@ pub struct ExportOptions {
     /// RADMC-3D: dust model for dustkappa_*.inp (default catalogs/dust/mw_rv31_d03.toml).
     #[arg(long)]
     pub dust: Option<PathBuf>,
-    /// RADMC-3D: star radius in solar radii (default 1; the scattered light scales with R²).
+    /// RADMC-3D: star radius in solar radii (default: the blackbody at --teff with the
+    /// fitted luminosity, where the volume has a distance, zero point and band; else 1).
     #[arg(long)]
     pub star_radius: Option<f64>,
     /// RADMC-3D: star temperature in kelvin (default: the volume's star_teff).
@@ -84,7 +85,9 @@ fn rescaled(vf: VolumeFile, o: &ExportOptions) -> Result<VolumeFile> {
             )
         })?;
         // Small-angle: a voxel is one pixel of the crop at the volume's resolution.
-        return vf.with_length(w.pixel_scale().to_radians() * d, "pc");
+        let mut out = vf.with_length(w.pixel_scale().to_radians() * d, "pc")?;
+        out.calibration.distance_pc = Some(d);
+        return Ok(out);
     }
     let Some(unit) = &o.length_unit else {
         return Ok(vf);
@@ -110,33 +113,40 @@ pub fn export(
     o: &ExportOptions,
 ) -> Result<String> {
     let vf = rescaled(super::isolate::read_volume(volume)?, o)?;
-    let opacity = o.opacity.unwrap_or(2.1e4);
+    let (dust, dust_name) = match &o.dust {
+        Some(p) => (
+            DustModel::load(p)?,
+            p.file_stem()
+                .map(|s| s.to_string_lossy().replace(char::is_whitespace, "_"))
+                .unwrap_or_else(|| "dust".into()),
+        ),
+        None => (DustModel::default_model(), "mw_rv31_d03".into()),
+    };
+    // --opacity, else the volume's (in its band), else the dust model's in that band.
+    let opacity = match o.opacity {
+        Some(k) => k,
+        None if vf.calibration.opacity_cm2_per_g > 0.0 && o.dust.is_none() => {
+            vf.calibration.opacity_cm2_per_g
+        }
+        None => {
+            dust.opacity_in(Some(&crate::io::export::fitted_band(&vf, &dust)))
+                .0
+        }
+    };
     let note = match format {
         ExportFormat::Fits => crate::io::export::write_fits(&vf, out, opacity)?,
         ExportFormat::Radmc3d => {
-            let (dust, dust_name) = match &o.dust {
-                Some(p) => (
-                    DustModel::load(p)?,
-                    p.file_stem()
-                        .map(|s| s.to_string_lossy().replace(char::is_whitespace, "_"))
-                        .unwrap_or_else(|| "dust".into()),
-                ),
-                None => (DustModel::default_model(), "mw_rv31_d03".into()),
-            };
             let ro = RadmcOptions {
                 opacity,
                 binary: o.binary,
                 dust,
                 dust_name,
-                star_radius_rsun: o.star_radius.unwrap_or(1.0),
+                star_radius_rsun: o.star_radius,
                 teff: o.teff,
             };
             crate::io::export::write_radmc3d(&vf, out, &ro)?
         }
-        ExportFormat::Vtk => {
-            crate::io::export::write_vtk(&vf, out)?;
-            "VTK ImageData with cell data 'density'".into()
-        }
+        ExportFormat::Vtk => crate::io::export::write_vtk(&vf, out, opacity)?,
     };
     Ok(note)
 }

@@ -106,6 +106,8 @@ fn write(
             ..Default::default()
         },
         bands: vec![],
+        calibration: Default::default(),
+        frame_pixel: None,
     };
     vf.write(&a.out)?;
     rep.say(format!(

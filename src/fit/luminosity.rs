@@ -119,3 +119,142 @@ pub fn resolve(s: &Settings, p: &Prepared, problem_l1: &Problem) -> Result<(f64,
         ),
     ))
 }
+
+/// With `--distance`: the run's lengths in pc, the cube's side the crop's angle (its
+/// frame pixels times the WCS's pixel scale) at that distance (small angles).
+/// Without, the settings as they are.
+pub fn with_distance(s: &Settings, p: &Prepared) -> Result<Settings> {
+    let Some(d) = s.distance_pc else {
+        return Ok(s.clone());
+    };
+    let w = p.wcs_fine.as_ref().ok_or_else(|| {
+        anyhow::anyhow!(
+            "{}: --distance needs the frame's sky WCS (its pixel scale), and it has none; \
+             give --cube-side S --length-unit pc instead",
+            p.frame_path.display()
+        )
+    })?;
+    let side = p.fine.side as f64 * w.pixel_scale().to_radians() * d;
+    crate::model::volume::check_voxel_size(side / s.resolution as f64)
+        .map_err(|e| anyhow::anyhow!("--distance {d}: {e}"))?;
+    Ok(Settings {
+        cube_side: side,
+        length_unit: "pc".into(),
+        ..s.clone()
+    })
+}
+
+/// The frame's band: `--band`, else its FILTER card when that names a band.
+fn band(s: &Settings, p: &Prepared) -> (Option<String>, String) {
+    if let Some(b) = &s.band {
+        return (Some(b.clone()), "--band".into());
+    }
+    match crate::ingest::header_value(&p.frame.cards, "FILTER") {
+        Some(f) => {
+            let f = f.trim().trim_matches('\'').trim().to_string();
+            match crate::model::units::phot_band(&f) {
+                Some(b) => (
+                    Some(b.name.to_string()),
+                    format!("the header's FILTER '{f}'"),
+                ),
+                None => (
+                    None,
+                    format!("the header's FILTER '{f}' names no band of U..K"),
+                ),
+            }
+        }
+        None => (None, "no --band and no FILTER card".into()),
+    }
+}
+
+/// Records in a fitted volume what relates it to physical units (distance, zero point,
+/// band, the dust model's opacity), the frame pixel's size, and its provenance (the
+/// absolute input, OBJECT, the star on the sky).
+pub fn stamp(vf: &mut crate::io::volume::VolumeFile, s: &Settings, p: &Prepared) {
+    let zp = s
+        .zero_point
+        .map(|z| (z, "--zero-point".to_string()))
+        .or_else(|| {
+            header_zero_point(&p.frame.cards).map(|(z, k)| (z, format!("the header's {k}")))
+        });
+    let (band, band_source) = band(s, p);
+    let (opacity, opacity_source) = crate::model::catalog::DustModel::default_model().opacity_in(
+        band.as_deref()
+            .and_then(crate::model::units::phot_band)
+            .map(|b| b.name),
+    );
+    // As `resolve` chose: a guess when nothing measured the star.
+    let guess =
+        s.luminosity_auto && p.star_counts().is_none() && !(s.star_mag.is_some() && zp.is_some());
+    vf.calibration = crate::model::units::Calibration {
+        luminosity_guess: guess,
+        distance_pc: s.distance_pc,
+        zero_point: zp.as_ref().map(|z| z.0),
+        zero_point_source: zp.map(|z| z.1).unwrap_or_default(),
+        band,
+        band_source,
+        opacity_cm2_per_g: opacity,
+        opacity_source,
+    };
+    vf.frame_pixel = Some(s.cube_side / p.fine.side as f64);
+    let pr = &mut vf.provenance;
+    pr.input_as_given = s.input.display().to_string();
+    if let Some(a) = s
+        .input_absolute
+        .clone()
+        .or_else(|| std::fs::canonicalize(&s.input).ok())
+    {
+        pr.input_file = a.display().to_string();
+    }
+    pr.object = crate::ingest::header_value(&p.frame.cards, "OBJECT")
+        .map(|o| o.trim().trim_matches('\'').trim().to_string())
+        .filter(|o| !o.is_empty())
+        .or_else(|| s.target_name.clone())
+        .unwrap_or_default();
+    if let Ok(Some(w)) = crate::ingest::wcs::Wcs::from_cards(&p.frame.cards) {
+        let (lon, lat) = w.pixel_to_world(p.star_frame.0, p.star_frame.1);
+        pr.star_sky = Some([lon, lat]);
+        pr.star_sky_frame = w
+            .frame()
+            .map(|f| f.describe().to_string())
+            .unwrap_or_else(|_| "unknown".into());
+    }
+}
+
+/// One line on what the volume means physically: the star in L_sun and the dust's
+/// mass where the calibration allows, and which quantities stay relative.
+pub fn physical_note(vf: &crate::io::volume::VolumeFile) -> String {
+    let q = vf.quantities();
+    let c = &vf.calibration;
+    let mut parts = vec![];
+    if let (Some(d), Some(pc), Some(au)) = (c.distance_pc, q.voxel_pc, q.voxel_au) {
+        parts.push(format!("distance {d} pc: voxel {pc:.4e} pc = {au:.4e} au"));
+    }
+    if let (Some(l), Some(m)) = (q.star_band_lsun, q.star_abs_mag) {
+        parts.push(format!(
+            "star {l:.4e} L_sun in {} (M = {m:.2}; zero point {} from {}, band from {})",
+            c.band.as_deref().unwrap_or("?"),
+            c.zero_point.unwrap_or(f64::NAN),
+            c.zero_point_source,
+            c.band_source
+        ));
+    }
+    if let (Some(lb), Some(r)) = (q.star_bol_lsun, q.star_radius_rsun) {
+        parts.push(format!(
+            "as a blackbody at {} K: {lb:.4e} L_sun bolometric, R = {r:.3} R_sun",
+            vf.star_teff.unwrap_or(f64::NAN)
+        ));
+    }
+    if let (Some(m), Some(g)) = (q.dust_mass_msun, q.density_g_cm3) {
+        parts.push(format!(
+            "dust mass {m:.4e} M_sun, densest column {:.3e} g cm^-2 (1 unit of density = {g:.4e} g cm^-3 for {} cm^2/g, {}; single scattering, uniform dust)",
+            q.max_column_g_cm2.unwrap_or(f64::NAN),
+            c.opacity_cm2_per_g,
+            c.opacity_source
+        ));
+    }
+    if !q.relative.is_empty() {
+        parts.push(format!("relative: {}", q.relative.join("; ")));
+    }
+    format!("physical units: {}", parts.join("; "))
+}

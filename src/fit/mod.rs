@@ -267,6 +267,8 @@ pub fn run(
     }
     let prepared = prepare(&settings.input, &settings.prepare_options()?)?;
     progress.note(&prepared.star_note);
+    let with_distance = luminosity::with_distance(settings, &prepared)?;
+    let settings = &with_distance;
     let last_n = *settings.levels.last().context("no levels")?;
     let (lum, route, lum_note) = {
         let mut unit = settings.clone();
@@ -666,6 +668,7 @@ pub fn run(
         log,
         complete,
     )?;
+    progress.note(&luminosity::physical_note(&o.volume_file));
     o.luminosity_route = route;
     o.render_check = worst_check;
     o.render_check_exceeded = exceeded;
@@ -797,7 +800,7 @@ fn finish(
     let vol = opt.volume();
     let n = vol.nx;
     let (target, wcs) = prepared.at_resolution(n)?;
-    let vf = VolumeFile {
+    let mut vf = VolumeFile {
         volume: vol,
         length_unit: settings.length_unit.clone(),
         dust: settings.dust()?,
@@ -812,9 +815,13 @@ fn finish(
             wcs: wcs.as_ref().map(|w| w.to_text()).unwrap_or_default(),
             optimizer_settings: serde_json::to_string(settings)?,
             final_error: opt.err(),
+            ..Default::default()
         },
         bands: vec![],
+        calibration: Default::default(),
+        frame_pixel: None,
     };
+    luminosity::stamp(&mut vf, settings, prepared);
     vf.write(&out.join("volume.h5"))?;
     let stars = [vf.star()?];
     let scene = Scene::new(&vf.volume, vf.dust, &stars)?;

@@ -151,6 +151,13 @@ pub struct Settings {
     /// uniform-depth`: the uniform-depth fit alone).
     #[serde(default)]
     pub sweeps: Option<usize>,
+    /// Distance in pc (`--distance`, or the `--target`'s): the run's length unit is
+    /// then pc, the cube's side the crop's angle at that distance.
+    #[serde(default)]
+    pub distance_pc: Option<f64>,
+    /// The frame's photometric band (`--band`; else the header's FILTER).
+    #[serde(default)]
+    pub band: Option<String>,
     /// The strategy that fits the density.
     #[serde(default)]
     pub optimizer: OptimizerKind,

@@ -4,7 +4,7 @@
 
 use crate::ingest::wcs::Wcs;
 use crate::io::atomic;
-use crate::io::headers::{card_lines, wcs_cards};
+use crate::io::headers::{card_lines, physical_cards, provenance_cards, wcs_cards};
 use crate::io::output::{Card, HduData, HduSpec, Header, card, write_fits_hdus};
 use crate::io::volume::VolumeFile;
 use crate::model::catalog::DustModel;
@@ -12,18 +12,7 @@ use anyhow::{Context, Result, anyhow, bail};
 use std::io::Write;
 use std::path::Path;
 
-/// Centimetres per length unit, for the units RADMC-3D users give.
-pub fn cm_per_unit(unit: &str) -> Option<f64> {
-    match unit.trim().to_ascii_lowercase().as_str() {
-        "cm" => Some(1.0),
-        "m" => Some(100.0),
-        "km" => Some(1e5),
-        "au" => Some(1.495_978_707e13),
-        "pc" => Some(3.085_677_581e18),
-        "ly" | "lyr" => Some(9.460_730_472_6e17),
-        _ => None,
-    }
-}
+pub use crate::model::units::cm_per_unit;
 
 const PHYSICAL_UNITS: &str = "pc, au, ly, km, m or cm";
 
@@ -50,6 +39,29 @@ fn grams_per_cm3(vf: &VolumeFile, opacity_cgs: f64, cm: f64) -> Result<f64> {
     Ok(vf.dust.kappa / cm / opacity_cgs)
 }
 
+/// The volume with the opacity an export converts with, so that every card and
+/// attribute derived from the calibration uses it.
+fn with_opacity(vf: &VolumeFile, opacity_cgs: f64) -> VolumeFile {
+    let mut out = vf.clone();
+    if out.calibration.opacity_cm2_per_g != opacity_cgs {
+        out.calibration.opacity_cm2_per_g = opacity_cgs;
+        out.calibration.opacity_source = "export --opacity".into();
+    }
+    out
+}
+
+/// The band the volume was fitted in, as the dust table names it: the calibration's
+/// band where the table has it, else the table's reference band.
+pub fn fitted_band(vf: &VolumeFile, dust: &DustModel) -> String {
+    vf.calibration
+        .band
+        .as_deref()
+        .and_then(crate::model::units::phot_band)
+        .and_then(|b| dust.band(b.name).ok())
+        .map(|b| b.name.clone())
+        .unwrap_or_else(|| dust.reference_band.clone())
+}
+
 /// The sky WCS the volume records (of its front view at its own grid), if usable.
 pub fn sky_wcs(vf: &VolumeFile) -> Option<Wcs> {
     let lines = card_lines(&wcs_cards(&vf.provenance.wcs));
@@ -62,6 +74,7 @@ pub fn sky_wcs(vf: &VolumeFile) -> Option<Wcs> {
 /// physical length unit the data are g/cm³ (for `opacity_cgs`), else the volume's own
 /// density (kappa·density = extinction per length unit) with no BUNIT.
 pub fn write_fits(vf: &VolumeFile, path: &Path, opacity_cgs: f64) -> Result<String> {
+    let vf = &with_opacity(vf, opacity_cgs);
     let v = &vf.volume;
     let h = v.voxel_size;
     let cm = cm_per_unit(&vf.length_unit);
@@ -73,11 +86,6 @@ pub fn write_fits(vf: &VolumeFile, path: &Path, opacity_cgs: f64) -> Result<Stri
                 "BUNIT",
                 Card::Text("g cm-3".into()),
                 "dust mass density",
-            ));
-            hdr.push(card(
-                "OPACITY",
-                Card::Real(opacity_cgs),
-                "cm2/g used for BUNIT",
             ));
             (
                 v.density.iter().map(|&d| (d as f64 * f) as f32).collect(),
@@ -154,6 +162,11 @@ pub fn write_fits(vf: &VolumeFile, path: &Path, opacity_cgs: f64) -> Result<Stri
         card("STARZ", Card::Real(vf.star_position.z), ""),
         card("PROGRAM", Card::Text(crate::version_string()), ""),
     ]);
+    hdr.extend(physical_cards(vf));
+    hdr.extend(provenance_cards(
+        vf,
+        &[format!("export fits: {what}, {note}")],
+    ));
     write_fits_hdus(
         path,
         &[HduSpec {
@@ -172,7 +185,7 @@ pub fn write_fits(vf: &VolumeFile, path: &Path, opacity_cgs: f64) -> Result<Stri
 /// What a RADMC-3D deck needs beyond the volume.
 #[derive(Debug, Clone)]
 pub struct RadmcOptions {
-    /// Dust opacity in cm²/g in the volume's (reference) band.
+    /// Dust opacity in cm²/g in the band the volume was fitted in (`fitted_band`).
     pub opacity: f64,
     /// dust_density.binp (RADMC-3D's binary format) instead of .inp.
     pub binary: bool,
@@ -180,14 +193,14 @@ pub struct RadmcOptions {
     pub dust: DustModel,
     /// Species name: dustkappa_<name>.inp.
     pub dust_name: String,
-    /// Star radius in solar radii (the image scales with R²).
-    pub star_radius_rsun: f64,
+    /// Star radius in solar radii (the image scales with R²); None: the blackbody
+    /// at Teff that has the fitted luminosity (needs distance, zero point and band).
+    pub star_radius_rsun: Option<f64>,
     /// Star temperature in kelvin (else the volume's star_teff).
     pub teff: Option<f64>,
 }
 
-const R_SUN_CM: f64 = 6.957e10;
-const M_SUN_G: f64 = 1.988_92e33;
+use crate::model::units::{M_SUN_G, R_SUN_CM};
 /// Dust temperature written so `radmc3d image` runs without `mctherm`: at 10 K the
 /// dust emits nothing at optical and near-infrared wavelengths.
 const COLD_DUST_K: f64 = 10.0;
@@ -245,9 +258,30 @@ pub fn write_radmc3d(vf: &VolumeFile, dir: &Path, o: &RadmcOptions) -> Result<St
     if !(teff.is_finite() && teff > 0.0) {
         bail!("--teff must be a positive number of kelvin");
     }
-    if !(o.star_radius_rsun.is_finite() && o.star_radius_rsun > 0.0) {
-        bail!("--star-radius must be a positive number of solar radii");
-    }
+    let band = fitted_band(vf, &o.dust);
+    let fitted = o.dust.band(&band)?.clone();
+    let mut vt = with_opacity(vf, o.opacity);
+    vt.star_teff = Some(teff);
+    let (radius, radius_note) = match (o.star_radius_rsun, vt.quantities().star_radius_rsun) {
+        (Some(r), _) => {
+            if !(r.is_finite() && r > 0.0) {
+                bail!("--star-radius must be a positive number of solar radii");
+            }
+            (r, format!("R = {r} R_sun (--star-radius)"))
+        }
+        (None, Some(r)) => (
+            r,
+            format!(
+                "R = {r:.4e} R_sun: a {teff} K blackbody with the fitted luminosity, so the image is in the data's absolute flux"
+            ),
+        ),
+        (None, None) => (
+            1.0,
+            "R = 1 R_sun: the volume lacks a distance, zero point or band, so the image is not \
+             in the data's absolute flux (it scales with R^2; give --star-radius)"
+                .to_string(),
+        ),
+    };
     if o.dust_name.is_empty() || o.dust_name.contains(char::is_whitespace) {
         bail!("dust species name '{}' must be one word", o.dust_name);
     }
@@ -302,7 +336,7 @@ pub fn write_radmc3d(vf: &VolumeFile, dir: &Path, o: &RadmcOptions) -> Result<St
         writeln!(
             f,
             "{:.9e} {:.9e} {:.9e} {:.9e} {:.9e}",
-            o.star_radius_rsun * R_SUN_CM,
+            radius * R_SUN_CM,
             M_SUN_G,
             s.x,
             s.y,
@@ -312,26 +346,32 @@ pub fn write_radmc3d(vf: &VolumeFile, dir: &Path, o: &RadmcOptions) -> Result<St
         // A negative first flux is the star's blackbody temperature.
         writeln!(f, "-{teff}")
     })?;
-    let reference = o.dust.band(&o.dust.reference_band)?.a_over_av;
     write_text(&dir.join(format!("dustkappa_{}.inp", o.dust_name)), |f| {
         writeln!(f, "# {} ({})", o.dust.name, o.dust.source)?;
         writeln!(
             f,
-            "# extinction {:e} cm^2/g in band {}, scaled by A_lambda/A_V; written by {}",
+            "# extinction {:e} cm^2/g in band {band}, scaled by A_lambda/A_{band}; in band {band} \
+             the fit's own albedo {} and g {} (what reproduces the data), elsewhere the table's; written by {}",
             o.opacity,
-            o.dust.reference_band,
+            vf.dust.albedo,
+            vf.dust.g(),
             crate::version_string()
         )?;
         writeln!(f, "3\n{}", bands.len())?;
         for b in &bands {
-            let ext = o.opacity * b.a_over_av / reference;
+            let ext = o.opacity * b.a_over_av / fitted.a_over_av;
+            let (albedo, g) = if b.name == fitted.name {
+                (vf.dust.albedo, vf.dust.g())
+            } else {
+                (b.albedo, b.g)
+            };
             writeln!(
                 f,
                 "{:.6e} {:.6e} {:.6e} {:.6}",
                 b.wavelength_um,
-                ext * (1.0 - b.albedo),
-                ext * b.albedo,
-                b.g
+                ext * (1.0 - albedo),
+                ext * albedo,
+                g
             )?;
         }
         Ok(())
@@ -346,15 +386,57 @@ pub fn write_radmc3d(vf: &VolumeFile, dir: &Path, o: &RadmcOptions) -> Result<St
         writeln!(f, "scattering_mode_max = 2")?;
         writeln!(f, "istar_sphere = 0")
     })?;
+    let command = radmc3d_command(vf, fitted.wavelength_um);
+    write_text(&dir.join("nebula3d_image.sh"), |f| {
+        writeln!(
+            f,
+            "#!/bin/sh\n# The front view of nebula3d's front.fits, pixel for pixel, in erg s-1 cm-2 Hz-1 sr-1;"
+        )?;
+        writeln!(f, "# {radius_note}.\ncd \"$(dirname \"$0\")\" && {command}")
+    })?;
     Ok(format!(
-        "RADMC-3D deck in cm ({} = {cm:e} cm), {} cells, star {teff} K, R = {} R_sun; \
-         render with: cd {} && radmc3d image lambda {} incl 0 nostar simplescat",
+        "RADMC-3D deck in cm ({} = {cm:e} cm), {} cells, star {teff} K, {radius_note}; \
+         render the front view with: cd {} && {command}",
         vf.length_unit,
         v.len(),
-        o.star_radius_rsun,
         dir.display(),
-        o.dust.band(&o.dust.reference_band)?.wavelength_um
     ))
+}
+
+/// The `radmc3d image` command that renders the front view of a deck: the fitted
+/// band's wavelength, seen from +z (`incl 0`), one pixel per voxel over the box
+/// (`npix`/`sizeau`, or `npixx`/`npixy`/`zoomau` for a box that is not square), without
+/// the star's own point (`nostar`), single scattering as nebula3d's model
+/// (`maxnrscat 1`: RADMC-3D's scattering Monte Carlo stopped at the first event;
+/// its deterministic modes are out of reach: `simplescat` needs spherical
+/// coordinates, and `lambdasinglescat` is read as `lambda` by RADMC-3D 2.0's parser).
+/// Drop `maxnrscat 1` for multiple scattering.
+pub fn radmc3d_command(vf: &VolumeFile, lambda_um: f64) -> String {
+    let v = &vf.volume;
+    // RADMC-3D reads `sizeau` and `zoomau` with its own 1.496e13 cm per au, not the
+    // IAU's 1.495978707e13: in its au the image falls on the voxels exactly.
+    const RADMC3D_AU_CM: f64 = 1.496e13;
+    let au = cm_per_unit(&vf.length_unit).unwrap_or(f64::NAN) / RADMC3D_AU_CM;
+    let (wx, wy) = (
+        v.nx as f64 * v.voxel_size * au,
+        v.ny as f64 * v.voxel_size * au,
+    );
+    let geometry = if v.nx == v.ny {
+        format!("npix {} sizeau {wx:.9e}", v.nx)
+    } else {
+        format!(
+            // truepix: RADMC-3D would otherwise round a pixel count down to keep
+            // pixels square (12 x px / px floors to 11).
+            "npixx {} npixy {} zoomau {:.9e} {:.9e} {:.9e} {:.9e} truepix",
+            v.nx,
+            v.ny,
+            -wx / 2.0,
+            wx / 2.0,
+            -wy / 2.0,
+            wy / 2.0
+        )
+    };
+    format!("radmc3d image lambda {lambda_um} incl 0 {geometry} nostar maxnrscat 1")
 }
 
 fn base64(bytes: &[u8]) -> String {
@@ -374,17 +456,76 @@ fn base64(bytes: &[u8]) -> String {
     out
 }
 
-/// VTK XML ImageData: cell data "density" (Float32, x fastest), points at the voxel
-/// corners, origin at the box corner so the box is centred on 0, spacing = voxel size.
-pub fn write_vtk(vf: &VolumeFile, path: &Path) -> Result<()> {
+/// VTK XML ImageData: points at the voxel corners, origin at the box corner so the box
+/// is centred on 0, spacing = voxel size in the volume's length unit. Cell data
+/// `density` (Float32, x fastest) in g cm^-3 (for `opacity_cgs`) where the length unit
+/// is physical, else the volume's own density; field data the units, the star
+/// (position, luminosity in the volume's units and in L_sun where known, Teff),
+/// the distance, the dust and the provenance.
+pub fn write_vtk(vf: &VolumeFile, path: &Path, opacity_cgs: f64) -> Result<String> {
+    let vf = &with_opacity(vf, opacity_cgs);
     let v = &vf.volume;
     let h = v.voxel_size;
     let ext = v.extent();
+    let (scale, unit) = match cm_per_unit(&vf.length_unit) {
+        Some(cm) => (grams_per_cm3(vf, opacity_cgs, cm)?, "g cm-3".to_string()),
+        None => (
+            1.0,
+            format!(
+                "density (kappa * density = extinction per {})",
+                vf.length_unit
+            ),
+        ),
+    };
     let mut raw = Vec::with_capacity(8 + 4 * v.len());
     raw.extend_from_slice(&((4 * v.len()) as u64).to_le_bytes());
     for d in &v.density {
-        raw.extend_from_slice(&d.to_le_bytes());
+        raw.extend_from_slice(&((*d as f64 * scale) as f32).to_le_bytes());
     }
+    let q = vf.quantities();
+    let s = vf.star_position;
+    let mut numbers: Vec<(&str, Vec<f64>)> = vec![
+        ("voxel_size", vec![h]),
+        ("star_position", vec![s.x, s.y, s.z]),
+        ("star_luminosity", vec![vf.star_luminosity]),
+        ("kappa", vec![vf.dust.kappa]),
+        ("albedo", vec![vf.dust.albedo]),
+        ("g", vec![vf.dust.g()]),
+    ];
+    for (name, value) in [
+        ("star_teff", vf.star_teff),
+        ("distance", vf.calibration.distance_pc),
+        ("star_luminosity_lsun", q.star_band_lsun),
+        ("star_radius_rsun", q.star_radius_rsun),
+        (
+            "opacity",
+            (cm_per_unit(&vf.length_unit).is_some()).then_some(opacity_cgs),
+        ),
+        ("dust_mass", q.dust_mass_msun),
+    ] {
+        if let Some(x) = value {
+            numbers.push((name, vec![x]));
+        }
+    }
+    let units = format!(
+        "density: {unit}; voxel_size, star_position: {l}; star_luminosity: {} {l}2; \
+         kappa: {l}-1 per unit of density; star_teff: K; distance: pc; \
+         star_luminosity_lsun: solLum in band {}; star_radius_rsun: solRad; opacity: cm2 g-1; \
+         dust_mass: solMass",
+        vf.image_unit,
+        vf.calibration.band.as_deref().unwrap_or("?"),
+        l = vf.length_unit
+    );
+    let p = &vf.provenance;
+    let strings = [
+        ("length_unit", vf.length_unit.clone()),
+        ("units", units),
+        ("program_version", crate::version_string()),
+        ("input_file", p.input_file.clone()),
+        ("input_checksum", p.input_checksum.clone()),
+        ("object", p.object.clone()),
+        ("relative_quantities", q.relative.join("; ")),
+    ];
     atomic::write_with(path, |tmp| {
         let mut f = std::io::BufWriter::new(std::fs::File::create(tmp)?);
         writeln!(f, r#"<?xml version="1.0"?>"#)?;
@@ -394,6 +535,27 @@ pub fn write_vtk(vf: &VolumeFile, path: &Path) -> Result<()> {
             r#"  <ImageData WholeExtent="0 {} 0 {} 0 {}" Origin="{:e} {:e} {:e}" Spacing="{h:e} {h:e} {h:e}">"#,
             v.nx, v.ny, v.nz, -ext.x / 2.0, -ext.y / 2.0, -ext.z / 2.0
         )?;
+        writeln!(f, "    <FieldData>")?;
+        for (name, values) in &numbers {
+            let text: Vec<String> = values.iter().map(|x| format!("{x:e}")).collect();
+            writeln!(
+                f,
+                r#"      <DataArray type="Float64" Name="{name}" NumberOfTuples="1" NumberOfComponents="{}" format="ascii">{}</DataArray>"#,
+                values.len(),
+                text.join(" ")
+            )?;
+        }
+        // VTK's ASCII string arrays: each string's bytes as numbers, ended by a 0.
+        for (name, text) in &strings {
+            let mut codes: Vec<String> = text.bytes().map(|b| b.to_string()).collect();
+            codes.push("0".into());
+            writeln!(
+                f,
+                r#"      <DataArray type="String" Name="{name}" NumberOfTuples="1" format="ascii">{}</DataArray>"#,
+                codes.join(" ")
+            )?;
+        }
+        writeln!(f, "    </FieldData>")?;
         writeln!(f, r#"    <Piece Extent="0 {} 0 {} 0 {}">"#, v.nx, v.ny, v.nz)?;
         writeln!(f, r#"      <CellData Scalars="density">"#)?;
         writeln!(f, r#"        <DataArray type="Float32" Name="density" format="binary">"#)?;
@@ -406,7 +568,11 @@ pub fn write_vtk(vf: &VolumeFile, path: &Path) -> Result<()> {
         f.flush()?;
         Ok(())
     })
-    .with_context(|| format!("{}: cannot write VTK file", path.display()))
+    .with_context(|| format!("{}: cannot write VTK file", path.display()))?;
+    Ok(format!(
+        "VTK ImageData, spacing {h:e} {}, cell data 'density' in {unit}; units and the star in field data",
+        vf.length_unit
+    ))
 }
 
 #[cfg(test)]

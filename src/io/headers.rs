@@ -93,6 +93,135 @@ pub fn image_header(
     if camera.view == ViewSpec::Front && camera.pixel_grid == 1.0 {
         h.extend(wcs_cards(&vf.provenance.wcs));
     }
+    h.extend(physical_cards(vf));
+    h.extend(provenance_cards(
+        vf,
+        &[format!(
+            "rendered {} view of {} on {backend}",
+            camera.view,
+            volume_path.display()
+        )],
+    ));
+    h
+}
+
+/// The time now, ISO 8601 UTC to the second (the FITS DATE format).
+pub fn utc_now() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs() as i64);
+    utc_iso(secs)
+}
+
+/// Seconds since 1970 as "YYYY-MM-DDThh:mm:ss" (Hinnant's civil-from-days).
+pub fn utc_iso(secs: i64) -> String {
+    let (days, rem) = (secs.div_euclid(86400), secs.rem_euclid(86400));
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!(
+        "{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}",
+        rem / 3600,
+        rem / 60 % 60,
+        rem % 60
+    )
+}
+
+/// The provenance every FITS output carries: DATE (when written), ORIGIN, OBJECT
+/// (when known), and HISTORY lines: the program's version, the input and its checksum,
+/// the volume's date, and `settings` (the command's own, e.g. the fit's settings).
+pub fn provenance_cards(vf: &VolumeFile, settings: &[String]) -> Header {
+    let p = &vf.provenance;
+    let mut h = vec![
+        card(
+            "DATE",
+            Card::Text(utc_now()),
+            "UTC date this file was written",
+        ),
+        card(
+            "ORIGIN",
+            Card::Text("nebula3d".into()),
+            "software that wrote this file",
+        ),
+    ];
+    if !p.object.is_empty() {
+        h.push(card("OBJECT", Card::Text(p.object.clone()), "target"));
+    }
+    let mut history = vec![format!("written by {}", crate::version_string())];
+    if !p.input_file.is_empty() {
+        history.push(format!("input {} ({})", p.input_file, p.input_checksum));
+    }
+    if !p.date.is_empty() {
+        history.push(format!(
+            "volume by {} on {}",
+            if p.program_version.is_empty() {
+                "an unknown program"
+            } else {
+                &p.program_version
+            },
+            p.date
+        ));
+    }
+    history.extend(settings.iter().cloned());
+    h.extend(
+        history
+            .into_iter()
+            .map(|t| card("HISTORY", Card::Text(t), "")),
+    );
+    h
+}
+
+/// Cards of the volume's physical units, where its calibration gives them: distance,
+/// voxel size in pc and au, the star in L_sun, the image unit in cgs, the dust's
+/// conversion to g cm^-3 and its mass; `RELATIVE` comments name what stays relative.
+pub fn physical_cards(vf: &VolumeFile) -> Header {
+    let q = vf.quantities();
+    let c = &vf.calibration;
+    let mut h = Header::new();
+    let mut real = |k: &str, v: Option<f64>, note: &str| {
+        if let Some(v) = v {
+            h.push(card(k, Card::Real(v), note));
+        }
+    };
+    real("DISTANCE", c.distance_pc, "pc");
+    real("VOXPC", q.voxel_pc, "voxel edge, pc");
+    real("VOXAU", q.voxel_au, "voxel edge, AU");
+    real(
+        "ZEROPT",
+        c.zero_point,
+        "mag of one image unit per frame pixel",
+    );
+    real(
+        "LSUNBAND",
+        q.star_band_lsun,
+        "star luminosity in the band, solLum",
+    );
+    real("LSUNBOL", q.star_bol_lsun, "blackbody at TEFF, solLum");
+    real("RSTAR", q.star_radius_rsun, "blackbody radius, solRad");
+    real(
+        "INTCGS",
+        q.intensity_cgs,
+        "erg s-1 cm-2 Hz-1 sr-1 per BUNIT",
+    );
+    real(
+        "OPACITY",
+        (c.opacity_cm2_per_g > 0.0).then_some(c.opacity_cm2_per_g),
+        "cm2 g-1",
+    );
+    real("RHOCGS", q.density_g_cm3, "g cm-3 per unit of density");
+    real("DUSTMASS", q.dust_mass_msun, "dust mass, solMass");
+    if let Some(b) = &c.band {
+        h.push(card("BAND", Card::Text(b.clone()), "photometric band"));
+    }
+    for r in &q.relative {
+        h.push(card("HISTORY", Card::Text(format!("relative: {r}")), ""));
+    }
     h
 }
 
@@ -326,6 +455,13 @@ impl UnitParser<'_> {
 #[cfg(test)]
 mod tests {
     use super::fits_unit;
+
+    #[test]
+    fn dates_are_iso_utc() {
+        assert_eq!(super::utc_iso(0), "1970-01-01T00:00:00");
+        assert_eq!(super::utc_iso(951_782_400), "2000-02-29T00:00:00");
+        assert_eq!(super::utc_iso(1_798_761_599), "2026-12-31T23:59:59");
+    }
 
     #[test]
     fn units_follow_the_fits_standard() {

@@ -60,6 +60,7 @@ fn write_cards(f: &mut FitsFile, hdu: &fitsio::hdu::FitsHdu, header: &Header) ->
                 None if v.trim().is_empty() => {}
                 None => write_comment(f, &format!("{key} omitted: '{v}' is not a FITS unit"))?,
             },
+            Card::Text(v) if key == "HISTORY" => write_history(f, v)?,
             Card::Text(v) if v.len() > 68 => write_long_string(f, key, v, c)?,
             Card::Text(v) => hdu.write_key(f, key, (v.as_str(), c))?,
         }
@@ -96,6 +97,17 @@ fn write_comment(f: &mut FitsFile, text: &str) -> Result<()> {
     unsafe { fitsio_sys::ffpcom(f.as_raw(), t.as_ptr(), &mut status) };
     if status != 0 {
         bail!("cannot write COMMENT (cfitsio status {status})");
+    }
+    Ok(())
+}
+
+/// HISTORY cards; cfitsio continues a long text over as many as it needs.
+fn write_history(f: &mut FitsFile, text: &str) -> Result<()> {
+    let t = cstring(text)?;
+    let mut status = 0;
+    unsafe { fitsio_sys::ffphis(f.as_raw(), t.as_ptr(), &mut status) };
+    if status != 0 {
+        bail!("cannot write HISTORY (cfitsio status {status})");
     }
     Ok(())
 }

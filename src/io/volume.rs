@@ -6,6 +6,7 @@
 use crate::io::atomic;
 use crate::model::dust::Dust;
 use crate::model::scene::Star;
+use crate::model::units::{Calibration, FitUnits, Quantities, quantities};
 use crate::model::volume::{Volume, check_luminosity};
 use anyhow::{Context, Result, anyhow, bail};
 use glam::DVec3;
@@ -30,6 +31,16 @@ pub struct Provenance {
     pub optimizer_settings: String,
     /// Final weighted error of the fit (NaN when the volume was not fitted).
     pub final_error: f64,
+    /// When the file was made, ISO 8601 UTC (empty: now, at write).
+    pub date: String,
+    /// The input as given on the command line (`input_file` is absolute).
+    pub input_as_given: String,
+    /// The frame's OBJECT, else the --target, else empty.
+    pub object: String,
+    /// The star on the sky (degrees) in `star_sky_frame` ("ICRS", "galactic", ...),
+    /// from the frame's WCS.
+    pub star_sky: Option<[f64; 2]>,
+    pub star_sky_frame: String,
 }
 
 /// Band-dependent dust stored under `/bands/<name>`.
@@ -56,6 +67,12 @@ pub struct VolumeFile {
     pub star_teff: Option<f64>,
     pub provenance: Provenance,
     pub bands: Vec<BandDust>,
+    /// What relates the volume's units to physical ones (distance, zero point, band,
+    /// opacity); see `model::units`.
+    pub calibration: Calibration,
+    /// Side of one pixel of the input frame in length units (the `a` of L = 4 pi a^2 C);
+    /// None when unknown (volumes not fitted to a frame).
+    pub frame_pixel: Option<f64>,
 }
 
 fn vlu(s: &str) -> Result<VarLenUnicode> {
@@ -180,6 +197,8 @@ impl VolumeFile {
         write_str(root, "wcs", &p.wcs)?;
         write_str(root, "optimizer_settings", &p.optimizer_settings)?;
         write_f64(root, "final_error", p.final_error)?;
+        self.write_provenance(root)?;
+        self.write_physical(root)?;
         if !self.bands.is_empty() {
             let group = file.create_group("bands")?;
             for band in &self.bands {
@@ -260,6 +279,7 @@ impl VolumeFile {
             wcs: read_opt_str(root, "wcs"),
             optimizer_settings: read_opt_str(root, "optimizer_settings"),
             final_error: read_f64(root, "final_error").unwrap_or(f64::NAN),
+            ..Default::default()
         };
         let mut bands = Vec::new();
         if let Ok(group) = file.group("bands") {
@@ -281,7 +301,182 @@ impl VolumeFile {
                 .filter(|t| t.is_finite() && *t > 0.0),
             provenance,
             bands,
-        })
+            calibration: Calibration::default(),
+            frame_pixel: None,
+        }
+        .with_physical(root))
+    }
+}
+
+/// Unit of every root attribute that has one, as FITS-style unit strings (the
+/// `units` attribute holds this map as JSON; "" where a quantity is relative).
+fn attribute_units(vf: &VolumeFile) -> serde_json::Value {
+    let l = vf.length_unit.as_str();
+    let phys = crate::model::units::cm_per_unit(l).is_some();
+    let lum = format!("{} {l}2", vf.image_unit);
+    let mut m = serde_json::json!({
+        "voxel_size": l,
+        "star_position": l,
+        "star_luminosity": lum,
+        "kappa": format!("{l}-1 per unit of /density"),
+        "star_teff": "K",
+        "frame_pixel": l,
+        "distance": "pc",
+        "star_sky": "deg",
+        "star_radec": "deg",
+        "zero_point": "mag",
+        "opacity": "cm2 g-1",
+        "voxel_size_pc": "pc",
+        "voxel_size_au": "AU",
+        "star_luminosity_lsun": "solLum (in the band)",
+        "star_luminosity_bol_lsun": "solLum",
+        "star_radius_rsun": "solRad",
+        "star_abs_mag": "mag",
+        "intensity_cgs": "erg s-1 cm-2 Hz-1 sr-1 per image_unit",
+        "density_to_g_cm3": "g cm-3 per unit of /density",
+        "max_column_density": "g cm-2",
+        "dust_mass": "solMass",
+        "final_error": "chi2 (weighted squared image_unit)",
+    });
+    if !phys {
+        m["density_to_g_cm3"] = "".into();
+    }
+    m
+}
+
+impl VolumeFile {
+    /// The volume's physical quantities as far as its calibration goes.
+    pub fn quantities(&self) -> Quantities {
+        let v = &self.volume;
+        let (nx, ny) = (v.nx, v.ny);
+        let mut cols = vec![0.0f64; nx * ny];
+        let mut sum = 0.0f64;
+        for (i, d) in v.density.iter().enumerate() {
+            cols[i % (nx * ny)] += *d as f64;
+            sum += *d as f64;
+        }
+        // The star's blackbody at the band's wavelength in the dust table, as the
+        // RADMC-3D export writes it.
+        let lam = self.calibration.band.as_deref().and_then(|b| {
+            let b = crate::model::units::phot_band(b)?;
+            crate::model::catalog::DustModel::default_model()
+                .band(b.name)
+                .ok()
+                .map(|e| e.wavelength_um)
+        });
+        quantities(
+            &FitUnits {
+                length_unit: &self.length_unit,
+                voxel_size: v.voxel_size,
+                frame_pixel: self.frame_pixel.unwrap_or(v.voxel_size),
+                kappa: self.dust.kappa,
+                star_luminosity: self.star_luminosity,
+                teff: self.star_teff,
+                wavelength_um: lam,
+                density_sum: sum,
+                max_column_sum: cols.iter().copied().fold(0.0, f64::max),
+            },
+            &self.calibration,
+        )
+    }
+
+    /// Date, absolute input, object and the star on the sky (see `Provenance`).
+    fn write_provenance(&self, root: &hdf5::Location) -> Result<()> {
+        let p = &self.provenance;
+        let date = if p.date.is_empty() {
+            crate::io::headers::utc_now()
+        } else {
+            p.date.clone()
+        };
+        write_str(root, "date", &date)?;
+        write_str(root, "input_as_given", &p.input_as_given)?;
+        write_str(root, "object", &p.object)?;
+        if let Some(sky) = p.star_sky {
+            root.new_attr_builder().with_data(&sky).create("star_sky")?;
+            write_str(root, "star_sky_frame", &p.star_sky_frame)?;
+            if p.star_sky_frame == "ICRS" {
+                root.new_attr_builder()
+                    .with_data(&sky)
+                    .create("star_radec")?;
+            }
+        }
+        write_str(root, "units", &attribute_units(self).to_string())
+    }
+
+    /// The calibration and what it makes of the volume (`quantities`), each with its
+    /// unit in `units`; `relative_quantities` says what stays relative and why.
+    fn write_physical(&self, root: &hdf5::Location) -> Result<()> {
+        let c = &self.calibration;
+        if let Some(a) = self.frame_pixel {
+            write_f64(root, "frame_pixel", a)?;
+        }
+        if let Some(d) = c.distance_pc {
+            write_f64(root, "distance", d)?;
+        }
+        if let Some(z) = c.zero_point {
+            write_f64(root, "zero_point", z)?;
+            write_str(root, "zero_point_source", &c.zero_point_source)?;
+        }
+        if let Some(b) = &c.band {
+            write_str(root, "band", b)?;
+            write_str(root, "band_source", &c.band_source)?;
+        }
+        if c.luminosity_guess {
+            write_f64(root, "luminosity_guess", 1.0)?;
+        }
+        if c.opacity_cm2_per_g > 0.0 {
+            write_f64(root, "opacity", c.opacity_cm2_per_g)?;
+            write_str(root, "opacity_source", &c.opacity_source)?;
+        }
+        let q = self.quantities();
+        for (name, v) in [
+            ("voxel_size_pc", q.voxel_pc),
+            ("voxel_size_au", q.voxel_au),
+            ("star_luminosity_lsun", q.star_band_lsun),
+            ("star_luminosity_bol_lsun", q.star_bol_lsun),
+            ("star_radius_rsun", q.star_radius_rsun),
+            ("star_abs_mag", q.star_abs_mag),
+            ("intensity_cgs", q.intensity_cgs),
+            ("density_to_g_cm3", q.density_g_cm3),
+            ("max_column_density", q.max_column_g_cm2),
+            ("dust_mass", q.dust_mass_msun),
+        ] {
+            if let Some(v) = v {
+                write_f64(root, name, v)?;
+            }
+        }
+        write_str(root, "relative_quantities", &q.relative.join("; "))
+    }
+
+    /// Reads what `write_provenance` and `write_physical` wrote (all optional: older
+    /// files have none of it).
+    fn with_physical(mut self, root: &hdf5::Location) -> Self {
+        let p = &mut self.provenance;
+        p.date = read_opt_str(root, "date");
+        p.input_as_given = read_opt_str(root, "input_as_given");
+        p.object = read_opt_str(root, "object");
+        p.star_sky = root
+            .attr("star_sky")
+            .and_then(|a| a.read_raw::<f64>())
+            .ok()
+            .filter(|v| v.len() == 2 && v.iter().all(|x| x.is_finite()))
+            .map(|v| [v[0], v[1]]);
+        p.star_sky_frame = read_opt_str(root, "star_sky_frame");
+        let num = |name: &str| read_f64(root, name).ok().filter(|v| v.is_finite());
+        self.frame_pixel = num("frame_pixel").filter(|a| *a > 0.0);
+        let zp = num("zero_point");
+        let band = read_str(root, "band").ok().filter(|b| !b.is_empty());
+        self.calibration = Calibration {
+            distance_pc: num("distance").filter(|d| *d > 0.0),
+            zero_point: zp,
+            zero_point_source: read_opt_str(root, "zero_point_source"),
+            band,
+            band_source: read_opt_str(root, "band_source"),
+            opacity_cm2_per_g: num("opacity").filter(|k| *k > 0.0).unwrap_or(0.0),
+            opacity_source: read_opt_str(root, "opacity_source"),
+            luminosity_guess: read_f64(root, "luminosity_guess").is_ok_and(|v| v != 0.0),
+        };
+        self
     }
 }
 
@@ -305,6 +500,7 @@ impl VolumeFile {
         out.dust = scale(&self.dust)?;
         out.star_position = self.star_position * s;
         out.star_luminosity = self.star_luminosity * s * s;
+        out.frame_pixel = self.frame_pixel.map(|a| a * s);
         check_luminosity(out.star_luminosity)?;
         for b in &mut out.bands {
             b.dust = scale(&b.dust)?;

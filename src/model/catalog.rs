@@ -11,6 +11,9 @@ pub const NEBULAE_TOML: &str = include_str!("../../catalogs/nebulae.toml");
 /// The default dust model, embedded likewise.
 pub const DEFAULT_DUST_TOML: &str = include_str!("../../catalogs/dust/mw_rv31_d03.toml");
 
+/// Opacity for a dust model that gives none, cm^2/g (the bundled model's).
+pub const DEFAULT_OPACITY: f64 = 2.1e4;
+
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 pub struct BandEntry {
     pub name: String,
@@ -25,6 +28,10 @@ pub struct DustModel {
     pub name: String,
     pub source: String,
     pub reference_band: String,
+    /// Extinction per gram of dust in the reference band, cm^2/g: what turns a fit's
+    /// optical depths into g cm^-3 and M_sun (`model::units`).
+    #[serde(default)]
+    pub opacity_cm2_per_g: Option<f64>,
     #[serde(rename = "band")]
     pub bands: Vec<BandEntry>,
 }
@@ -47,7 +54,43 @@ impl DustModel {
         }
         m.band(&m.reference_band)
             .with_context(|| format!("{origin}: reference band"))?;
+        if let Some(k) = m.opacity_cm2_per_g
+            && !(k.is_finite() && k > 0.0)
+        {
+            bail!("{origin}: opacity_cm2_per_g must be a positive number of cm^2/g (got {k})");
+        }
         Ok(m)
+    }
+
+    /// The opacity (cm^2/g) in `band` (scaled by A_band / A_ref; the reference band
+    /// when the table lacks it), and its source.
+    pub fn opacity_in(&self, band: Option<&str>) -> (f64, String) {
+        let (k, source) = self.opacity();
+        let r = self.band(&self.reference_band).map_or(1.0, |b| b.a_over_av);
+        match band.and_then(|b| self.band(b).ok()) {
+            Some(b) if b.name != self.reference_band => (
+                k * b.a_over_av / r,
+                format!(
+                    "{source}, scaled to {} by A_{}/A_{}",
+                    b.name, b.name, self.reference_band
+                ),
+            ),
+            _ => (k, source),
+        }
+    }
+
+    /// The opacity (cm^2/g, reference band) to convert with, and its source.
+    pub fn opacity(&self) -> (f64, String) {
+        match self.opacity_cm2_per_g {
+            Some(k) => (k, format!("{} ({})", self.name, self.reference_band)),
+            None => (
+                DEFAULT_OPACITY,
+                format!(
+                    "nebula3d's default, the dust model '{}' gives none",
+                    self.name
+                ),
+            ),
+        }
     }
 
     pub fn load(path: &Path) -> Result<Self> {

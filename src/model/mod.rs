@@ -8,6 +8,7 @@ pub mod memory;
 pub mod nebulae;
 pub mod scene;
 pub mod synth;
+pub mod units;
 pub mod volume;
 
 /// `FromStr` and `Display` for an enum of keywords, from one table, so that parsing,

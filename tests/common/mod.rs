@@ -76,6 +76,8 @@ pub fn volume_file(
             ..Default::default()
         },
         bands: vec![],
+        calibration: Default::default(),
+        frame_pixel: None,
     }
 }
 
