@@ -144,3 +144,107 @@ fn prepare_writes_units_and_checksums_on_every_hdu() {
         assert_eq!((status, dataok, hduok), (0, 1, 1), "HDU {k}");
     }
 }
+
+/// A front view at another size than the volume's grid, and a band cube, carry the
+/// crop's sky WCS resampled: the box centre is the same sky position, the pixel
+/// scale changes by the size; HISTORY has a long text whole over several cards.
+#[test]
+fn renders_at_any_size_keep_the_sky_wcs_and_history() {
+    let dir = tempfile::tempdir().unwrap();
+    let n = 8;
+    let c = (n as f64 + 1.0) / 2.0;
+    let wcs = [
+        "WCSAXES =                    2".to_string(),
+        "CTYPE1  =           'RA---TAN'".into(),
+        "CTYPE2  =           'DEC--TAN'".into(),
+        format!("CRPIX1  = {c:>20E}"),
+        format!("CRPIX2  = {c:>20E}"),
+        "CRVAL1  =            3.154E2".into(),
+        "CRVAL2  =            6.816E1".into(),
+        "CD1_1   =              -1.0E-3".into(),
+        "CD2_2   =               1.0E-3".into(),
+    ]
+    .join("\n");
+    let mut vf = nebula3d::io::volume::VolumeFile {
+        volume: nebula3d::model::volume::Volume::from_density(
+            n,
+            n,
+            n,
+            1.0 / n as f64,
+            vec![0.5; n * n * n],
+        )
+        .unwrap(),
+        length_unit: "cube".into(),
+        dust: nebula3d::model::dust::Dust::default(),
+        star_position: glam::DVec3::ZERO,
+        star_luminosity: 1.0,
+        image_unit: "adu".into(),
+        star_teff: Some(10000.0),
+        provenance: Default::default(),
+        bands: vec![],
+        calibration: Default::default(),
+        frame_pixel: None,
+    };
+    vf.provenance.wcs = wcs;
+    vf.provenance.input_file = format!("/data/{}/frame.fits", "long-folder-name".repeat(6));
+    let v = dir.path().join("v.h5");
+    vf.write(&v).unwrap();
+    let run = |args: &[&str]| {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_nebula3d"))
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    let vs = v.to_str().unwrap();
+    let big = dir.path().join("big.fits");
+    let cube = dir.path().join("cube.fits");
+    run(&[
+        "render",
+        vs,
+        "--size",
+        "32",
+        "--backend",
+        "cpu",
+        "--out",
+        big.to_str().unwrap(),
+        "-q",
+    ]);
+    run(&[
+        "render",
+        vs,
+        "--bands",
+        "B,V,R",
+        "--size",
+        "16",
+        "--backend",
+        "cpu",
+        "--out",
+        cube.to_str().unwrap(),
+        "-q",
+    ]);
+    for (path, size) in [(&big, 32.0), (&cube, 16.0)] {
+        let mut f = FitsFile::open(path).unwrap();
+        let hdu = f.primary_hdu().unwrap();
+        let crpix1: f64 = hdu.read_key(&mut f, "CRPIX1").unwrap();
+        let cd11: f64 = hdu.read_key(&mut f, "CD1_1").unwrap();
+        // The box centre (pixel (size + 1) / 2) is CRVAL; pixels size/n times smaller.
+        assert!((crpix1 - (size + 1.0) / 2.0).abs() < 1e-9, "{crpix1}");
+        assert!((cd11 + 1e-3 * n as f64 / size).abs() < 1e-12, "{cd11}");
+        assert_eq!(
+            hdu.read_key::<String>(&mut f, "ORIGIN").unwrap(),
+            "nebula3d"
+        );
+        let recs = records(&mut f);
+        let history: String = recs
+            .iter()
+            .filter(|r| r.starts_with("HISTORY"))
+            .map(|r| r[8..].trim_end().to_string())
+            .collect();
+        assert!(
+            history.contains(&"long-folder-name".repeat(6)),
+            "{}: {history}",
+            path.display()
+        );
+    }
+}

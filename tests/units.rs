@@ -310,6 +310,28 @@ fn every_output_says_where_it_came_from() {
     assert_eq!(attr_str(&f, "star_sky_frame"), "ICRS");
     assert_eq!(attr_f64(&f, "distance"), DISTANCE_PC);
     drop(f);
+    // The checkpoint's densities are shaped and labelled like the volume's, and one
+    // stored flat (before) still reads the same.
+    let ckpt = out.join("checkpoint.h5");
+    let before = nebula3d::fit::Checkpoint::read(&ckpt).unwrap();
+    {
+        let c = hdf5::File::open(&ckpt).unwrap();
+        let ds = c.dataset("density").unwrap();
+        assert_eq!(ds.shape(), vec![N, N, N]);
+        let axes = ds.attr("axis_order").unwrap();
+        let axes: hdf5::types::VarLenUnicode = axes.read_scalar().unwrap();
+        assert_eq!(axes.as_str(), "z,y,x");
+    }
+    {
+        let c = hdf5::File::open_rw(&ckpt).unwrap();
+        c.unlink("density").unwrap();
+        c.new_dataset_builder()
+            .with_data(&before.density)
+            .create("density")
+            .unwrap();
+    }
+    let flat = nebula3d::fit::Checkpoint::read(&ckpt).unwrap();
+    assert_eq!(flat.density, before.density);
     let vol = out.join("volume.h5");
     let fits_out = dir.path().join("cube.fits");
     nebula3d_ok(&[

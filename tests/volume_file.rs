@@ -259,3 +259,64 @@ fn fixed_length_string_attributes_are_read() {
     assert_eq!(back.image_unit, "adu");
     assert_eq!(back.volume, vf.volume);
 }
+
+/// Provenance and physical units as outside tools see them: every numeric root
+/// attribute that has a unit names it in `units` (JSON), the derived quantities are
+/// there with the calibration, and an uncalibrated file says what is relative.
+#[test]
+fn every_attribute_with_a_unit_names_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("v.h5");
+    sample().write(&path).unwrap();
+    let f = hdf5::File::open(&path).unwrap();
+    let s = |k: &str| {
+        f.attr(k)
+            .unwrap()
+            .read_scalar::<hdf5::types::VarLenUnicode>()
+            .unwrap()
+            .as_str()
+            .to_string()
+    };
+    let units: serde_json::Value = serde_json::from_str(&s("units")).unwrap();
+    let dimensionless = ["albedo", "g", "shape_xyz", "luminosity_guess"];
+    for name in f.attr_names().unwrap() {
+        let a = f.attr(&name).unwrap();
+        let numeric = a.read_raw::<f64>().is_ok();
+        if numeric && !dimensionless.contains(&name.as_str()) {
+            assert!(
+                units[&name].as_str().is_some_and(|u| !u.is_empty()),
+                "{name} has no unit: {units}"
+            );
+        }
+    }
+    assert_eq!(units["voxel_size"], "pc");
+    assert_eq!(units["star_luminosity"], "MJy/sr pc2");
+    for k in [
+        "voxel_size_pc",
+        "star_luminosity_lsun",
+        "dust_mass",
+        "density_to_g_cm3",
+    ] {
+        assert!(f.attr(k).is_ok(), "{k}");
+    }
+    assert_eq!(s("date"), "2026-01-02T03:04:05");
+    assert_eq!(s("object"), "NGC 7023");
+    let radec = f.attr("star_radec").unwrap().read_raw::<f64>().unwrap();
+    assert_eq!(radec, vec![315.40383, 68.16328]);
+    drop(f);
+    let mut bare = sample();
+    bare.calibration = Default::default();
+    bare.length_unit = "cube".into();
+    bare.write(&path).unwrap();
+    let f = hdf5::File::open(&path).unwrap();
+    let rel = f
+        .attr("relative_quantities")
+        .unwrap()
+        .read_scalar::<hdf5::types::VarLenUnicode>()
+        .unwrap();
+    assert!(
+        rel.as_str().contains("not L_sun") && rel.as_str().contains("not g cm^-3"),
+        "{rel}"
+    );
+    assert!(f.attr("dust_mass").is_err());
+}

@@ -85,9 +85,7 @@ impl Checkpoint {
     pub fn write(&self, path: &Path) -> Result<()> {
         atomic::write_with(path, |tmp| {
             let f = hdf5::File::create(tmp)?;
-            f.new_dataset_builder()
-                .with_data(&self.density)
-                .create("density")?;
+            self.write_density(&f)?;
             let root: &hdf5::Location = &f;
             attr_str(root, "settings", &serde_json::to_string(&self.settings)?)?;
             attr_str(root, "input_checksum", &self.input_checksum)?;
@@ -123,6 +121,30 @@ impl Checkpoint {
             Ok(())
         })
         .with_context(|| format!("{}: cannot write checkpoint", path.display()))
+    }
+
+    /// `/density` shaped and labelled like the volume file's: (nz, ny, nx) of the
+    /// checkpoint's level, `axis_order` and `units` on the dataset. (Checkpoints from
+    /// before stored it flat; `read` takes both, by its number of values.)
+    fn write_density(&self, f: &hdf5::File) -> Result<()> {
+        let n = self
+            .settings
+            .levels
+            .get(self.level)
+            .copied()
+            .context("the checkpoint's level is not one of the run's")?;
+        let arr = ndarray::Array3::from_shape_vec((n, n, n), self.density.clone())
+            .context("the densities do not fill the level's cube")?;
+        let ds = f.new_dataset_builder().with_data(&arr).create("density")?;
+        attr_str(&ds, "axis_order", crate::io::volume::AXIS_ORDER)?;
+        attr_str(
+            &ds,
+            "units",
+            &format!(
+                "density (kappa * density = extinction per {})",
+                self.settings.length_unit
+            ),
+        )
     }
 
     pub fn read(path: &Path) -> Result<Self> {
@@ -183,6 +205,14 @@ impl Checkpoint {
                 bail!(
                     "'density' holds {} values; level {} ({n}³) needs {voxels}",
                     ds.size(),
+                    level + 1
+                );
+            }
+            // Shaped (nz, ny, nx) since format 2's labelled density; flat before.
+            let shape = ds.shape();
+            if shape.len() != 1 && shape != [n, n, n] {
+                bail!(
+                    "'density' has shape {shape:?}; level {} needs ({n}, {n}, {n}) or {voxels} values",
                     level + 1
                 );
             }

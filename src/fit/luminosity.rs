@@ -206,9 +206,7 @@ pub fn stamp(vf: &mut crate::io::volume::VolumeFile, s: &Settings, p: &Prepared)
     {
         pr.input_file = a.display().to_string();
     }
-    pr.object = crate::ingest::header_value(&p.frame.cards, "OBJECT")
-        .map(|o| o.trim().trim_matches('\'').trim().to_string())
-        .filter(|o| !o.is_empty())
+    pr.object = crate::io::headers::object_of(&p.frame.cards)
         .or_else(|| s.target_name.clone())
         .unwrap_or_default();
     if let Ok(Some(w)) = crate::ingest::wcs::Wcs::from_cards(&p.frame.cards) {

@@ -164,7 +164,7 @@ pub fn write_fits(vf: &VolumeFile, path: &Path, opacity_cgs: f64) -> Result<Stri
     ]);
     hdr.extend(physical_cards(vf));
     hdr.extend(provenance_cards(
-        vf,
+        &vf.provenance,
         &[format!("export fits: {what}, {note}")],
     ));
     write_fits_hdus(

@@ -89,13 +89,21 @@ pub fn image_header(
             "volume file",
         ),
     ];
-    // The crop's WCS applies to the front view at the volume's own pixel grid.
-    if camera.view == ViewSpec::Front && camera.pixel_grid == 1.0 {
-        h.extend(wcs_cards(&vf.provenance.wcs));
+    // The crop's WCS applies to the front view: as stored at the volume's own pixel
+    // grid, resampled to the view's pixels otherwise (the view is centred on the box).
+    if camera.view == ViewSpec::Front {
+        if camera.pixel_grid == 1.0 && camera.width == v.nx && camera.height == v.ny {
+            h.extend(wcs_cards(&vf.provenance.wcs));
+        } else if let Some(w) = crate::io::export::sky_wcs(vf) {
+            let f = camera.pixel_grid;
+            let x0 = (v.nx as f64 - camera.width as f64 * f) / 2.0;
+            let y0 = (v.ny as f64 - camera.height as f64 * f) / 2.0;
+            h.extend(w.crop_resample(x0, y0, f).cards());
+        }
     }
     h.extend(physical_cards(vf));
     h.extend(provenance_cards(
-        vf,
+        &vf.provenance,
         &[format!(
             "rendered {} view of {} on {backend}",
             camera.view,
@@ -136,8 +144,7 @@ pub fn utc_iso(secs: i64) -> String {
 /// The provenance every FITS output carries: DATE (when written), ORIGIN, OBJECT
 /// (when known), and HISTORY lines: the program's version, the input and its checksum,
 /// the volume's date, and `settings` (the command's own, e.g. the fit's settings).
-pub fn provenance_cards(vf: &VolumeFile, settings: &[String]) -> Header {
-    let p = &vf.provenance;
+pub fn provenance_cards(p: &crate::io::volume::Provenance, settings: &[String]) -> Header {
     let mut h = vec![
         card(
             "DATE",
@@ -175,6 +182,13 @@ pub fn provenance_cards(vf: &VolumeFile, settings: &[String]) -> Header {
             .map(|t| card("HISTORY", Card::Text(t), "")),
     );
     h
+}
+
+/// The frame's OBJECT card, trimmed; None when absent or blank.
+pub fn object_of(cards: &[String]) -> Option<String> {
+    crate::ingest::header_value(cards, "OBJECT")
+        .map(|o| o.trim().trim_matches('\'').trim().to_string())
+        .filter(|o| !o.is_empty())
 }
 
 /// Cards of the volume's physical units, where its calibration gives them: distance,

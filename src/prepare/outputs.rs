@@ -160,6 +160,16 @@ pub fn write_outputs(p: &Prepared, dir: &Path) -> Result<()> {
     if let Some(w) = &p.wcs {
         header.extend(w.cards());
     }
+    let input = std::fs::canonicalize(&p.frame_path).unwrap_or_else(|_| p.frame_path.clone());
+    header.extend(crate::io::headers::provenance_cards(
+        &crate::io::volume::Provenance {
+            input_file: input.display().to_string(),
+            input_checksum: p.checksum.clone(),
+            object: crate::io::headers::object_of(&p.frame.cards).unwrap_or_default(),
+            ..Default::default()
+        },
+        &[format!("prepared from {}", p.frame_origin)],
+    ));
     let weight = p.target.weight();
     let mut wh = vec![card(
         "BUNIT",
