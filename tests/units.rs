@@ -375,3 +375,48 @@ fn every_output_says_where_it_came_from() {
         );
     }
 }
+
+/// `--target` brings the catalog's distance (as a catalog batch's entries do), and the
+/// values `--distance` and `--band` need are checked where they are parsed.
+#[test]
+fn the_catalogs_distance_and_refused_values() {
+    let dir = tempfile::tempdir().unwrap();
+    let frame = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/data/ngc7023.fits");
+    let f = frame.to_str().unwrap();
+    let out = dir.path().join("out");
+    let o = out.to_str().unwrap();
+    for (extra, what) in [
+        (vec!["--band", "Halpha"], "--band"),
+        (vec!["--distance", "-3"], "--distance"),
+        (vec!["--distance", "100", "--cube-side", "2"], "--distance"),
+    ] {
+        let mut args = vec!["reconstruct", f, "--out", o];
+        args.extend(extra);
+        let r = common::nebula3d(&args);
+        assert_eq!(r.status.code(), Some(2), "{args:?}: {}", common::stderr(&r));
+        assert!(common::stderr(&r).contains(what), "{}", common::stderr(&r));
+    }
+    nebula3d_ok(&[
+        "reconstruct",
+        f,
+        "--out",
+        o,
+        "--target",
+        "NGC 7023",
+        "--resolution",
+        "8",
+        "--levels",
+        "1",
+        "--preset",
+        "fast",
+        "--sweeps",
+        "1",
+        "--backend",
+        "cpu",
+        "-q",
+    ]);
+    let h = hdf5::File::open(out.join("volume.h5")).unwrap();
+    assert_eq!(attr_f64(&h, "distance"), 357.0);
+    assert_eq!(attr_str(&h, "length_unit"), "pc");
+    assert_eq!(attr_str(&h, "object"), "NGC7023");
+}

@@ -239,8 +239,8 @@ pub fn quantities(f: &FitUnits, c: &Calibration) -> Quantities {
                 lacking.push("a distance (--distance PC)");
             }
             q.relative.push(format!(
-                "the star's luminosity is in image units x length^2, not L_sun (no {})",
-                lacking.join(", no ")
+                "the star's luminosity is in image units x length^2, not L_sun (it needs {})",
+                lacking.join(", ")
             ));
         }
     }
