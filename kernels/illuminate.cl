@@ -6,8 +6,17 @@
  *   cam:   observer direction in cam[0..3]
  */
 
+/* What the traversals read: the renderer's float32 density, or (DENSITY_REAL, set by
+ * the adjoint's programs, kernels/adjoint.cl) optical depths in the kernels' own
+ * precision, so the float64 gradient sees no float32 rounding of its variables. */
+#if DENSITY_REAL
+typedef real density_t;
+#else
+typedef float density_t;
+#endif
+
 /* Optical depth / KH from s to s + d (t in [0, 1]), exact for voxel-constant rho. */
-inline real column_to(global const float *rho, real3 s, real3 d) {
+inline real column_to(global const density_t *rho, real3 s, real3 d) {
     real lo = 0, hi = 1;
     if (!clip_to_box(s, d, &lo, &hi)) return 0;
     Walk w = walk_new(s, d, lo, hi);
@@ -44,7 +53,7 @@ inline bool exact_cell(int x, int y, int z, global const int *cell) {
     return cheb <= FAST_EXACT_RADIUS;
 }
 
-kernel void tau_exact(global const float *rho, global const real *stars,
+kernel void tau_exact(global const density_t *rho, global const real *stars,
                       global const int *cells, const int k, global real *tau_all) {
     const int gid = get_global_id(0);
     if (gid >= NX * NY * NZ) return;
@@ -77,10 +86,12 @@ kernel void tau_exact(global const float *rho, global const real *stars,
         W = q - (real)Q0;                                                \
     }
 
-/* tau_star of one voxel from four centres FAST_STEP planes (or fewer) back toward
- * the star, plus the exact segment from there (see sweep_cell in cpu.rs). */
-inline real sweep_cell(global const float *rho, real3 s, int x, int y, int z,
-                       global const int *cell, global const real *tau) {
+/* The stencil of one fast-sweep voxel (see `stencil` in cpu.rs): the four centres
+ * I0..I3 FAST_STEP planes (or fewer) back toward the star, with bilinear weights
+ * (1-u)(1-v), u(1-v), (1-u)v, uv, and the segment from the upwind point c - seg to
+ * the voxel's centre c (returned). The sweep and its transpose (adjoint.cl) share it. */
+inline real3 sweep_stencil(real3 s, int x, int y, int z, global const int *cell,
+                           int *i0, int *i1, int *i2, int *i3, real *u, real *v) {
     const real3 c = (real3)((real)x + (real)0.5, (real)y + (real)0.5, (real)z + (real)0.5);
     const real3 d = c - s;
     const real3 ad = fabs(d);
@@ -89,36 +100,45 @@ inline real sweep_cell(global const float *rho, real3 s, int x, int y, int z,
     SPAN(y, cell[1], NY, ly, hy)
     SPAN(z, cell[2], NZ, lz, hz)
     const int m = min(min(FAST_STEP, hx - lx), min(hy - ly, hz - lz));
-    real f, u, v;
-    int i0, i1, i2, i3;
+    real f;
     if (ad.x >= ad.y && ad.x >= ad.z) {
         f = (real)m / ad.x;
         const int xn = d.x > 0 ? x - m : x + m;
         int y0, y1, z0, z1;
-        BRACKET(c.y - d.y * f, ly, hy, y0, y1, u)
-        BRACKET(c.z - d.z * f, lz, hz, z0, z1, v)
-        i0 = (z0 * NY + y0) * NX + xn; i1 = (z0 * NY + y1) * NX + xn;
-        i2 = (z1 * NY + y0) * NX + xn; i3 = (z1 * NY + y1) * NX + xn;
+        BRACKET(c.y - d.y * f, ly, hy, y0, y1, *u)
+        BRACKET(c.z - d.z * f, lz, hz, z0, z1, *v)
+        *i0 = (z0 * NY + y0) * NX + xn; *i1 = (z0 * NY + y1) * NX + xn;
+        *i2 = (z1 * NY + y0) * NX + xn; *i3 = (z1 * NY + y1) * NX + xn;
     } else if (ad.y >= ad.z) {
         f = (real)m / ad.y;
         const int yn = d.y > 0 ? y - m : y + m;
         int z0, z1, x0, x1;
-        BRACKET(c.z - d.z * f, lz, hz, z0, z1, u)
-        BRACKET(c.x - d.x * f, lx, hx, x0, x1, v)
-        i0 = (z0 * NY + yn) * NX + x0; i1 = (z1 * NY + yn) * NX + x0;
-        i2 = (z0 * NY + yn) * NX + x1; i3 = (z1 * NY + yn) * NX + x1;
+        BRACKET(c.z - d.z * f, lz, hz, z0, z1, *u)
+        BRACKET(c.x - d.x * f, lx, hx, x0, x1, *v)
+        *i0 = (z0 * NY + yn) * NX + x0; *i1 = (z1 * NY + yn) * NX + x0;
+        *i2 = (z0 * NY + yn) * NX + x1; *i3 = (z1 * NY + yn) * NX + x1;
     } else {
         f = (real)m / ad.z;
         const int zn = d.z > 0 ? z - m : z + m;
         int x0, x1, y0, y1;
-        BRACKET(c.x - d.x * f, lx, hx, x0, x1, u)
-        BRACKET(c.y - d.y * f, ly, hy, y0, y1, v)
-        i0 = (zn * NY + y0) * NX + x0; i1 = (zn * NY + y0) * NX + x1;
-        i2 = (zn * NY + y1) * NX + x0; i3 = (zn * NY + y1) * NX + x1;
+        BRACKET(c.x - d.x * f, lx, hx, x0, x1, *u)
+        BRACKET(c.y - d.y * f, ly, hy, y0, y1, *v)
+        *i0 = (zn * NY + y0) * NX + x0; *i1 = (zn * NY + y0) * NX + x1;
+        *i2 = (zn * NY + y1) * NX + x0; *i3 = (zn * NY + y1) * NX + x1;
     }
+    return d * f;
+}
+
+/* tau_star of one voxel from its stencil: the upwind centres' tau_star, bilinear,
+ * plus the exact segment from there (see sweep_cell in cpu.rs). */
+inline real sweep_cell(global const density_t *rho, real3 s, int x, int y, int z,
+                       global const int *cell, global const real *tau) {
+    int i0, i1, i2, i3;
+    real u, v;
+    const real3 seg = sweep_stencil(s, x, y, z, cell, &i0, &i1, &i2, &i3, &u, &v);
+    const real3 c = (real3)((real)x + (real)0.5, (real)y + (real)0.5, (real)z + (real)0.5);
     const real upwind = (1 - u) * (1 - v) * tau[i0] + u * (1 - v) * tau[i1]
                       + (1 - u) * v * tau[i2] + u * v * tau[i3];
-    const real3 seg = d * f; /* from the upwind point p = c - seg to c */
     Walk w = walk_new(c - seg, seg, 0, 1);
     real sum = 0, dt;
     int idx;
@@ -129,7 +149,7 @@ inline real sweep_cell(global const float *rho, real3 s, int x, int y, int z,
 /* One shell of the sweep: the voxels at |dx| + |dy| + |dz| == shell from the star's
  * cell that are not exact; their upwind centres lie on earlier shells or are exact.
  * Global size (NX, NY); each work item takes the (at most two) voxels of its column. */
-kernel void tau_sweep(global const float *rho, global const real *stars,
+kernel void tau_sweep(global const density_t *rho, global const real *stars,
                       global const int *cells, const int k, const int shell,
                       global real *tau_all) {
     const int x = get_global_id(0), y = get_global_id(1);
@@ -151,7 +171,7 @@ kernel void tau_sweep(global const float *rho, global const real *stars,
 #endif
 
 /* tau: NSTARS x NX*NY*NZ tau_star from the sweep (FAST_ILLUMINATION), else unused. */
-kernel void illuminate(global const float *rho, global const real *stars,
+kernel void illuminate(global const density_t *rho, global const real *stars,
                        global const real *cam, global const real *tau,
                        global real *src) {
     const int gid = get_global_id(0);

@@ -32,6 +32,9 @@ pub struct FrontModel {
     pub n: usize,
     /// Per star: the illumination in optical-depth units (kh = 1), precomputed.
     illumination_ops: Vec<IlluminationOperator>,
+    /// Per star: the plan behind its operator and the star in grid units (for the
+    /// OpenCL twin, which computes the illumination itself).
+    plans: Vec<(Plan, DVec3)>,
     /// Per star, per voxel: the unattenuated source in image units.
     source0: Vec<Vec<f64>>,
     pub illumination: Illumination,
@@ -79,6 +82,7 @@ impl FrontModel {
         let vol = Volume::new(n, n, n, h)?;
         let cam = Camera::new(ViewSpec::Front, &vol, None, Some(1))?;
         let mut ops = vec![];
+        let mut plans = vec![];
         let mut source0 = vec![];
         let illumination = illumination.resolve(n, n, n);
         for star in stars {
@@ -101,10 +105,12 @@ impl FrontModel {
                 &plan,
                 vol.to_grid(star.position),
             )?);
+            plans.push((plan, vol.to_grid(star.position)));
         }
         Ok(Self {
             n,
             illumination_ops: ops,
+            plans,
             source0,
             illumination,
         })
@@ -227,5 +233,17 @@ impl FrontModel {
                 .for_each(|(a, b)| *a += b);
         }
         (grad, curv)
+    }
+}
+
+impl FrontModel {
+    /// Per star: its plan (optical-depth units), its position in grid units and its
+    /// unattenuated source per voxel; what the OpenCL twin uploads
+    /// (`OpenClBackend::front_upload`).
+    pub fn stars(&self) -> impl Iterator<Item = (&Plan, DVec3, &[f64])> {
+        self.plans
+            .iter()
+            .zip(&self.source0)
+            .map(|((plan, s), s0)| (plan, *s, s0.as_slice()))
     }
 }
