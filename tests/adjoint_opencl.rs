@@ -200,6 +200,10 @@ fn bad_inputs_are_refused() {
     nan[5] = f64::NAN;
     let e = cl.front_forward(&mut dev, &nan).unwrap_err();
     assert!(format!("{e}").contains("value 5"), "{e}");
+    let mut negative = x.clone();
+    negative[7] = -0.5;
+    let e = cl.front_forward(&mut dev, &negative).unwrap_err();
+    assert!(format!("{e}").contains("below 0"), "{e}");
     let e = cl.front_gradient(&mut dev, &x, &[1.0; 3]).unwrap_err();
     assert!(format!("{e}").contains("image gradient"), "{e}");
     // A zero G gives a zero gradient and the image.

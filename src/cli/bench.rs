@@ -1,5 +1,6 @@
 //! `nebula3d bench render`: times the forward model on both backends, front and side
-//! views, cubes of several sizes; medians of several runs. `bench depth`: how well
+//! views, cubes of several sizes; medians of several runs. `bench adjoint`: the
+//! gradient's cost against one render. `bench depth`: how well
 //! each prior recovers known nebulae in 3D. `bench presets`: time against error per
 //! preset. Not tests.
 
@@ -8,7 +9,7 @@ use clap::Args;
 
 #[derive(Args, Debug)]
 pub struct BenchArgs {
-    /// What to time: render or reconstruct.
+    /// What to time: render, illumination, adjoint, reconstruct, depth or presets.
     pub what: String,
     /// Cube sizes.
     #[arg(long, default_value = "32,64,128,256", value_delimiter = ',')]
@@ -778,5 +779,129 @@ pub fn presets(sizes: &[usize], rep: &Reporter) -> Result<()> {
         }
     }
     let _ = rep;
+    Ok(())
+}
+
+/// `nebula3d bench adjoint`: what the gradient fit's exact adjoint costs, as
+/// multiples of one front render on the same backend: the forward pass alone, and
+/// forward + adjoint (one `FrontModel` gradient), on the CPU (float64) and OpenCL
+/// (float32 and float64 kernels); medians of `runs`.
+pub fn adjoint(
+    sizes: &[usize],
+    runs: usize,
+    backends: &str,
+    device: Option<usize>,
+    illuminations: &[Illumination],
+    rep: &Reporter,
+) -> Result<()> {
+    use crate::render::adjoint::FrontModel;
+    use crate::render::opencl::OpenClBackend;
+    if runs == 0 {
+        bail!("--runs must be at least 1");
+    }
+    let (cpu, opencl) = match backends {
+        "both" => (true, true),
+        "cpu" => (true, false),
+        "opencl" => (false, true),
+        other => bail!("--backends '{other}' is not cpu, opencl or both"),
+    };
+    let mut devices: Vec<OpenClBackend> = vec![];
+    if opencl {
+        for p in [Precision::F32, Precision::F64] {
+            match OpenClBackend::new(device, p) {
+                Ok(b) => devices.push(b),
+                Err(e) => rep.say(format!("skipping OpenCL {p}: {e:#}")),
+            }
+        }
+    }
+    // Wall times on a shared machine scale with its load; the ratios much less.
+    let load = std::fs::read_to_string("/proc/loadavg")
+        .ok()
+        .and_then(|l| l.split_whitespace().next().map(str::to_string))
+        .unwrap_or_else(|| "?".into());
+    rep.say(format!(
+        "front view, one pixel per voxel, one star at the centre; medians of {runs} after one \
+         warm-up (program builds excluded); peak MiB is VmHWM{}; load average {load} at the start",
+        if memory::reset_peak() {
+            ", reset per row"
+        } else {
+            " of the whole process"
+        }
+    ));
+    println!(
+        "| n | backend | illumination | render ms | forward ms | forward + adjoint ms | forward / render | gradient / render | peak MiB |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|");
+    let dust = Dust::default();
+    let median = |f: &mut dyn FnMut() -> Result<()>| -> Result<f64> {
+        f()?; // warm-up
+        let mut t = (0..runs)
+            .map(|_| {
+                let t0 = Instant::now();
+                f().map(|_| t0.elapsed().as_secs_f64())
+            })
+            .collect::<Result<Vec<f64>>>()?;
+        Ok(median_f64(&mut t))
+    };
+    for &n in sizes {
+        let volume = synth::nebula(n, n, n, 1, 1.0, dust.kappa)?;
+        let stars = [Star::new(DVec3::ZERO, 1.0)?];
+        let scene = Scene::new(&volume, dust, &stars)?;
+        let cam = Camera::new(ViewSpec::Front, &volume, None, Some(1))?;
+        let kh = dust.kappa * volume.voxel_size;
+        let x: Vec<f64> = volume.density.iter().map(|&d| d as f64 * kh).collect();
+        // A data term's ∂E/∂I of both signs.
+        let dimage: Vec<f64> = (0..n * n).map(|p| (p % 7) as f64 - 3.0).collect();
+        for &ill in illuminations {
+            let model = FrontModel::new(n, volume.voxel_size, dust, &stars, ill)?;
+            let label = if ill == Illumination::Auto {
+                format!("auto → {}", model.illumination)
+            } else {
+                ill.to_string()
+            };
+            let row = |name: String, render: f64, fwd: f64, grad: f64| {
+                println!(
+                    "| {n}³ | {name} | {label} | {:.1} | {:.1} | {:.1} | {:.2} | {:.2} | {} |",
+                    render * 1e3,
+                    fwd * 1e3,
+                    grad * 1e3,
+                    fwd / render,
+                    grad / render,
+                    peak_mib()
+                );
+            };
+            if cpu {
+                memory::reset_peak();
+                let mut b = crate::render::cpu::CpuBackend::new();
+                b.set_illumination(ill);
+                let render = median(&mut || b.render(&scene, &cam).map(|_| ()))?;
+                let fwd = median(&mut || {
+                    std::hint::black_box(model.forward(&x));
+                    Ok(())
+                })?;
+                let grad = median(&mut || {
+                    let f = model.forward(&x);
+                    std::hint::black_box(model.gradient(&x, &f, &dimage));
+                    Ok(())
+                })?;
+                row(b.describe(), render, fwd, grad);
+            }
+            for b in devices.iter_mut() {
+                memory::reset_peak();
+                b.set_illumination(ill);
+                let render = median(&mut || b.render(&scene, &cam).map(|_| ()))?;
+                let mut dev = b.front_upload(&model)?;
+                let fwd = median(&mut || b.front_forward(&mut dev, &x).map(|_| ()))?;
+                let grad = median(&mut || b.front_gradient(&mut dev, &x, &dimage).map(|_| ()))?;
+                let name = format!(
+                    "OpenCL ({}, {}, {})",
+                    b.info().name,
+                    b.info().kind,
+                    if b.is_double() { "float64" } else { "float32" }
+                );
+                row(name, render, fwd, grad);
+            }
+        }
+    }
     Ok(())
 }

@@ -235,12 +235,20 @@ pub fn run(cli: Cli) -> Result<()> {
                 &rep,
             ),
             "illumination" => bench::illumination(&a.sizes, &a.backends, a.device, &rep),
+            "adjoint" => bench::adjoint(
+                &a.sizes,
+                a.runs,
+                &a.backends,
+                a.device,
+                &a.illumination,
+                &rep,
+            ),
             "reconstruct" => bench::reconstruct(&a.sizes, &rep),
             "depth" => bench::depth(&a.sizes, &a.kinds, &a.variants, &rep),
             "presets" => bench::presets(&a.sizes, &rep),
             other => {
                 bail!(
-                    "unknown benchmark '{other}'; available: render, illumination, reconstruct, depth, presets"
+                    "unknown benchmark '{other}'; available: render, illumination, adjoint, reconstruct, depth, presets"
                 )
             }
         },

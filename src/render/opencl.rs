@@ -782,6 +782,9 @@ impl OpenClBackend {
     ) -> Result<(Vec<f64>, Option<Vec<f64>>)> {
         let n = dev.meta.n;
         check_finite("optical depths", x, n * n * n, &format!("an {n}³ cube"))?;
+        if let Some((i, v)) = x.iter().enumerate().find(|(_, v)| **v < 0.0) {
+            bail!("optical depths: value {i} is {v}, below 0");
+        }
         if let Some(g) = dimage {
             check_finite("image gradient", g, n * n, &format!("an {n}x{n} image"))?;
         }
@@ -813,10 +816,23 @@ impl OpenClBackend {
         let n = m.n;
         let (nn, np) = (n * n * n, n * n);
         let q = &self.queue;
+        // NEBULA3D_PROFILE=1: phase times on stderr (each phase waits for the queue).
+        let profile = std::env::var("NEBULA3D_PROFILE").as_deref() == Ok("1");
+        let t0 = std::time::Instant::now();
+        let mark = |what: &str| {
+            if profile {
+                let _ = q.finish();
+                eprintln!(
+                    "profile: adjoint {what} done at {:.2} ms",
+                    t0.elapsed().as_secs_f64() * 1e3
+                );
+            }
+        };
         let xs: Vec<T> = x.iter().map(|&v| T::of(v)).collect();
         unsafe { q.enqueue_write_buffer(&mut b.x, CL_BLOCKING, 0, &xs, &[])? };
         let dims = [n, n, n];
-        let columns = [n, n];
+        // One work item per pixel's column, in explicit work-groups (as the sweep).
+        let columns = sweep_global(dims);
         // The forward pass: tau_star, S e^-tau per star, the columns.
         for (k, &last) in m.shells.iter().enumerate() {
             let k = k as i32;
@@ -841,6 +857,7 @@ impl OpenClBackend {
                     .enqueue_nd_range(q)?;
             }
         }
+        mark("tau_star and lit");
         let mut image_dev = vec![T::default(); np];
         unsafe {
             ExecuteKernel::new(&kernels["adjoint_front"])
@@ -849,6 +866,7 @@ impl OpenClBackend {
                 .set_arg(&b.t)
                 .set_arg(&b.image)
                 .set_global_work_sizes(&columns)
+                .set_local_work_sizes(&SWEEP_LOCAL)
                 .enqueue_nd_range(q)?;
             q.enqueue_read_buffer(&b.image, CL_BLOCKING, 0, &mut image_dev, &[])?;
         }
@@ -879,9 +897,11 @@ impl OpenClBackend {
                 .set_arg(&b.lit)
                 .set_arg(&b.direct)
                 .set_global_work_sizes(&columns)
+                .set_local_work_sizes(&SWEEP_LOCAL)
                 .enqueue_nd_range(q)?;
             q.enqueue_fill_buffer(&mut b.grad, &[0i64], 0, nn * 8, &[])?;
         }
+        mark("front columns and adjoint columns");
         for (k, &last) in m.shells.iter().enumerate() {
             let k = k as i32;
             unsafe {
@@ -901,6 +921,7 @@ impl OpenClBackend {
                             .set_local_work_sizes(&SWEEP_LOCAL)
                             .enqueue_nd_range(q)?;
                     }
+                    mark("sweep backwards");
                 }
                 ExecuteKernel::new(&kernels["adjoint_exact"])
                     .set_arg(&b.stars)
@@ -914,6 +935,7 @@ impl OpenClBackend {
                     .enqueue_nd_range(q)?;
             }
         }
+        mark("exact traversals scattered");
         let mut direct = vec![T::default(); nn];
         let mut fixed = vec![0i64; nn];
         unsafe {
