@@ -27,10 +27,13 @@
 
 #define NN (NX * NY * NZ)
 
-inline real from_fixed(long q, int e) { return ldexp((real)q, -e); }
+/* E enters as the powers of two 2^E and 2^-E (exact products; rint and a cast are
+ * single instructions where ldexp and convert_long_rte are library calls that kept
+ * PoCL's backward sweep at twice the forward's time). */
+inline real from_fixed(long q, real unscale) { return (real)q * unscale; }
 
-inline void add_fixed(global long *acc, int i, real v, int e) {
-    const long q = convert_long_rte(ldexp(v, e));
+inline void add_fixed(global long *acc, int i, real v, real scale) {
+    const long q = (long)rint(v * scale);
     if (q != 0) atom_add((volatile global long *)(acc + i), q);
 }
 
@@ -100,7 +103,8 @@ kernel void adjoint_columns(global const real *x, global const real *dimage,
  * Global size and voxels per work item as tau_sweep. */
 kernel void adjoint_sweep(global const real *stars, global const int *cells, const int k,
                           const int shell, global const real *lambda_all,
-                          global long *up, global long *grad, const int e) {
+                          global long *up, global long *grad, const real scale,
+                          const real unscale) {
     const int x = get_global_id(0), y = get_global_id(1);
     if (x >= NX || y >= NY) return;
     global const int *cell = cells + 4 * k;
@@ -114,22 +118,22 @@ kernel void adjoint_sweep(global const real *stars, global const int *cells, con
         const int z = j == 0 ? cell[2] + rem : cell[2] - rem;
         if (z < 0 || z >= NZ || exact_cell(x, y, z, cell)) continue;
         const int idx = (z * NY + y) * NX + x;
-        const real l = lambda[idx] + from_fixed(up[idx], e);
+        const real l = lambda[idx] + from_fixed(up[idx], unscale);
         if (l == 0) continue;
         int i0, i1, i2, i3;
         real u, v;
         const real3 seg = sweep_stencil(s, x, y, z, cell, &i0, &i1, &i2, &i3, &u, &v);
-        add_fixed(up, i0, (1 - u) * (1 - v) * l, e);
-        add_fixed(up, i1, u * (1 - v) * l, e);
-        add_fixed(up, i2, (1 - u) * v * l, e);
-        add_fixed(up, i3, u * v * l, e);
+        add_fixed(up, i0, (1 - u) * (1 - v) * l, scale);
+        add_fixed(up, i1, u * (1 - v) * l, scale);
+        add_fixed(up, i2, (1 - u) * v * l, scale);
+        add_fixed(up, i3, u * v * l, scale);
         const real3 c = (real3)((real)x + (real)0.5, (real)y + (real)0.5, (real)z + (real)0.5);
         const real w = (real)KH * l * length(seg);
         Walk walk = walk_new(c - seg, seg, 0, 1);
         real dt;
         int cell_idx;
         while (walk_next(&walk, &cell_idx, &dt))
-            if (dt > 0) add_fixed(grad, cell_idx, w * dt, e);
+            if (dt > 0) add_fixed(grad, cell_idx, w * dt, scale);
     }
 }
 #endif
@@ -138,13 +142,13 @@ kernel void adjoint_sweep(global const real *stars, global const int *cells, con
  * the sweep handed it; swept voxels have spent theirs) along its ray from the star. */
 kernel void adjoint_exact(global const real *stars, global const int *cells, const int k,
                           global const real *lambda_all, global const long *up,
-                          global long *grad, const int e) {
+                          global long *grad, const real scale, const real unscale) {
     const int gid = get_global_id(0);
     if (gid >= NN) return;
     const int ix = gid % NX, iy = (gid / NX) % NY, iz = gid / (NX * NY);
 #if FAST_ILLUMINATION
     if (!exact_cell(ix, iy, iz, cells + 4 * k)) return;
-    const real l = lambda_all[k * NN + gid] + from_fixed(up[gid], e);
+    const real l = lambda_all[k * NN + gid] + from_fixed(up[gid], unscale);
 #else
     const real l = lambda_all[k * NN + gid];
 #endif
@@ -159,5 +163,5 @@ kernel void adjoint_exact(global const real *stars, global const int *cells, con
     real dt;
     int idx;
     while (walk_next(&walk, &idx, &dt))
-        if (dt > 0) add_fixed(grad, idx, w * dt, e);
+        if (dt > 0) add_fixed(grad, idx, w * dt, scale);
 }

@@ -643,13 +643,16 @@ const ADJOINT_KERNELS: [&str; 4] = [
 /// The binary point `E` of the adjoint's fixed-point sums (see `kernels/adjoint.cl`):
 /// the largest with `bound · 2^E ≤ 2^61` (a factor 4 below the 63 bits), where
 /// `bound = Σ|lambda| · max(1, 2 KH (NX + NY + NZ))` bounds every sum; 0 without
-/// lambda.
-fn fixed_point_exponent(lambda_sum: f64, kh: f64, n: usize) -> i32 {
+/// lambda. At most `limit` in magnitude, so that 2^±E are normal numbers of the
+/// kernels' precision (126 for float32: only a normalised image below ~1e-20, which
+/// float32 does not resolve anyway, would want more).
+fn fixed_point_exponent(lambda_sum: f64, kh: f64, n: usize, limit: i32) -> i32 {
     let bound = lambda_sum * (2.0 * kh * (3 * n) as f64).max(1.0);
     if !(bound > 0.0 && bound.is_finite()) {
         return 0;
     }
-    (61.0 - bound.log2()).floor().clamp(-1000.0, 1000.0) as i32
+    let limit = limit as f64;
+    (61.0 - bound.log2()).floor().clamp(-limit, limit) as i32
 }
 
 /// Checks a per-voxel or per-pixel input of the gradient.
@@ -870,6 +873,7 @@ impl OpenClBackend {
                 .enqueue_nd_range(q)?;
             q.enqueue_read_buffer(&b.image, CL_BLOCKING, 0, &mut image_dev, &[])?;
         }
+        mark("front columns");
         let image: Vec<f64> = image_dev.iter().map(|v| v.get() * m.source_scale).collect();
         let Some(dimage) = dimage else {
             return Ok((image, None));
@@ -887,7 +891,13 @@ impl OpenClBackend {
             .zip(&image_dev)
             .map(|(g, i)| (g.get() * i.get()).abs())
             .sum();
-        let e = fixed_point_exponent(lambda_sum, m.kh, n);
+        let limit = if std::mem::size_of::<T>() == 4 {
+            126
+        } else {
+            1000
+        };
+        let e = fixed_point_exponent(lambda_sum, m.kh, n, limit);
+        let (scale, unscale) = (T::of((e as f64).exp2()), T::of((-e as f64).exp2()));
         unsafe {
             q.enqueue_write_buffer(&mut b.dimage, CL_BLOCKING, 0, &gs, &[])?;
             ExecuteKernel::new(&kernels["adjoint_columns"])
@@ -899,9 +909,10 @@ impl OpenClBackend {
                 .set_global_work_sizes(&columns)
                 .set_local_work_sizes(&SWEEP_LOCAL)
                 .enqueue_nd_range(q)?;
+            mark("adjoint columns");
             q.enqueue_fill_buffer(&mut b.grad, &[0i64], 0, nn * 8, &[])?;
         }
-        mark("front columns and adjoint columns");
+        mark("zeroed sums");
         for (k, &last) in m.shells.iter().enumerate() {
             let k = k as i32;
             unsafe {
@@ -916,7 +927,8 @@ impl OpenClBackend {
                             .set_arg(&b.lit)
                             .set_arg(&b.up)
                             .set_arg(&b.grad)
-                            .set_arg(&e)
+                            .set_arg(&scale)
+                            .set_arg(&unscale)
                             .set_global_work_sizes(&sweep_global(dims))
                             .set_local_work_sizes(&SWEEP_LOCAL)
                             .enqueue_nd_range(q)?;
@@ -930,7 +942,8 @@ impl OpenClBackend {
                     .set_arg(&b.lit)
                     .set_arg(&b.up)
                     .set_arg(&b.grad)
-                    .set_arg(&e)
+                    .set_arg(&scale)
+                    .set_arg(&unscale)
                     .set_global_work_size(nn)
                     .enqueue_nd_range(q)?;
             }
