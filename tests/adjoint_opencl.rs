@@ -8,6 +8,7 @@ use glam::DVec3;
 use nebula3d::model::dust::Dust;
 use nebula3d::model::scene::Star;
 use nebula3d::render::adjoint::FrontModel;
+use nebula3d::render::cpu::tau_field;
 use nebula3d::render::{Illumination, Precision, relative_l2_of};
 
 /// A small deterministic generator (xorshift), so failures reproduce.
@@ -143,9 +144,90 @@ fn agree(precision: Precision, tolerance: f64) {
     eprintln!("{precision}: worst image {worst_image:.2e}, worst gradient {worst_grad:.2e}");
 }
 
+/// The CPU `FrontModel` stores its illumination operator's segment lengths and
+/// weights in float32 (`cpu::IlluminationOperator`), which puts it some 1e-8 from
+/// float64 geometry; `float64_kernels_match_float64_geometry` checks the float64
+/// kernels to 1e-9 against float64 geometry.
 #[test]
 fn float64_kernels_match_the_cpu_adjoint() {
-    agree(Precision::F64, 1e-9);
+    agree(Precision::F64, 1e-6);
+}
+
+/// The front view in float64 from `cpu::tau_field` (exact traversals or the sweep,
+/// float64 throughout): the oracle for the float64 kernels' image.
+fn image_f64(m: &FrontModel, x: &[f64]) -> Vec<f64> {
+    let n = m.n;
+    let nxy = n * n;
+    let lit: Vec<Vec<f64>> = m
+        .stars()
+        .map(|(plan, s, s0)| {
+            let tau = tau_field(plan, x, s);
+            s0.iter().zip(&tau).map(|(a, t)| a * (-t).exp()).collect()
+        })
+        .collect();
+    (0..nxy)
+        .map(|p| {
+            let (mut trans, mut sum) = (1.0, 0.0);
+            for z in (0..n).rev() {
+                let v = z * nxy + p;
+                let l: f64 = lit.iter().map(|l| l[v]).sum();
+                sum += trans * -(-x[v]).exp_m1() * l;
+                trans *= (-x[v]).exp();
+            }
+            sum
+        })
+        .collect()
+}
+
+/// Float64 kernels against float64 geometry: the image against `image_f64` within
+/// 1e-9 relative L2, and the gradient against the device's own forward pass along
+/// random directions (central differences, Richardson-extrapolated) within 1e-7.
+#[test]
+fn float64_kernels_match_float64_geometry() {
+    let Some(mut cl) = common::opencl(Precision::F64) else {
+        return;
+    };
+    let mut rng = Rng(0x51ed2701);
+    let (mut worst_image, mut worst_dir) = (0.0f64, 0.0f64);
+    for case in cases() {
+        let m = model(&case);
+        let x = random_tau(&mut rng, m.len(), case.tau_max);
+        let gw: Vec<f64> = (0..case.n * case.n).map(|_| rng.next() - 0.3).collect();
+        let mut dev = cl.front_upload(&m).unwrap();
+        let (image, grad) = cl.front_gradient(&mut dev, &x, &gw).unwrap();
+        let ei = rel(&image, &image_f64(&m, &x));
+        assert!(ei < 1e-9, "{}: image vs float64 geometry {ei:e}", case.name);
+        worst_image = worst_image.max(ei);
+        let mut e = |x: &[f64]| -> f64 {
+            let img = cl.front_forward(&mut dev, x).unwrap();
+            img.iter().zip(&gw).map(|(i, g)| i * g).sum()
+        };
+        for _ in 0..3 {
+            // Relative directions keep x >= 0 at every step (empty voxels stay empty;
+            // the comparison with the CPU covers them).
+            let dir: Vec<f64> = x.iter().map(|&v| v * (rng.next() - 0.5)).collect();
+            let mut central = |h: f64| {
+                let xp: Vec<f64> = x.iter().zip(&dir).map(|(a, d)| a + h * d).collect();
+                let xm: Vec<f64> = x.iter().zip(&dir).map(|(a, d)| a - h * d).collect();
+                (e(&xp) - e(&xm)) / (2.0 * h)
+            };
+            let h = 1e-3;
+            let fd = (4.0 * central(h / 2.0) - central(h)) / 3.0;
+            let ad: f64 = grad.iter().zip(&dir).map(|(g, d)| g * d).sum();
+            let scale: f64 = grad.iter().zip(&dir).map(|(g, d)| (g * d).abs()).sum();
+            let r = (fd - ad).abs() / scale;
+            assert!(
+                r < 1e-7,
+                "{}: directional derivative {ad:e} vs differences {fd:e} ({r:e} of Σ|g·d|)",
+                case.name
+            );
+            worst_dir = worst_dir.max(r);
+        }
+    }
+    eprintln!(
+        "f64 vs float64 geometry: worst image {worst_image:.2e}, worst directional \
+         derivative {worst_dir:.2e} of Σ|g·d|"
+    );
 }
 
 #[test]
