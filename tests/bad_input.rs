@@ -402,7 +402,8 @@ fn a_synthetic_frame_fit_is_never_a_quiet_failure() {
     ]);
     match code(&o) {
         0 => assert!(relative_rms(&o).unwrap() < 0.95, "quiet poor fit"),
-        3 => assert_refused(&o, "explains almost nothing"),
+        // A poor fit (src/fit/quality.rs) says so, with its chi² and likely cause.
+        3 => assert_refused(&o, "poor fit"),
         // prepare refusing the noise-free frame (its glare mask covers the crop) is
         // a clear refusal too, naming the frame.
         1 => assert_refused(&o, fits.to_str().unwrap()),

@@ -5,9 +5,12 @@
 //! so one target's failure or crash never stops the others, and a target that was
 //! stopped resumes from its checkpoint: the batch is idempotent.
 
+pub mod index;
 pub mod local;
 pub mod slurm;
 
+use crate::fit::quality::Grade;
+use crate::fit::report::Numbers;
 use crate::fit::{Checkpoint, Settings};
 use crate::io::{atomic, lock::DirLock};
 use anyhow::{Context, Result, anyhow, bail};
@@ -86,6 +89,8 @@ pub enum State {
     /// Its process ended without saying why (killed, node lost): resumes.
     Stopped,
     Done,
+    /// Ran to the end, but the fit is far above the noise (exit status 3).
+    Poor,
     Failed,
 }
 
@@ -97,13 +102,14 @@ impl State {
             Self::Interrupted => "interrupted",
             Self::Stopped => "stopped",
             Self::Done => "done",
+            Self::Poor => "poor",
             Self::Failed => "failed",
         }
     }
 
     /// Nothing more will happen to it without a new `batch` command.
     pub fn ended(&self) -> bool {
-        matches!(self, Self::Done | Self::Failed)
+        matches!(self, Self::Done | Self::Poor | Self::Failed)
     }
 }
 
@@ -125,14 +131,42 @@ pub struct Status {
     pub luminosity: Option<f64>,
     /// The volume file, once the target is done.
     pub volume: Option<PathBuf>,
+    /// chi² per measured pixel of the finished fit (its report.json).
+    #[serde(default)]
+    pub chi2_per_pixel: Option<f64>,
+    /// Share of the target's pixels masked.
+    #[serde(default)]
+    pub masked_share: Option<f64>,
+    /// κ·M, the dust's extinction cross-section, in the run's length unit².
+    #[serde(default)]
+    pub extinction_area: Option<f64>,
+    /// Dust mass in solar masses where the length unit is physical.
+    #[serde(default)]
+    pub mass_msun: Option<f64>,
 }
 
 impl Status {
-    /// The numbers as the target's checkpoint has them.
+    /// The numbers as the target's checkpoint and report have them; a finished
+    /// target whose report grades the fit poor is `poor`, with the reason.
     pub fn from_files(dir: &Path, t: &Target, status: State, reason: String) -> Self {
         let tdir = dir.join(&t.name);
         let c = Checkpoint::read(&tdir.join("checkpoint.h5")).ok();
         let volume = tdir.join("volume.h5");
+        let report = (matches!(status, State::Done | State::Poor))
+            .then(|| Numbers::read(&tdir.join(crate::fit::report::REPORT_JSON)))
+            .flatten();
+        let (status, reason) = match &report {
+            Some(r) if r.quality.grade == Grade::Poor => (
+                State::Poor,
+                if reason.is_empty() {
+                    r.quality.summary()
+                } else {
+                    reason
+                },
+            ),
+            _ => (status, reason),
+        };
+        let done = matches!(status, State::Done | State::Poor);
         Self {
             name: t.name.clone(),
             status,
@@ -146,14 +180,18 @@ impl Status {
             final_error: c.as_ref().and_then(|c| c.log.last()).map(|l| l.err),
             // What the fit used: the volume's once it is written, the settings' when
             // given, unknown while `--star-luminosity auto` has not resolved it.
-            luminosity: if status == State::Done && volume.exists() {
+            luminosity: if done && volume.exists() {
                 crate::io::volume::VolumeFile::read(&volume)
                     .ok()
                     .map(|v| v.star_luminosity)
             } else {
                 (!t.settings.luminosity_auto).then_some(t.settings.star_luminosity)
             },
-            volume: (status == State::Done && volume.exists()).then_some(volume),
+            volume: (done && volume.exists()).then_some(volume),
+            chi2_per_pixel: report.as_ref().map(|r| r.quality.chi2_per_pixel),
+            masked_share: report.as_ref().map(|r| r.quality.masked_share),
+            extinction_area: report.as_ref().map(|r| r.extinction_area),
+            mass_msun: report.as_ref().and_then(|r| r.mass_msun),
         }
     }
 
@@ -206,10 +244,15 @@ fn csv_field(s: &str) -> String {
     }
 }
 
+fn opt(v: Option<f64>, f: impl Fn(f64) -> String) -> String {
+    v.map(f).unwrap_or_default()
+}
+
 /// summary.csv: one line per target, in the plan's order.
 pub fn summary_csv(rows: &[Status]) -> String {
-    let mut out =
-        String::from("name,status,reason,level,sweeps,seconds,final_error,luminosity,volume\n");
+    let mut out = String::from(
+        "name,status,reason,level,sweeps,seconds,final_error,luminosity,volume,chi2_per_pixel,masked_share,extinction_area,mass_msun\n",
+    );
     for r in rows {
         out += &[
             csv_field(&r.name),
@@ -228,6 +271,10 @@ pub fn summary_csv(rows: &[Status]) -> String {
                     .map(|v| v.display().to_string())
                     .unwrap_or_default(),
             ),
+            opt(r.chi2_per_pixel, |v| format!("{v:.4}")),
+            opt(r.masked_share, |v| format!("{v:.4}")),
+            opt(r.extinction_area, |v| format!("{v:.6e}")),
+            opt(r.mass_msun, |v| format!("{v:.4e}")),
         ]
         .join(",");
         out.push('\n');
@@ -235,12 +282,14 @@ pub fn summary_csv(rows: &[Status]) -> String {
     out
 }
 
-/// Rewrites DIR/summary.csv from the targets' files; returns the rows.
+/// Rewrites DIR/summary.csv and DIR/index.html from the targets' files; returns
+/// the rows.
 pub fn write_summary(dir: &Path, plan: &Plan) -> Result<Vec<Status>> {
     let rows = statuses(dir, plan);
     let path = dir.join(SUMMARY_FILE);
     atomic::write_bytes(&path, summary_csv(&rows).as_bytes())
         .with_context(|| format!("{}: cannot write", path.display()))?;
+    index::write(dir, &rows)?;
     Ok(rows)
 }
 

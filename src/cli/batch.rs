@@ -244,6 +244,7 @@ fn counts(rows: &[Status]) -> String {
     let mut parts = vec![];
     for st in [
         State::Done,
+        State::Poor,
         State::Failed,
         State::Interrupted,
         State::Stopped,
@@ -280,6 +281,23 @@ fn conclude(dir: &Path, plan: &Plan, rep: &Reporter) -> Result<()> {
             rows.len(),
             failed.join("; ")
         );
+    }
+    let poor: Vec<String> = rows
+        .iter()
+        .filter(|r| r.status == State::Poor)
+        .map(|r| r.name.clone())
+        .collect();
+    if !poor.is_empty() && rows.iter().all(|r| r.status.ended()) {
+        return Err(anyhow::Error::new(super::Coded {
+            code: super::EXIT_POOR_FIT,
+            error: anyhow::anyhow!(
+                "{} of {} targets ended with a poor fit (far above the noise): {}; see {} and each target's report.html",
+                poor.len(),
+                rows.len(),
+                poor.join(", "),
+                dir.join(batch::index::INDEX_FILE).display()
+            ),
+        }));
     }
     if let Some(r) = rows.iter().find(|r| !r.status.ended()) {
         // Resumable: the same command continues.
@@ -354,6 +372,7 @@ pub fn batch_cmd(a: &BatchCmd, rep: &Reporter) -> Result<()> {
                     match code {
                         Some(0) => "done".to_string(),
                         Some(75) => "interrupted (resumable)".into(),
+                        Some(3) => format!("poor fit (exit 3; see {name}/report.html)"),
                         Some(c) => format!("failed (exit {c}; see {name}/batch.log)"),
                         None => "killed".into(),
                     }
@@ -412,12 +431,15 @@ fn status_cmd(dir: &Path, rep: &Reporter) -> Result<()> {
     let rows = batch::write_summary(dir, &plan)?;
     for r in &rows {
         rep.say(format!(
-            "{:<20} {:<12} level {:>4}³ {:>4} sweeps {:>8.1} s{}",
+            "{:<20} {:<12} level {:>4}³ {:>4} sweeps {:>8.1} s  chi² {:>9}{}",
             r.name,
             r.status.name(),
             r.level,
             r.sweeps,
             r.seconds,
+            r.chi2_per_pixel
+                .map(|c| format!("{c:.3}"))
+                .unwrap_or_else(|| "-".into()),
             if r.reason.is_empty() {
                 String::new()
             } else {
@@ -461,6 +483,7 @@ fn task_cmd(dir: &Path, key: &str, in_slurm: bool, rep: &Reporter) -> Result<()>
         Ok(_) => (State::Interrupted, "--max-time reached".into()),
         Err(e) => match e.downcast_ref::<Interrupted>() {
             Some(i) => (State::Interrupted, i.to_string()),
+            None if super::exit_code(e) == super::EXIT_POOR_FIT => (State::Poor, String::new()),
             None => (State::Failed, format!("{e:#}")),
         },
     };

@@ -12,7 +12,7 @@ use std::time::Instant;
 pub struct ReconstructCmd {
     /// Input frame (FITS or picture).
     pub input: PathBuf,
-    /// Output folder: volume.h5, front.fits, target.fits, mask.png, report.png, log.jsonl, checkpoint.h5.
+    /// Output folder: volume.h5, front.fits, target.fits, mask.png, report.html, report.png, log.jsonl, checkpoint.h5.
     #[arg(long, short)]
     pub out: PathBuf,
     #[command(flatten)]
@@ -179,7 +179,7 @@ pub fn reconstruct_cmd(
     let o = crate::fit::run(s, resume, &mut progress)?;
     let n = o.volume_file.volume.nx;
     rep.say(format!(
-        "{} {}³ reconstruction in {:.1} s: image relative rms {:.4e} over {} sweeps; outputs in {}: volume.h5, front.fits, target.fits, mask.png, report.png, log.jsonl, checkpoint.h5",
+        "{} {}³ reconstruction in {:.1} s: image relative rms {:.4e} over {} sweeps; outputs in {}: volume.h5, front.fits, target.fits, mask.png, report.html, report.png, log.jsonl, checkpoint.h5",
         if o.complete { "finished the" } else { "stopped (--max-time) the" },
         n,
         t0.elapsed().as_secs_f64(),
@@ -219,8 +219,12 @@ pub fn reconstruct_cmd(
         "sweeps": o.log.len(),
         "seconds": t0.elapsed().as_secs_f64(),
         "luminosity_scale": o.luminosity_scale,
+        "quality": o.quality,
         "out": s.out,
     }));
+    if o.complete {
+        rep.say(o.quality.summary());
+    }
     check_explains_something(s, &o)?;
     if o.luminosity_scale > 1.2 {
         rep.say(format!(
@@ -242,20 +246,18 @@ fn route_name(r: &crate::fit::luminosity::Route) -> &'static str {
     }
 }
 
-/// Relative rms at or above which a fit explains almost nothing of its target
-/// (1 is what an empty volume gives; 0.95 leaves under 10% of the weighted power explained).
-pub const EXPLAINS_NOTHING_RMS: f64 = 0.95;
-
-/// A finished fit whose image explains almost nothing of the target, or whose volume is
-/// empty, ends with exit status 3 and a message, never as a quiet success.
+/// A finished fit that the quality gates call poor (src/fit/quality.rs: chi² per
+/// pixel far above the noise, almost nothing of the target explained, or an empty
+/// volume) ends with exit status 3 and a message, never as a quiet success.
 fn check_explains_something(s: &crate::fit::Settings, o: &crate::fit::Outcome) -> Result<()> {
-    let empty = o.volume_file.volume.max_density() == 0.0;
-    if !o.complete || !(empty || o.relative_rms >= EXPLAINS_NOTHING_RMS) {
+    use crate::fit::quality::Grade;
+    if !o.complete || o.quality.grade != Grade::Poor {
         return Ok(());
     }
-    let hint = if o.luminosity_scale.is_finite() && o.luminosity_scale > 0.0 && !empty {
+    let empty = o.quality.empty_volume;
+    let hint = if o.luminosity_scale.is_finite() && o.luminosity_scale > 1.2 && !empty {
         format!(
-            "a star luminosity of about {:.3e} would fit these densities better; ",
+            "; a star luminosity of about {:.3e} would fit these densities better",
             s.star_luminosity * o.luminosity_scale
         )
     } else {
@@ -264,11 +266,14 @@ fn check_explains_something(s: &crate::fit::Settings, o: &crate::fit::Outcome) -
     Err(anyhow::Error::new(super::Coded {
         code: super::EXIT_POOR_FIT,
         error: anyhow!(
-            "{}: the fit explains almost nothing of the target ({}relative rms {:.3}, where 1 is an empty volume); \
-             {hint}check --star-luminosity, the star's position and how much of target.fits is masked (mask.png); \
-             the outputs are written for inspection",
+            "{}: poor fit, not a result: {}{} (relative rms {:.3}, where 1 is an empty volume){hint}; the outputs are written for inspection (report.html)",
             s.out.display(),
-            if empty { "the volume is empty, " } else { "" },
+            if empty || o.relative_rms >= crate::fit::quality::EXPLAINS_NOTHING_RMS {
+                "the fit explains almost nothing of the target; "
+            } else {
+                ""
+            },
+            o.quality.summary(),
             o.relative_rms
         ),
     }))

@@ -3,10 +3,12 @@
 //! batch-queue pre-emption, and write the volume, views and a report figure.
 
 pub mod checkpoint;
+pub mod figure;
 pub mod interrupt;
 pub mod linesearch;
 pub mod luminosity;
 pub mod optimize;
+pub mod quality;
 pub mod report;
 pub mod settings;
 pub mod upsample;
@@ -21,7 +23,6 @@ use crate::render::{Backend, BackendChoice, Image, Precision, open_backend};
 use anyhow::{Context, Result, anyhow, bail};
 pub use checkpoint::{CHECKPOINT_FORMAT, Checkpoint, LogLine};
 use glam::DVec3;
-pub use report::write_report;
 pub use settings::{Init, Preset, SMOOTH_KEEP_RADIUS, Settings, level_sizes, level_sizes_from};
 use std::path::Path;
 use std::time::Instant;
@@ -61,6 +62,8 @@ pub struct Outcome {
     /// written either way).
     pub render_check: f64,
     pub render_check_exceeded: bool,
+    /// Whether the fit explains its target to within the noise (src/fit/quality.rs).
+    pub quality: quality::Quality,
 }
 
 /// Bound on |optimizer image − full render| / |full render| for the renderer's
@@ -588,6 +591,7 @@ pub fn run(
     o.luminosity_route = route;
     o.render_check = worst_check;
     o.render_check_exceeded = exceeded;
+    report::write_all(out, settings, &prepared, &opt.problem, &o, backend.as_mut())?;
     Ok(o)
 }
 
@@ -652,7 +656,7 @@ fn finish(
     let out = &settings.out;
     let vol = opt.volume();
     let n = vol.nx;
-    let (target, wcs) = prepared.at_resolution(n)?;
+    let wcs = prepared.at_resolution(n)?.1;
     let vf = VolumeFile {
         volume: vol,
         length_unit: settings.length_unit.clone(),
@@ -684,18 +688,23 @@ fn finish(
         &backend.describe(),
     );
     crate::io::output::write_fits(&out.join("front.fits"), &[&front], &header)?;
-    let side = backend.render(
-        &scene,
-        &Camera::new(ViewSpec::Side, &vf.volume, None, Some(1))?,
-    )?;
-    let masked: Vec<bool> = target.variance.iter().map(|v| !v.is_finite()).collect();
-    write_report(
-        &out.join("report.png"),
+    let masked = report::masked_pixels(prepared, n)?;
+    let h = opt.problem.h;
+    let star = opt.problem.star.position;
+    let quality = quality::assess(
         &opt.problem,
         &front,
-        &side,
         &masked,
-    )?;
+        report::masked_share(prepared),
+        opt.relative_rms(),
+        vf.volume.max_density() == 0.0,
+        (
+            star.x / h + n as f64 / 2.0 - 0.5,
+            star.y / h + n as f64 / 2.0 - 0.5,
+        ),
+        report::optical_depths(&vf.volume, vf.dust.kappa).0,
+        log.last().map(|l| l.at_ceiling).unwrap_or(0),
+    );
     // The luminosity that would fit these densities best (the image is linear in L).
     let (mut ti, mut ii) = (0.0, 0.0);
     for ((t, w), i) in opt
@@ -720,5 +729,6 @@ fn finish(
         luminosity_route: luminosity::Route::Given,
         render_check: 0.0,
         render_check_exceeded: false,
+        quality,
     })
 }

@@ -1,96 +1,540 @@
-//! The report figure (the paper's Fig. 5): input, fit, side view, difference.
+//! The run's report: `report.png` (the main figure), a self-contained `report.html`
+//! (every image inlined as a data: URI, no script, nothing fetched), `report.json`
+//! (the numbers, read back by the batch summary) and `thumb.png` (for a batch's
+//! index). Drawn with `plotters` (src/fit/figure.rs).
 
-use crate::fit::optimize::Problem;
+use crate::fit::figure::{self, ColourBar, ImagePanel, LinePanel, Panel, Raster};
+use crate::fit::luminosity::Route;
+use crate::fit::optimize::{Prior, Problem};
+use crate::fit::quality::Quality;
+use crate::fit::{LogLine, Outcome, Settings};
 use crate::io::atomic;
-use crate::render::Image;
+use crate::io::output::Stretch;
+use crate::model::scene::{Camera, Scene, ViewSpec};
+use crate::prepare::Prepared;
+use crate::render::{Backend, Image};
 use anyhow::{Context, Result};
+use serde::{Deserialize, Serialize};
 use std::path::Path;
 
-/// The paper's Fig. 5: input, reconstruction (same stretch), side view, and the
-/// difference colour-coded (blue: model too faint, red: too bright; full scale at
-/// ±25% of the target's peak). Masked pixels are magenta in the input and grey in the
-/// difference (their target was filled in, not measured).
-pub fn write_report(
-    path: &Path,
-    p: &Problem,
-    front: &Image,
-    side: &Image,
-    masked: &[bool],
-) -> Result<()> {
-    let n = p.n;
-    let panel = (256 / n).max(1) * n;
-    let scale = panel / n;
-    let stretch = crate::io::output::Stretch::for_values(
-        p.target
-            .iter()
-            .map(|v| *v as f32)
-            .collect::<Vec<_>>()
-            .iter(),
-    );
-    let side_stretch = crate::io::output::Stretch::for_values(side.data.iter());
-    let peak = p.target.iter().copied().fold(0.0, f64::max).max(1e-300);
-    let gap = 4;
-    let (w, h) = (2 * panel + gap, 2 * panel + gap);
-    let mut img = image::RgbImage::from_pixel(w as u32, h as u32, image::Rgb([40, 40, 40]));
-    let mut put = |ox: usize, oy: usize, x: usize, y: usize, c: [u8; 3]| {
-        for dy in 0..scale {
-            for dx in 0..scale {
-                let (px, py) = (ox + x * scale + dx, oy + (n - 1 - y) * scale + dy);
-                img.put_pixel(px as u32, py as u32, image::Rgb(c));
-            }
-        }
-    };
-    for y in 0..n {
-        for x in 0..n {
-            let i = y * n + x;
-            let grey = |v: f64| {
-                let g = (v * 255.0).round() as u8;
-                [g, g, g]
-            };
-            let t = if masked[i] {
-                [90, 0, 90]
-            } else {
-                grey(stretch.apply(p.target[i] as f32))
-            };
-            put(0, 0, x, y, t);
-            put(panel + gap, 0, x, y, grey(stretch.apply(front.data[i])));
-            put(
-                0,
-                panel + gap,
-                x,
-                y,
-                grey(side_stretch.apply(side.data[i.min(side.data.len() - 1)])),
-            );
-            let d = ((front.data[i] as f64 - p.target[i]) / (0.25 * peak)).clamp(-1.0, 1.0);
-            let c = if masked[i] {
-                [128, 128, 128]
-            } else if d >= 0.0 {
-                [255, (255.0 * (1.0 - d)) as u8, (255.0 * (1.0 - d)) as u8]
-            } else {
-                [(255.0 * (1.0 + d)) as u8, (255.0 * (1.0 + d)) as u8, 255]
-            };
-            put(panel + gap, panel + gap, x, y, c);
+pub const REPORT_HTML: &str = "report.html";
+pub const REPORT_PNG: &str = "report.png";
+pub const REPORT_JSON: &str = "report.json";
+pub const THUMB_PNG: &str = "thumb.png";
+
+/// The numbers that matter, as report.json has them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Numbers {
+    pub name: String,
+    pub n: usize,
+    pub complete: bool,
+    pub quality: Quality,
+    pub star_luminosity: f64,
+    pub luminosity_route: String,
+    pub column_tau_median: f64,
+    pub column_tau_p99: f64,
+    pub voxel_tau_max: f64,
+    /// κ·M = κ Σ ρ h³: the dust's extinction cross-section, in length unit².
+    pub extinction_area: f64,
+    /// M in solar masses where the length unit is physical, for `OPACITY_CGS`.
+    pub mass_msun: Option<f64>,
+    pub length_unit: String,
+    pub seconds: f64,
+    pub sweeps: usize,
+}
+
+/// Dust opacity (cm²/g) the mass is given for: Draine's Milky Way dust at V, as
+/// `nebula3d export` assumes by default.
+pub const OPACITY_CGS: f64 = 2.1e4;
+const MSUN_G: f64 = 1.988_92e33;
+
+impl Numbers {
+    pub fn read(path: &Path) -> Option<Self> {
+        serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()
+    }
+}
+
+/// How the luminosity was found, in words.
+pub fn route_text(r: &Route) -> String {
+    match r {
+        Route::Given => "given (--star-luminosity)".into(),
+        Route::StarCounts { counts } => format!("from the star's counts ({counts:.4e})"),
+        Route::Magnitude {
+            mag,
+            zero_point,
+            from,
+        } => format!("from magnitude {mag} and zero point {zero_point} ({from})"),
+        Route::Reachable { least } => {
+            format!("a guess: the least that lights the image ({least:.3e}) times a factor")
         }
     }
-    atomic::write_png(path, &image::DynamicImage::ImageRgb8(img))
-        .with_context(|| format!("{}: cannot write the report", path.display()))
 }
 
 /// Optical depths of a volume seen from the front: the median and 99th percentile of
 /// the columns' optical depth, and the largest single voxel's (kappa rho h).
 pub fn optical_depths(v: &crate::model::volume::Volume, kappa: f64) -> (f64, f64, f64) {
+    let mut cols = column_tau(v, kappa);
+    cols.sort_by(f64::total_cmp);
+    let q = |f: f64| cols[((cols.len() as f64 * f) as usize).min(cols.len() - 1)];
+    let peak = v.density.iter().fold(0f32, |a, &b| a.max(b)) as f64 * kappa * v.voxel_size;
+    (q(0.5), q(0.99), peak)
+}
+
+/// The front view's column optical depth per pixel (row 0 at the bottom).
+pub fn column_tau(v: &crate::model::volume::Volume, kappa: f64) -> Vec<f64> {
     let (nx, ny, nz) = (v.nx, v.ny, v.nz);
     let kh = kappa * v.voxel_size;
-    let mut cols: Vec<f64> = (0..nx * ny)
+    (0..nx * ny)
         .map(|p| {
             (0..nz)
                 .map(|z| v.density[z * nx * ny + p] as f64)
                 .sum::<f64>()
                 * kh
         })
+        .collect()
+}
+
+fn percentile(mut v: Vec<f64>, f: f64) -> f64 {
+    v.retain(|x| x.is_finite());
+    if v.is_empty() {
+        return 0.0;
+    }
+    v.sort_by(f64::total_cmp);
+    v[((v.len() - 1) as f64 * f).round() as usize]
+}
+
+/// Brightness panel through `stretch`, with a colour bar in the image's unit.
+#[allow(clippy::too_many_arguments)]
+fn brightness(
+    title: &str,
+    img: &[f64],
+    n: usize,
+    masked: Option<&[bool]>,
+    stretch: Stretch,
+    unit: &str,
+    half: f64,
+    axes: (&str, &str),
+) -> Panel {
+    let raster = Raster::from_field(
+        n,
+        n,
+        |x, y| {
+            let i = y * n + x;
+            (!masked.is_some_and(|m| m[i])).then(|| img[i])
+        },
+        &|v| figure::grey(stretch.apply(v as f32)),
+        [150, 0, 150],
+    );
+    Panel::Image(ImagePanel {
+        title: title.into(),
+        raster,
+        x: -half..half,
+        y: -half..half,
+        x_label: axes.0.into(),
+        y_label: axes.1.into(),
+        bar: Some(ColourBar {
+            lo: 0.0,
+            hi: stretch.white,
+            label: format!("surface brightness ({unit}, asinh)"),
+            colour: Box::new(move |v| figure::grey(stretch.apply(v as f32))),
+        }),
+        marker: None,
+    })
+}
+
+/// The convergence plot: chi² per pixel and λ of the prior per sweep, levels marked.
+fn convergence(log: &[LogLine], prior: Prior) -> Panel {
+    let mut marks = vec![];
+    let mut last_level = usize::MAX;
+    let (mut chi, mut lam) = (vec![], vec![]);
+    for (k, l) in log.iter().enumerate() {
+        let x = (k + 1) as f64;
+        if l.level != last_level {
+            marks.push((x - 0.5, format!("{}³", l.n)));
+            last_level = l.level;
+        }
+        chi.push((x, l.chi2_per_pixel));
+        if l.stage != "uniform-depth" {
+            lam.push((x, l.prior_weight));
+        }
+    }
+    Panel::Line(LinePanel {
+        title: "convergence: chi² per pixel and prior weight per sweep".into(),
+        x_label: "sweep (all levels; the first of a level may be uniform-depth)".into(),
+        left: ("chi² per pixel".into(), chi),
+        right: (prior != Prior::None && lam.iter().any(|p| p.1 > 0.0))
+            .then(|| (format!("λ ({prior})"), lam)),
+        marks,
+        reference: Some((1.0, "chi² = 1 (the noise)".into())),
+    })
+}
+
+/// The input frame with its masks: the left half of prepare's mask.png.
+fn input_panel(out: &Path, p: &Prepared) -> Option<Panel> {
+    let img = image::open(out.join("mask.png")).ok()?.to_rgb8();
+    let (w2, h) = (img.width() as usize, img.height() as usize);
+    let step = p.frame.width.max(p.frame.height).div_ceil(1024).max(1);
+    let w = p.frame.width.div_ceil(step).min(w2);
+    let rgb = (0..h)
+        .flat_map(|y| (0..w).map(move |x| (x, y)))
+        .map(|(x, y)| img.get_pixel(x as u32, y as u32).0)
         .collect();
-    cols.sort_by(f64::total_cmp);
-    let q = |f: f64| cols[((cols.len() as f64 * f) as usize).min(cols.len() - 1)];
-    let peak = v.density.iter().fold(0f32, |a, &b| a.max(b)) as f64 * kh;
-    (q(0.5), q(0.99), peak)
+    Some(Panel::Image(ImagePanel {
+        title: "input frame with masks (mask.png), crop green".into(),
+        raster: Raster {
+            width: w,
+            height: h,
+            rgb,
+        },
+        x: 0.5..p.frame.width as f64 + 0.5,
+        y: 0.5..p.frame.height as f64 + 0.5,
+        x_label: "frame x (px)".into(),
+        y_label: "frame y (px)".into(),
+        bar: None,
+        marker: None,
+    }))
+}
+
+/// A view of the fitted volume in its own stretch.
+fn view_panel(title: &str, v: &Image, unit: &str, half: f64, axes: (&str, &str)) -> Panel {
+    let data: Vec<f64> = v.data.iter().map(|&x| x as f64).collect();
+    let stretch = Stretch::for_values(v.data.iter());
+    brightness(title, &data, v.width, None, stretch, unit, half, axes)
+}
+
+/// The pixels of the level-`n` target that carry no measurement (masked or blank).
+pub fn masked_pixels(prepared: &Prepared, n: usize) -> Result<Vec<bool>> {
+    let (target, _) = prepared.at_resolution(n)?;
+    Ok(target.variance.iter().map(|v| !v.is_finite()).collect())
+}
+
+/// Share of the crop (at the frame's resolution) with no measurement.
+pub fn masked_share(prepared: &Prepared) -> f64 {
+    let v = &prepared.fine.variance;
+    v.iter().filter(|x| !x.is_finite()).count() as f64 / v.len().max(1) as f64
+}
+
+/// Writes report.png, report.html, report.json and thumb.png into `out`.
+#[allow(clippy::too_many_arguments)]
+pub fn write_all(
+    out: &Path,
+    settings: &Settings,
+    prepared: &Prepared,
+    problem: &Problem,
+    o: &Outcome,
+    backend: &mut dyn Backend,
+) -> Result<Numbers> {
+    let vf = &o.volume_file;
+    let v = &vf.volume;
+    let n = problem.n;
+    let masked = &masked_pixels(prepared, n)?;
+    let half = settings.cube_side / 2.0;
+    let lu = &settings.length_unit;
+    let unit = &prepared.unit;
+    let stars = [vf.star()?];
+    let scene = Scene::new(v, vf.dust, &stars)?;
+    let side = backend.render(&scene, &Camera::new(ViewSpec::Side, v, None, Some(1))?)?;
+    let top = backend.render(
+        &scene,
+        &Camera::new(ViewSpec::AzEl(0.0, 90.0), v, None, Some(1))?,
+    )?;
+    let (tau_med, tau_p99, tau_voxel) = optical_depths(v, vf.dust.kappa);
+    let h3 = v.voxel_size.powi(3);
+    let sum_rho: f64 = v.density.iter().map(|&d| d as f64).sum();
+    let extinction_area = vf.dust.kappa * sum_rho * h3;
+    let mass_msun = crate::io::export::cm_per_unit(lu)
+        .map(|cm| extinction_area * cm * cm / OPACITY_CGS / MSUN_G);
+    let q = &o.quality;
+    let numbers = Numbers {
+        name: settings
+            .target_name
+            .clone()
+            .unwrap_or_else(|| settings.input.display().to_string()),
+        n,
+        complete: o.complete,
+        quality: q.clone(),
+        star_luminosity: o.luminosity,
+        luminosity_route: route_text(&o.luminosity_route),
+        column_tau_median: tau_med,
+        column_tau_p99: tau_p99,
+        voxel_tau_max: tau_voxel,
+        extinction_area,
+        mass_msun,
+        length_unit: lu.clone(),
+        seconds: o.log.last().map(|l| l.elapsed).unwrap_or(0.0),
+        sweeps: o.log.len(),
+    };
+
+    let target_f32: Vec<f32> = problem
+        .target
+        .iter()
+        .zip(masked)
+        .filter(|(_, m)| !**m)
+        .map(|(t, _)| *t as f32)
+        .collect();
+    let stretch = Stretch::for_values(target_f32.iter());
+    let xy = (format!("x ({lu}, star at the centre)"), format!("y ({lu})"));
+    let xy = (xy.0.as_str(), xy.1.as_str());
+    let front: Vec<f64> = o.front.data.iter().map(|&x| x as f64).collect();
+    let resid: Vec<Option<f64>> = (0..n * n)
+        .map(|i| {
+            (!masked[i] && problem.weight[i] > 0.0)
+                .then(|| (front[i] - problem.target[i]) * problem.weight[i].sqrt())
+        })
+        .collect();
+    let rscale = percentile(resid.iter().flatten().map(|r| r.abs()).collect(), 0.99)
+        .max(3.0)
+        .ceil();
+    let tau = column_tau(v, vf.dust.kappa);
+    let tau_hi = percentile(tau.clone(), 0.995).max(1e-6);
+    let depth = "−z, depth (away from the front-view observer)";
+    let mut panels = vec![];
+    panels.extend(input_panel(out, prepared));
+    panels.push(brightness(
+        &format!("prepared target at {n}² (masked magenta)"),
+        &problem.target,
+        n,
+        Some(masked),
+        stretch,
+        unit,
+        half,
+        xy,
+    ));
+    panels.push(brightness(
+        "fitted front view (same stretch)",
+        &front,
+        n,
+        None,
+        stretch,
+        unit,
+        half,
+        xy,
+    ));
+    panels.push(Panel::Image(ImagePanel {
+        title: "residual / noise: (model − target)/σ".into(),
+        raster: Raster::from_field(
+            n,
+            n,
+            |x, y| resid[y * n + x],
+            &|r| figure::diverging(r / rscale),
+            [128, 128, 128],
+        ),
+        x: -half..half,
+        y: -half..half,
+        x_label: xy.0.into(),
+        y_label: xy.1.into(),
+        bar: Some(ColourBar {
+            lo: -rscale,
+            hi: rscale,
+            label: "σ (grey: masked)".into(),
+            colour: Box::new(move |r| figure::diverging(r / rscale)),
+        }),
+        marker: None,
+    }));
+    panels.push(Panel::Image(ImagePanel {
+        title: "column optical depth, front view".into(),
+        raster: Raster::from_field(
+            n,
+            n,
+            |x, y| Some(tau[y * n + x]),
+            &|t| figure::viridis(t / tau_hi),
+            [0, 0, 0],
+        ),
+        x: -half..half,
+        y: -half..half,
+        x_label: xy.0.into(),
+        y_label: xy.1.into(),
+        bar: Some(ColourBar {
+            lo: 0.0,
+            hi: tau_hi,
+            label: "τ (κ Σ ρ h)".into(),
+            colour: Box::new(move |t| figure::viridis(t / tau_hi)),
+        }),
+        marker: None,
+    }));
+    panels.push(view_panel(
+        "side view (observer at +x)",
+        &side,
+        unit,
+        half,
+        (depth, xy.1),
+    ));
+    panels.push(view_panel(
+        "top view (observer at +y)",
+        &top,
+        unit,
+        half,
+        (xy.0, depth),
+    ));
+    panels.push(convergence(&o.log, settings.prior));
+    let heading = format!(
+        "nebula3d: {} — {n}³, fit {} (chi² per pixel {:.2}), L = {:.4e}",
+        numbers.name,
+        q.grade.name(),
+        q.chi2_per_pixel,
+        o.luminosity
+    );
+    let fig = figure::draw(&heading, &panels, 4, (440, 400))?;
+    let png = out.join(REPORT_PNG);
+    atomic::write_png(&png, &image::DynamicImage::ImageRgb8(fig.clone()))
+        .with_context(|| format!("{}: cannot write the report figure", png.display()))?;
+    let thumb = thumbnail(problem, &front, masked, stretch);
+    atomic::write_png(&out.join(THUMB_PNG), &image::DynamicImage::ImageRgb8(thumb))
+        .with_context(|| format!("{}: cannot write", out.join(THUMB_PNG).display()))?;
+    let html = html(settings, &numbers, &fig, &o.log)?;
+    let path = out.join(REPORT_HTML);
+    atomic::write_bytes(&path, html.as_bytes())
+        .with_context(|| format!("{}: cannot write", path.display()))?;
+    let path = out.join(REPORT_JSON);
+    atomic::write_bytes(&path, serde_json::to_string_pretty(&numbers)?.as_bytes())
+        .with_context(|| format!("{}: cannot write", path.display()))?;
+    Ok(numbers)
+}
+
+/// Target and fit side by side, 96 px each, for a batch's index.
+fn thumbnail(p: &Problem, front: &[f64], masked: &[bool], s: Stretch) -> image::RgbImage {
+    let (n, side, gap) = (p.n, 96u32, 4u32);
+    let mut img = image::RgbImage::from_pixel(2 * side + gap, side, image::Rgb([255; 3]));
+    for py in 0..side {
+        for px in 0..side {
+            let (x, y) = (
+                px as usize * n / side as usize,
+                n - 1 - py as usize * n / side as usize,
+            );
+            let i = y * n + x;
+            let t = if masked[i] {
+                [150, 0, 150]
+            } else {
+                figure::grey(s.apply(p.target[i] as f32))
+            };
+            img.put_pixel(px, py, image::Rgb(t));
+            img.put_pixel(
+                px + side + gap,
+                py,
+                image::Rgb(figure::grey(s.apply(front[i] as f32))),
+            );
+        }
+    }
+    img
+}
+
+/// Text for HTML: &, <, > and quotes escaped.
+pub fn escape(s: &str) -> String {
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+        .replace('"', "&quot;")
+}
+
+/// The style both pages share.
+pub const CSS: &str = "body{font-family:'DejaVu Sans',Helvetica,Arial,sans-serif;margin:1.5em;color:#222;max-width:1800px}\
+h1{font-size:1.4em}h2{font-size:1.15em;margin-top:1.4em}\
+table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:3px 8px;text-align:left;vertical-align:top}\
+th{background:#f2f2f2}img{max-width:100%;height:auto}\
+.good{background:#e3f4e3}.fair{background:#fff4d6}.poor{background:#fbe0e0}\
+.verdict{padding:8px 12px;border:1px solid #bbb;display:inline-block}\
+pre{background:#f6f6f6;padding:8px;overflow-x:auto;font-size:0.85em}";
+
+fn html(s: &Settings, x: &Numbers, fig: &image::RgbImage, log: &[LogLine]) -> Result<String> {
+    let q = &x.quality;
+    let grade = q.grade.name();
+    let mut levels = String::new();
+    let mut seen = std::collections::BTreeMap::new();
+    for l in log {
+        seen.insert(l.level, l);
+    }
+    for (level, l) in &seen {
+        let sweeps = log.iter().filter(|m| m.level == *level).count();
+        levels += &format!(
+            "<tr><td>{}³</td><td>{sweeps}</td><td>{:.3}</td><td>{:.3e}</td><td>{:.3e}</td><td>{:.1}</td></tr>",
+            l.n, l.chi2_per_pixel, l.relative_rms, l.prior_weight, l.elapsed
+        );
+    }
+    let row = |k: &str, v: String| format!("<tr><th>{}</th><td>{}</td></tr>", escape(k), v);
+    let lu = escape(&x.length_unit);
+    let rows = [
+        row(
+            "fit quality",
+            format!(
+                "<b>{grade}</b>: chi² per measured pixel {:.3} (residual/noise {:.2}); good ≤ {}, poor &gt; {}",
+                q.chi2_per_pixel,
+                q.residual_over_noise,
+                crate::fit::quality::GOOD_CHI2,
+                crate::fit::quality::POOR_CHI2
+            ),
+        ),
+        row("masked share of the target", format!("{:.1}%", 100.0 * q.masked_share)),
+        row("image relative rms", format!("{:.4e}", q.relative_rms)),
+        row(
+            "star luminosity L",
+            format!("{:.4e} ({})", x.star_luminosity, escape(&x.luminosity_route)),
+        ),
+        row(
+            "dust: κ·M (extinction cross-section)",
+            format!(
+                "{:.4e} {lu}²{}",
+                x.extinction_area,
+                x.mass_msun
+                    .map(|m| format!("; M = {m:.3e} M☉ for an opacity of {OPACITY_CGS:e} cm²/g"))
+                    .unwrap_or_default()
+            ),
+        ),
+        row(
+            "column optical depth (front)",
+            format!("median {:.3}, 99th percentile {:.3}", x.column_tau_median, x.column_tau_p99),
+        ),
+        row("densest voxel optical depth", format!("{:.3}", x.voxel_tau_max)),
+        row(
+            "grid, sweeps, time",
+            format!("{}³, {} sweeps, {:.1} s{}", x.n, x.sweeps, x.seconds,
+                if x.complete { "" } else { " (stopped by --max-time: not finished)" }),
+        ),
+        row(
+            "physics",
+            format!(
+                "albedo {}, g {}, κ {}, cube side {} {lu}; prior {}; preset {}",
+                s.albedo,
+                s.g,
+                s.kappa,
+                s.cube_side,
+                s.prior,
+                escape(&serde_json::to_string(&s.preset)?.replace('"', ""))
+            ),
+        ),
+    ]
+    .join("\n");
+    let cause = if q.cause.is_empty() {
+        String::new()
+    } else {
+        format!("<br>likely cause: {}", escape(&q.cause))
+    };
+    Ok(format!(
+        r#"<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>nebula3d report: {name}</title>
+<link rel="icon" href="data:,"><style>{CSS}</style></head><body>
+<h1>nebula3d report: {name}</h1>
+<p>Input <code>{input}</code>, program {version}.</p>
+<p class="verdict {grade}">Fit quality <b>{grade}</b>: chi² per measured pixel {chi2:.3} (residual/noise {ron:.2}), {masked:.1}% of the target masked.{cause}</p>
+<h2>Main figure</h2>
+<figure><img id="main" src="{fig}" alt="input frame with masks, prepared target, fitted front view, residual over noise, column optical depth, side and top views, convergence" width="{fw}" height="{fh}">
+<figcaption>Top: the input frame with its masks, the prepared target, the fit's front view in the same stretch, and the residual over the noise (blue: model too faint, red: too bright). Bottom: column optical depth, side and top views of the fitted volume (each in its own stretch), and chi² and the prior's weight per sweep. Also in <code>report.png</code>.</figcaption></figure>
+<h2>Numbers</h2>
+<table>{rows}</table>
+<h2>Levels</h2>
+<table><tr><th>grid</th><th>sweeps</th><th>chi² per pixel (last sweep)</th><th>relative rms</th><th>prior weight λ</th><th>elapsed (s)</th></tr>{levels}</table>
+<h2>Settings</h2>
+<pre>{settings}</pre>
+</body></html>
+"#,
+        name = escape(&x.name),
+        input = escape(&s.input.display().to_string()),
+        version = escape(&crate::version_string()),
+        chi2 = q.chi2_per_pixel,
+        ron = q.residual_over_noise,
+        masked = 100.0 * q.masked_share,
+        fig = figure::png_data_uri(fig)?,
+        fw = fig.width(),
+        fh = fig.height(),
+        settings = escape(&serde_json::to_string_pretty(s)?),
+    ))
 }

@@ -1,0 +1,373 @@
+//! Fit quality gates: whether a finished fit explains its target to within the noise,
+//! and if not, the likely cause. A fit far above the noise is `poor` (exit status 3,
+//! `poor` in a batch), never a quiet "done". The limits are in docs/MODEL.md.
+
+use crate::fit::optimize::Problem;
+use crate::render::Image;
+use serde::{Deserialize, Serialize};
+
+/// chi² per measured pixel at or below which a fit is `good` (residual/noise ≤ 1.41).
+pub const GOOD_CHI2: f64 = 2.0;
+
+/// chi² per measured pixel above which a fit is `poor` (residual/noise above 3.16):
+/// the model misses the target by more than three noise sigmas on average. The
+/// bundled photograph (chi² 4.1, a non-linear stretch) is `fair`; a star 1/3 as
+/// luminous as the truth (177) or 11 px from its place (46) is `poor`.
+pub const POOR_CHI2: f64 = 10.0;
+
+/// Relative rms at or above which a fit explains almost nothing of its target,
+/// whatever its chi² (1 is what an empty volume gives; 0.95 leaves under 10% of the
+/// weighted power explained).
+pub const EXPLAINS_NOTHING_RMS: f64 = 0.95;
+
+/// Median column optical depth above which a poor fit is put down to a star too
+/// faint: the fit piled up dust to make light it cannot make.
+pub const OPAQUE_TAU: f64 = 1.0;
+
+/// Distance (pixels of the level) within which the misfit counts as "by the star".
+pub const NEAR_STAR_PX: f64 = 3.0;
+
+/// Share of the pixels masked above which a cause of a poor fit is named as the mask.
+pub const MASKED_SHARE_NOTED: f64 = 0.8;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Grade {
+    /// Residuals at the noise (chi² per pixel ≤ GOOD_CHI2).
+    Good,
+    /// Above the noise, not far above it: usable, with the numbers to judge it.
+    Fair,
+    /// Far above the noise, or explaining almost nothing: not a result.
+    Poor,
+}
+
+impl Grade {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Good => "good",
+            Self::Fair => "fair",
+            Self::Poor => "poor",
+        }
+    }
+}
+
+/// How well a fit explains its target (written as DIR/quality.json).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Quality {
+    pub grade: Grade,
+    /// Σ w (model − target)² over the measured pixels, per measured pixel.
+    pub chi2_per_pixel: f64,
+    /// sqrt(chi² per pixel): the typical residual in noise sigmas.
+    pub residual_over_noise: f64,
+    pub relative_rms: f64,
+    /// Share of the crop's pixels (at the frame's resolution) without a measurement:
+    /// masked or blank.
+    pub masked_share: f64,
+    /// Mean of (model − target)/sigma: negative where the model is too faint overall.
+    pub mean_residual: f64,
+    /// Share of chi² in the worst 5% of the measured pixels (1: all in few pixels).
+    pub worst_share: f64,
+    /// Where the worst pixels lie: their chi²-weighted centre minus the star's pixel,
+    /// in pixels of the fitted level.
+    pub worst_offset: (f64, f64),
+    pub empty_volume: bool,
+    /// Median optical depth of the front view's columns.
+    pub column_tau_median: f64,
+    /// Voxels at the optical-depth ceiling after the last sweep.
+    #[serde(default)]
+    pub at_ceiling: u64,
+    /// Why the fit is not good (empty when it is).
+    pub cause: String,
+}
+
+/// Grades a finished fit: `front` is the final front view of the volume, `masked`
+/// the pixels of the target that carry no measurement (their filled-in values and
+/// weights are guesses, so they count in neither chi² nor the verdict), `star_px`
+/// the star's pixel on the level (x, y, row 0 at the bottom), `column_tau_median`
+/// the volume's median column optical depth (opaque everywhere: a star too faint),
+/// `masked_share` the share of the crop masked at the frame's resolution,
+/// `at_ceiling` the voxels at the optical-depth ceiling.
+#[allow(clippy::too_many_arguments)]
+pub fn assess(
+    p: &Problem,
+    front: &Image,
+    masked: &[bool],
+    masked_share: f64,
+    relative_rms: f64,
+    empty_volume: bool,
+    star_px: (f64, f64),
+    column_tau_median: f64,
+    at_ceiling: u64,
+) -> Quality {
+    let n = p.n;
+    let mut chi = vec![];
+    let (mut sum, mut mean) = (0.0, 0.0);
+    let (mut cx, mut cy) = (0.0, 0.0);
+    for i in 0..n * n {
+        if masked.get(i).copied().unwrap_or(true) || p.weight[i] <= 0.0 {
+            continue;
+        }
+        let r = (front.data[i] as f64 - p.target[i]) * p.weight[i].sqrt();
+        chi.push((r * r, i));
+        sum += r * r;
+        mean += r;
+    }
+    let m = chi.len();
+    let chi2 = if m > 0 { sum / m as f64 } else { f64::NAN };
+    chi.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let top = &chi[..(m / 20).max(1).min(m)];
+    let top_sum: f64 = top.iter().map(|c| c.0).sum();
+    for (c, i) in top {
+        cx += c * (i % n) as f64;
+        cy += c * (i / n) as f64;
+    }
+    let worst_offset = if top_sum > 0.0 {
+        (cx / top_sum - star_px.0, cy / top_sum - star_px.1)
+    } else {
+        (0.0, 0.0)
+    };
+    let mean_residual = if m > 0 { mean / m as f64 } else { 0.0 };
+    let worst_share = if sum > 0.0 { top_sum / sum } else { 0.0 };
+    let grade = if m == 0
+        || !chi2.is_finite()
+        || chi2 > POOR_CHI2
+        || relative_rms >= EXPLAINS_NOTHING_RMS
+        || empty_volume
+    {
+        Grade::Poor
+    } else if chi2 > GOOD_CHI2 {
+        Grade::Fair
+    } else {
+        Grade::Good
+    };
+    let mut q = Quality {
+        grade,
+        chi2_per_pixel: chi2,
+        residual_over_noise: chi2.sqrt(),
+        relative_rms,
+        masked_share,
+        mean_residual,
+        worst_share,
+        worst_offset,
+        empty_volume,
+        column_tau_median,
+        at_ceiling,
+        cause: String::new(),
+    };
+    if grade != Grade::Good {
+        q.cause = likely_cause(&q);
+    }
+    q
+}
+
+/// The likeliest reason a fit misses its target, from the pattern of its residuals.
+fn likely_cause(q: &Quality) -> String {
+    let (dx, dy) = q.worst_offset;
+    if q.chi2_per_pixel.is_nan() {
+        "no pixel of the target is measured (all masked or blank)".into()
+    } else if q.empty_volume {
+        "the volume is empty: the star is far too luminous for this image, or the image \
+         holds no nebula (--star-luminosity)"
+            .into()
+    } else if q.masked_share > MASKED_SHARE_NOTED {
+        format!(
+            "{:.0}% of the target is masked (mask.png): too little is measured to fit",
+            100.0 * q.masked_share
+        )
+    } else if q.mean_residual < -0.5 * q.residual_over_noise || q.column_tau_median > OPAQUE_TAU {
+        format!(
+            "the model stays fainter than the target{}: the star's luminosity is likely too \
+             low (--star-luminosity), or the albedo",
+            if q.column_tau_median > OPAQUE_TAU {
+                format!(
+                    " though half its columns are opaque (median optical depth {:.1})",
+                    q.column_tau_median
+                )
+            } else {
+                " over the whole image".into()
+            }
+        )
+    } else if q.at_ceiling > 0 && dx.hypot(dy) < NEAR_STAR_PX {
+        format!(
+            "the misfit sits by the star, where {} voxels reached the optical-depth \
+             ceiling: the dust cannot make that much light, so the star's luminosity is \
+             likely too low (--star-luminosity)",
+            q.at_ceiling
+        )
+    } else if q.worst_share > 0.8 {
+        format!(
+            "the misfit sits in few pixels, centred ({dx:+.1}, {dy:+.1}) px from the star: \
+             a wrong star position (--star-pixel, --star-radec), an unmasked star, or \
+             light single scattering cannot make there"
+        )
+    } else {
+        "the misfit is spread over the image: a noise estimate too low, or an image \
+         stretched non-linearly (a processed photograph) that the model cannot follow"
+            .into()
+    }
+}
+
+impl Quality {
+    /// One line for the terminal and the batch summary.
+    pub fn summary(&self) -> String {
+        format!(
+            "fit quality {}: chi² per pixel {:.3} (residual/noise {:.2}), {:.1}% of pixels masked{}",
+            self.grade.name(),
+            self.chi2_per_pixel,
+            self.residual_over_noise,
+            100.0 * self.masked_share,
+            if self.cause.is_empty() {
+                String::new()
+            } else {
+                format!("; likely cause: {}", self.cause)
+            }
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::dust::Dust;
+    use crate::model::scene::Star;
+
+    fn problem(n: usize, target: Vec<f64>, sigma: f64) -> Problem {
+        Problem {
+            n,
+            h: 1.0 / n as f64,
+            dust: Dust::new(0.6, 0.6, 1.0).unwrap(),
+            star: Star::new(glam::DVec3::ZERO, 1.0).unwrap(),
+            weight: vec![1.0 / (sigma * sigma); target.len()],
+            target,
+        }
+    }
+
+    fn image(n: usize, data: Vec<f32>) -> Image {
+        Image {
+            width: n,
+            height: n,
+            data,
+        }
+    }
+
+    #[test]
+    fn a_fit_at_the_noise_is_good_and_one_far_above_it_poor() {
+        let n = 8;
+        let t: Vec<f64> = (0..n * n).map(|i| 1.0 + (i % 3) as f64).collect();
+        let p = problem(n, t.clone(), 0.1);
+        let masked = vec![false; n * n];
+        // Residuals of ±1 sigma: chi² 1 exactly.
+        let at_noise: Vec<f32> = t
+            .iter()
+            .enumerate()
+            .map(|(i, v)| (v + if i % 2 == 0 { 0.1 } else { -0.1 }) as f32)
+            .collect();
+        let q = assess(
+            &p,
+            &image(n, at_noise),
+            &masked,
+            0.0,
+            0.05,
+            false,
+            (4.0, 4.0),
+            0.1,
+            0,
+        );
+        assert!(
+            (q.chi2_per_pixel - 1.0).abs() < 1e-6,
+            "{}",
+            q.chi2_per_pixel
+        );
+        assert_eq!(q.grade, Grade::Good);
+        assert!(q.cause.is_empty());
+        // Half the brightness everywhere: far above the noise, too faint overall.
+        let faint: Vec<f32> = t.iter().map(|v| (0.5 * v) as f32).collect();
+        let q = assess(
+            &p,
+            &image(n, faint),
+            &masked,
+            0.0,
+            0.5,
+            false,
+            (4.0, 4.0),
+            0.1,
+            0,
+        );
+        assert_eq!(q.grade, Grade::Poor);
+        assert!(q.chi2_per_pixel > POOR_CHI2);
+        assert!(q.cause.contains("luminosity"), "{}", q.cause);
+    }
+
+    #[test]
+    fn masked_pixels_count_in_neither_chi2_nor_the_verdict() {
+        let n = 4;
+        let t = vec![1.0; n * n];
+        let p = problem(n, t, 0.1);
+        let mut front = vec![1.0f32; n * n];
+        let mut masked = vec![false; n * n];
+        // A masked pixel 100 sigma off does not make the fit poor.
+        front[5] = 11.0;
+        masked[5] = true;
+        let q = assess(
+            &p,
+            &image(n, front.clone()),
+            &masked,
+            1.0 / 16.0,
+            0.0,
+            false,
+            (0.0, 0.0),
+            0.1,
+            0,
+        );
+        assert_eq!(q.chi2_per_pixel, 0.0);
+        assert_eq!(q.grade, Grade::Good);
+        // Unmasked, the same pixel is all the misfit, and its place is named.
+        masked[5] = false;
+        let q = assess(
+            &p,
+            &image(n, front),
+            &masked,
+            0.0,
+            0.0,
+            false,
+            (0.0, 0.0),
+            0.1,
+            0,
+        );
+        assert_eq!(q.grade, Grade::Poor);
+        assert_eq!(q.worst_share, 1.0);
+        assert_eq!(q.worst_offset, (1.0, 1.0));
+        assert!(q.cause.contains("star position"), "{}", q.cause);
+    }
+
+    #[test]
+    fn an_empty_volume_or_all_masked_target_is_poor() {
+        let n = 4;
+        let p = problem(n, vec![1.0; n * n], 0.1);
+        let q = assess(
+            &p,
+            &image(n, vec![1.0; n * n]),
+            &vec![false; n * n],
+            0.0,
+            0.0,
+            true,
+            (0.0, 0.0),
+            0.0,
+            0,
+        );
+        assert_eq!(q.grade, Grade::Poor);
+        let q = assess(
+            &p,
+            &image(n, vec![1.0; n * n]),
+            &vec![true; n * n],
+            1.0,
+            0.0,
+            false,
+            (0.0, 0.0),
+            0.0,
+            0,
+        );
+        assert_eq!(q.grade, Grade::Poor);
+        assert!(q.cause.contains("masked"), "{}", q.cause);
+    }
+}
