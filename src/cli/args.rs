@@ -250,6 +250,10 @@ pub struct ReconstructArgs {
     /// Star temperature in kelvin (recorded for spectral renders).
     #[arg(long)]
     pub teff: Option<f64>,
+    /// Per-voxel uncertainty: off (default, costs nothing), fast (4 noise-realisation
+    /// fits of the last level, 3 sweeps each) or full (12, the preset's sweeps).
+    #[arg(long, value_parser = clap::value_parser!(crate::fit::uncertainty::Mode))]
+    pub uncertainty: Option<crate::fit::uncertainty::Mode>,
 }
 
 impl ReconstructArgs {
@@ -278,6 +282,7 @@ impl ReconstructArgs {
             masked_weight: self.masked_weight.or(b.masked_weight),
             target: self.target.clone().or(b.target.clone()),
             teff: self.teff.or(b.teff),
+            uncertainty: self.uncertainty.or(b.uncertainty),
         }
     }
 }
@@ -405,6 +410,7 @@ fn settings_checked(
         },
         init: rec.init.unwrap_or(crate::fit::settings::DEFAULT_INIT),
         sweeps: rec.sweeps,
+        uncertainty: rec.uncertainty.unwrap_or_default(),
         input_absolute: std::fs::canonicalize(input)
             .or_else(|_| std::path::absolute(input))
             .ok(),

@@ -621,6 +621,7 @@ fn synthetic_settings(
         init: crate::fit::settings::DEFAULT_INIT,
         sweeps: None,
         input_absolute: None,
+        uncertainty: Default::default(),
     })
 }
 

@@ -11,6 +11,7 @@ pub mod optimize;
 pub mod quality;
 pub mod report;
 pub mod settings;
+pub mod uncertainty;
 pub mod upsample;
 
 use crate::fit::optimize::{Optimizer, Prior, Problem, Rules, SweepStats, brightness_bound};
@@ -591,7 +592,37 @@ pub fn run(
     o.luminosity_route = route;
     o.render_check = worst_check;
     o.render_check_exceeded = exceeded;
-    report::write_all(out, settings, &prepared, &opt.problem, &o, backend.as_mut())?;
+    let knobs = uncertainty::Knobs {
+        order: settings.order,
+        rho_step,
+        line_tol,
+        prior: settings.prior,
+        prior_weight: lambda.unwrap_or(0.0),
+        preset_sweeps,
+    };
+    let mode = if complete {
+        settings.uncertainty
+    } else {
+        uncertainty::Mode::Off
+    };
+    let seed = u64::from_str_radix(sum.get(..16).unwrap_or("0"), 16).unwrap_or(0);
+    let ens = uncertainty::estimate(mode, &opt, &knobs, seed, backend.as_mut(), &o.volume_file)?;
+    if let Some(e) = &ens {
+        e.write(out, &o.volume_file)?;
+        progress.note(&format!(
+            "uncertainty ({mode}): {} members of {} sweeps in {:.1} s; /density_lo, /density_hi, /density_std in volume.h5, density_{{lo,hi,std}}.fits; κ·M 68% interval {:.4e} to {:.4e}",
+            e.members, e.sweeps, e.seconds, e.extinction_area_interval.0, e.extinction_area_interval.1
+        ));
+    }
+    report::write_all(
+        out,
+        settings,
+        &prepared,
+        &opt.problem,
+        &o,
+        ens.as_ref(),
+        backend.as_mut(),
+    )?;
     Ok(o)
 }
 

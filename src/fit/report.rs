@@ -7,6 +7,7 @@ use crate::fit::figure::{self, ColourBar, ImagePanel, LinePanel, Panel, Raster};
 use crate::fit::luminosity::Route;
 use crate::fit::optimize::{Prior, Problem};
 use crate::fit::quality::Quality;
+use crate::fit::uncertainty::Ensemble;
 use crate::fit::{LogLine, Outcome, Settings};
 use crate::io::atomic;
 use crate::io::output::Stretch;
@@ -41,6 +42,23 @@ pub struct Numbers {
     pub length_unit: String,
     pub seconds: f64,
     pub sweeps: usize,
+    /// The ensemble's numbers, with `--uncertainty fast|full`.
+    #[serde(default)]
+    pub uncertainty: Option<UncertaintyNumbers>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct UncertaintyNumbers {
+    pub mode: String,
+    pub method: String,
+    pub members: usize,
+    pub seconds: f64,
+    /// 68% interval of κ·M.
+    pub extinction_area_lo: f64,
+    pub extinction_area_hi: f64,
+    /// Median over the lit front-view pixels of the column optical depth's 68%
+    /// interval width over its value.
+    pub column_tau_relative_width: f64,
 }
 
 /// Dust opacity (cm²/g) the mass is given for: Draine's Milky Way dust at V, as
@@ -222,6 +240,7 @@ pub fn write_all(
     prepared: &Prepared,
     problem: &Problem,
     o: &Outcome,
+    ens: Option<&Ensemble>,
     backend: &mut dyn Backend,
 ) -> Result<Numbers> {
     let vf = &o.volume_file;
@@ -263,6 +282,25 @@ pub fn write_all(
         length_unit: lu.clone(),
         seconds: o.log.last().map(|l| l.elapsed).unwrap_or(0.0),
         sweeps: o.log.len(),
+        uncertainty: ens.map(|e| {
+            let cols = column_tau(v, vf.dust.kappa);
+            let lit = percentile(cols.clone(), 0.5) * 0.1;
+            let widths: Vec<f64> = cols
+                .iter()
+                .enumerate()
+                .filter(|(_, c)| **c > lit && **c > 0.0)
+                .map(|(i, c)| (e.column_tau_hi[i] - e.column_tau_lo[i]) / c)
+                .collect();
+            UncertaintyNumbers {
+                mode: e.mode.to_string(),
+                method: e.method(),
+                members: e.members,
+                seconds: e.seconds,
+                extinction_area_lo: e.extinction_area_interval.0,
+                extinction_area_hi: e.extinction_area_interval.1,
+                column_tau_relative_width: percentile(widths, 0.5),
+            }
+        }),
     };
 
     let target_f32: Vec<f32> = problem
@@ -367,6 +405,59 @@ pub fn write_all(
         (xy.0, depth),
     ));
     panels.push(convergence(&o.log, settings.prior));
+    if let Some(e) = ens {
+        let width: Vec<f64> = e
+            .column_tau_hi
+            .iter()
+            .zip(&e.column_tau_lo)
+            .map(|(h, l)| h - l)
+            .collect();
+        let w_hi = percentile(width.clone(), 0.995).max(1e-9);
+        panels.push(Panel::Image(ImagePanel {
+            title: format!("column τ: 68% interval width ({} members)", e.members),
+            raster: Raster::from_field(
+                n,
+                n,
+                |x, y| Some(width[y * n + x]),
+                &|t| figure::viridis(t / w_hi),
+                [0, 0, 0],
+            ),
+            x: -half..half,
+            y: -half..half,
+            x_label: xy.0.into(),
+            y_label: xy.1.into(),
+            bar: Some(ColourBar {
+                lo: 0.0,
+                hi: w_hi,
+                label: "Δτ (84th − 16th)".into(),
+                colour: Box::new(move |t| figure::viridis(t / w_hi)),
+            }),
+            marker: None,
+        }));
+        let sd = &e.side_std;
+        let s_hi = percentile(sd.data.iter().map(|&x| x as f64).collect(), 0.995).max(1e-30);
+        panels.push(Panel::Image(ImagePanel {
+            title: "side view: standard deviation over the ensemble".into(),
+            raster: Raster::from_field(
+                sd.width,
+                sd.height,
+                |x, y| Some(sd.data[y * sd.width + x] as f64),
+                &|t| figure::viridis(t / s_hi),
+                [0, 0, 0],
+            ),
+            x: -half..half,
+            y: -half..half,
+            x_label: depth.into(),
+            y_label: xy.1.into(),
+            bar: Some(ColourBar {
+                lo: 0.0,
+                hi: s_hi,
+                label: format!("σ of surface brightness ({unit})"),
+                colour: Box::new(move |t| figure::viridis(t / s_hi)),
+            }),
+            marker: None,
+        }));
+    }
     let heading = format!(
         "nebula3d: {} — {n}³, fit {} (chi² per pixel {:.2}), L = {:.4e}",
         numbers.name,
@@ -374,7 +465,8 @@ pub fn write_all(
         q.chi2_per_pixel,
         o.luminosity
     );
-    let fig = figure::draw(&heading, &panels, 4, (440, 400))?;
+    let cols = if panels.len() > 8 { 5 } else { 4 };
+    let fig = figure::draw(&heading, &panels, cols, (440, 400))?;
     let png = out.join(REPORT_PNG);
     atomic::write_png(&png, &image::DynamicImage::ImageRgb8(fig.clone()))
         .with_context(|| format!("{}: cannot write the report figure", png.display()))?;
@@ -484,6 +576,21 @@ fn html(s: &Settings, x: &Numbers, fig: &image::RgbImage, log: &[LogLine]) -> Re
             format!("median {:.3}, 99th percentile {:.3}", x.column_tau_median, x.column_tau_p99),
         ),
         row("densest voxel optical depth", format!("{:.3}", x.voxel_tau_max)),
+        row(
+            "uncertainty",
+            match &x.uncertainty {
+                None => "off (--uncertainty fast|full gives per-voxel 68% intervals)".into(),
+                Some(u) => format!(
+                    "{} ({}; {:.1} s): κ·M 68% interval {:.4e} to {:.4e} {lu}²; column optical depth's 68% interval, median width over value {:.1}%; per voxel /density_lo, /density_hi, /density_std in volume.h5. It covers the noise and the prior's weight, not the depth the single image leaves open (docs/MODEL.md)",
+                    escape(&u.mode),
+                    escape(&u.method),
+                    u.seconds,
+                    u.extinction_area_lo,
+                    u.extinction_area_hi,
+                    100.0 * u.column_tau_relative_width
+                ),
+            },
+        ),
         row(
             "grid, sweeps, time",
             format!("{}³, {} sweeps, {:.1} s{}", x.n, x.sweeps, x.seconds,

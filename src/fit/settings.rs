@@ -149,6 +149,9 @@ pub struct Settings {
     /// uniform-depth`: the uniform-depth fit alone).
     #[serde(default)]
     pub sweeps: Option<usize>,
+    /// Per-voxel uncertainty after the fit (`fit::uncertainty`); off by default.
+    #[serde(default)]
+    pub uncertainty: crate::fit::uncertainty::Mode,
 }
 
 impl Settings {
