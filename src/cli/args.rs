@@ -250,8 +250,8 @@ pub struct ReconstructArgs {
     /// Star temperature in kelvin (recorded for spectral renders).
     #[arg(long)]
     pub teff: Option<f64>,
-    /// Per-voxel uncertainty: off (default, costs nothing), fast (4 noise-realisation
-    /// fits of the last level, 3 sweeps each) or full (12, the preset's sweeps).
+    /// Per-voxel uncertainty: off (default, costs nothing), fast (3 noise-realisation
+    /// fits of the last level, 1 sweep each) or full (12, the preset's sweeps).
     #[arg(long, value_parser = clap::value_parser!(crate::fit::uncertainty::Mode))]
     pub uncertainty: Option<crate::fit::uncertainty::Mode>,
 }

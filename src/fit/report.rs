@@ -581,7 +581,7 @@ fn html(s: &Settings, x: &Numbers, fig: &image::RgbImage, log: &[LogLine]) -> Re
             match &x.uncertainty {
                 None => "off (--uncertainty fast|full gives per-voxel 68% intervals)".into(),
                 Some(u) => format!(
-                    "{} ({}; {:.1} s): κ·M 68% interval {:.4e} to {:.4e} {lu}²; column optical depth's 68% interval, median width over value {:.1}%; per voxel /density_lo, /density_hi, /density_std in volume.h5. It covers the noise and the prior's weight, not the depth the single image leaves open (docs/MODEL.md)",
+                    "{} ({}; {:.1} s): κ·M 68% interval {:.4e} to {:.4e} {lu}²; column optical depth's 68% interval, median width over value {:.1}%; per voxel /density_lo, /density_hi, /density_std in volume.h5. It covers the noise, the prior's weight and some of the depth the image leaves open, not the fit's systematic bias: on frames with known truth far fewer than 68% of the true densities fall inside (docs/BENCHMARKS.md, docs/MODEL.md)",
                     escape(&u.mode),
                     escape(&u.method),
                     u.seconds,

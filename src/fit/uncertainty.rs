@@ -1,7 +1,8 @@
 //! Per-voxel uncertainty (`--uncertainty off|fast|full`): an ensemble of fits of the
 //! last level, each to the target with a fresh noise realisation drawn from its
 //! weights (σ = 1/√w per pixel) and with the prior's weight λ drawn log-normally
-//! around the main fit's, warm-started from the main fit's densities. The spread of
+//! around the main fit's, started from the main fit's columns with part of each
+//! column's dust moved in depth (`redistribute`). The spread of
 //! the members is the uncertainty: per voxel their standard deviation, and a 68%
 //! interval around the main fit's density (docs/MODEL.md says what it does and does
 //! not cover). `off` runs nothing and writes nothing.
@@ -27,14 +28,15 @@ pub enum Mode {
     Off,
     /// `FAST_MEMBERS` members of `FAST_SWEEPS` sweeps each.
     Fast,
-    /// `FULL_MEMBERS` members of the preset's sweeps per level each.
+    /// `FULL_MEMBERS` members of the preset's sweeps per level each (at least
+    /// `FAST_SWEEPS`).
     Full,
 }
 
 crate::keywords!(Mode { Off => "off", Fast => "fast", Full => "full" });
 
-pub const FAST_MEMBERS: usize = 4;
-pub const FAST_SWEEPS: usize = 3;
+pub const FAST_MEMBERS: usize = 3;
+pub const FAST_SWEEPS: usize = 1;
 pub const FULL_MEMBERS: usize = 12;
 
 /// Spread of ln λ over the members: λ varies by a factor of about 1.6 (1σ), as
@@ -262,9 +264,9 @@ fn redistribute(rho: &[f32], n: usize, rng: &mut Rng) -> Vec<f32> {
                 .map(|z| (-0.5 * ((z as f64 - zc) / width).powi(2)).exp())
                 .collect();
             let norm: f64 = prof.iter().sum::<f64>().max(1e-300);
-            for z in 0..n {
+            for (z, p) in prof.iter().enumerate() {
                 let i = z * plane + c;
-                let mixed = (1.0 - beta) * rho[i] as f64 + beta * sum * prof[z] / norm;
+                let mixed = (1.0 - beta) * rho[i] as f64 + beta * sum * p / norm;
                 out[i] = mixed as f32;
             }
         }
@@ -328,8 +330,9 @@ impl Ensemble {
 
     pub fn method(&self) -> String {
         format!(
-            "ensemble of {} fits of the last level ({} sweeps each, warm-started from the main fit) \
-             to noise realisations drawn from the target's weights, lambda drawn log-normally (sigma {LN_LAMBDA_SIGMA} in ln)",
+            "ensemble of {} fits of the last level ({} sweeps each, started from the main fit's \
+             columns with part of their dust moved in depth) to noise realisations drawn from the \
+             target's weights, lambda drawn log-normally (sigma {LN_LAMBDA_SIGMA} in ln)",
             self.members, self.sweeps
         )
     }
