@@ -610,8 +610,8 @@ pub fn run(
     if let Some(e) = &ens {
         e.write(out, &o.volume_file)?;
         progress.note(&format!(
-            "uncertainty ({mode}): {} members of {} sweeps in {:.1} s; /density_lo, /density_hi, /density_std in volume.h5, density_{{lo,hi,std}}.fits; κ·M 68% interval {:.4e} to {:.4e}",
-            e.members, e.sweeps, e.seconds, e.extinction_area_interval.0, e.extinction_area_interval.1
+            "uncertainty ({mode}): {} members of {} sweep{} in {:.1} s; /density_lo, /density_hi, /density_std in volume.h5, density_{{lo,hi,std}}.fits; κ·M 68% interval {:.4e} to {:.4e}",
+            e.members, e.sweeps, if e.sweeps == 1 { "" } else { "s" }, e.seconds, e.extinction_area_interval.0, e.extinction_area_interval.1
         ));
     }
     report::write_all(
