@@ -73,6 +73,7 @@ fn the_whole_objective_matches_finite_differences() {
                 sky: true,
                 star_psf: Some(psf()),
             },
+            unseen_weight: 0.01,
         };
         let (_, grad) = o.evaluate(&x);
         let f = |x: &[f64]| o.evaluate(x).0.value;
@@ -122,11 +123,16 @@ fn a_sky_plane_and_the_central_star_are_recovered() {
             sky: true,
             star_psf: Some(psf),
         },
+        unseen_weight: 0.0,
     };
     // From the truth, the amplitudes are exact (variable projection).
     let (t, _) = o.evaluate(&x_true);
     let [sa, sb, sc] = t.sky.unwrap();
-    assert!((sa - a).abs() < 1e-9 * peak && (sb - b).abs() < 1e-9 * peak && (sc - c).abs() < 1e-9 * peak);
+    assert!(
+        (sa - a).abs() < 1e-9 * peak
+            && (sb - b).abs() < 1e-9 * peak
+            && (sc - c).abs() < 1e-9 * peak
+    );
     assert!((t.star_flux.unwrap() - flux).abs() < 1e-9 * flux);
     // From a uniform start, the fit finds them again.
     let mean = x_true.iter().sum::<f64>() / x_true.len() as f64;
@@ -150,7 +156,11 @@ fn a_sky_plane_and_the_central_star_are_recovered() {
     }
     let (t, _) = o.evaluate(&p.x);
     let chi2 = t.chi2 / (N * N) as f64;
-    assert!(chi2 < 1.0, "chi² per pixel {chi2} (start {})", t0.chi2 / (N * N) as f64);
+    assert!(
+        chi2 < 1.0,
+        "chi² per pixel {chi2} (start {})",
+        t0.chi2 / (N * N) as f64
+    );
     let [fa, fb, fc] = t.sky.unwrap();
     let rel = |x: f64, y: f64| (x - y).abs() / peak;
     assert!(
@@ -158,6 +168,9 @@ fn a_sky_plane_and_the_central_star_are_recovered() {
         "sky {fa:e} {fb:e} {fc:e}, true {a:e} {b:e} {c:e}"
     );
     let fs = t.star_flux.unwrap();
-    assert!((fs - flux).abs() < 0.05 * flux, "star flux {fs:e}, true {flux:e}");
+    assert!(
+        (fs - flux).abs() < 0.05 * flux,
+        "star flux {fs:e}, true {flux:e}"
+    );
     assert!(projected_gradient_norm(&p, 14.0).is_finite());
 }

@@ -313,7 +313,10 @@ fn gradient_fit_resumes_bit_for_bit() {
         );
         assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
     }
-    assert!(mid_level >= 1, "no checkpoint stopped a gradient level mid-way ({resumes} resumes)");
+    assert!(
+        mid_level >= 1,
+        "no checkpoint stopped a gradient level mid-way ({resumes} resumes)"
+    );
     assert!(
         same(&density(&out.join("volume.h5")), &want),
         "gradient fit after {resumes} --max-time resumes differs from the uninterrupted one"

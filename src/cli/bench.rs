@@ -718,9 +718,14 @@ pub fn depth(sizes: &[usize], kinds: &[String], variants: &[String], rep: &Repor
         .map(std::path::PathBuf::from)
         .unwrap_or_else(|_| tmp.path().to_path_buf());
     println!(
-        "| n | kind | fit | 3D error | side-view error | mass ratio | peak ratio | front residual/noise | seconds |"
+        "| n | kind | fit | 3D error | side-view error | mass ratio | peak ratio | front residual/noise | seconds | peak MiB{} |",
+        if memory::reset_peak() {
+            ""
+        } else {
+            " (of the whole bench: VmHWM could not be reset)"
+        }
     );
-    println!("|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     for &n in sizes {
         for kind in kinds {
             let truth = crate::model::nebulae::kind(kind, n, 7, Dust::default().kappa)?;
@@ -728,16 +733,18 @@ pub fn depth(sizes: &[usize], kinds: &[String], variants: &[String], rep: &Repor
             ideal_frame(&frame, &truth, 1e-2, 7)?;
             for variant in variants {
                 let out = dir.join(format!("{kind}{n}-{variant}"));
+                memory::reset_peak();
                 let (o, ron, secs) =
                     fit_ideal(&frame, &out, n, variant, crate::fit::Preset::Balanced)?;
                 let sc = score(&truth, &o.volume_file.volume, ron)?;
                 println!(
-                    "| {n}³ | {kind} | {variant} | {:.3} | {:.3} | {:.2} | {:.2} | {:.2} | {secs:.1} |",
+                    "| {n}³ | {kind} | {variant} | {:.3} | {:.3} | {:.2} | {:.2} | {:.2} | {secs:.1} | {} |",
                     sc.error_3d,
                     sc.side_error,
                     sc.mass_ratio,
                     sc.peak_ratio,
-                    sc.residual_over_noise
+                    sc.residual_over_noise,
+                    peak_mib()
                 );
             }
         }

@@ -62,6 +62,7 @@ impl Gradient {
             prior: rules.prior,
             prior_weight: rules.prior_weight,
             nuisance,
+            unseen_weight: rules.tie,
         };
         let upper = rules.tau_max;
         let (x, memory) = match state {
@@ -161,7 +162,6 @@ impl Strategy for Gradient {
                 break;
             }
         }
-        drop(eval);
         // The accepted point was the last one evaluated when the step moved; evaluate
         // afresh otherwise (a failed line search leaves other trial points behind).
         match last_terms {
@@ -228,7 +228,7 @@ impl Strategy for Gradient {
     }
 
     fn nuisance(&self) -> Option<NuisanceFit> {
-        (self.terms.sky.is_some() || self.terms.star_flux.is_some()).then(|| NuisanceFit {
+        (self.terms.sky.is_some() || self.terms.star_flux.is_some()).then_some(NuisanceFit {
             sky: self.terms.sky,
             star_flux: self.terms.star_flux,
         })

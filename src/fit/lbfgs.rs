@@ -191,7 +191,7 @@ impl Memory {
                 self.direction(p, &free)
             };
             let slope: f64 = d.iter().zip(&p.g).map(|(d, g)| d * g).sum();
-            if !(slope < 0.0) {
+            if slope.is_nan() || slope >= 0.0 {
                 // Not a descent direction: forget the curvature and go downhill.
                 self.reset();
                 if attempt == 0 {
@@ -316,6 +316,6 @@ mod tests {
             "{}",
             projected_gradient_norm(&p, upper)
         );
-        assert!(p.x.iter().any(|&v| v == 0.0) && p.x.iter().any(|&v| v == upper));
+        assert!(p.x.contains(&0.0) && p.x.contains(&upper));
     }
 }

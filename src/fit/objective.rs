@@ -33,7 +33,7 @@ pub struct Nuisance {
 pub struct Terms {
     /// Σ w (model − target)², nuisance included.
     pub chi2: f64,
-    /// The prior's sum R(x) (per unit of λ) and λ R.
+    /// The prior's sum R(x) (per unit of λ), and λ R plus the unseen-dust term.
     pub prior_sum: f64,
     pub prior: f64,
     /// chi2 + prior.
@@ -56,6 +56,10 @@ pub struct Objective {
     pub prior: Prior,
     pub prior_weight: f64,
     pub nuisance: Nuisance,
+    /// The rule against unseen dust, `μ Σ x` (chi² per unit of optical depth): dust
+    /// the data cannot see (behind opaque dust, in masked columns, in the star's
+    /// shadow) costs a little and goes, as Powell's ties keep the lower density.
+    pub unseen_weight: f64,
 }
 
 impl Objective {
@@ -89,7 +93,12 @@ impl Objective {
             self.prior_curvature(x, c);
         }
         let prior_sum = self.prior_value_and_gradient(x, Some(&mut grad));
-        let prior = self.prior_weight * prior_sum;
+        let mut prior = self.prior_weight * prior_sum;
+        if self.unseen_weight > 0.0 {
+            let mu = self.unseen_weight;
+            prior += mu * x.iter().sum::<f64>();
+            grad.par_iter_mut().for_each(|g| *g += mu);
+        }
         (
             Terms {
                 chi2,
@@ -324,8 +333,9 @@ fn solve_amplitudes(cols: &[Vec<f64>], w: &[f64], r: &[f64]) -> Vec<f64> {
             if r != c {
                 let f = a[r][c] / a[c][c];
                 if f != 0.0 {
-                    for j in c..=k {
-                        a[r][j] -= f * a[c][j];
+                    let pivot = a[c].clone();
+                    for (x, p) in a[r][c..].iter_mut().zip(&pivot[c..]) {
+                        *x -= f * p;
                     }
                 }
             }
