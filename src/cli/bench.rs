@@ -32,7 +32,8 @@ pub struct BenchArgs {
     )]
     pub kinds: Vec<String>,
     /// bench depth: fits to compare (none, smooth, tv, mass: from the flat start;
-    /// prior@init, e.g. smooth@uniform-depth; uniform-depth; default).
+    /// prior@init, e.g. smooth@uniform-depth; uniform-depth; default; each with
+    /// +gradient or +powell for the strategy, e.g. default+gradient).
     #[arg(
         long,
         default_value = "none,smooth,uniform-depth,default",
@@ -620,6 +621,10 @@ fn synthetic_settings(
         prior_weight: None,
         init: crate::fit::settings::DEFAULT_INIT,
         sweeps: None,
+        optimizer: crate::fit::settings::DEFAULT_OPTIMIZER,
+        fit_illumination: Default::default(),
+        fit_sky: crate::fit::settings::Switch::Off,
+        fit_star_flux: crate::fit::settings::Switch::Off,
         input_absolute: None,
         uncertainty: Default::default(),
     })
@@ -671,6 +676,14 @@ pub fn fit_ideal(
 ) -> Result<(crate::fit::Outcome, f64, f64)> {
     let mut s = ideal_settings(frame, out, n, preset)?;
     let parse_err = |e: String| anyhow::anyhow!(e);
+    // `VARIANT+gradient` / `VARIANT+powell`: the same fit with that strategy.
+    let variant = match variant.rsplit_once('+') {
+        Some((v, strategy)) => {
+            s.optimizer = strategy.parse().map_err(parse_err)?;
+            v
+        }
+        None => variant,
+    };
     if variant == "uniform-depth" {
         s.prior = crate::fit::optimize::Prior::None;
         s.init = crate::fit::Init::UniformDepth;
@@ -706,9 +719,14 @@ pub fn depth(sizes: &[usize], kinds: &[String], variants: &[String], rep: &Repor
         .map(std::path::PathBuf::from)
         .unwrap_or_else(|_| tmp.path().to_path_buf());
     println!(
-        "| n | kind | fit | 3D error | side-view error | mass ratio | peak ratio | front residual/noise | seconds |"
+        "| n | kind | fit | 3D error | side-view error | mass ratio | peak ratio | front residual/noise | seconds | peak MiB{} |",
+        if memory::reset_peak() {
+            ""
+        } else {
+            " (of the whole bench: VmHWM could not be reset)"
+        }
     );
-    println!("|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     for &n in sizes {
         for kind in kinds {
             let truth = crate::model::nebulae::kind(kind, n, 7, Dust::default().kappa)?;
@@ -716,16 +734,18 @@ pub fn depth(sizes: &[usize], kinds: &[String], variants: &[String], rep: &Repor
             ideal_frame(&frame, &truth, 1e-2, 7)?;
             for variant in variants {
                 let out = dir.join(format!("{kind}{n}-{variant}"));
+                memory::reset_peak();
                 let (o, ron, secs) =
                     fit_ideal(&frame, &out, n, variant, crate::fit::Preset::Balanced)?;
                 let sc = score(&truth, &o.volume_file.volume, ron)?;
                 println!(
-                    "| {n}³ | {kind} | {variant} | {:.3} | {:.3} | {:.2} | {:.2} | {:.2} | {secs:.1} |",
+                    "| {n}³ | {kind} | {variant} | {:.3} | {:.3} | {:.2} | {:.2} | {:.2} | {secs:.1} | {} |",
                     sc.error_3d,
                     sc.side_error,
                     sc.mass_ratio,
                     sc.peak_ratio,
-                    sc.residual_over_noise
+                    sc.residual_over_noise,
+                    peak_mib()
                 );
             }
         }

@@ -91,11 +91,14 @@ pub struct Knobs {
     pub preset_sweeps: usize,
 }
 
-/// Runs the ensemble for `mode` around the main fit `main` (the last level's
-/// optimizer); None for `off`. `seed` makes it reproducible (the input's checksum).
+/// Runs the ensemble for `mode` around the main fit (`problem`, the last level's,
+/// and its densities `rho`); None for `off`. `seed` makes it reproducible (the
+/// input's checksum). The members run the per-voxel line searches whichever
+/// strategy made the main fit.
 pub fn estimate(
     mode: Mode,
-    main: &Optimizer,
+    p: &Problem,
+    rho: &[f32],
     k: &Knobs,
     seed: u64,
     backend: &mut dyn Backend,
@@ -107,8 +110,7 @@ pub fn estimate(
         Mode::Full => (FULL_MEMBERS, k.preset_sweeps.max(FAST_SWEEPS)),
     };
     let t0 = Instant::now();
-    let p = &main.problem;
-    let nv = main.rho.len();
+    let nv = rho.len();
     let (mut mean, mut m2) = (vec![0.0f64; nv], vec![0.0f64; nv]);
     let mut cols: Vec<Vec<f64>> = vec![];
     let mut areas = vec![];
@@ -131,7 +133,7 @@ pub fn estimate(
             target,
             ..p.clone()
         };
-        let start = redistribute(&main.rho, p.n, &mut rng);
+        let start = redistribute(rho, p.n, &mut rng);
         let mut opt = Optimizer::new(problem, start, k.order, k.rho_step, k.line_tol)?;
         let lambda = if k.prior == Prior::None {
             0.0

@@ -25,15 +25,21 @@ impl CpuBackend {
     }
 }
 
+/// A density the traversals read: the renderer's float32 volumes, and the gradient
+/// fit's float64 optical depths (so its finite-difference checks see no rounding).
+pub trait Density: Copy + Into<f64> + Send + Sync {}
+impl Density for f32 {}
+impl Density for f64 {}
+
 /// Optical depth in units of density × grid length along `s + t·d`, t in [0, 1]
 /// (from the star to a voxel centre), exact for piecewise-constant density.
-pub fn column_to(density: &[f32], n: [usize; 3], s: DVec3, d: DVec3) -> f64 {
+pub fn column_to<D: Density>(density: &[D], n: [usize; 3], s: DVec3, d: DVec3) -> f64 {
     let Some((a, b)) = clip_to_box(s, d, n, 0.0, 1.0) else {
         return 0.0;
     };
     let len = d.length();
     Walk::new(s, d, n, a, b)
-        .map(|(idx, dt)| density[idx] as f64 * dt)
+        .map(|(idx, dt)| density[idx].into() * dt)
         .sum::<f64>()
         * len
 }
@@ -68,33 +74,33 @@ pub fn exact_cell(i: [i64; 3], star: [i64; 3], n: [usize; 3], radius: i64) -> bo
 
 /// What every step of one star's sweep shares.
 #[derive(Clone, Copy)]
-struct SweepGeometry<'a> {
-    density: &'a [f32],
+struct SweepGeometry {
     n: [usize; 3],
-    kh: f64,
     /// The star (grid units) and its cell (`star_cell`).
     s: DVec3,
     sc: [i64; 3],
     step: i64,
 }
 
+/// One fast-sweep voxel's dependence on the others: `tau_star` is
+/// `Σ w[k] tau_star(node[k])` plus `kh ×` the optical depth of the segment `p .. p + seg`.
+struct Stencil {
+    node: [usize; 4],
+    w: [f64; 4],
+    p: DVec3,
+    seg: DVec3,
+}
+
 /// Short-characteristics step for voxel `i` (not an `exact_cell`): `tau_star` of the
 /// point `p` where the ray from the voxel's centre toward the star `s` crosses the
 /// plane of voxel centres `m` planes back along its dominant axis, bilinear in the
-/// four centres around `p` (`tau`, already computed), plus the exact optical depth
+/// four centres around `p` (already computed), plus the exact optical depth
 /// from `p` to the centre. `m` is `step`, or less where fewer planes lie between the
 /// voxel and the star's cell (or the box's face) on some axis, so the four centres
 /// never leave the voxel's octant around the star. Mirrored by `sweep_cell` in
-/// `kernels/illuminate.cl`.
-fn sweep_cell(g: &SweepGeometry, i: [i64; 3], tau: impl Fn(usize) -> f64) -> f64 {
-    let SweepGeometry {
-        density,
-        n,
-        kh,
-        s,
-        sc,
-        step,
-    } = *g;
+/// `kernels/illuminate.cl`; the forward sweep and its transpose both use it.
+fn stencil(g: &SweepGeometry, i: [i64; 3]) -> Stencil {
+    let SweepGeometry { n, s, sc, step } = *g;
     let c = DVec3::new(i[0] as f64 + 0.5, i[1] as f64 + 0.5, i[2] as f64 + 0.5);
     let d = c - s;
     let ad = d.abs();
@@ -135,16 +141,32 @@ fn sweep_cell(g: &SweepGeometry, i: [i64; 3], tau: impl Fn(usize) -> f64) -> f64
         let mut j = node;
         j[b] = jb;
         j[e] = je;
-        tau(j[0] as usize + n[0] * (j[1] as usize + n[1] * j[2] as usize))
+        j[0] as usize + n[0] * (j[1] as usize + n[1] * j[2] as usize)
     };
-    let upwind = (1.0 - u) * (1.0 - v) * at(b0, e0)
-        + u * (1.0 - v) * at(b1, e0)
-        + (1.0 - u) * v * at(b0, e1)
-        + u * v * at(b1, e1);
-    let local: f64 = Walk::new(p, seg, n, 0.0, 1.0)
-        .map(|(idx, dt)| density[idx] as f64 * dt)
+    Stencil {
+        node: [at(b0, e0), at(b1, e0), at(b0, e1), at(b1, e1)],
+        w: [(1.0 - u) * (1.0 - v), u * (1.0 - v), (1.0 - u) * v, u * v],
+        p,
+        seg,
+    }
+}
+
+/// `tau_star` of a fast-sweep voxel from its stencil and the upwind values.
+fn sweep_cell<D: Density>(
+    st: &Stencil,
+    density: &[D],
+    n: [usize; 3],
+    kh: f64,
+    tau: impl Fn(usize) -> f64,
+) -> f64 {
+    let upwind = st.w[0] * tau(st.node[0])
+        + st.w[1] * tau(st.node[1])
+        + st.w[2] * tau(st.node[2])
+        + st.w[3] * tau(st.node[3]);
+    let local: f64 = Walk::new(st.p, st.seg, n, 0.0, 1.0)
+        .map(|(idx, dt)| density[idx].into() * dt)
         .sum::<f64>()
-        * seg.length();
+        * st.seg.length();
     upwind + kh * local
 }
 
@@ -153,10 +175,28 @@ struct Shared(*mut f64);
 unsafe impl Sync for Shared {}
 unsafe impl Send for Shared {}
 
+/// The eight octants around the star's cell, as signs per axis.
+fn octant_signs() -> Vec<[i64; 3]> {
+    (0..8)
+        .map(|o| [1 - 2 * (o & 1), 1 - (o & 2), 1 - ((o & 4) >> 1)])
+        .collect()
+}
+
+/// The voxel indices of one octant along axis `a`, from the star's cell outward:
+/// beyond the cell for `sign > 0`, before it for `sign < 0` (the cell's own plane
+/// belongs to neither: its voxels are exact).
+fn octant_range(sc: [i64; 3], n: [usize; 3], a: usize, sign: i64) -> Vec<i64> {
+    if sign > 0 {
+        ((sc[a] + 1).max(0)..n[a] as i64).collect()
+    } else {
+        (0..sc[a].min(n[a] as i64)).rev().collect()
+    }
+}
+
 /// `tau_star` of every voxel for star `s` (grid units), as the plan's illumination
 /// says: exact traversal, or the short-characteristics sweep (`Illumination::Fast`).
 /// Zero everywhere when the plan sees no extinction.
-pub fn tau_field(plan: &Plan, density: &[f32], s: DVec3) -> Vec<f64> {
+pub fn tau_field<D: Density>(plan: &Plan, density: &[D], s: DVec3) -> Vec<f64> {
     let spec = &plan.spec;
     let n = [spec.nx, spec.ny, spec.nz];
     let mut tau = vec![0.0f64; density.len()];
@@ -190,28 +230,13 @@ pub fn tau_field(plan: &Plan, density: &[f32], s: DVec3) -> Vec<f64> {
     // voxel's upwind centres are no further from the star's cell on any axis and
     // closer on one, so they lie earlier in its octant's loops or on the exact
     // planes; octants write disjoint voxels and read only their own or pass 1's.
-    let geometry = SweepGeometry {
-        density,
-        n,
-        kh: spec.kh,
-        s,
-        sc,
-        step,
-    };
+    let geometry = SweepGeometry { n, s, sc, step };
     let ptr = Shared(tau.as_mut_ptr());
     let ptr = &ptr;
-    let range = |a: usize, sign: i64| -> Vec<i64> {
-        if sign > 0 {
-            ((sc[a] + 1).max(0)..n[a] as i64).collect()
-        } else {
-            (0..sc[a].min(n[a] as i64)).rev().collect()
-        }
-    };
-    let octants: Vec<[i64; 3]> = (0..8)
-        .map(|o| [1 - 2 * (o & 1), 1 - (o & 2), 1 - ((o & 4) >> 1)])
-        .collect();
-    octants.par_iter().for_each(|sign| {
-        let (rx, ry, rz) = (range(0, sign[0]), range(1, sign[1]), range(2, sign[2]));
+    octant_signs().par_iter().for_each(|sign| {
+        let rx = octant_range(sc, n, 0, sign[0]);
+        let ry = octant_range(sc, n, 1, sign[1]);
+        let rz = octant_range(sc, n, 2, sign[2]);
         for &z in &rz {
             for &y in &ry {
                 for &x in &rx {
@@ -219,9 +244,10 @@ pub fn tau_field(plan: &Plan, density: &[f32], s: DVec3) -> Vec<f64> {
                     if exact_cell(i, sc, n, radius) {
                         continue;
                     }
+                    let st = stencil(&geometry, i);
                     // SAFETY: reads and writes stay in this octant's voxels or the
                     // exact ones, which no octant writes (see above).
-                    let v = sweep_cell(&geometry, i, |j| unsafe { *ptr.0.add(j) });
+                    let v = sweep_cell(&st, density, n, spec.kh, |j| unsafe { *ptr.0.add(j) });
                     let idx = x as usize + n[0] * (y as usize + n[1] * z as usize);
                     unsafe { *ptr.0.add(idx) = v };
                 }
@@ -229,6 +255,414 @@ pub fn tau_field(plan: &Plan, density: &[f32], s: DVec3) -> Vec<f64> {
         }
     });
     tau
+}
+
+/// A dense accumulator over one octant's closed box of voxels (the octant and the
+/// planes through the star's cell that bound it): rays from the star to the
+/// octant's voxels, and the fast sweep's stencils there, touch only this box, so
+/// each octant accumulates alone and the boxes are summed in a fixed order.
+struct OctantBuffer {
+    lo: [usize; 3],
+    dims: [usize; 3],
+    n: [usize; 3],
+    data: Vec<f64>,
+}
+
+impl OctantBuffer {
+    fn new(sc: [i64; 3], n: [usize; 3], sign: [i64; 3]) -> Self {
+        let mut lo = [0usize; 3];
+        let mut dims = [0usize; 3];
+        for a in 0..3 {
+            let last = n[a] as i64 - 1;
+            let (l, h) = if sign[a] > 0 {
+                (sc[a].clamp(0, last), last)
+            } else {
+                (0, sc[a].clamp(0, last))
+            };
+            lo[a] = l as usize;
+            dims[a] = (h - l + 1) as usize;
+        }
+        Self {
+            lo,
+            dims,
+            n,
+            data: vec![0.0; dims[0] * dims[1] * dims[2]],
+        }
+    }
+
+    fn local(&self, idx: usize) -> usize {
+        let (x, y, z) = (
+            idx % self.n[0],
+            (idx / self.n[0]) % self.n[1],
+            idx / (self.n[0] * self.n[1]),
+        );
+        let (lx, ly, lz) = (x - self.lo[0], y - self.lo[1], z - self.lo[2]);
+        debug_assert!(lx < self.dims[0] && ly < self.dims[1] && lz < self.dims[2]);
+        lx + self.dims[0] * (ly + self.dims[1] * lz)
+    }
+
+    fn contains(&self, idx: usize) -> bool {
+        let (x, y, z) = (
+            idx % self.n[0],
+            (idx / self.n[0]) % self.n[1],
+            idx / (self.n[0] * self.n[1]),
+        );
+        (x >= self.lo[0] && x - self.lo[0] < self.dims[0])
+            && (y >= self.lo[1] && y - self.lo[1] < self.dims[1])
+            && (z >= self.lo[2] && z - self.lo[2] < self.dims[2])
+    }
+
+    /// Adds the box into a full grid.
+    fn add_into(&self, out: &mut [f64]) {
+        let [dx, dy, dz] = self.dims;
+        for z in 0..dz {
+            for y in 0..dy {
+                let g = self.lo[0] + self.n[0] * (self.lo[1] + y + self.n[1] * (self.lo[2] + z));
+                let l = dx * (y + dy * z);
+                for x in 0..dx {
+                    out[g + x] += self.data[l + x];
+                }
+            }
+        }
+    }
+}
+
+/// Which octant's closed box a voxel's ray from the star lies in: `+` on an axis
+/// where the voxel is at or beyond the star's cell.
+fn octant_of(i: [i64; 3], sc: [i64; 3]) -> usize {
+    let mut o = 0;
+    for a in 0..3 {
+        if i[a] < sc[a] {
+            o |= 1 << a;
+        }
+    }
+    o
+}
+
+/// Segments of rays in CSR form: entries `start[k]..start[k+1]` of (`cell`, `len`),
+/// `len` in grid units.
+#[derive(Debug, Clone, Default)]
+struct Segments {
+    start: Vec<u64>,
+    cell: Vec<u32>,
+    len: Vec<f32>,
+}
+
+impl Segments {
+    fn push(&mut self, walk: impl Iterator<Item = (usize, f64)>, scale: f64) {
+        if self.start.is_empty() {
+            self.start.push(0);
+        }
+        for (idx, dt) in walk {
+            if dt > 0.0 {
+                self.cell.push(idx as u32);
+                self.len.push((dt * scale) as f32);
+            }
+        }
+        self.start.push(self.cell.len() as u64);
+    }
+
+    fn range(&self, k: usize) -> std::ops::Range<usize> {
+        self.start[k] as usize..self.start[k + 1] as usize
+    }
+
+    fn dot<D: Density>(&self, k: usize, x: &[D]) -> f64 {
+        self.range(k)
+            .map(|e| x[self.cell[e] as usize].into() * self.len[e] as f64)
+            .sum()
+    }
+
+    fn bytes(&self) -> usize {
+        self.start.len() * 8 + self.cell.len() * 8
+    }
+}
+
+/// One octant's swept voxels in sweep order, with their stencils.
+#[derive(Debug, Clone)]
+struct OctantSweep {
+    sign: [i64; 3],
+    voxel: Vec<u32>,
+    node: Vec<[u32; 4]>,
+    w: Vec<[f32; 4]>,
+    local: Segments,
+    /// The same voxels, nodes and segment cells as indices into the octant's box
+    /// (`OctantBuffer`), for the transpose.
+    voxel_box: Vec<u32>,
+    node_box: Vec<[u32; 4]>,
+    cell_box: Vec<u32>,
+}
+
+/// `tau_field` of one star as a precomputed linear operator `tau = kh · M x`: the
+/// same exact traversals and fast-sweep stencils (geometry only), stored once per
+/// level so that the gradient fit's many evaluations, and their transposes, are
+/// sums over stored segments. Deterministic: the transpose accumulates per octant
+/// box, summed in a fixed order.
+#[derive(Debug, Clone)]
+pub struct IlluminationOperator {
+    n: [usize; 3],
+    sc: [i64; 3],
+    kh: f64,
+    /// Voxels whose `tau_star` is an exact traversal, and their rays.
+    exact: Vec<u32>,
+    rays: Segments,
+    octants: Vec<OctantSweep>,
+    /// Per exact voxel: the octant its ray lies in, and the ray's cells as indices
+    /// into that octant's box.
+    exact_octant: Vec<u8>,
+    ray_cells_box: Vec<u32>,
+    /// Per octant: (exact voxel's position in `exact`, its index in the box) for the
+    /// exact voxels inside the box (where the sweep hands them lambda).
+    exact_in_box: Vec<Vec<(u32, u32)>>,
+}
+
+impl IlluminationOperator {
+    /// The operator of `plan`'s illumination for star `s` (grid units); refused
+    /// before allocating when it would not fit in memory.
+    pub fn new(plan: &Plan, s: DVec3) -> anyhow::Result<Self> {
+        let spec = &plan.spec;
+        let n = [spec.nx, spec.ny, spec.nz];
+        let total = n[0] * n[1] * n[2];
+        let fast = spec.fast();
+        let sc = star_cell(s, n);
+        let (radius, step) = (spec.sweep_radius as i64, spec.sweep_step.max(1) as i64);
+        // Exact rays are about n/2 segments, stencils about 2·step: refuse first.
+        let exact_est = if fast {
+            let r = (2 * radius + 1).min(n[0].max(n[1]).max(n[2]) as i64) as usize;
+            (r * r * r + n[0] * n[1] + n[1] * n[2] + n[0] * n[2]).min(total)
+        } else {
+            total
+        };
+        let nmax = n[0].max(n[1]).max(n[2]);
+        let entries = exact_est * nmax + if fast { total * 3 * step as usize } else { 0 };
+        crate::model::memory::check_items(
+            entries + total * 5,
+            8,
+            &format!("the {}x{}x{} illumination operator", n[0], n[1], n[2]),
+        )?;
+        let centre =
+            |i: [i64; 3]| DVec3::new(i[0] as f64 + 0.5, i[1] as f64 + 0.5, i[2] as f64 + 0.5);
+        let mut exact = vec![];
+        let mut rays = Segments::default();
+        for k in 0..total {
+            let i = [
+                (k % n[0]) as i64,
+                ((k / n[0]) % n[1]) as i64,
+                (k / (n[0] * n[1])) as i64,
+            ];
+            if fast && !exact_cell(i, sc, n, radius) {
+                continue;
+            }
+            exact.push(k as u32);
+            let d = centre(i) - s;
+            match clip_to_box(s, d, n, 0.0, 1.0) {
+                Some((a, b)) if d.length_squared() > 0.0 => {
+                    rays.push(Walk::new(s, d, n, a, b), d.length())
+                }
+                _ => rays.push(std::iter::empty(), 1.0),
+            }
+        }
+        let mut octants = vec![];
+        if fast {
+            let geometry = SweepGeometry { n, s, sc, step };
+            for sign in octant_signs() {
+                let mut o = OctantSweep {
+                    sign,
+                    voxel: vec![],
+                    node: vec![],
+                    w: vec![],
+                    local: Segments::default(),
+                    voxel_box: vec![],
+                    node_box: vec![],
+                    cell_box: vec![],
+                };
+                let b = OctantBuffer::new(sc, n, sign);
+                let rx = octant_range(sc, n, 0, sign[0]);
+                let ry = octant_range(sc, n, 1, sign[1]);
+                let rz = octant_range(sc, n, 2, sign[2]);
+                for &z in &rz {
+                    for &y in &ry {
+                        for &x in &rx {
+                            let i = [x, y, z];
+                            if exact_cell(i, sc, n, radius) {
+                                continue;
+                            }
+                            let st = stencil(&geometry, i);
+                            o.voxel.push(
+                                (x as usize + n[0] * (y as usize + n[1] * z as usize)) as u32,
+                            );
+                            o.node.push(st.node.map(|v| v as u32));
+                            o.w.push(st.w.map(|v| v as f32));
+                            o.local
+                                .push(Walk::new(st.p, st.seg, n, 0.0, 1.0), st.seg.length());
+                        }
+                    }
+                }
+                o.voxel_box = o
+                    .voxel
+                    .iter()
+                    .map(|&v| b.local(v as usize) as u32)
+                    .collect();
+                o.node_box = o
+                    .node
+                    .iter()
+                    .map(|nd| nd.map(|v| b.local(v as usize) as u32))
+                    .collect();
+                o.cell_box = o
+                    .local
+                    .cell
+                    .iter()
+                    .map(|&v| b.local(v as usize) as u32)
+                    .collect();
+                octants.push(o);
+            }
+        }
+        let ijk = |v: usize| {
+            [
+                (v % n[0]) as i64,
+                ((v / n[0]) % n[1]) as i64,
+                (v / (n[0] * n[1])) as i64,
+            ]
+        };
+        let boxes: Vec<OctantBuffer> = octant_signs()
+            .into_iter()
+            .map(|sign| OctantBuffer::new(sc, n, sign))
+            .collect();
+        let exact_octant: Vec<u8> = exact
+            .iter()
+            .map(|&v| octant_of(ijk(v as usize), sc) as u8)
+            .collect();
+        let mut ray_cells_box = vec![0u32; rays.cell.len()];
+        for (k, &o) in exact_octant.iter().enumerate() {
+            for e in rays.range(k) {
+                ray_cells_box[e] = boxes[o as usize].local(rays.cell[e] as usize) as u32;
+            }
+        }
+        let exact_in_box = if fast {
+            boxes
+                .iter()
+                .map(|b| {
+                    exact
+                        .iter()
+                        .enumerate()
+                        .filter(|(_, v)| b.contains(**v as usize))
+                        .map(|(k, &v)| (k as u32, b.local(v as usize) as u32))
+                        .collect()
+                })
+                .collect()
+        } else {
+            vec![]
+        };
+        Ok(Self {
+            n,
+            sc,
+            kh: spec.kh,
+            exact,
+            rays,
+            octants,
+            exact_octant,
+            ray_cells_box,
+            exact_in_box,
+        })
+    }
+
+    /// Bytes the operator holds.
+    pub fn bytes(&self) -> usize {
+        self.exact.len() * 4
+            + self.rays.bytes()
+            + self.ray_cells_box.len() * 4
+            + self
+                .octants
+                .iter()
+                .map(|o| o.voxel.len() * 56 + o.local.bytes() + o.cell_box.len() * 4)
+                .sum::<usize>()
+    }
+
+    /// `tau_star` of every voxel for densities `x` (the plan's `tau_field`, with the
+    /// stencil weights rounded to float32).
+    pub fn apply<D: Density>(&self, x: &[D]) -> Vec<f64> {
+        let total = self.n[0] * self.n[1] * self.n[2];
+        let mut tau = vec![0.0f64; total];
+        let ptr = Shared(tau.as_mut_ptr());
+        let ptr = &ptr;
+        let kh = self.kh;
+        self.exact.par_iter().enumerate().for_each(|(k, &v)| {
+            // SAFETY: every exact voxel is written once.
+            unsafe { *ptr.0.add(v as usize) = kh * self.rays.dot(k, x) };
+        });
+        self.octants.par_iter().for_each(|o| {
+            for k in 0..o.voxel.len() {
+                // SAFETY: octants write their own voxels and read their own or the
+                // exact ones (see `tau_field`).
+                let up: f64 = (0..4)
+                    .map(|j| o.w[k][j] as f64 * unsafe { *ptr.0.add(o.node[k][j] as usize) })
+                    .sum();
+                let v = up + kh * o.local.dot(k, x);
+                unsafe { *ptr.0.add(o.voxel[k] as usize) = v };
+            }
+        });
+        tau
+    }
+
+    /// The transpose: given `lambda[v]` = ∂E/∂tau_star(v), returns ∂E/∂x(u) =
+    /// Σ_v lambda[v] ∂tau_star(v)/∂x(u) (the sweep backwards, then the exact rays).
+    pub fn transpose(&self, lambda: &[f64]) -> Vec<f64> {
+        let (n, sc, kh) = (self.n, self.sc, self.kh);
+        let total = n[0] * n[1] * n[2];
+        let mut grad = vec![0.0f64; total];
+        let mut exact_lambda: Vec<f64> = self.exact.iter().map(|&v| lambda[v as usize]).collect();
+        if !self.octants.is_empty() {
+            let parts: Vec<(OctantBuffer, OctantBuffer)> = self
+                .octants
+                .par_iter()
+                .map(|o| {
+                    let mut up = OctantBuffer::new(sc, n, o.sign);
+                    let mut g = OctantBuffer::new(sc, n, o.sign);
+                    for k in (0..o.voxel.len()).rev() {
+                        let l = lambda[o.voxel[k] as usize] + up.data[o.voxel_box[k] as usize];
+                        if l == 0.0 {
+                            continue;
+                        }
+                        for j in 0..4 {
+                            up.data[o.node_box[k][j] as usize] += o.w[k][j] as f64 * l;
+                        }
+                        let kl = kh * l;
+                        for e in o.local.range(k) {
+                            g.data[o.cell_box[e] as usize] += kl * o.local.len[e] as f64;
+                        }
+                    }
+                    (up, g)
+                })
+                .collect();
+            for (o, (up, g)) in parts.iter().enumerate() {
+                for &(k, l) in &self.exact_in_box[o] {
+                    exact_lambda[k as usize] += up.data[l as usize];
+                }
+                g.add_into(&mut grad);
+            }
+        }
+        let el = &exact_lambda;
+        let parts: Vec<OctantBuffer> = octant_signs()
+            .into_par_iter()
+            .enumerate()
+            .map(|(o, sign)| {
+                let mut g = OctantBuffer::new(sc, n, sign);
+                for (k, &l) in el.iter().enumerate() {
+                    if l == 0.0 || self.exact_octant[k] as usize != o {
+                        continue;
+                    }
+                    let kl = kh * l;
+                    for e in self.rays.range(k) {
+                        g.data[self.ray_cells_box[e] as usize] += kl * self.rays.len[e] as f64;
+                    }
+                }
+                g
+            })
+            .collect();
+        for g in &parts {
+            g.add_into(&mut grad);
+        }
+        grad
+    }
 }
 
 /// The scattered source of every voxel toward `w_out`, for unit luminosity:
