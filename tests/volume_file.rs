@@ -8,6 +8,7 @@ use glam::DVec3;
 use hdf5_metno as hdf5;
 use nebula3d::io::volume::{BandDust, Provenance, VolumeFile};
 use nebula3d::model::dust::Dust;
+use nebula3d::model::units::Calibration;
 use std::path::Path;
 
 fn sample() -> VolumeFile {
@@ -26,11 +27,27 @@ fn sample() -> VolumeFile {
             wcs: "CTYPE1  = 'RA---TAN'\nCRPIX1  = 4.0".into(),
             optimizer_settings: "{\"preset\":\"fast\"}".into(),
             final_error: 0.25,
+            date: "2026-01-02T03:04:05".into(),
+            input_as_given: "frame.fits".into(),
+            object: "NGC 7023".into(),
+            star_sky: Some([315.40383, 68.16328]),
+            star_sky_frame: "ICRS".into(),
         },
         bands: vec![BandDust {
             name: "B".into(),
             dust: Dust::new(0.653, 0.565, 1.31).unwrap(),
         }],
+        calibration: Calibration {
+            distance_pc: Some(357.0),
+            zero_point: Some(25.0),
+            zero_point_source: "the header's PHOTZP".into(),
+            band: Some("V".into()),
+            band_source: "--band".into(),
+            opacity_cm2_per_g: 2.1e4,
+            opacity_source: "test".into(),
+            luminosity_guess: false,
+        },
+        frame_pixel: Some(0.5),
     }
 }
 
@@ -241,4 +258,65 @@ fn fixed_length_string_attributes_are_read() {
     assert_eq!(back.length_unit, vf.length_unit);
     assert_eq!(back.image_unit, "adu");
     assert_eq!(back.volume, vf.volume);
+}
+
+/// Provenance and physical units as outside tools see them: every numeric root
+/// attribute that has a unit names it in `units` (JSON), the derived quantities are
+/// there with the calibration, and an uncalibrated file says what is relative.
+#[test]
+fn every_attribute_with_a_unit_names_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("v.h5");
+    sample().write(&path).unwrap();
+    let f = hdf5::File::open(&path).unwrap();
+    let s = |k: &str| {
+        f.attr(k)
+            .unwrap()
+            .read_scalar::<hdf5::types::VarLenUnicode>()
+            .unwrap()
+            .as_str()
+            .to_string()
+    };
+    let units: serde_json::Value = serde_json::from_str(&s("units")).unwrap();
+    let dimensionless = ["albedo", "g", "shape_xyz", "luminosity_guess"];
+    for name in f.attr_names().unwrap() {
+        let a = f.attr(&name).unwrap();
+        let numeric = a.read_raw::<f64>().is_ok();
+        if numeric && !dimensionless.contains(&name.as_str()) {
+            assert!(
+                units[&name].as_str().is_some_and(|u| !u.is_empty()),
+                "{name} has no unit: {units}"
+            );
+        }
+    }
+    assert_eq!(units["voxel_size"], "pc");
+    assert_eq!(units["star_luminosity"], "MJy/sr pc2");
+    for k in [
+        "voxel_size_pc",
+        "star_luminosity_lsun",
+        "dust_mass",
+        "density_to_g_cm3",
+    ] {
+        assert!(f.attr(k).is_ok(), "{k}");
+    }
+    assert_eq!(s("date"), "2026-01-02T03:04:05");
+    assert_eq!(s("object"), "NGC 7023");
+    let radec = f.attr("star_radec").unwrap().read_raw::<f64>().unwrap();
+    assert_eq!(radec, vec![315.40383, 68.16328]);
+    drop(f);
+    let mut bare = sample();
+    bare.calibration = Default::default();
+    bare.length_unit = "cube".into();
+    bare.write(&path).unwrap();
+    let f = hdf5::File::open(&path).unwrap();
+    let rel = f
+        .attr("relative_quantities")
+        .unwrap()
+        .read_scalar::<hdf5::types::VarLenUnicode>()
+        .unwrap();
+    assert!(
+        rel.as_str().contains("not L_sun") && rel.as_str().contains("not g cm^-3"),
+        "{rel}"
+    );
+    assert!(f.attr("dust_mass").is_err());
 }
