@@ -250,6 +250,10 @@ pub struct ReconstructArgs {
     /// Star temperature in kelvin (recorded for spectral renders).
     #[arg(long)]
     pub teff: Option<f64>,
+    /// Per-voxel uncertainty: off (default, costs nothing), fast (3 noise-realisation
+    /// fits of the last level, 1 sweep each) or full (12, the preset's sweeps).
+    #[arg(long, value_parser = clap::value_parser!(crate::fit::uncertainty::Mode))]
+    pub uncertainty: Option<crate::fit::uncertainty::Mode>,
     /// Distance in pc (default the --target's): lengths in pc from the frame's WCS,
     /// and with a zero point the star in L_sun and the dust in g cm^-3 and M_sun.
     #[arg(long, conflicts_with_all = ["cube_side", "length_unit"])]
@@ -303,6 +307,7 @@ impl ReconstructArgs {
             masked_weight: self.masked_weight.or(b.masked_weight),
             target: self.target.clone().or(b.target.clone()),
             teff: self.teff.or(b.teff),
+            uncertainty: self.uncertainty.or(b.uncertainty),
             distance: self.distance.or(b.distance),
             band: self.band.clone().or(b.band.clone()),
             optimizer: self.optimizer.or(b.optimizer),
@@ -450,6 +455,7 @@ fn settings_checked(
         },
         init: rec.init.unwrap_or(crate::fit::settings::DEFAULT_INIT),
         sweeps: rec.sweeps,
+        uncertainty: rec.uncertainty.unwrap_or_default(),
         distance_pc: match distance {
             Some(d) if !(d.is_finite() && d > 0.0) => {
                 bail!("--distance must be a positive number of parsecs (got {d})")

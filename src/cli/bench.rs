@@ -631,6 +631,7 @@ fn synthetic_settings(
         fit_sky: crate::fit::settings::Switch::Off,
         fit_star_flux: crate::fit::settings::Switch::Off,
         input_absolute: None,
+        uncertainty: Default::default(),
     })
 }
 

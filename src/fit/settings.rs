@@ -151,6 +151,9 @@ pub struct Settings {
     /// uniform-depth`: the uniform-depth fit alone).
     #[serde(default)]
     pub sweeps: Option<usize>,
+    /// Per-voxel uncertainty after the fit (`fit::uncertainty`); off by default.
+    #[serde(default)]
+    pub uncertainty: crate::fit::uncertainty::Mode,
     /// Distance in pc (`--distance`, or the `--target`'s): the run's length unit is
     /// then pc, the cube's side the crop's angle at that distance.
     #[serde(default)]
