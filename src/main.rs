@@ -52,7 +52,10 @@ fn main() -> ExitCode {
     };
     match nebula3d::cli::run(cli) {
         Ok(()) => ExitCode::SUCCESS,
-        Err(e) if e.downcast_ref::<Interrupted>().is_some() => {
+        Err(e)
+            if e.downcast_ref::<Interrupted>().is_some()
+                || nebula3d::cli::exit_code(&e) == EXIT_INTERRUPTED =>
+        {
             // Not a failure: the checkpoint is written and `resume` continues.
             eprintln!("nebula3d: {e:#}");
             if json {

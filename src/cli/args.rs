@@ -78,6 +78,7 @@ pub fn step_argv(table: &toml::Table, out_dir: &Path) -> Result<Vec<String>> {
                 };
                 for item in items {
                     let p = PathBuf::from(scalar(&item).ok_or_else(bad)?);
+                    inside_run_folder(&p)?;
                     argv.push(flag.clone());
                     argv.push(out_dir.join(p).to_string_lossy().into_owned());
                 }
@@ -96,6 +97,22 @@ pub fn step_argv(table: &toml::Table, out_dir: &Path) -> Result<Vec<String>> {
         }
     }
     Ok(argv)
+}
+
+/// A step's `out` names a file in the run's folder: relative, with no `..` that
+/// climbs out of it (a pipeline must not write over what lies beside its run).
+pub fn inside_run_folder(p: &Path) -> Result<()> {
+    use std::path::Component;
+    if p.as_os_str().is_empty()
+        || p.components()
+            .any(|c| !matches!(c, Component::Normal(_) | Component::CurDir))
+    {
+        bail!(
+            "out = \"{}\" leaves the run's folder; give a name inside it (e.g. \"front.png\" or \"views/front.png\")",
+            p.display()
+        );
+    }
+    Ok(())
 }
 
 /// Parses a pipeline step with the command's own clap definition.
@@ -163,9 +180,12 @@ impl std::str::FromStr for Luminosity {
         if s == "auto" {
             return Ok(Self::Word(AutoWord::Auto));
         }
-        s.parse::<f64>()
+        let v = s
+            .parse::<f64>()
+            .map_err(|_| format!("'{s}' is not a number or auto"))?;
+        super::ranges::check("star-luminosity", v)
             .map(Self::Value)
-            .map_err(|_| format!("'{s}' is not a number or auto"))
+            .map_err(|e| e.to_string())
     }
 }
 
@@ -174,7 +194,7 @@ impl std::str::FromStr for Luminosity {
 #[serde(default, deny_unknown_fields)]
 pub struct ReconstructArgs {
     /// Multiresolution levels (default: halving down to 8³).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::int_in::<usize>("levels"))]
     pub levels: Option<usize>,
     /// Star luminosity, image units × length², or auto (default): from the star's
     /// counts, from --star-mag with a zero point, else a guess the run warns about.
@@ -182,17 +202,17 @@ pub struct ReconstructArgs {
     pub star_luminosity: Option<Luminosity>,
     /// The star's magnitude in the frame's band (for --star-luminosity auto; default
     /// the --target's V magnitude).
-    #[arg(long, allow_hyphen_values = true)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::real_in("star-mag"))]
     pub star_mag: Option<f64>,
     /// Photometric zero point: magnitude of one count (default the header's PHOTZP,
     /// MAGZPT or MAGZERO).
-    #[arg(long, allow_hyphen_values = true)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::real_in("zero-point"))]
     pub zero_point: Option<f64>,
     /// What settles depth and hidden dust: smooth (default), tv, mass or none.
     #[arg(long, value_parser = clap::value_parser!(crate::fit::optimize::Prior))]
     pub prior: Option<crate::fit::optimize::Prior>,
     /// Weight of the prior (default: set from the data so chi² per pixel is about 1).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::real_in("prior-weight"))]
     pub prior_weight: Option<f64>,
     /// Start of the fit: uniform-start (default: the uniform-depth fit at the
     /// coarsest level, then per-voxel sweeps), flat, or uniform-depth (every level
@@ -201,22 +221,22 @@ pub struct ReconstructArgs {
     pub init: Option<crate::fit::Init>,
     /// Most per-voxel sweeps per level (default the preset's; 0 with --init
     /// uniform-depth gives the uniform-depth fit alone).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::int_in::<usize>("sweeps"))]
     pub sweeps: Option<usize>,
     /// Dust albedo (default 0.6).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::real_in("albedo"))]
     pub albedo: Option<f64>,
     /// Henyey-Greenstein g (default 0.6).
-    #[arg(long, allow_hyphen_values = true)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::real_in("g"))]
     pub g: Option<f64>,
     /// Extinction per density and length (default 1).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::real_in("kappa"))]
     pub kappa: Option<f64>,
     /// Side of the cube in length units (default 1).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::real_in("cube-side"))]
     pub cube_side: Option<f64>,
     /// Length unit name (default "cube"; pc, au, ly, km, m or cm make exports physical).
-    #[arg(long)]
+    #[arg(long, value_parser = super::ranges::length_unit)]
     pub length_unit: Option<String>,
     /// Visiting order: shells (default) or scanline.
     #[arg(long, value_parser = clap::value_parser!(crate::fit::optimize::Order))]
@@ -225,7 +245,7 @@ pub struct ReconstructArgs {
     #[arg(long, value_parser = clap::value_parser!(crate::fit::Preset))]
     pub preset: Option<crate::fit::Preset>,
     /// Stop after this many seconds (a checkpoint lets `resume` go on).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::real_in("max-time"))]
     pub max_time: Option<f64>,
     /// Renderer for full re-renders and outputs: auto (default), cpu or opencl.
     #[arg(long)]
@@ -234,21 +254,21 @@ pub struct ReconstructArgs {
     #[arg(long)]
     pub device: Option<usize>,
     /// Seconds between checkpoints (at sweep boundaries; 0 = every sweep; default 60).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::real_in("checkpoint-every"))]
     pub checkpoint_every: Option<f64>,
     /// Gaussian sigma (new voxels) after splitting each voxel into 8 between levels,
     /// as the paper did (default 0.75; voxels within 4 of the star are kept; 0 = plain split).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::real_in("smooth"))]
     pub smooth: Option<f64>,
     /// Weight of masked pixels after they are filled in from their neighbours, as a
     /// fraction of the median weight (default 0.05; 0 = masked pixels do not count).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::real_in("masked-weight"))]
     pub masked_weight: Option<f64>,
     /// A nebula of catalogs/nebulae.toml: fills in the star's position and temperature.
     #[arg(long)]
     pub target: Option<String>,
     /// Star temperature in kelvin (recorded for spectral renders).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::real_in("teff"))]
     pub teff: Option<f64>,
 }
 
@@ -330,6 +350,7 @@ fn settings_checked(
         teff = teff.or(Some(neb.teff_k));
         star_mag = star_mag.or(Some(neb.v_mag));
     }
+    rec.check_ranges()?;
     let preset = rec.preset.unwrap_or(Preset::Balanced);
     let finite = |v: Option<f64>, what: &str| -> Result<Option<f64>> {
         match v {
@@ -363,7 +384,10 @@ fn settings_checked(
         g: rec.g.unwrap_or(DEFAULT_G),
         kappa: positive(rec.kappa, DEFAULT_KAPPA, "--kappa")?,
         cube_side: positive(rec.cube_side, 1.0, "--cube-side")?,
-        length_unit: rec.length_unit.unwrap_or_else(|| "cube".into()),
+        length_unit: match &rec.length_unit {
+            Some(u) => super::ranges::check_length_unit(u)?,
+            None => "cube".into(),
+        },
         order: rec.order.unwrap_or(crate::fit::optimize::Order::Shells),
         preset,
         max_time: match rec.max_time {
@@ -410,6 +434,18 @@ fn settings_checked(
             .ok(),
     };
     s.dust()?;
+    // The density of optical depth 1 across the box is 1/(kappa x side): it must stay
+    // well inside float32 at every resolution.
+    let tau_scale = s.kappa * s.cube_side;
+    if !(1e-12..=1e12).contains(&tau_scale) {
+        bail!(
+            "--kappa {} x --cube-side {} = {tau_scale:e}: must be within [1e-12, 1e12] \
+             (the optical depth of unit density across the box; beyond it densities \
+             leave float32)",
+            s.kappa,
+            s.cube_side
+        );
+    }
     if s.albedo == 0.0 {
         bail!(
             "--albedo 0: dust that scatters nothing sends no starlight to the observer, so no \
@@ -443,13 +479,13 @@ fn settings_checked(
 #[serde(default, deny_unknown_fields)]
 pub struct PrepareArgs {
     /// Output side in pixels (prepare: default the crop side; reconstruct: the final n, default 64).
-    #[arg(long, allow_hyphen_values = true)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::int_in::<i64>("resolution"))]
     pub resolution: Option<i64>,
     /// HDU to read: a number (0 = primary) or an EXTNAME (default: first image HDU).
     #[arg(long)]
     pub hdu: Option<String>,
     /// Plane of a 3-D cube, from 1 (default: a 3-plane cube becomes luminance).
-    #[arg(long)]
+    #[arg(long, value_parser = super::ranges::int_in::<usize>("plane"))]
     pub plane: Option<usize>,
     /// Illuminating star by ICRS sky position RA,DEC: degrees, or sexagesimal
     /// hours and degrees (21:01:36.9,+68:09:48); needs a WCS.
@@ -464,19 +500,19 @@ pub struct PrepareArgs {
     #[arg(long)]
     pub mask_stars: Option<String>,
     /// Multiplies every automatic mask radius (default 1).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::real_in("mask-radius-scale"))]
     pub mask_radius_scale: Option<f64>,
     /// Your own mask (FITS or picture of the frame's size; non-zero = masked).
     #[arg(long)]
     pub mask: Option<PathBuf>,
     /// Crop side in frame pixels (default: the largest square around the star).
-    #[arg(long, allow_hyphen_values = true)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::int_in::<i64>("crop"))]
     pub crop: Option<i64>,
     /// PSF FWHM in pixels (default: measured on the frame's stars).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::real_in("psf-fwhm"))]
     pub psf_fwhm: Option<f64>,
     /// Detection threshold for foreground stars, in sigma (default 5).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::real_in("detect-sigma"))]
     pub detect_sigma: Option<f64>,
     /// Sky model: auto (default: a mesh where the frame has a gradient, else constant), constant, plane, mesh or none.
     #[arg(long, value_parser = clap::value_parser!(crate::prepare::Background))]
@@ -511,8 +547,53 @@ impl PrepareArgs {
     }
 }
 
+impl ReconstructArgs {
+    /// The table's ranges for values that did not come through clap (pipeline files).
+    pub fn check_ranges(&self) -> Result<()> {
+        use super::ranges::{check, check_int, check_opt};
+        check_int("levels", self.levels)?;
+        check_int("sweeps", self.sweeps)?;
+        if let Some(Luminosity::Value(l)) = self.star_luminosity {
+            check("star-luminosity", l)?;
+        }
+        for (k, v) in [
+            ("star-mag", self.star_mag),
+            ("zero-point", self.zero_point),
+            ("prior-weight", self.prior_weight),
+            ("albedo", self.albedo),
+            ("g", self.g),
+            ("kappa", self.kappa),
+            ("cube-side", self.cube_side),
+            ("max-time", self.max_time),
+            ("checkpoint-every", self.checkpoint_every),
+            ("smooth", self.smooth),
+            ("masked-weight", self.masked_weight),
+            ("teff", self.teff),
+        ] {
+            check_opt(k, v)?;
+        }
+        if let Some(u) = &self.length_unit {
+            super::ranges::check_length_unit(u)?;
+        }
+        Ok(())
+    }
+}
+
 impl PrepareArgs {
+    /// The table's ranges for values that did not come through clap (pipeline files).
+    pub fn check_ranges(&self) -> Result<()> {
+        use super::ranges::{check_int, check_opt};
+        check_int("resolution", self.resolution)?;
+        check_int("crop", self.crop)?;
+        check_int("plane", self.plane)?;
+        check_opt("mask-radius-scale", self.mask_radius_scale)?;
+        check_opt("psf-fwhm", self.psf_fwhm)?;
+        check_opt("detect-sigma", self.detect_sigma)?;
+        Ok(())
+    }
+
     pub fn options(&self) -> Result<crate::prepare::PrepareOptions> {
+        self.check_ranges()?;
         use crate::ingest::{HduChoice, PlaneChoice, ReadOptions};
         use crate::prepare::{PrepareOptions, StarLocator};
         let positive = |v: Option<i64>, what: &str| -> Result<Option<usize>> {

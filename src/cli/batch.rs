@@ -39,7 +39,7 @@ pub struct BatchCmd {
     #[arg(long, value_enum, default_value = "local")]
     pub engine: Engine,
     /// Targets at a time (local: default 1, each uses every core; slurm: the array's %N).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::int_in::<usize>("jobs"))]
     pub jobs: Option<usize>,
     /// Slurm: block until every target has ended, with a progress bar over targets.
     #[arg(long)]
@@ -48,11 +48,11 @@ pub struct BatchCmd {
     #[arg(long)]
     pub partition: Option<String>,
     /// Slurm wall-clock limit per target, minutes.
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::int_in::<u64>("time-limit"))]
     pub time_limit: Option<u64>,
     /// Seconds before the limit at which Slurm sends SIGUSR1 (default 120; the task
     /// checkpoints at the next sweep boundary and requeues itself).
-    #[arg(long, default_value_t = 120)]
+    #[arg(long, default_value_t = 120, allow_hyphen_values = true, value_parser = super::ranges::int_in::<u64>("signal-lead"))]
     pub signal_lead: u64,
     /// Extra argument for sbatch (repeatable), e.g. --sbatch-arg=--account=astro.
     #[arg(long, allow_hyphen_values = true)]

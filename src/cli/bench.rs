@@ -11,10 +11,10 @@ pub struct BenchArgs {
     /// What to time: render or reconstruct.
     pub what: String,
     /// Cube sizes.
-    #[arg(long, default_value = "32,64,128,256", value_delimiter = ',')]
+    #[arg(long, default_value = "32,64,128,256", value_delimiter = ',', value_parser = super::ranges::int_in::<usize>("sizes"))]
     pub sizes: Vec<usize>,
     /// Timed runs per case (the median is reported).
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = 5, value_parser = super::ranges::int_in::<usize>("runs"))]
     pub runs: usize,
     /// cpu, opencl or both.
     #[arg(long, default_value = "both")]

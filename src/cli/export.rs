@@ -25,7 +25,7 @@ pub enum ExportFormat {
 pub struct ExportOptions {
     /// RADMC-3D and FITS in physical units: dust opacity in cm^2/g in the fitted band
     /// (default 2.1e4, Draine's Milky Way dust at V per gram of dust).
-    #[arg(long)]
+    #[arg(long, value_parser = super::ranges::real_in("opacity"), allow_hyphen_values = true)]
     pub opacity: Option<f64>,
     /// RADMC-3D: write dust_density.binp (binary, for large grids) instead of .inp.
     #[arg(long)]
@@ -35,20 +35,20 @@ pub struct ExportOptions {
     #[arg(long)]
     pub dust: Option<PathBuf>,
     /// RADMC-3D: star radius in solar radii (default 1; the scattered light scales with R²).
-    #[arg(long)]
+    #[arg(long, value_parser = super::ranges::real_in("star-radius"), allow_hyphen_values = true)]
     pub star_radius: Option<f64>,
     /// RADMC-3D: star temperature in kelvin (default: the volume's star_teff).
-    #[arg(long)]
+    #[arg(long, value_parser = super::ranges::real_in("teff"), allow_hyphen_values = true)]
     pub teff: Option<f64>,
     /// Distance in pc: sets the voxel size from the volume's sky WCS (fixes a "cube"
     /// run without refitting).
-    #[arg(long, conflicts_with_all = ["length_unit", "cube_side"])]
+    #[arg(long, conflicts_with_all = ["length_unit", "cube_side"], value_parser = super::ranges::real_in("distance"), allow_hyphen_values = true)]
     pub distance: Option<f64>,
     /// Length unit to export in (pc, au, ly, km, m, cm); a "cube" volume also needs --cube-side.
-    #[arg(long)]
+    #[arg(long, value_parser = super::ranges::length_unit)]
     pub length_unit: Option<String>,
     /// Side of the box along x in --length-unit (with a "cube" volume).
-    #[arg(long, requires = "length_unit")]
+    #[arg(long, requires = "length_unit", value_parser = super::ranges::real_in("cube-side"), allow_hyphen_values = true)]
     pub cube_side: Option<f64>,
 }
 
@@ -103,14 +103,79 @@ fn rescaled(vf: VolumeFile, o: &ExportOptions) -> Result<VolumeFile> {
     vf.with_length(h, unit)
 }
 
+/// The output's name agrees with `--format` (a refusal exits with status 2): a FITS
+/// cube ends in .fits (.fit, .fts), VTK in .vti, and a RADMC-3D deck is a folder.
+pub fn check_out(format: ExportFormat, out: &Path) -> Result<()> {
+    let ext = out
+        .extension()
+        .map(|e| e.to_string_lossy().to_ascii_lowercase())
+        .unwrap_or_default();
+    let (ok, want) = match format {
+        ExportFormat::Fits => (
+            ["fits", "fit", "fts"].contains(&ext.as_str()),
+            "a .fits file",
+        ),
+        ExportFormat::Vtk => (ext == "vti", "a .vti file"),
+        ExportFormat::Radmc3d => (
+            !out.is_file() && !["fits", "fit", "fts", "vti", "h5", "png"].contains(&ext.as_str()),
+            "a folder",
+        ),
+    };
+    if !ok {
+        let name = format.to_possible_value().map(|v| v.get_name().to_string());
+        bail!(
+            "--out {}: --format {} writes {want}; the name says otherwise",
+            out.display(),
+            name.unwrap_or_default()
+        );
+    }
+    Ok(())
+}
+
+/// Dust densities in g/cm³ must be normal float32 numbers: a box of 1e30 pc would
+/// write an all-zero cube (underflow) and call it an export.
+fn check_physical(vf: &VolumeFile, format: ExportFormat, opacity: f64) -> Result<()> {
+    let Some(cm) = cm_per_unit(&vf.length_unit) else {
+        return Ok(());
+    };
+    if format == ExportFormat::Vtk {
+        return Ok(());
+    }
+    // As io::export writes them: extinction per cm over the opacity.
+    let f = vf.dust.kappa / cm / opacity;
+    let v = &vf.volume;
+    let max = v.max_density() as f64;
+    let min = v
+        .density
+        .iter()
+        .filter(|d| **d > 0.0)
+        .fold(f32::INFINITY, |m, d| m.min(*d)) as f64;
+    if max == 0.0 {
+        return Ok(());
+    }
+    let (lo, hi) = (min * f, max * f);
+    if !(lo >= f32::MIN_POSITIVE as f64 && hi <= f32::MAX as f64) {
+        bail!(
+            "in {} the densities would be {lo:.3e} to {hi:.3e} g/cm^3, outside float32 \
+             ([{:e}, {:e}]): check --cube-side, --distance and --opacity",
+            vf.length_unit,
+            f32::MIN_POSITIVE,
+            f32::MAX
+        );
+    }
+    Ok(())
+}
+
 pub fn export(
     volume: &Path,
     format: ExportFormat,
     out: &Path,
     o: &ExportOptions,
 ) -> Result<String> {
-    let vf = rescaled(super::isolate::read_volume(volume)?, o)?;
+    check_out(format, out).map_err(super::invalid)?;
+    let vf = rescaled(super::isolate::read_volume(volume)?, o).map_err(super::invalid)?;
     let opacity = o.opacity.unwrap_or(2.1e4);
+    check_physical(&vf, format, opacity).map_err(super::invalid)?;
     let note = match format {
         ExportFormat::Fits => crate::io::export::write_fits(&vf, out, opacity)?,
         ExportFormat::Radmc3d => {

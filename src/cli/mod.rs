@@ -8,6 +8,7 @@ pub mod devices;
 pub mod export;
 pub mod isolate;
 pub mod prepare;
+pub mod ranges;
 pub mod reconstruct;
 pub mod render;
 pub mod synth;
@@ -113,21 +114,52 @@ pub enum Command {
 pub struct Reporter {
     quiet: bool,
     json: bool,
+    /// The `type` of this reporter's result lines: "result", or "step" inside a
+    /// command that prints its own result (`run`), so every command ends with one.
+    result_type: &'static str,
 }
 
 impl Reporter {
+    pub fn new(quiet: bool, json: bool) -> Self {
+        Self {
+            quiet,
+            json,
+            result_type: "result",
+        }
+    }
+
+    /// The same reporter for a part of a command: its results are `step` lines.
+    pub fn step(&self) -> Self {
+        Self {
+            result_type: "step",
+            ..*self
+        }
+    }
+
     pub fn say(&self, msg: impl AsRef<str>) {
         if !self.quiet {
             eprintln!("{}", msg.as_ref());
         }
     }
 
+    /// A warning changes what a result means: it is printed even with --quiet, and
+    /// with --json it is also a `{"type": "warning", "message": ...}` line.
+    pub fn warn(&self, msg: impl AsRef<str>) {
+        let msg = msg.as_ref();
+        let msg = msg.strip_prefix("warning: ").unwrap_or(msg);
+        eprintln!("warning: {msg}");
+        if self.json {
+            println!("{}", serde_json::json!({"type": "warning", "message": msg}));
+        }
+    }
+
     /// One JSON line on standard output with --json. Every line has a `type`: the
-    /// caller's ("sweep", "device"), else "result" (a command's final line).
+    /// caller's ("sweep", "device"), else "result" (a command's final line; "step"
+    /// for a part of a command).
     pub fn json(&self, mut value: serde_json::Value) {
         if self.json {
             if let Some(obj) = value.as_object_mut() {
-                obj.entry("type").or_insert_with(|| "result".into());
+                obj.entry("type").or_insert_with(|| self.result_type.into());
             }
             println!("{value}");
         }
@@ -178,7 +210,11 @@ pub fn exit_code(e: &anyhow::Error) -> u8 {
 /// option's own check and its message, not "unexpected argument").
 pub fn parse() -> std::result::Result<Cli, clap::Error> {
     use clap::{CommandFactory, FromArgMatches};
-    let cmd = Cli::command().mut_subcommands(|c| c.allow_negative_numbers(true));
+    let cmd = Cli::command().mut_subcommands(|c| {
+        c.allow_negative_numbers(true)
+            .mut_args(ranges::annotate)
+            .mut_subcommands(|s| s.mut_args(ranges::annotate))
+    });
     Cli::from_arg_matches(&cmd.try_get_matches()?)
 }
 
@@ -210,10 +246,7 @@ pub fn main() -> Result<()> {
 
 /// Runs the parsed command line.
 pub fn run(cli: Cli) -> Result<()> {
-    let rep = Reporter {
-        quiet: cli.quiet,
-        json: cli.json,
-    };
+    let rep = Reporter::new(cli.quiet, cli.json);
     match cli.command {
         Command::Render(a) => render(&a, &rep),
         Command::Prepare(a) => prepare_cmd(&a, &rep),

@@ -20,9 +20,12 @@ pub struct PrepareCmd {
 
 pub fn prepare_cmd(a: &PrepareCmd, rep: &Reporter) -> Result<()> {
     use crate::prepare::{MASK_GLARE, MASK_SATURATED, MASK_STAR};
-    let opts = a.prep.options()?;
+    let opts = a.prep.options().map_err(super::invalid)?;
     let t0 = Instant::now();
+    // A reconstruct may be writing target.fits and mask.png here: one run at a time.
+    let _lock = super::reconstruct::lock_out(&a.out)?;
     let p = crate::prepare::prepare(&a.input, &opts)?;
+    let kept = check_weights(&a.input, &p)?;
     crate::prepare::write_outputs(&p, &a.out)?;
     let (tx, ty) = p.star_target();
     rep.say(format!(
@@ -55,7 +58,6 @@ pub fn prepare_cmd(a: &PrepareCmd, rep: &Reporter) -> Result<()> {
             }
         ));
     }
-    let kept = p.target.variance.iter().filter(|v| v.is_finite()).count();
     rep.say(format!(
         "crop {} px at ({}, {}) resampled to {}x{} ({:.1}% of pixels kept); star at ({tx:.2}, {ty:.2}) in the target; wrote {} and {} in {:.1} s",
         p.fine.side,
@@ -80,4 +82,26 @@ pub fn prepare_cmd(a: &PrepareCmd, rep: &Reporter) -> Result<()> {
         "resolution": p.target.side,
     }));
     Ok(())
+}
+
+/// Pixels that carry weight (a finite, positive variance whose inverse is finite in
+/// float32); none at all is refused: a frame of values near 1e-36 has variances that
+/// underflow, and "98% kept" would be a lie about a target that constrains nothing.
+pub fn check_weights(input: &std::path::Path, p: &crate::prepare::Prepared) -> Result<usize> {
+    let kept = p
+        .target
+        .weight()
+        .iter()
+        .filter(|w| w.is_finite() && **w > 0.0)
+        .count();
+    if kept == 0 {
+        let peak = p.target.value.iter().fold(0f32, |m, v| m.max(v.abs()));
+        return Err(super::invalid(anyhow::anyhow!(
+            "{}: no pixel of the prepared target carries weight (peak {peak:e} {}): its \
+             noise is below what float32 holds; scale the frame (e.g. to counts) and try again",
+            input.display(),
+            p.unit
+        )));
+    }
+    Ok(kept)
 }

@@ -48,7 +48,7 @@ pub struct ResumeCmd {
     /// The run's output folder (holds checkpoint.h5).
     pub dir: PathBuf,
     /// Stop after this many seconds of this resume (a fresh budget; default: no limit).
-    #[arg(long)]
+    #[arg(long, value_parser = super::ranges::real_in("max-time"), allow_hyphen_values = true)]
     pub max_time: Option<f64>,
     /// Renderer and optimizer device for the rest of the run: auto, cpu or opencl.
     #[arg(long)]
@@ -102,7 +102,11 @@ impl crate::fit::Progress for TermProgress<'_> {
         }
     }
     fn note(&mut self, msg: &str) {
-        self.rep.say(msg);
+        if msg.starts_with("warning: ") {
+            self.rep.warn(msg);
+        } else {
+            self.rep.say(msg);
+        }
     }
 }
 
@@ -193,14 +197,16 @@ pub fn reconstruct_cmd(
     let chi2 = last.map(|l| l.chi2_per_pixel).unwrap_or(f64::NAN);
     let prior_weight = last.map(|l| l.prior_weight).unwrap_or(0.0);
     rep.say(format!(
-        "chi² per pixel {chi2:.3} (residual/noise {:.3}); prior {}{}; star luminosity {:.4e} ({}); column optical depth median {tau_med:.3}, 99th percentile {tau_p99:.3}; densest voxel optical depth {tau_voxel:.3}{}",
+        "chi² per pixel {chi2:.3} (residual/noise {:.3}); prior {}{}; star luminosity {:.4e} ({}); column optical depth median {tau_med:.3}, 99th percentile {tau_p99:.3}; densest voxel optical depth {tau_voxel:.3}",
         chi2.sqrt(),
         s.prior,
         if s.prior != crate::fit::optimize::Prior::None { format!(" weight {prior_weight:.3e}") } else { String::new() },
         o.luminosity,
         route_name(&o.luminosity_route),
-        if o.render_check_exceeded { format!("; warning: the optimizer and the renderer disagreed by up to {:.1e}, above the renderer's precision (volume written)", o.render_check) } else { String::new() }
     ));
+    if o.render_check_exceeded {
+        rep.warn(format!("the optimizer and the renderer disagreed by up to {:.1e}, above the renderer's precision (volume written)", o.render_check));
+    }
     rep.json(serde_json::json!({
         "command": "reconstruct",
         "complete": o.complete,
@@ -223,7 +229,7 @@ pub fn reconstruct_cmd(
     }));
     check_explains_something(s, &o)?;
     if o.luminosity_scale > 1.2 {
-        rep.say(format!(
+        rep.warn(format!(
             "warning: the fit stays {:.0}% fainter than the target overall; a star luminosity of about {:.3e} would fit these densities better",
             100.0 * (1.0 - 1.0 / o.luminosity_scale),
             o.luminosity * o.luminosity_scale
@@ -249,7 +255,19 @@ pub const EXPLAINS_NOTHING_RMS: f64 = 0.95;
 /// A finished fit whose image explains almost nothing of the target, or whose volume is
 /// empty, ends with exit status 3 and a message, never as a quiet success.
 fn check_explains_something(s: &crate::fit::Settings, o: &crate::fit::Outcome) -> Result<()> {
-    let empty = o.volume_file.volume.max_density() == 0.0;
+    let v = &o.volume_file.volume;
+    if o.complete && (!o.relative_rms.is_finite() || v.density.iter().any(|d| !d.is_finite())) {
+        return Err(anyhow::Error::new(super::Coded {
+            code: super::EXIT_POOR_FIT,
+            error: anyhow!(
+                "{}: the fit is meaningless: its densities or its image are not finite \
+                 numbers (relative rms {}); check --kappa, --cube-side and --star-luminosity",
+                s.out.display(),
+                o.relative_rms
+            ),
+        }));
+    }
+    let empty = v.max_density() == 0.0;
     if !o.complete || !(empty || o.relative_rms >= EXPLAINS_NOTHING_RMS) {
         return Ok(());
     }
@@ -274,16 +292,33 @@ fn check_explains_something(s: &crate::fit::Settings, o: &crate::fit::Outcome) -
     }))
 }
 
+/// A run that --max-time stopped ends with exit status 75, like a signal: its
+/// checkpoint is written and `resume` continues; only a finished fit exits 0.
+fn finished(s: &crate::fit::Settings, o: &crate::fit::Outcome) -> Result<()> {
+    if o.complete {
+        return Ok(());
+    }
+    Err(anyhow::Error::new(super::Coded {
+        code: crate::fit::interrupt::EXIT_INTERRUPTED,
+        error: anyhow!(
+            "stopped by --max-time {} s: checkpoint written; `nebula3d resume {}` continues",
+            s.max_time.unwrap_or(0.0),
+            s.out.display()
+        ),
+    }))
+}
+
 /// `nebula3d run PIPELINE.toml`: the file's options, with flags given over them.
 pub fn run_cmd(a: &RunCmd, rep: &Reporter) -> Result<()> {
     let text = std::fs::read_to_string(&a.pipeline)
         .with_context(|| format!("{}: cannot read the pipeline file", a.pipeline.display()))?;
+    // A value of the wrong type is as much a refused value as one out of range.
     let file: PipelineFile = toml::from_str(&text).map_err(|e| {
-        anyhow!(
+        super::invalid(anyhow!(
             "{}: {}",
             a.pipeline.display(),
             e.to_string().replace('\n', " ")
-        )
+        ))
     })?;
     let base = a.pipeline.parent().unwrap_or(Path::new("."));
     let rel = |p: &Path| {
@@ -311,16 +346,29 @@ pub fn run_cmd(a: &RunCmd, rep: &Reporter) -> Result<()> {
     // The [render] and [export] steps are checked before the fit, so a typo there
     // costs seconds, not a whole fit.
     let steps = pipeline_steps(&file, &out, &rel)
-        .map_err(|e| anyhow!("{}: {e:#}", a.pipeline.display()))?;
+        .map_err(|e| super::invalid(anyhow!("{}: {e:#}", a.pipeline.display())))?;
     let _lock = lock_out(&s.out)?;
     refuse_unfinished(&s.out, a.force)?;
-    reconstruct_cmd(&s, None, rep)?;
-    for step in steps {
+    // The fit's and the steps' results are `step` lines: `run` prints the one result.
+    let part = rep.step();
+    let o = reconstruct_cmd(&s, None, &part)?;
+    finished(&s, &o)?;
+    for step in &steps {
         match step {
-            Step::Render(r) => super::render::render(&r, rep)?,
-            Step::Export(e) => super::export::export_cmd(&e, rep)?,
+            Step::Render(r) => super::render::render(r, &part)?,
+            Step::Export(e) => super::export::export_cmd(e, &part)?,
         }
     }
+    rep.json(serde_json::json!({
+        "command": "run",
+        "pipeline": a.pipeline,
+        "out": s.out,
+        "complete": o.complete,
+        "n": o.volume_file.volume.nx,
+        "relative_rms": o.relative_rms,
+        "star_luminosity": o.luminosity,
+        "steps": steps.len(),
+    }));
     Ok(())
 }
 
@@ -350,12 +398,20 @@ fn pipeline_steps(
     for t in &file.render {
         let mut argv = vec![volume.clone()];
         argv.extend(step_argv(&with_paths(t), out)?);
-        steps.push(Step::Render(Box::new(parse_step("render", argv)?)));
+        let r: super::render::RenderArgs = parse_step("render", argv)?;
+        // What can be checked without the fitted volume is checked now.
+        r.check_outputs().map_err(|e| anyhow!("[render]: {e:#}"))?;
+        steps.push(Step::Render(Box::new(r)));
     }
     for t in &file.export {
         let mut argv = vec![volume.clone()];
         argv.extend(step_argv(&with_paths(t), out)?);
-        steps.push(Step::Export(parse_step("export", argv)?));
+        let e: super::export::ExportArgs = parse_step("export", argv)?;
+        super::export::check_out(e.format, &e.out).map_err(|e| anyhow!("[export]: {e:#}"))?;
+        if let Some(p) = &e.opts.dust {
+            crate::model::catalog::DustModel::load(p).map_err(|e| anyhow!("[export]: {e:#}"))?;
+        }
+        steps.push(Step::Export(e));
     }
     Ok(steps)
 }
@@ -379,7 +435,8 @@ pub fn resume_cmd(a: &ResumeCmd, rep: &Reporter) -> Result<()> {
             a.dir.display()
         ));
     }
-    reconstruct_cmd(&s, Some(c), rep).map(drop)
+    let o = reconstruct_cmd(&s, Some(c), rep)?;
+    finished(&s, &o)
 }
 
 /// `nebula3d reconstruct INPUT --out DIR`: a new fit from flags alone.
@@ -387,5 +444,6 @@ pub fn fit_cmd(a: &ReconstructCmd, rep: &Reporter) -> Result<()> {
     let s = settings(&a.input, &a.out, &a.prep, &a.rec, &PipelineFile::default())?;
     let _lock = lock_out(&s.out)?;
     refuse_unfinished(&s.out, a.force)?;
-    reconstruct_cmd(&s, None, rep).map(drop)
+    let o = reconstruct_cmd(&s, None, rep)?;
+    finished(&s, &o)
 }

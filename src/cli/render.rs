@@ -23,26 +23,27 @@ pub struct RenderArgs {
     #[arg(long, default_value = "front", allow_hyphen_values = true)]
     pub view: ViewSpec,
     /// Longer image side in pixels (default: one pixel per voxel).
-    #[arg(long)]
+    #[arg(long, value_parser = super::ranges::int_in::<usize>("size"), allow_hyphen_values = true)]
     pub size: Option<usize>,
     /// Rays per pixel side (default: enough to sample every voxel under a pixel).
-    #[arg(long)]
+    #[arg(long, value_parser = super::ranges::int_in::<u32>("oversample"), allow_hyphen_values = true)]
     pub oversample: Option<u32>,
     /// Override the file's albedo.
-    #[arg(long, allow_hyphen_values = true)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::real_in("albedo"))]
     pub albedo: Option<f64>,
     /// Override the file's Henyey-Greenstein asymmetry g.
-    #[arg(long, allow_hyphen_values = true)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::real_in("g"))]
     pub g: Option<f64>,
     /// Override the file's extinction per density and length.
-    #[arg(long, allow_hyphen_values = true)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::real_in("kappa"))]
     pub kappa: Option<f64>,
     /// Override the file's star luminosity (the name reconstruct uses; --luminosity
     /// is kept as an alias).
     #[arg(
         long = "star-luminosity",
         alias = "luminosity",
-        allow_hyphen_values = true
+        allow_hyphen_values = true,
+        value_parser = super::ranges::real_in("star-luminosity")
     )]
     pub luminosity: Option<f64>,
     /// Override the star position X,Y,Z (length units, box centred on the origin;
@@ -59,16 +60,16 @@ pub struct RenderArgs {
     #[arg(long, default_value = "V")]
     pub input_band: String,
     /// Star temperature in kelvin for its colour (default: the volume's star_teff).
-    #[arg(long)]
+    #[arg(long, value_parser = super::ranges::real_in("teff"), allow_hyphen_values = true)]
     pub teff: Option<f64>,
     /// Write the bands' dust into the volume file under /bands/<name>.
     #[arg(long)]
     pub record_bands: bool,
     /// N frames around the vertical axis into the folder given by --out.
-    #[arg(long)]
+    #[arg(long, value_parser = super::ranges::int_in::<usize>("turntable"), allow_hyphen_values = true)]
     pub turntable: Option<usize>,
     /// Add N artificial background stars to PNG pictures (dimmed by the dust in front).
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, value_parser = super::ranges::int_in::<usize>("starfield"), allow_hyphen_values = true)]
     pub starfield: usize,
     /// Seed of the --starfield stars' positions and brightnesses.
     #[arg(long, default_value_t = 1)]
@@ -82,43 +83,64 @@ pub struct RenderArgs {
     pub backend: BackendArgs,
 }
 
+impl RenderArgs {
+    /// Outputs, views and the dust file, checked before any work (and by `run` before
+    /// its fit): a refusal exits with status 2.
+    #[allow(clippy::type_complexity)]
+    pub fn check_outputs(&self) -> Result<(Vec<PathBuf>, Vec<ViewSpec>, Vec<ImageFormat>)> {
+        let (outs, views) = self.outputs()?;
+        let formats: Vec<ImageFormat> = outs
+            .iter()
+            .map(|p| ImageFormat::from_path(p))
+            .collect::<Result<_>>()?;
+        if let Some(p) = &self.dust {
+            crate::model::catalog::DustModel::load(p)?;
+        }
+        if !self.bands.is_empty() && formats.contains(&ImageFormat::Png) && self.bands.len() < 3 {
+            bail!("a colour PNG needs at least 3 bands (e.g. --bands B,V,R)");
+        }
+        Ok((outs, views, formats))
+    }
+
+    fn outputs(&self) -> Result<(Vec<PathBuf>, Vec<ViewSpec>)> {
+        let a = self;
+        Ok(match a.turntable {
+            Some(0) => bail!("--turntable needs at least 1 frame"),
+            Some(n) => {
+                if a.out.len() != 1 {
+                    bail!("--turntable writes frames into one folder: give a single --out DIR");
+                }
+                let dir = &a.out[0];
+                if dir.exists() && !dir.is_dir() {
+                    bail!("{}: --turntable needs a folder", dir.display());
+                }
+                let el = match a.view {
+                    ViewSpec::AzEl(_, el) => el,
+                    _ => 0.0,
+                };
+                let views = (0..n)
+                    .map(|k| ViewSpec::AzEl(360.0 * k as f64 / n as f64, el))
+                    .collect::<Vec<_>>();
+                let outs = (0..n)
+                    .map(|k| dir.join(format!("frame_{k:04}.png")))
+                    .collect();
+                (outs, views)
+            }
+            None => (a.out.clone(), vec![a.view]),
+        })
+    }
+}
+
 pub fn render(a: &RenderArgs, rep: &Reporter) -> Result<()> {
     use crate::render::spectral::{band_setups, render_bands, rgb_order};
-    // Outputs and views are checked before any work.
-    let (outs, views): (Vec<PathBuf>, Vec<ViewSpec>) = match a.turntable {
-        Some(0) => bail!("--turntable needs at least 1 frame"),
-        Some(n) => {
-            if a.out.len() != 1 {
-                bail!("--turntable writes frames into one folder: give a single --out DIR");
-            }
-            let dir = &a.out[0];
-            if dir.exists() && !dir.is_dir() {
-                bail!("{}: --turntable needs a folder", dir.display());
-            }
-            let el = match a.view {
-                ViewSpec::AzEl(_, el) => el,
-                _ => 0.0,
-            };
-            let views = (0..n)
-                .map(|k| ViewSpec::AzEl(360.0 * k as f64 / n as f64, el))
-                .collect::<Vec<_>>();
-            let outs = (0..n)
-                .map(|k| dir.join(format!("frame_{k:04}.png")))
-                .collect();
-            (outs, views)
-        }
-        None => (a.out.clone(), vec![a.view]),
-    };
-    let formats: Vec<ImageFormat> = outs
-        .iter()
-        .map(|p| ImageFormat::from_path(p))
-        .collect::<Result<_>>()?;
+    let (outs, views, formats) = a.check_outputs().map_err(super::invalid)?;
     let mut vf = super::isolate::read_volume(&a.volume)?;
     vf.dust = Dust::new(
         a.albedo.unwrap_or(vf.dust.albedo),
         a.g.unwrap_or(vf.dust.g()),
         a.kappa.unwrap_or(vf.dust.kappa),
-    )?;
+    )
+    .map_err(|e| super::invalid(e.into()))?;
     if let Some(l) = a.luminosity {
         vf.star_luminosity = l;
     }
@@ -309,7 +331,37 @@ pub fn render(a: &RenderArgs, rep: &Reporter) -> Result<()> {
         "sum": image.sum(),
         "outputs": outs,
     }));
-    Ok(())
+    meaningful(&a.volume, &vf.volume, &images)
+}
+
+/// A render of dust that holds something is never silently all zeros or non-finite:
+/// it ends with exit status 3 (the files are written, for inspection).
+fn meaningful(
+    path: &std::path::Path,
+    v: &crate::model::volume::Volume,
+    images: &[crate::render::Image],
+) -> Result<()> {
+    let bad = images
+        .iter()
+        .flat_map(|i| i.data.iter())
+        .filter(|x| !x.is_finite())
+        .count();
+    let zero = images.iter().all(|i| i.data.iter().all(|x| *x == 0.0));
+    let problem = if bad > 0 {
+        format!("{bad} pixels are not finite numbers")
+    } else if zero && v.max_density() > 0.0 {
+        "every pixel is 0 although the volume holds dust".to_string()
+    } else {
+        return Ok(());
+    };
+    Err(anyhow::Error::new(super::Coded {
+        code: super::EXIT_POOR_FIT,
+        error: anyhow!(
+            "{}: the render is meaningless: {problem}; check --albedo, --kappa and \
+             --star-luminosity (the outputs are written for inspection)",
+            path.display()
+        ),
+    }))
 }
 
 /// Artificial background stars for final pictures (as the paper's results had): each

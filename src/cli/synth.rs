@@ -16,7 +16,7 @@ pub struct SynthArgs {
     #[arg(long, short)]
     pub out: PathBuf,
     /// Voxels per side of a cube (the name reconstruct uses; --n is kept as an alias).
-    #[arg(long = "resolution", alias = "n", default_value_t = 64)]
+    #[arg(long = "resolution", alias = "n", default_value_t = 64, value_parser = super::ranges::int_in::<usize>("resolution"), allow_hyphen_values = true)]
     pub n: usize,
     /// Non-cubic shape NX,NY,NZ (overrides --n).
     #[arg(long)]
@@ -25,22 +25,22 @@ pub struct SynthArgs {
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Mean optical depth from the star to the box edge.
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, value_parser = super::ranges::real_in("tau"), allow_hyphen_values = true)]
     pub tau: f64,
     /// Extinction per density and length.
-    #[arg(long, default_value_t = DEFAULT_KAPPA)]
+    #[arg(long, default_value_t = DEFAULT_KAPPA, value_parser = super::ranges::real_in("kappa"), allow_hyphen_values = true)]
     pub kappa: f64,
     /// Dust albedo.
-    #[arg(long, default_value_t = DEFAULT_ALBEDO)]
+    #[arg(long, default_value_t = DEFAULT_ALBEDO, value_parser = super::ranges::real_in("albedo"), allow_hyphen_values = true)]
     pub albedo: f64,
     /// Henyey-Greenstein asymmetry g.
-    #[arg(long, default_value_t = DEFAULT_G, allow_hyphen_values = true)]
+    #[arg(long, default_value_t = DEFAULT_G, allow_hyphen_values = true, value_parser = super::ranges::real_in("g"))]
     pub g: f64,
     /// Star luminosity, image units × length² (--luminosity is kept as an alias).
-    #[arg(long = "star-luminosity", alias = "luminosity", default_value_t = 1.0)]
+    #[arg(long = "star-luminosity", alias = "luminosity", default_value_t = 1.0, value_parser = super::ranges::real_in("star-luminosity"), allow_hyphen_values = true)]
     pub luminosity: f64,
     /// Star temperature in kelvin (for spectral renders).
-    #[arg(long)]
+    #[arg(long, value_parser = super::ranges::real_in("teff"), allow_hyphen_values = true)]
     pub teff: Option<f64>,
 }
 
@@ -114,5 +114,12 @@ fn write(
         a.tau,
         a.out.display()
     ));
+    rep.json(serde_json::json!({
+        "command": "synth",
+        "out": a.out,
+        "shape_xyz": [nx, ny, nz],
+        "seed": a.seed,
+        "tau": a.tau,
+    }));
     Ok(())
 }

@@ -322,7 +322,9 @@ pub fn run(
     // --max-time counts this invocation only: a resume gets a fresh budget.
     let deadline = settings
         .max_time
-        .map(|t| t_start + std::time::Duration::from_secs_f64(t));
+        // A budget too long for an Instant is no deadline (not a panic).
+        .and_then(|t| std::time::Duration::try_from_secs_f64(t).ok())
+        .and_then(|d| t_start.checked_add(d));
     // The first sweep of an invocation always completes, so that a chain of short
     // `resume --max-time` runs ends even where one sweep outlasts the budget.
     let mut swept = false;

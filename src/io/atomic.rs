@@ -42,6 +42,7 @@ where
     if path.is_dir() {
         bail!("{} is a folder", path.display());
     }
+    refuse_special(path)?;
     let tmp = temp_path(path);
     // Try the folder first, so a read-only one gets the system's reason and not a
     // library's status code (cfitsio's 105, HDF5's stack).
@@ -64,7 +65,44 @@ where
     if result.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }
-    result
+    // Every error names the file ("No space left on device" alone names none).
+    let shown = path.display().to_string();
+    result.map_err(|e| {
+        if format!("{e:#}").contains(&shown) {
+            e
+        } else {
+            e.context(shown)
+        }
+    })
+}
+
+/// What is at `path` (following links) is nothing or a regular file: the rename would
+/// put a file in place of a device, a FIFO or a socket (as root, /dev/null itself).
+pub fn refuse_special(path: &Path) -> Result<()> {
+    use std::os::unix::fs::FileTypeExt;
+    let Ok(m) = std::fs::metadata(path) else {
+        return Ok(());
+    };
+    let t = m.file_type();
+    let kind = if t.is_file() {
+        return Ok(());
+    } else if t.is_dir() {
+        "a folder"
+    } else if t.is_fifo() {
+        "a FIFO (named pipe)"
+    } else if t.is_char_device() {
+        "a character device"
+    } else if t.is_block_device() {
+        "a block device"
+    } else if t.is_socket() {
+        "a socket"
+    } else {
+        "not a regular file"
+    };
+    bail!(
+        "{} is {kind}; nebula3d writes only regular files: choose another name",
+        path.display()
+    )
 }
 
 /// `bytes` to `path`, atomically.
@@ -97,6 +135,36 @@ mod tests {
         write_with(&out, |tmp| Ok(std::fs::write(tmp, b"ok")?)).unwrap();
         assert_eq!(std::fs::read(&out).unwrap(), b"ok");
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn special_files_are_refused_and_left_alone() {
+        let dir = tempfile::tempdir().unwrap();
+        let fifo = dir.path().join("pipe.h5");
+        let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
+        assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o644) }, 0);
+        let e = write_bytes(&fifo, b"x").unwrap_err().to_string();
+        assert!(e.contains("FIFO") && e.contains("pipe.h5"), "{e}");
+        use std::os::unix::fs::FileTypeExt;
+        assert!(std::fs::metadata(&fifo).unwrap().file_type().is_fifo());
+        let e = write_bytes(Path::new("/dev/null"), b"x")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("character device"), "{e}");
+        // A link to a regular file is followed like the file.
+        let real = dir.path().join("real.bin");
+        std::fs::write(&real, b"old").unwrap();
+        let link = dir.path().join("link.bin");
+        std::os::unix::fs::symlink(&real, &link).unwrap();
+        write_bytes(&link, b"new").unwrap();
+    }
+
+    #[test]
+    fn errors_name_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("z.bin");
+        let e = write_with(&out, |_| bail!("No space left on device (os error 28)")).unwrap_err();
+        assert!(format!("{e:#}").contains("z.bin"), "{e:#}");
     }
 
     #[test]
