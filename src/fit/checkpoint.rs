@@ -77,6 +77,50 @@ fn read_attr_str(loc: &hdf5::Location, name: &str) -> Result<String> {
     Ok(s.as_str().to_string())
 }
 
+/// Root attribute of the checkpoint's checksum.
+const CHECKSUM_ATTR: &str = "checksum_sha256";
+
+/// SHA-256 over everything a resume trusts: the densities, the settings text as
+/// stored, where the run stands, the input's checksum and the log.
+fn checksum(settings_json: &str, c: &Checkpoint, log_text: &str) -> String {
+    let mut nums: Vec<u8> = Vec::new();
+    for x in [
+        c.level as i64,
+        c.sweep as i64,
+        c.level_done as i64,
+        c.finished as i64,
+    ] {
+        nums.extend(x.to_le_bytes());
+    }
+    nums.extend(c.elapsed.to_le_bytes());
+    crate::io::volume::sha256_parts(&[
+        &crate::io::volume::f32_bytes(&c.density),
+        settings_json.as_bytes(),
+        &nums,
+        c.input_checksum.as_bytes(),
+        log_text.as_bytes(),
+    ])
+}
+
+fn log_text(log: &[LogLine]) -> String {
+    log.iter()
+        .map(|l| serde_json::to_string(l).unwrap())
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+/// Levels a run can have: increasing sides ending at its resolution.
+fn check_levels(s: &Settings) -> Result<()> {
+    let l = &s.levels;
+    if l.is_empty() || l.windows(2).any(|w| w[0] >= w[1]) || l.last() != Some(&s.resolution) {
+        bail!(
+            "levels {l:?} are not increasing sides ending at the resolution {}",
+            s.resolution
+        );
+    }
+    Ok(())
+}
+
 impl Checkpoint {
     pub fn write(&self, path: &Path) -> Result<()> {
         atomic::write_with(path, |tmp| {
@@ -85,18 +129,12 @@ impl Checkpoint {
                 .with_data(&self.density)
                 .create("density")?;
             let root: &hdf5::Location = &f;
-            attr_str(root, "settings", &serde_json::to_string(&self.settings)?)?;
+            let settings = serde_json::to_string(&self.settings)?;
+            let log = log_text(&self.log);
+            attr_str(root, "settings", &settings)?;
             attr_str(root, "input_checksum", &self.input_checksum)?;
-            attr_str(
-                root,
-                "log",
-                &self
-                    .log
-                    .iter()
-                    .map(|l| serde_json::to_string(l).unwrap())
-                    .collect::<Vec<_>>()
-                    .join("\n"),
-            )?;
+            attr_str(root, "log", &log)?;
+            attr_str(root, CHECKSUM_ATTR, &checksum(&settings, self, &log))?;
             for (k, v) in [
                 ("level", self.level as i64),
                 ("sweep", self.sweep as i64),
@@ -143,9 +181,11 @@ impl Checkpoint {
                     bail!("written by an older nebula3d (no format version); start the run afresh")
                 }
             }
-            let settings: Settings = serde_json::from_str(&read_attr_str(root, "settings")?)
+            let settings_json = read_attr_str(root, "settings")?;
+            let settings: Settings = serde_json::from_str(&settings_json)
                 .map_err(|e| anyhow!("settings are unreadable: {e}"))?;
             settings.dust().context("settings")?;
+            check_levels(&settings).context("settings")?;
             crate::model::volume::check_luminosity(settings.star_luminosity).context("settings")?;
             let log_text = read_attr_str(root, "log")?;
             let log = log_text
@@ -190,7 +230,7 @@ impl Checkpoint {
             if !(elapsed.is_finite() && elapsed >= 0.0) {
                 bail!("'elapsed' is {elapsed}, not a time");
             }
-            Ok(Self {
+            let c = Self {
                 input_checksum: read_attr_str(root, "input_checksum")?,
                 level: level as usize,
                 sweep,
@@ -200,7 +240,17 @@ impl Checkpoint {
                 log,
                 elapsed,
                 settings,
-            })
+            };
+            let stored = read_attr_str(root, CHECKSUM_ATTR).map_err(|_| {
+                anyhow!("has no checksum (written by an older nebula3d); start the run afresh")
+            })?;
+            if stored != checksum(&settings_json, &c, &log_text) {
+                bail!(
+                    "checksum mismatch: the densities, the settings or the run's state are not \
+                     what nebula3d wrote (the checkpoint is damaged or was edited); start the run afresh"
+                );
+            }
+            Ok(c)
         };
         inner().with_context(|| format!("{}", path.display()))
     }

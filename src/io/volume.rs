@@ -180,6 +180,7 @@ impl VolumeFile {
         write_str(root, "wcs", &p.wcs)?;
         write_str(root, "optimizer_settings", &p.optimizer_settings)?;
         write_f64(root, "final_error", p.final_error)?;
+        write_str(root, CHECKSUM_ATTR, &self.checksum())?;
         if !self.bands.is_empty() {
             let group = file.create_group("bands")?;
             for band in &self.bands {
@@ -253,6 +254,7 @@ impl VolumeFile {
             .read_raw::<f32>()
             .map_err(|e| anyhow!("'/density' cannot be read as float32: {e}"))?;
         let volume = Volume::from_density(nx, ny, nz, voxel_size, density)?;
+        let stored = read_str(root, CHECKSUM_ATTR).ok();
         let provenance = Provenance {
             program_version: read_opt_str(root, "program_version"),
             input_file: read_opt_str(root, "input_file"),
@@ -269,7 +271,7 @@ impl VolumeFile {
                 bands.push(BandDust { name, dust });
             }
         }
-        Ok(Self {
+        let vf = Self {
             volume,
             length_unit,
             dust,
@@ -281,7 +283,75 @@ impl VolumeFile {
                 .filter(|t| t.is_finite() && *t > 0.0),
             provenance,
             bands,
-        })
+        };
+        if let Some(stored) = stored {
+            vf.verify(&stored)?;
+        }
+        Ok(vf)
+    }
+}
+
+/// Root attribute holding `VolumeFile::checksum` (files of other tools may lack it).
+pub const CHECKSUM_ATTR: &str = "checksum_sha256";
+
+/// "sha256:HEX" of the parts, each prefixed by its length so that no two different
+/// lists of parts hash alike.
+pub fn sha256_parts(parts: &[&[u8]]) -> String {
+    use sha2::{Digest, Sha256};
+    let mut h = Sha256::new();
+    for p in parts {
+        h.update((p.len() as u64).to_le_bytes());
+        h.update(p);
+    }
+    let hex: String = h.finalize().iter().map(|b| format!("{b:02x}")).collect();
+    format!("sha256:{hex}")
+}
+
+/// Densities as little-endian float32 bytes, in the file's (z, y, x) order.
+pub fn f32_bytes(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+impl VolumeFile {
+    /// SHA-256 over the densities, the shape and the physics a render uses (voxel
+    /// size, dust, star) and the settings the volume was made with: a flipped bit in
+    /// any of them is refused on read instead of rendering as zeros.
+    pub fn checksum(&self) -> String {
+        let v = &self.volume;
+        let mut nums: Vec<u8> = Vec::new();
+        for x in [v.nx, v.ny, v.nz] {
+            nums.extend((x as u64).to_le_bytes());
+        }
+        let s = self.star_position;
+        for x in [
+            v.voxel_size,
+            self.dust.kappa,
+            self.dust.albedo,
+            self.dust.g(),
+            self.star_luminosity,
+            s.x,
+            s.y,
+            s.z,
+        ] {
+            nums.extend(x.to_le_bytes());
+        }
+        sha256_parts(&[
+            &f32_bytes(&v.density),
+            &nums,
+            self.length_unit.as_bytes(),
+            self.provenance.optimizer_settings.as_bytes(),
+        ])
+    }
+
+    fn verify(&self, stored: &str) -> Result<()> {
+        if stored != self.checksum() {
+            bail!(
+                "checksum mismatch: the densities, the dust, the star or the settings are \
+                 not what nebula3d wrote (the file is damaged or was edited); \
+                 write it again from its run"
+            );
+        }
+        Ok(())
     }
 }
 
