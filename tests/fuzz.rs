@@ -25,12 +25,13 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 /// Inputs per target in CI.
-const COUNTS: [(&str, usize); 5] = [
+const COUNTS: [(&str, usize); 6] = [
     ("fits", 20000),
     ("wcs", 30000),
     ("toml", 10000),
     ("volume", 1500),
     ("checkpoint", 1500),
+    ("options", 6000),
 ];
 
 /// Longest one input may take (a hang in a C library is a finding too).
@@ -190,10 +191,198 @@ fn input(target: &str, seeds: &[Vec<u8>], i: usize) -> Vec<u8> {
     let mut rng = Rng::new(salt ^ (i as u64).wrapping_mul(0x9E37_79B9));
     let mut data = seeds[i % seeds.len()].clone();
     let fits = target == "fits" || target == "wcs";
+    if (target == "volume" || target == "checkpoint") && i % 2 == 1 {
+        // Half the HDF5 inputs are one flipped bit, as a disk or a copy damages a
+        // file; for a checkpoint every other one inside its density array (stored
+        // raw), where only the checksum can tell.
+        let span = density_span(target, seeds, i % seeds.len()).filter(|_| i % 4 == 3);
+        let (from, len) = span.unwrap_or((0, data.len()));
+        let at = from + below(&mut rng, len.max(1));
+        if at < data.len() {
+            data[at] ^= 1 << below(&mut rng, 8);
+        }
+        return data;
+    }
     for _ in 0..1 + below(&mut rng, 4) {
         mutate_once(&mut rng, &mut data, fits);
     }
     data
+}
+
+/// Where a checkpoint seed stores its densities (offset, bytes): found by looking for
+/// the bytes of the array it reads back as.
+fn density_span(target: &str, seeds: &[Vec<u8>], k: usize) -> Option<(usize, usize)> {
+    use std::sync::{Mutex, OnceLock};
+    static SPANS: OnceLock<Mutex<Vec<Option<Option<(usize, usize)>>>>> = OnceLock::new();
+    if target != "checkpoint" {
+        return None;
+    }
+    let spans = SPANS.get_or_init(|| Mutex::new(vec![None; seeds.len()]));
+    let mut spans = spans.lock().unwrap();
+    if let Some(s) = spans[k] {
+        return s;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("seed.h5");
+    std::fs::write(&p, &seeds[k]).unwrap();
+    let span = nebula3d::fit::Checkpoint::read(&p).ok().and_then(|c| {
+        let bytes = nebula3d::io::volume::f32_bytes(&c.density);
+        seeds[k]
+            .windows(bytes.len())
+            .position(|w| w == bytes.as_slice())
+            .map(|at| (at, bytes.len()))
+    });
+    spans[k] = Some(span);
+    span
+}
+
+/// The digest `probe-hdf5` gives of a seed as read (None where it does not read).
+fn seed_digest(target: &str, seed: &[u8]) -> Option<String> {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("seed.h5");
+    std::fs::write(&p, seed).unwrap();
+    probe(target, &p).1
+}
+
+/// Reads `p` with `nebula3d probe-hdf5` as the CLI does; the digest of what it read.
+fn probe(target: &str, p: &Path) -> (nebula3d::cli::isolate::ChildEnd, Option<String>) {
+    use nebula3d::cli::isolate::Kind;
+    let kind = if target == "volume" {
+        Kind::Volume
+    } else {
+        Kind::Checkpoint
+    };
+    let digest = p.with_extension("digest");
+    let _ = std::fs::remove_file(&digest);
+    // SAFETY-free: the fuzz child is single-threaded while it sets this.
+    unsafe { std::env::set_var("NEBULA3D_PROBE_DIGEST", &digest) };
+    let exe = Path::new(env!("CARGO_BIN_EXE_nebula3d"));
+    let end = nebula3d::cli::isolate::run_child(exe, kind, p).unwrap();
+    (end, std::fs::read_to_string(&digest).ok())
+}
+
+/// One option of one command set to an extreme or a random value: clap and the
+/// commands' own checks must refuse it with exit status 2 or take a value inside the
+/// table's range, never panic.
+fn option_input(i: usize) -> Vec<String> {
+    use clap::CommandFactory;
+    let mut rng = Rng::new(0x0b71_0 ^ (i as u64).wrapping_mul(0x9E37_79B9));
+    let commands = [
+        ("prepare", vec!["in.fits", "--out", "o"]),
+        ("reconstruct", vec!["in.fits", "--out", "o"]),
+        ("render", vec!["v.h5", "--out", "o.png"]),
+        (
+            "export",
+            vec!["v.h5", "--format", "fits", "--out", "o.fits"],
+        ),
+        ("synth", vec!["--out", "o.h5"]),
+        ("resume", vec!["dir"]),
+        ("batch", vec!["t.toml", "--out", "o"]),
+        ("bench", vec!["render"]),
+    ];
+    let (name, base) = pick(&mut rng, &commands).clone();
+    let cli = nebula3d::cli::Cli::command();
+    let cmd = cli.find_subcommand(name).unwrap();
+    let opts: Vec<String> = cmd
+        .get_arguments()
+        .filter_map(|a| a.get_long().map(str::to_string))
+        .filter(|l| !["out", "help", "json", "quiet", "format"].contains(&l.as_str()))
+        .collect();
+    let mut argv: Vec<String> = vec!["nebula3d".into(), name.into()];
+    argv.extend(base.iter().map(|s| s.to_string()));
+    for _ in 0..1 + below(&mut rng, 3) {
+        let opt = pick(&mut rng, &opts).clone();
+        let extremes = [
+            "0",
+            "-0",
+            "-1",
+            "1",
+            "1e-300",
+            "1e300",
+            "1e30",
+            "-1e30",
+            "nan",
+            "inf",
+            "-inf",
+            "NaN",
+            "",
+            "abc",
+            "1,2",
+            "1e-45",
+            "18446744073709551616",
+            "9223372036854775807",
+            "-9223372036854775808",
+            "4294967296",
+            "0.5",
+            "2.5",
+            "1e4",
+            "1e8",
+            "furlong",
+            "pc",
+            "auto",
+            "0x10",
+            "1_000",
+            " 3",
+            "3 ",
+            "+5",
+            "1e",
+            "0,0",
+            "400,100",
+            "-1,91",
+            "21:61:00,10",
+            "1e999",
+            "\u{2212}1",
+        ];
+        let value = if below(&mut rng, 2) == 0 {
+            pick(&mut rng, &extremes).to_string()
+        } else {
+            let e = below(&mut rng, 80) as i32 - 40;
+            let sign = if below(&mut rng, 4) == 0 { -1.0 } else { 1.0 };
+            format!("{}", sign * rng.uniform() * 10f64.powi(e))
+        };
+        argv.push(format!("--{opt}={value}"));
+    }
+    argv
+}
+
+/// What the command line and the commands' checks did with `argv`.
+fn run_options(argv: &[String]) -> Outcome {
+    use nebula3d::cli::{Command, exit_code};
+    let cli = match nebula3d::cli::parse_from(argv) {
+        Ok(c) => c,
+        Err(e) => {
+            use clap::error::ErrorKind;
+            assert!(
+                !matches!(e.kind(), ErrorKind::DisplayHelp | ErrorKind::DisplayVersion),
+                "{argv:?}"
+            );
+            return Outcome::Refused;
+        }
+    };
+    // Every value clap took that has a row in the table lies in its range.
+    for a in argv.iter().skip(2) {
+        let Some((k, v)) = a.strip_prefix("--").and_then(|a| a.split_once('=')) else {
+            continue;
+        };
+        if let (Some(r), Ok(x)) = (nebula3d::cli::ranges::find(k), v.trim().parse::<f64>()) {
+            assert!(r.check(x).is_ok(), "{argv:?}: --{k} {v} was accepted");
+        }
+    }
+    let checked = match &cli.command {
+        Command::Reconstruct(a) => {
+            nebula3d::cli::args::settings(&a.input, &a.out, &a.prep, &a.rec, &Default::default())
+                .map(drop)
+        }
+        Command::Prepare(a) => a.prep.options().map(drop).map_err(nebula3d::cli::invalid),
+        _ => Ok(()),
+    };
+    match checked {
+        Ok(()) => Outcome::Read,
+        Err(e) => {
+            assert_eq!(exit_code(&e), 2, "{argv:?}: {e:#}");
+            Outcome::Refused
+        }
+    }
 }
 
 /// What one reader did with one input.
@@ -212,8 +401,8 @@ fn cards_of(data: &[u8]) -> Vec<String> {
         .collect()
 }
 
-fn run_one(target: &str, data: &[u8], scratch: &Path) -> Outcome {
-    use nebula3d::cli::isolate::{ChildEnd, Kind};
+fn run_one(target: &str, data: &[u8], scratch: &Path, seed_digest: Option<&str>) -> Outcome {
+    use nebula3d::cli::isolate::ChildEnd;
     use nebula3d::ingest::wcs::Wcs;
     let ok = |r: bool| if r { Outcome::Read } else { Outcome::Refused };
     match target {
@@ -266,14 +455,17 @@ fn run_one(target: &str, data: &[u8], scratch: &Path) -> Outcome {
         "volume" | "checkpoint" => {
             let p = scratch.join(format!("{target}.h5"));
             std::fs::write(&p, data).unwrap();
-            let kind = if target == "volume" {
-                Kind::Volume
-            } else {
-                Kind::Checkpoint
-            };
-            let exe = Path::new(env!("CARGO_BIN_EXE_nebula3d"));
-            match nebula3d::cli::isolate::run_child(exe, kind, &p).unwrap() {
-                ChildEnd::Exited(0, _) => Outcome::Read,
+            let (end, digest) = probe(target, &p);
+            match end {
+                ChildEnd::Exited(0, _) => {
+                    // Read as other numbers than the seed's: a corruption the
+                    // checksum let through.
+                    assert!(
+                        seed_digest.is_none() || digest.as_deref() == seed_digest,
+                        "accepted corruption: read as {digest:?}, the seed as {seed_digest:?}"
+                    );
+                    Outcome::Read
+                }
                 ChildEnd::Exited(1, e) => {
                     assert_eq!(e.lines().count(), 1, "not one line: {e}");
                     assert!(e.contains(p.to_str().unwrap()), "no file name: {e}");
@@ -283,6 +475,13 @@ fn run_one(target: &str, data: &[u8], scratch: &Path) -> Outcome {
                 ChildEnd::Crashed(_) | ChildEnd::TimedOut(_) => Outcome::Contained,
             }
         }
+        "options" => run_options(
+            &String::from_utf8(data.to_vec())
+                .unwrap()
+                .split('\0')
+                .map(str::to_string)
+                .collect::<Vec<_>>(),
+        ),
         other => panic!("unknown fuzz target {other}"),
     }
 }
@@ -313,7 +512,16 @@ fn fuzz_child() {
     ) else {
         return;
     };
-    let seeds = seeds(&target);
+    let seeds = if target == "options" {
+        vec![]
+    } else {
+        seeds(&target)
+    };
+    let digests: Vec<Option<String>> = if target == "volume" || target == "checkpoint" {
+        seeds.iter().map(|s| seed_digest(&target, s)).collect()
+    } else {
+        vec![]
+    };
     let n = count(&target);
     let start: usize = std::env::var("NEBULA3D_FUZZ_START")
         .ok()
@@ -330,8 +538,14 @@ fn fuzz_child() {
     for i in start..n {
         use std::io::Write;
         std::fs::write(&progress, i.to_string()).unwrap();
-        let data = input(&target, &seeds, i);
-        let r = std::panic::catch_unwind(|| run_one(&target, &data, scratch.path()));
+        let data = if target == "options" {
+            option_input(i).join("\0").into_bytes()
+        } else {
+            input(&target, &seeds, i)
+        };
+        let digest = digests.get(i % seeds.len().max(1)).cloned().flatten();
+        let r =
+            std::panic::catch_unwind(|| run_one(&target, &data, scratch.path(), digest.as_deref()));
         let mark: &[u8] = match &r {
             Ok(Outcome::Read) => b"R",
             Ok(Outcome::Refused) => b"E",
@@ -412,7 +626,7 @@ fn fuzz(target: &str) {
                 let text = &l[p + 11..];
                 findings.push(format!("panic {text}"));
                 if let Some(i) = text.split(':').next().and_then(|i| i.parse::<usize>().ok()) {
-                    let data = input(target, &seeds(target), i);
+                    let data = found_input(target, i);
                     std::fs::write(corpus_dir(target).join(format!("found-{i}")), data).unwrap();
                 }
             }
@@ -429,7 +643,7 @@ fn fuzz(target: &str) {
         findings.push(format!("{what} at input {i}"));
         std::fs::write(
             corpus_dir(target).join(format!("found-{i}")),
-            input(target, &seeds(target), i),
+            found_input(target, i),
         )
         .unwrap();
         start = i + 1;
@@ -455,6 +669,21 @@ fn fuzz(target: &str) {
         findings.is_empty(),
         "{target}: {findings:#?} (inputs saved under tests/corpus/{target}/)"
     );
+}
+
+/// Input `i` of `target` as saved with a finding (options: the command line, one
+/// argument a line).
+fn found_input(target: &str, i: usize) -> Vec<u8> {
+    if target == "options" {
+        std::fs::create_dir_all(corpus_dir(target)).unwrap();
+        return option_input(i).join("\n").into_bytes();
+    }
+    input(target, &seeds(target), i)
+}
+
+#[test]
+fn option_values_are_refused_with_status_2_or_in_range() {
+    fuzz("options");
 }
 
 #[test]
@@ -651,7 +880,7 @@ fn seeds_are_read() {
             }
             let data = std::fs::read(&path).unwrap();
             assert!(
-                matches!(run_one(target, &data, scratch.path()), Outcome::Read),
+                matches!(run_one(target, &data, scratch.path(), None), Outcome::Read),
                 "{target}/{name} is not read"
             );
         }

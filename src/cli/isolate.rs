@@ -29,11 +29,24 @@ fn limit() -> Duration {
 }
 
 /// The hidden `probe-hdf5` command, run in the child: reads the file as `kind`.
+/// With NEBULA3D_PROBE_DIGEST=FILE (the fuzzer) it writes a digest of what it read
+/// there, so a damaged file read as other numbers can be told from the original.
 pub fn probe_cmd(kind: Kind, path: &Path) -> Result<()> {
-    match kind {
-        Kind::Volume => VolumeFile::read(path).map(|_| ()),
-        Kind::Checkpoint => Checkpoint::read(path).map(|_| ()),
+    let digest = match kind {
+        Kind::Volume => VolumeFile::read(path)?.checksum(),
+        Kind::Checkpoint => {
+            let c = Checkpoint::read(path)?;
+            crate::io::volume::sha256_parts(&[
+                &crate::io::volume::f32_bytes(&c.density),
+                serde_json::to_string(&c.settings)?.as_bytes(),
+                format!("{} {} {}", c.level, c.sweep, c.elapsed).as_bytes(),
+            ])
+        }
+    };
+    if let Some(p) = std::env::var_os("NEBULA3D_PROBE_DIGEST") {
+        std::fs::write(p, digest)?;
     }
+    Ok(())
 }
 
 /// How the child ended.

@@ -209,13 +209,29 @@ pub fn exit_code(e: &anyhow::Error) -> u8 {
 /// Parses the command line. Negative numbers are values (`--albedo -1` reaches the
 /// option's own check and its message, not "unexpected argument").
 pub fn parse() -> std::result::Result<Cli, clap::Error> {
-    use clap::{CommandFactory, FromArgMatches};
-    let cmd = Cli::command().mut_subcommands(|c| {
+    use clap::FromArgMatches;
+    Cli::from_arg_matches(&command().try_get_matches()?)
+}
+
+/// Parses `args` (with the program name first) as the command line.
+pub fn parse_from<I, T>(args: I) -> std::result::Result<Cli, clap::Error>
+where
+    I: IntoIterator<Item = T>,
+    T: Into<std::ffi::OsString> + Clone,
+{
+    use clap::FromArgMatches;
+    Cli::from_arg_matches(&command().try_get_matches_from(args)?)
+}
+
+/// The command line's definition, with negative numbers as values (`--albedo -1`
+/// reaches the option's own check) and every range in its option's help.
+pub fn command() -> clap::Command {
+    use clap::CommandFactory;
+    Cli::command().mut_subcommands(|c| {
         c.allow_negative_numbers(true)
             .mut_args(ranges::annotate)
             .mut_subcommands(|s| s.mut_args(ranges::annotate))
-    });
-    Cli::from_arg_matches(&cmd.try_get_matches()?)
+    })
 }
 
 /// A clap error in one line: its first line, with the tip and the command's help.

@@ -254,7 +254,16 @@ impl VolumeFile {
             .read_raw::<f32>()
             .map_err(|e| anyhow!("'/density' cannot be read as float32: {e}"))?;
         let volume = Volume::from_density(nx, ny, nz, voxel_size, density)?;
-        let stored = read_str(root, CHECKSUM_ATTR).ok();
+        // Files of other tools may have no checksum; one that cannot even list its
+        // attributes is damaged, and must not pass for one without.
+        let names = root
+            .attr_names()
+            .map_err(|_| anyhow!("its attributes cannot be listed: the file is damaged"))?;
+        let stored = if names.iter().any(|n| n == CHECKSUM_ATTR) {
+            Some(read_str(root, CHECKSUM_ATTR)?)
+        } else {
+            None
+        };
         let provenance = Provenance {
             program_version: read_opt_str(root, "program_version"),
             input_file: read_opt_str(root, "input_file"),
