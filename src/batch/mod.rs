@@ -192,6 +192,13 @@ pub fn statuses(dir: &Path, plan: &Plan) -> Vec<Status> {
                     "its process ended without a word (killed?); the next batch resumes it".into(),
                 ),
                 Some(s) => s,
+                // A checkpoint and no word of how it ended: stopped, resumable.
+                None if tdir.join("checkpoint.h5").exists() => Status::from_files(
+                    dir,
+                    t,
+                    State::Interrupted,
+                    "stopped with a checkpoint; the next batch resumes it".into(),
+                ),
                 None => Status::from_files(dir, t, State::Pending, String::new()),
             }
         })

@@ -145,7 +145,13 @@ fn frame_stem(p: &Path) -> Option<String> {
     None
 }
 
-fn entries_from_catalog(catalog: &Path, frames: &Path) -> Result<(Tables, Vec<TargetEntry>)> {
+/// The catalog's frames as targets; every file of the folder it skips is named, with
+/// why (a batch that quietly leaves out a frame looks complete).
+fn entries_from_catalog(
+    catalog: &Path,
+    frames: &Path,
+    rep: &Reporter,
+) -> Result<(Tables, Vec<TargetEntry>)> {
     let text = std::fs::read_to_string(catalog)
         .with_context(|| format!("{}: cannot read the catalog", catalog.display()))?;
     let cat: CatalogFile = toml::from_str(&text).map_err(|e| {
@@ -163,8 +169,25 @@ fn entries_from_catalog(catalog: &Path, frames: &Path) -> Result<(Tables, Vec<Ta
     files.sort();
     let mut out = vec![];
     for f in files {
-        let Some(stem) = frame_stem(&f) else { continue };
+        let Some(stem) = frame_stem(&f) else {
+            rep.warn(format!(
+                "{}: skipped: not a frame (FITS, PNG, JPEG or TIFF by its name)",
+                f.display()
+            ));
+            continue;
+        };
         let key = squash(&stem);
+        let found = cat
+            .nebula
+            .iter()
+            .any(|n| squash(&n.name) == key || n.aliases.iter().any(|a| squash(a) == key));
+        if !found {
+            rep.warn(format!(
+                "{}: skipped: no entry of {} is named '{stem}' (name frames after an entry or an alias)",
+                f.display(),
+                catalog.display()
+            ));
+        }
         if let Some(n) = cat
             .nebula
             .iter()
@@ -196,7 +219,7 @@ fn entries_from_catalog(catalog: &Path, frames: &Path) -> Result<(Tables, Vec<Ta
 
 /// The batch's plan: every target's options, flags over its table over the defaults,
 /// lowered and checked as `run` does; paths relative to the targets file.
-fn plan(a: &BatchCmd, dir: &Path) -> Result<Plan> {
+fn plan(a: &BatchCmd, dir: &Path, rep: &Reporter) -> Result<Plan> {
     let (origin, base, (defaults, entries)) = match (&a.targets, &a.catalog, &a.frames) {
         (Some(t), _, _) => {
             let text = std::fs::read_to_string(t)
@@ -206,7 +229,11 @@ fn plan(a: &BatchCmd, dir: &Path) -> Result<Plan> {
             let base = t.parent().unwrap_or(Path::new(".")).to_path_buf();
             (t.clone(), base, (f.defaults, f.target))
         }
-        (None, Some(c), Some(fr)) => (c.clone(), PathBuf::from("."), entries_from_catalog(c, fr)?),
+        (None, Some(c), Some(fr)) => (
+            c.clone(),
+            PathBuf::from("."),
+            entries_from_catalog(c, fr, rep)?,
+        ),
         _ => bail!("give a targets file, or --catalog FILE --frames DIR"),
     };
     let rel = |p: &Path| {
@@ -310,7 +337,7 @@ pub fn batch_cmd(a: &BatchCmd, rep: &Reporter) -> Result<()> {
     // Tasks may run elsewhere (Slurm) or from another folder: absolute paths.
     let dir = std::path::absolute(out)
         .with_context(|| format!("{}: not a usable folder", out.display()))?;
-    let plan = plan(a, &dir)?;
+    let plan = plan(a, &dir, rep).map_err(super::invalid)?;
     let _lock = lock_out(&dir)?;
     let job_file = dir.join("slurm").join("job_id");
     if let Ok(id) = std::fs::read_to_string(&job_file)
@@ -382,8 +409,10 @@ pub fn batch_cmd(a: &BatchCmd, rep: &Reporter) -> Result<()> {
                 idx.len(),
                 dir.display()
             ));
+            // With --wait the batch's result comes at its end.
+            let kind = if a.wait { "submitted" } else { "result" };
             rep.json(
-                serde_json::json!({"command": "batch", "engine": "slurm", "job": job, "out": dir}),
+                serde_json::json!({"type": kind, "command": "batch", "engine": "slurm", "job": job, "out": dir}),
             );
             if !a.wait {
                 return Ok(());

@@ -30,6 +30,14 @@ pub fn install() -> std::io::Result<()> {
             }
         }
     }
+    // Slurm's `--signal=B:USR1@N` signals the batch shell only. A script that runs
+    // nebula3d without `exec` and without a trap dies of it, and its child would run
+    // on into the time limit: under Slurm the death of the parent is the warning.
+    if std::env::var_os("SLURM_JOB_ID").is_some() {
+        unsafe {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGUSR1 as libc::c_ulong);
+        }
+    }
     Ok(())
 }
 
