@@ -135,10 +135,10 @@ fn option_values_are_checked_at_the_boundary_with_exit_status_2() {
     let out = dir.path().join("o");
     let out = out.to_str().unwrap();
     for (flag, value, needle) in [
-        ("--albedo", "-1", "albedo -1"),
+        ("--albedo", "-1", "--albedo"),
         ("--star-luminosity", "-1", "--star-luminosity"),
         ("--checkpoint-every", "-1", "--checkpoint-every"),
-        ("--teff", "-5", "--teff -5"),
+        ("--teff", "-5", "--teff"),
         ("--albedo", "0", "scatters nothing"),
         ("--device", "99", "--device 99"),
         ("--cube-side", "1e300", "--cube-side"),
@@ -185,7 +185,7 @@ fn option_values_are_checked_at_the_boundary_with_exit_status_2() {
         "--teff",
         "-5",
     ]);
-    assert_refused(&o, "--teff -5");
+    assert_refused(&o, "--teff");
 }
 
 #[test]
@@ -257,7 +257,7 @@ fn damaged_volume_attributes_are_refused() {
         "--out",
         png.to_str().unwrap(),
         "--luminosity",
-        "1e300",
+        "1e59",
     ]);
     assert_refused(&o, "float32");
     assert_refused(&o, vol.to_str().unwrap());
@@ -436,4 +436,530 @@ fn images_without_signal_are_refused() {
         assert_refused(&o, p.to_str().unwrap());
         assert_refused(&o, "no signal");
     }
+}
+
+// ---- Issue 19: absurd values, damaged files, special files, one exit-code contract.
+
+/// Runs the binary with a time limit: a hang is a failure, not a stuck CI job.
+fn within(seconds: u64, args: &[&str]) -> std::process::Output {
+    let mut child = command(args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if t0.elapsed().as_secs() > seconds {
+            let _ = child.kill();
+            panic!("{args:?} still ran after {seconds} s");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.wait_with_output().unwrap()
+}
+
+#[test]
+fn values_far_outside_their_range_are_refused_with_status_2_in_every_command() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |n: &str| dir.path().join(n).to_str().unwrap().to_string();
+    let vol = d("v.h5");
+    nebula3d_ok(&["synth", "--n", "8", "--out", &vol, "-q"]);
+    let fit = ["reconstruct", EXAMPLE, "--star-radec", STAR, "--out"];
+    let run = d("run");
+    let (png, txt, fits, vti, s5) = (d("a.png"), d("a.txt"), d("e.fits"), d("e.vti"), d("s.h5"));
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        ([&fit[..], &[&run, "--kappa", "1e-300"]].concat(), "--kappa"),
+        (
+            [&fit[..], &[&run, "--max-time", "1e30"]].concat(),
+            "--max-time",
+        ),
+        (
+            [&fit[..], &[&run, "--albedo", "1e-300"]].concat(),
+            "--albedo",
+        ),
+        (
+            [&fit[..], &[&run, "--length-unit", "furlong"]].concat(),
+            "furlong",
+        ),
+        (
+            [&fit[..], &[&run, "--star-radec", "400,100"]].concat(),
+            "--star-radec",
+        ),
+        // kappa and the side are each in range; their product is not.
+        (
+            [&fit[..], &[&run, "--kappa", "1e-15", "--cube-side", "1e-5"]].concat(),
+            "kappa",
+        ),
+        (vec!["resume", &run, "--max-time", "1e30"], "--max-time"),
+        (
+            vec!["prepare", EXAMPLE, "--out", &run, "--psf-fwhm", "1e30"],
+            "--psf-fwhm",
+        ),
+        (
+            vec!["prepare", EXAMPLE, "--out", &run, "--psf-fwhm", "1e4"],
+            "--psf-fwhm",
+        ),
+        (
+            vec!["prepare", EXAMPLE, "--out", &run, "--psf-fwhm", "1e8"],
+            "--psf-fwhm",
+        ),
+        (
+            vec![
+                "prepare",
+                EXAMPLE,
+                "--out",
+                &run,
+                "--mask-radius-scale",
+                "1e30",
+            ],
+            "--mask-radius-scale",
+        ),
+        (
+            vec!["prepare", EXAMPLE, "--out", &run, "--crop", "0"],
+            "--crop",
+        ),
+        (
+            vec![
+                "prepare",
+                EXAMPLE,
+                "--out",
+                &run,
+                "--star-radec",
+                "21:61:00,10",
+            ],
+            "--star-radec",
+        ),
+        (
+            vec!["render", &vol, "--out", &png, "--albedo", "-1"],
+            "--albedo",
+        ),
+        (
+            vec!["render", &vol, "--out", &png, "--kappa", "1e-300"],
+            "--kappa",
+        ),
+        (vec!["render", &vol, "--out", &txt], "a.txt"),
+        (
+            vec![
+                "export",
+                &vol,
+                "--format",
+                "fits",
+                "--length-unit",
+                "pc",
+                "--cube-side",
+                "1e30",
+                "--out",
+                &fits,
+            ],
+            "--cube-side",
+        ),
+        (
+            vec![
+                "export",
+                &vol,
+                "--format",
+                "fits",
+                "--length-unit",
+                "furlong",
+                "--cube-side",
+                "1",
+                "--out",
+                &fits,
+            ],
+            "furlong",
+        ),
+        (
+            vec!["export", &vol, "--format", "fits", "--out", &vti],
+            "--format fits",
+        ),
+        (
+            vec!["export", &vol, "--format", "vtk", "--out", &fits],
+            "--format vtk",
+        ),
+        (
+            vec!["synth", "--out", &s5, "--albedo", "1e-300"],
+            "--albedo",
+        ),
+        (vec!["synth", "--out", &s5, "--tau", "1e30"], "--tau"),
+        (vec!["bench", "render", "--sizes", "0"], "--sizes"),
+        (vec!["bench", "render", "--runs", "0"], "--runs"),
+    ];
+    for (args, needle) in cases {
+        let o = within(60, &args);
+        assert_refused(&o, needle);
+        assert_eq!(code(&o), 2, "{args:?}: {}", stderr(&o));
+        assert!(!Path::new(&run).exists(), "{args:?} left {run}");
+    }
+    // A --length-unit from a pipeline file is refused the same way.
+    let p = d("p.toml");
+    std::fs::write(&p, format!("input = \"{}\"\nout = \"r\"\n[prepare]\nstar_radec = \"{STAR}\"\n[reconstruct]\nlength_unit = \"furlong\"\n", std::fs::canonicalize(EXAMPLE).unwrap().display())).unwrap();
+    let o = within(60, &["run", &p]);
+    assert_refused(&o, "furlong");
+    assert_eq!(code(&o), 2);
+    // A value of the wrong type in a pipeline is a refused value too.
+    std::fs::write(
+        &p,
+        "input = \"x.fits\"\nout = \"r\"\n[prepare]\nresolution = \"abc\"\n",
+    )
+    .unwrap();
+    let o = within(60, &["run", &p]);
+    assert_eq!(code(&o), 2, "{}", stderr(&o));
+}
+
+#[test]
+fn range_edges_of_psf_and_mask_sizes_end_in_bounded_time() {
+    let dir = tempfile::tempdir().unwrap();
+    for (flag, value) in [("--psf-fwhm", "200"), ("--mask-radius-scale", "20")] {
+        let out = dir.path().join(flag.trim_start_matches('-'));
+        let o = within(
+            120,
+            &[
+                "prepare",
+                EXAMPLE,
+                "--star-radec",
+                STAR,
+                flag,
+                value,
+                "--out",
+                out.to_str().unwrap(),
+                "-q",
+            ],
+        );
+        assert!(!stderr(&o).contains("panicked"), "{}", stderr(&o));
+        assert!(matches!(code(&o), 0..=3), "{flag} {value}: {}", stderr(&o));
+    }
+}
+
+#[test]
+fn pixels_too_small_for_float32_weights_are_refused_not_kept() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("tiny.fits");
+    let data: Vec<f32> = frame(3).iter().map(|v| v * 1e-36).collect();
+    write_fits_f32(&path, 64, 64, &data, &[]);
+    let o = nebula3d(&[
+        "prepare",
+        path.to_str().unwrap(),
+        "--star-pixel",
+        "32.5,32.5",
+        "--out",
+        dir.path().join("p").to_str().unwrap(),
+    ]);
+    assert!(!stderr(&o).contains("% of pixels kept"), "{}", stderr(&o));
+    assert_refused(&o, "weight");
+    assert_eq!(code(&o), 2);
+}
+
+#[test]
+fn a_changed_density_in_a_volume_file_is_refused_not_rendered() {
+    let dir = tempfile::tempdir().unwrap();
+    let vol = dir.path().join("v.h5");
+    let v = vol.to_str().unwrap();
+    nebula3d_ok(&["synth", "--n", "8", "--out", v, "-q"]);
+    {
+        let f = hdf5_metno::File::append(&vol).unwrap();
+        let ds = f.dataset("density").unwrap();
+        let d: Vec<f32> = ds.read_raw().unwrap();
+        // What one flipped byte did in the probe: the densities read as zeros.
+        let zeros = vec![0f32; d.len()];
+        ds.write_raw(&zeros).unwrap();
+    }
+    let png = dir.path().join("a.png");
+    let o = nebula3d(&[
+        "render",
+        v,
+        "--out",
+        png.to_str().unwrap(),
+        "--backend",
+        "cpu",
+    ]);
+    assert_refused(&o, "checksum");
+    assert_refused(&o, "v.h5");
+    assert!(!stderr(&o).contains("peak 0"), "{}", stderr(&o));
+    assert!(!png.exists());
+    let o = nebula3d(&[
+        "export",
+        v,
+        "--format",
+        "fits",
+        "--out",
+        dir.path().join("e.fits").to_str().unwrap(),
+    ]);
+    assert_refused(&o, "checksum");
+}
+
+#[test]
+fn a_flipped_bit_or_edited_settings_in_a_checkpoint_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let o = fit16(&out, &["--star-luminosity", "1e4"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let ckpt = out.join("checkpoint.h5");
+    let good = std::fs::read(&ckpt).unwrap();
+    let c = nebula3d::fit::Checkpoint::read(&ckpt).unwrap();
+    let bytes = nebula3d::io::volume::f32_bytes(&c.density);
+    let at = good
+        .windows(bytes.len())
+        .position(|w| w == bytes.as_slice())
+        .expect("the density is stored raw");
+    // Flips in the density's bytes: the exponent's top bit (the 4.7e17 the probe saw)
+    // and the lowest mantissa bit (a change of 1e-7 that no range check can see).
+    let mut edits: Vec<Vec<u8>> = vec![];
+    for (voxel, byte, bit) in [(5, 3, 6), (9, 0, 0), (c.density.len() - 1, 2, 3)] {
+        let mut d = good.clone();
+        d[at + 4 * voxel + byte] ^= 1 << bit;
+        edits.push(d);
+    }
+    // The settings' levels edited: [8, 16] to [8, 12], a 12³ grid for a 16³ run.
+    let key = b"\"levels\":[8,16]";
+    let k = good
+        .windows(key.len())
+        .position(|w| w == key)
+        .expect("settings stored as text");
+    let mut d = good.clone();
+    d[k + 12..k + 14].copy_from_slice(b"12");
+    edits.push(d);
+    for (i, bad) in edits.iter().enumerate() {
+        std::fs::write(&ckpt, bad).unwrap();
+        let before = std::fs::read(out.join("volume.h5")).unwrap();
+        let o = nebula3d(&["resume", out.to_str().unwrap(), "--backend", "cpu"]);
+        assert_refused(&o, "checkpoint.h5");
+        let e = stderr(&o);
+        assert!(
+            e.contains("checksum") || e.contains("levels"),
+            "edit {i}: {e}"
+        );
+        assert_eq!(std::fs::read(out.join("volume.h5")).unwrap(), before);
+    }
+}
+
+#[test]
+fn a_render_that_shows_nothing_of_real_dust_exits_3() {
+    let dir = tempfile::tempdir().unwrap();
+    let vol = dir.path().join("v.h5");
+    nebula3d_ok(&["synth", "--n", "8", "--out", vol.to_str().unwrap(), "-q"]);
+    let fits = dir.path().join("far.fits");
+    let o = nebula3d(&[
+        "render",
+        vol.to_str().unwrap(),
+        "--out",
+        fits.to_str().unwrap(),
+        "--star-position",
+        "1e30,0,0",
+        "--backend",
+        "cpu",
+    ]);
+    assert_refused(&o, "meaningless");
+    assert_eq!(code(&o), 3);
+    assert!(fits.exists(), "written for inspection");
+}
+
+#[test]
+fn outputs_are_regular_files_inside_the_named_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    let fifo = dir.path().join("cloud.h5");
+    let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
+    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o644) }, 0);
+    let o = within(30, &["synth", "--n", "4", "--out", fifo.to_str().unwrap()]);
+    assert_refused(&o, "FIFO");
+    use std::os::unix::fs::FileTypeExt;
+    assert!(std::fs::metadata(&fifo).unwrap().file_type().is_fifo());
+    let o = nebula3d(&["synth", "--n", "4", "--out", "/dev/null"]);
+    assert_refused(&o, "character device");
+    // A pipeline step aimed outside the run's folder is refused before the fit.
+    let p = dir.path().join("p.toml");
+    std::fs::write(
+        &p,
+        format!(
+            "input = \"{}\"\nout = \"run\"\n[prepare]\nstar_radec = \"{STAR}\"\nresolution = 8\n[reconstruct]\nbackend = \"cpu\"\n[[render]]\nout = \"../../x.png\"\n",
+            std::fs::canonicalize(EXAMPLE).unwrap().display()
+        ),
+    )
+    .unwrap();
+    let o = within(30, &["run", p.to_str().unwrap()]);
+    assert_refused(&o, "leaves the run's folder");
+    assert_eq!(code(&o), 2);
+    assert!(!dir.path().join("run").exists(), "the fit ran");
+}
+
+#[test]
+fn a_pipeline_is_checked_whole_before_its_fit() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = std::fs::canonicalize(EXAMPLE).unwrap();
+    for (step, needle) in [
+        ("[[render]]\nout = \"front.txt\"\n", "front.txt"),
+        ("[[render]]\nout = \"f.png\"\nalbedo = -1\n", "--albedo"),
+        (
+            "[[export]]\nformat = \"fits\"\nout = \"d.vti\"\n",
+            "--format fits",
+        ),
+        (
+            "[[export]]\nformat = \"radmc3d\"\nout = \"r\"\ndust = \"no-such.toml\"\n",
+            "no-such.toml",
+        ),
+    ] {
+        let p = dir.path().join("p.toml");
+        std::fs::write(
+            &p,
+            format!(
+                "input = \"{}\"\nout = \"run\"\n[prepare]\nstar_radec = \"{STAR}\"\nresolution = 8\n[reconstruct]\nbackend = \"cpu\"\n{step}",
+                input.display()
+            ),
+        )
+        .unwrap();
+        let o = within(30, &["run", p.to_str().unwrap()]);
+        assert_refused(&o, needle);
+        assert_eq!(code(&o), 2, "{step}: {}", stderr(&o));
+        assert!(!dir.path().join("run").exists(), "{step}: the fit ran");
+    }
+}
+
+#[test]
+fn prepare_takes_the_run_lock() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("busy");
+    let _held = nebula3d::io::lock::DirLock::acquire(&out).unwrap();
+    std::fs::write(out.join("target.fits"), b"the running fit's").unwrap();
+    let o = nebula3d(&[
+        "prepare",
+        EXAMPLE,
+        "--star-radec",
+        STAR,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_refused(&o, "another nebula3d run");
+    assert_eq!(
+        std::fs::read(out.join("target.fits")).unwrap(),
+        b"the running fit's"
+    );
+}
+
+#[test]
+fn a_max_time_stop_exits_75_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let o = fit16(&out, &["--star-luminosity", "1e4", "--max-time", "0.001"]);
+    assert_eq!(code(&o), 75, "{}", stderr(&o));
+    assert!(stderr(&o).contains("--max-time"), "{}", stderr(&o));
+    let last = String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .last()
+        .unwrap_or("")
+        .to_string();
+    assert!(last.contains("\"interrupted\""), "{last}");
+    let c = nebula3d::fit::Checkpoint::read(&out.join("checkpoint.h5")).unwrap();
+    assert!(!c.finished);
+    let o = nebula3d(&["resume", out.to_str().unwrap(), "-q"]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+}
+
+/// `quick_fit` at 16³ over two levels.
+fn fit16(out: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "reconstruct",
+        EXAMPLE,
+        "--star-radec",
+        STAR,
+        "--resolution",
+        "16",
+        "--levels",
+        "2",
+        "--preset",
+        "fast",
+        "--backend",
+        "cpu",
+        "--out",
+        out.to_str().unwrap(),
+        "-q",
+        "--json",
+    ];
+    args.extend_from_slice(extra);
+    nebula3d(&args)
+}
+
+/// A long enough fit to signal in the middle of.
+fn slow_fit(out: &Path) -> Vec<String> {
+    [
+        "reconstruct",
+        EXAMPLE,
+        "--target",
+        "NGC 7023",
+        "--resolution",
+        "64",
+        "--preset",
+        "accurate",
+        "--backend",
+        "cpu",
+        "--checkpoint-every",
+        "0",
+        "-q",
+        "--out",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .chain([out.to_str().unwrap().to_string()])
+    .collect()
+}
+
+fn wait_for(path: &Path, needle: &str, seconds: u64) -> String {
+    let t0 = std::time::Instant::now();
+    loop {
+        let text = std::fs::read_to_string(path).unwrap_or_default();
+        if text.contains(needle) || t0.elapsed().as_secs() > seconds {
+            return text;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+}
+
+#[test]
+fn sigusr1_checkpoints_and_stops_with_75_also_sent_as_slurm_sends_it() {
+    let dir = tempfile::tempdir().unwrap();
+    // Sent to the process itself.
+    let out = dir.path().join("direct");
+    let args = slow_fit(&out);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let child = command(&args)
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    wait_for(&out.join("checkpoint.h5"), "", 0);
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    unsafe { libc::kill(child.id() as i32, libc::SIGUSR1) };
+    let o = child.wait_with_output().unwrap();
+    assert_eq!(code(&o), 75, "{}", stderr(&o));
+    assert!(stderr(&o).contains("SIGUSR1"), "{}", stderr(&o));
+    // `--signal=B:USR1@N`: only the batch shell gets it. A script without `exec` or a
+    // trap dies of it; nebula3d, its child, must still checkpoint and stop.
+    let out = dir.path().join("shell");
+    let err = dir.path().join("err.txt");
+    let script = format!(
+        "\"$0\" {} 2>\"$1\"; echo the shell went on",
+        slow_fit(&out)[..]
+            .iter()
+            .map(|a| format!("'{a}'"))
+            .collect::<Vec<_>>()
+            .join(" ")
+    );
+    let mut shell = std::process::Command::new("bash")
+        .args([
+            "-c",
+            &script,
+            env!("CARGO_BIN_EXE_nebula3d"),
+            err.to_str().unwrap(),
+        ])
+        .env("SLURM_JOB_ID", "19")
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(2500));
+    unsafe { libc::kill(shell.id() as i32, libc::SIGUSR1) };
+    let st = shell.wait().unwrap();
+    assert!(
+        !st.success(),
+        "the shell should die of SIGUSR1 as bash does"
+    );
+    let text = wait_for(&err, "stopped by SIGUSR1", 120);
+    assert!(text.contains("stopped by SIGUSR1"), "{text}");
+    let c = nebula3d::fit::Checkpoint::read(&out.join("checkpoint.h5")).unwrap();
+    assert!(!c.finished, "the run went on to the end");
 }

@@ -357,7 +357,7 @@ fn meaningful(
     Err(anyhow::Error::new(super::Coded {
         code: super::EXIT_POOR_FIT,
         error: anyhow!(
-            "{}: the render is meaningless: {problem}; check --albedo, --kappa and \
+            "{}: the render is meaningless: {problem}; check --albedo, --kappa, --star-position and \
              --star-luminosity (the outputs are written for inspection)",
             path.display()
         ),
