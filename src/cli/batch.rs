@@ -155,11 +155,11 @@ fn entries_from_catalog(
     let text = std::fs::read_to_string(catalog)
         .with_context(|| format!("{}: cannot read the catalog", catalog.display()))?;
     let cat: CatalogFile = toml::from_str(&text).map_err(|e| {
-        anyhow!(
+        super::invalid(anyhow!(
             "{}: {}",
             catalog.display(),
             e.to_string().replace('\n', " ")
-        )
+        ))
     })?;
     let mut files: Vec<PathBuf> = std::fs::read_dir(frames)
         .with_context(|| format!("{}: cannot read the frames folder", frames.display()))?
@@ -224,8 +224,13 @@ fn plan(a: &BatchCmd, dir: &Path, rep: &Reporter) -> Result<Plan> {
         (Some(t), _, _) => {
             let text = std::fs::read_to_string(t)
                 .with_context(|| format!("{}: cannot read the targets file", t.display()))?;
-            let f: TargetsFile = toml::from_str(&text)
-                .map_err(|e| anyhow!("{}: {}", t.display(), e.to_string().replace('\n', " ")))?;
+            let f: TargetsFile = toml::from_str(&text).map_err(|e| {
+                super::invalid(anyhow!(
+                    "{}: {}",
+                    t.display(),
+                    e.to_string().replace('\n', " ")
+                ))
+            })?;
             let base = t.parent().unwrap_or(Path::new(".")).to_path_buf();
             (t.clone(), base, (f.defaults, f.target))
         }
@@ -337,7 +342,7 @@ pub fn batch_cmd(a: &BatchCmd, rep: &Reporter) -> Result<()> {
     // Tasks may run elsewhere (Slurm) or from another folder: absolute paths.
     let dir = std::path::absolute(out)
         .with_context(|| format!("{}: not a usable folder", out.display()))?;
-    let plan = plan(a, &dir, rep).map_err(super::invalid)?;
+    let plan = plan(a, &dir, rep)?;
     let _lock = lock_out(&dir)?;
     let job_file = dir.join("slurm").join("job_id");
     if let Ok(id) = std::fs::read_to_string(&job_file)

@@ -42,6 +42,18 @@ pub struct BenchArgs {
 }
 
 use super::Reporter;
+
+/// A table line: on standard output, or on standard error with --json (so that
+/// standard output stays JSON lines, ending with the one result).
+macro_rules! table {
+    ($rep:expr, $($t:tt)*) => {
+        if $rep.is_json() {
+            eprintln!($($t)*)
+        } else {
+            println!($($t)*)
+        }
+    };
+}
 use crate::model::dust::Dust;
 use crate::model::memory;
 use crate::model::scene::{Camera, Scene, Star, ViewSpec};
@@ -152,10 +164,11 @@ pub fn render(
             " of the whole process (no reset)"
         }
     ));
-    println!(
+    table!(
+        rep,
         "| n | backend | illumination | view | median ms | min ms | CPU ms | rel. L2 vs exact | peak MiB | traversal cells (M) | ns/cell | bare pass ms | ratio |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    table!(rep, "|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     let dust = Dust::default();
     for &n in sizes {
         let volume = synth::nebula(n, n, n, 1, 1.0, dust.kappa)?;
@@ -206,7 +219,8 @@ pub fn render(
                     };
                     let min = times.iter().copied().fold(f64::INFINITY, f64::min);
                     let med = median_f64(&mut times.clone());
-                    println!(
+                    table!(
+                        rep,
                         "| {n}³ | {} | {} | {view} | {:.2} | {:.2} | {cpu_ms:.0} | {err} | {peak} | {:.1} | {:.2} | {} | {} |",
                         backend.describe(),
                         if ill == Illumination::Auto {
@@ -261,10 +275,11 @@ pub fn illumination(
     rep: &Reporter,
 ) -> Result<()> {
     let mut opened = open_backends(backends, device, rep)?;
-    println!(
+    table!(
+        rep,
         "| n | volume | tau_star rel. L2 | exp(-tau_star) rel. L2 | max abs. exp(-tau) diff | backend | front view rel. L2 | exact ms | fast ms |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|");
+    table!(rep, "|---|---|---|---|---|---|---|---|---|");
     for &n in sizes {
         for case in crate::render::cases::illumination_cases(n)? {
             let scene = Scene::new(&case.volume, case.dust, &case.stars)?;
@@ -300,7 +315,8 @@ pub fn illumination(
                 let _ = time(Illumination::Fast)?; // warm-up: kernel build
                 let (ie, te) = time(Illumination::Exact)?;
                 let (i_f, tf) = time(Illumination::Fast)?;
-                println!(
+                table!(
+                    rep,
                     "| {n}³ | {} | {e_tau:.2e} | {e_att:.2e} | {max_att:.2e} | {} | {:.2e} | {:.1} | {:.1} |",
                     case.name,
                     backend.describe(),
@@ -386,14 +402,16 @@ pub fn reconstruct(sizes: &[usize], rep: &Reporter) -> Result<()> {
     let dust = Dust::default();
     let stars = [Star::new(DVec3::ZERO, 1.0)?];
     let scene = Scene::new(&truth, dust, &stars)?;
-    println!(
+    table!(
+        rep,
         "synthetic nebula 64³, frame {side}² with {} sky noise per pixel and foreground stars",
         sigma
     );
-    println!(
+    table!(
+        rep,
         "| n | levels | order | preset | seconds | sweeps | fit rms (vs target) | rms vs noise-free, all px | rms vs noise-free, unmasked px | target vs noise-free, unmasked px |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|");
+    table!(rep, "|---|---|---|---|---|---|---|---|---|---|");
     let mut per_level: Vec<(usize, Vec<crate::fit::LogLine>)> = vec![];
     for &n in sizes {
         let clean_cam = Camera::new(ViewSpec::Front, &truth, Some(n), None)?;
@@ -466,7 +484,8 @@ pub fn reconstruct(sizes: &[usize], rep: &Reporter) -> Result<()> {
                     denk += b * b;
                 }
             }
-            println!(
+            table!(
+                rep,
                 "| {n}³ | {}{} | {:?} | {:?} | {secs:.1} | {} | {:.4} | {:.4} | {:.4} | {:.4} |",
                 settings
                     .levels
@@ -489,9 +508,15 @@ pub fn reconstruct(sizes: &[usize], rep: &Reporter) -> Result<()> {
             );
         }
     }
-    println!("\nPer level, default settings (multiresolution, shells, balanced):\n");
-    println!("| final n | level | sweeps | seconds in sweeps | fit rms at end of level |");
-    println!("|---|---|---|---|---|");
+    table!(
+        rep,
+        "\nPer level, default settings (multiresolution, shells, balanced):\n"
+    );
+    table!(
+        rep,
+        "| final n | level | sweeps | seconds in sweeps | fit rms at end of level |"
+    );
+    table!(rep, "|---|---|---|---|---|");
     for (n, log) in &per_level {
         for level in log
             .iter()
@@ -501,7 +526,8 @@ pub fn reconstruct(sizes: &[usize], rep: &Reporter) -> Result<()> {
             let lines: Vec<_> = log.iter().filter(|l| l.level == level).collect();
             let secs: f64 = lines.iter().map(|l| l.seconds).sum();
             let last = lines.last().expect("non-empty");
-            println!(
+            table!(
+                rep,
                 "| {n}³ | {}³ | {} | {secs:.2} | {:.4e} |",
                 last.n,
                 lines.len(),
@@ -704,10 +730,11 @@ pub fn depth(sizes: &[usize], kinds: &[String], variants: &[String], rep: &Repor
     let dir = std::env::var("NEBULA3D_BENCH_KEEP")
         .map(std::path::PathBuf::from)
         .unwrap_or_else(|_| tmp.path().to_path_buf());
-    println!(
+    table!(
+        rep,
         "| n | kind | fit | 3D error | side-view error | mass ratio | peak ratio | front residual/noise | seconds |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|");
+    table!(rep, "|---|---|---|---|---|---|---|---|---|");
     for &n in sizes {
         for kind in kinds {
             let truth = crate::model::nebulae::kind(kind, n, 7, Dust::default().kappa)?;
@@ -718,7 +745,8 @@ pub fn depth(sizes: &[usize], kinds: &[String], variants: &[String], rep: &Repor
                 let (o, ron, secs) =
                     fit_ideal(&frame, &out, n, variant, crate::fit::Preset::Balanced)?;
                 let sc = score(&truth, &o.volume_file.volume, ron)?;
-                println!(
+                table!(
+                    rep,
                     "| {n}³ | {kind} | {variant} | {:.3} | {:.3} | {:.2} | {:.2} | {:.2} | {secs:.1} |",
                     sc.error_3d,
                     sc.side_error,
@@ -738,10 +766,11 @@ pub fn depth(sizes: &[usize], kinds: &[String], variants: &[String], rep: &Repor
 pub fn presets(sizes: &[usize], rep: &Reporter) -> Result<()> {
     use crate::fit::Preset;
     let dir = tempfile::tempdir()?;
-    println!(
+    table!(
+        rep,
         "| n | preset | levels | sweeps | seconds | front residual/noise | 3D error | side-view error |"
     );
-    println!("|---|---|---|---|---|---|---|---|");
+    table!(rep, "|---|---|---|---|---|---|---|---|");
     for &n in sizes {
         let truth = crate::model::nebulae::kind("clumpy", n, 7, Dust::default().kappa)?;
         let frame = dir.path().join(format!("clumpy{n}.fits"));
@@ -751,7 +780,8 @@ pub fn presets(sizes: &[usize], rep: &Reporter) -> Result<()> {
             let (o, ron, secs) = fit_ideal(&frame, &out, n, "smooth", preset)?;
             let sc = score(&truth, &o.volume_file.volume, ron)?;
             let levels = crate::fit::level_sizes_from(n, None, preset.coarsest())?;
-            println!(
+            table!(
+                rep,
                 "| {n}³ | {preset:?} | {} | {} | {secs:.1} | {ron:.2} | {:.3} | {:.3} |",
                 levels
                     .iter()

@@ -274,25 +274,32 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Devices => devices(&rep),
         Command::Synth(a) => synth_cmd(&a, &rep),
         Command::ProbeHdf5 { kind, path } => isolate::probe_cmd(kind, &path),
-        Command::Bench(a) => match a.what.as_str() {
-            "render" => bench::render(
-                &a.sizes,
-                a.runs,
-                &a.backends,
-                a.device,
-                &a.illumination,
-                &rep,
-            ),
-            "illumination" => bench::illumination(&a.sizes, &a.backends, a.device, &rep),
-            "reconstruct" => bench::reconstruct(&a.sizes, &rep),
-            "depth" => bench::depth(&a.sizes, &a.kinds, &a.variants, &rep),
-            "presets" => bench::presets(&a.sizes, &rep),
-            other => {
-                bail!(
-                    "unknown benchmark '{other}'; available: render, illumination, reconstruct, depth, presets"
-                )
-            }
-        },
+        Command::Bench(a) => {
+            bench_cmd(&a, &rep)?;
+            rep.json(serde_json::json!({"command": "bench", "what": a.what, "sizes": a.sizes}));
+            Ok(())
+        }
+    }
+}
+
+fn bench_cmd(a: &BenchArgs, rep: &Reporter) -> Result<()> {
+    let rep = &rep.step();
+    match a.what.as_str() {
+        "render" => bench::render(
+            &a.sizes,
+            a.runs,
+            &a.backends,
+            a.device,
+            &a.illumination,
+            &rep,
+        ),
+        "illumination" => bench::illumination(&a.sizes, &a.backends, a.device, &rep),
+        "reconstruct" => bench::reconstruct(&a.sizes, &rep),
+        "depth" => bench::depth(&a.sizes, &a.kinds, &a.variants, &rep),
+        "presets" => bench::presets(&a.sizes, &rep),
+        other => Err(invalid(anyhow!(
+            "unknown benchmark '{other}'; available: render, illumination, reconstruct, depth, presets"
+        ))),
     }
 }
 
