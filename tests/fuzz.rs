@@ -213,7 +213,9 @@ fn input(target: &str, seeds: &[Vec<u8>], i: usize) -> Vec<u8> {
 /// the bytes of the array it reads back as.
 fn density_span(target: &str, seeds: &[Vec<u8>], k: usize) -> Option<(usize, usize)> {
     use std::sync::{Mutex, OnceLock};
-    static SPANS: OnceLock<Mutex<Vec<Option<Option<(usize, usize)>>>>> = OnceLock::new();
+    /// Per seed: not looked for yet, or the span found (None: not stored raw).
+    type Spans = Vec<Option<Option<(usize, usize)>>>;
+    static SPANS: OnceLock<Mutex<Spans>> = OnceLock::new();
     if target != "checkpoint" {
         return None;
     }
@@ -266,7 +268,7 @@ fn probe(target: &str, p: &Path) -> (nebula3d::cli::isolate::ChildEnd, Option<St
 /// table's range, never panic.
 fn option_input(i: usize) -> Vec<String> {
     use clap::CommandFactory;
-    let mut rng = Rng::new(0x0b71_0 ^ (i as u64).wrapping_mul(0x9E37_79B9));
+    let mut rng = Rng::new(0xb710 ^ (i as u64).wrapping_mul(0x9E37_79B9));
     let commands = [
         ("prepare", vec!["in.fits", "--out", "o"]),
         ("reconstruct", vec!["in.fits", "--out", "o"]),

@@ -291,12 +291,12 @@ fn bench_cmd(a: &BenchArgs, rep: &Reporter) -> Result<()> {
             &a.backends,
             a.device,
             &a.illumination,
-            &rep,
+            rep,
         ),
-        "illumination" => bench::illumination(&a.sizes, &a.backends, a.device, &rep),
-        "reconstruct" => bench::reconstruct(&a.sizes, &rep),
-        "depth" => bench::depth(&a.sizes, &a.kinds, &a.variants, &rep),
-        "presets" => bench::presets(&a.sizes, &rep),
+        "illumination" => bench::illumination(&a.sizes, &a.backends, a.device, rep),
+        "reconstruct" => bench::reconstruct(&a.sizes, rep),
+        "depth" => bench::depth(&a.sizes, &a.kinds, &a.variants, rep),
+        "presets" => bench::presets(&a.sizes, rep),
         other => Err(invalid(anyhow!(
             "unknown benchmark '{other}'; available: render, illumination, reconstruct, depth, presets"
         ))),
