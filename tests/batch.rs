@@ -112,12 +112,12 @@ fn targets_files_with_mistakes_are_refused_before_anything_runs() {
         (
             "\n[[target]]\nname = \"ngc7023\"\ninput = \"x.fits\"\n",
             "appears twice",
-            1,
+            2,
         ),
         (
             "\n[[target]]\nname = \"a/b\"\ninput = \"x.fits\"\n",
             "names a folder",
-            1,
+            2,
         ),
         (
             "\n[[target]]\nname = \"z\"\ninput = \"x.fits\"\n[target.reconstruct]\nalbedo = -3\n",
@@ -127,7 +127,7 @@ fn targets_files_with_mistakes_are_refused_before_anything_runs() {
         (
             "\n[[target]]\nname = \"z\"\ninput = \"x.fits\"\nresolutoin = 3\n",
             "unknown field",
-            1,
+            2, // a file's mistakes are refused input too
         ),
     ] {
         let f = targets_file(tmp.path(), extra);

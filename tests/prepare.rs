@@ -346,18 +346,18 @@ fn bad_requests_are_refused_without_output() {
         ),
         (
             vec!["prepare", f, "--resolution", "0", "--out", o],
-            "at least 1",
+            "--resolution",
         ),
         (
             vec!["prepare", f, "--resolution", "-4", "--out", o],
-            "at least 1",
+            "--resolution",
         ),
         (
             vec![
                 "prepare",
                 f,
                 "--resolution",
-                "5000",
+                "4000",
                 "--star-pixel",
                 "160,160",
                 "--out",

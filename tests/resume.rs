@@ -138,7 +138,11 @@ fn signals_and_max_time_leave_checkpoints_that_resume_to_the_uninterrupted_volum
         .map(|a| if a == "accurate" { "fast".into() } else { a })
         .collect();
     let o = run_in(&start, &args);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        stopped_or_done(&o),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     let mut resumes = 0;
     loop {
         let c = nebula3d::fit::Checkpoint::read(&out.join("checkpoint.h5")).unwrap();
@@ -157,7 +161,11 @@ fn signals_and_max_time_leave_checkpoints_that_resume_to_the_uninterrupted_volum
                 "-q".into(),
             ],
         );
-        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+        assert!(
+            stopped_or_done(&r),
+            "{}",
+            String::from_utf8_lossy(&r.stderr)
+        );
     }
     assert!(
         resumes >= 1,
@@ -172,6 +180,11 @@ fn signals_and_max_time_leave_checkpoints_that_resume_to_the_uninterrupted_volum
     );
 }
 
+/// A --max-time run ends done (0) or stopped and resumable (75), never otherwise.
+fn stopped_or_done(o: &Output) -> bool {
+    matches!(o.status.code(), Some(0 | 75))
+}
+
 #[test]
 fn resume_finds_a_moved_input_only_by_its_checksum_and_new_runs_do_not_overwrite() {
     let root = tempfile::tempdir().unwrap();
@@ -180,7 +193,12 @@ fn resume_finds_a_moved_input_only_by_its_checksum_and_new_runs_do_not_overwrite
     let out = root.path().join("run");
     let f = frame.display().to_string();
     let o = run_in(Path::new("."), &fit_args(&f, &out, &["--max-time", "0.3"]));
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        o.status.code(),
+        Some(75),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     // A new run into the unfinished folder is refused, with the way out.
     let o = run_in(Path::new("."), &fit_args(&f, &out, &[]));
     let err = String::from_utf8_lossy(&o.stderr);
@@ -240,7 +258,11 @@ fn resume_finds_a_moved_input_only_by_its_checksum_and_new_runs_do_not_overwrite
             &["--max-time", "0.3", "--force"],
         ),
     );
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        stopped_or_done(&o),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
 }
 
 #[test]

@@ -251,7 +251,9 @@ fn plan(a: &BatchCmd, dir: &Path, rep: &Reporter) -> Result<Plan> {
     let mut targets = vec![];
     for e in entries {
         let what = || format!("{}: target '{}'", origin.display(), e.name);
-        batch::check_name(&e.name).with_context(what)?;
+        batch::check_name(&e.name)
+            .with_context(what)
+            .map_err(super::invalid)?;
         let mut file = PipelineFile {
             input: None,
             out: None,
@@ -269,7 +271,9 @@ fn plan(a: &BatchCmd, dir: &Path, rep: &Reporter) -> Result<Plan> {
             settings: s,
         });
     }
-    Plan::new(targets).with_context(|| format!("{}", origin.display()))
+    Plan::new(targets)
+        .with_context(|| format!("{}", origin.display()))
+        .map_err(super::invalid)
 }
 
 fn counts(rows: &[Status]) -> String {
@@ -510,5 +514,15 @@ fn task_cmd(dir: &Path, key: &str, in_slurm: bool, rep: &Reporter) -> Result<()>
         slurm::requeue_self()?;
         rep.say(format!("{}: requeued", t.name));
     }
-    result.map(drop)
+    match result {
+        // A --max-time stop is resumable, not done: the engine hears 75.
+        Ok(o) if !o.complete => Err(anyhow::Error::new(super::Coded {
+            code: interrupt::EXIT_INTERRUPTED,
+            error: anyhow!(
+                "{}: stopped by --max-time; the next batch resumes it",
+                t.name
+            ),
+        })),
+        r => r.map(drop),
+    }
 }

@@ -42,7 +42,7 @@ Examples:
     after_help = EXAMPLES
 )]
 pub struct Cli {
-    /// Print nothing but errors.
+    /// Print nothing but errors and warnings (a warning changes what a result means).
     #[arg(long, short, global = true)]
     pub quiet: bool,
     /// Print one JSON object per result on standard output (machine-readable log).
