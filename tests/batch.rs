@@ -237,3 +237,37 @@ fn slurm_batch_survives_a_requeue_with_the_same_volume() {
     let err = String::from_utf8_lossy(&r.stderr);
     assert!(r.status.success() && err.contains("4 done"), "{err}");
 }
+
+/// Issue 19: a --max-time stop is resumable (75), and `batch status` says
+/// `interrupted` for a target with a checkpoint even where no status file says so
+/// (a task killed before it could write one), never `pending`.
+#[test]
+fn stopped_targets_are_interrupted_not_pending() {
+    let tmp = tempfile::tempdir().unwrap();
+    let file = targets_file(tmp.path(), "");
+    let out = tmp.path().join("o");
+    let o = out.to_str().unwrap();
+    let r = run(&[
+        "batch",
+        file.to_str().unwrap(),
+        "--out",
+        o,
+        "--max-time",
+        "0.001",
+        "--backend",
+        "cpu",
+        "--resolution",
+        "16",
+        "-q",
+    ]);
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert_eq!(r.status.code(), Some(75), "{err}");
+    let rows = csv(&out);
+    assert!(rows.iter().all(|r| r[1] == "interrupted"), "{rows:?}");
+    let name = &rows[0][0];
+    std::fs::remove_file(out.join(name).join("status.json")).unwrap();
+    let r = run(&["batch", "status", o, "--json"]);
+    assert!(r.status.success());
+    let rows = csv(&out);
+    assert_eq!(rows[0][1], "interrupted", "{rows:?}");
+}
