@@ -39,7 +39,7 @@ pub struct BatchCmd {
     #[arg(long, value_enum, default_value = "local")]
     pub engine: Engine,
     /// Targets at a time (local: default 1, each uses every core; slurm: the array's %N).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::int_in::<usize>("jobs"))]
     pub jobs: Option<usize>,
     /// Slurm: block until every target has ended, with a progress bar over targets.
     #[arg(long)]
@@ -48,11 +48,11 @@ pub struct BatchCmd {
     #[arg(long)]
     pub partition: Option<String>,
     /// Slurm wall-clock limit per target, minutes.
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::int_in::<u64>("time-limit"))]
     pub time_limit: Option<u64>,
     /// Seconds before the limit at which Slurm sends SIGUSR1 (default 120; the task
     /// checkpoints at the next sweep boundary and requeues itself).
-    #[arg(long, default_value_t = 120)]
+    #[arg(long, default_value_t = 120, allow_hyphen_values = true, value_parser = super::ranges::int_in::<u64>("signal-lead"))]
     pub signal_lead: u64,
     /// Extra argument for sbatch (repeatable), e.g. --sbatch-arg=--account=astro.
     #[arg(long, allow_hyphen_values = true)]
@@ -147,15 +147,21 @@ fn frame_stem(p: &Path) -> Option<String> {
     None
 }
 
-fn entries_from_catalog(catalog: &Path, frames: &Path) -> Result<(Tables, Vec<TargetEntry>)> {
+/// The catalog's frames as targets; every file of the folder it skips is named, with
+/// why (a batch that quietly leaves out a frame looks complete).
+fn entries_from_catalog(
+    catalog: &Path,
+    frames: &Path,
+    rep: &Reporter,
+) -> Result<(Tables, Vec<TargetEntry>)> {
     let text = std::fs::read_to_string(catalog)
         .with_context(|| format!("{}: cannot read the catalog", catalog.display()))?;
     let cat: CatalogFile = toml::from_str(&text).map_err(|e| {
-        anyhow!(
+        super::invalid(anyhow!(
             "{}: {}",
             catalog.display(),
             e.to_string().replace('\n', " ")
-        )
+        ))
     })?;
     let mut files: Vec<PathBuf> = std::fs::read_dir(frames)
         .with_context(|| format!("{}: cannot read the frames folder", frames.display()))?
@@ -165,8 +171,25 @@ fn entries_from_catalog(catalog: &Path, frames: &Path) -> Result<(Tables, Vec<Ta
     files.sort();
     let mut out = vec![];
     for f in files {
-        let Some(stem) = frame_stem(&f) else { continue };
+        let Some(stem) = frame_stem(&f) else {
+            rep.warn(format!(
+                "{}: skipped: not a frame (FITS, PNG, JPEG or TIFF by its name)",
+                f.display()
+            ));
+            continue;
+        };
         let key = squash(&stem);
+        let found = cat
+            .nebula
+            .iter()
+            .any(|n| squash(&n.name) == key || n.aliases.iter().any(|a| squash(a) == key));
+        if !found {
+            rep.warn(format!(
+                "{}: skipped: no entry of {} is named '{stem}' (name frames after an entry or an alias)",
+                f.display(),
+                catalog.display()
+            ));
+        }
         if let Some(n) = cat
             .nebula
             .iter()
@@ -199,17 +222,26 @@ fn entries_from_catalog(catalog: &Path, frames: &Path) -> Result<(Tables, Vec<Ta
 
 /// The batch's plan: every target's options, flags over its table over the defaults,
 /// lowered and checked as `run` does; paths relative to the targets file.
-fn plan(a: &BatchCmd, dir: &Path) -> Result<Plan> {
+fn plan(a: &BatchCmd, dir: &Path, rep: &Reporter) -> Result<Plan> {
     let (origin, base, (defaults, entries)) = match (&a.targets, &a.catalog, &a.frames) {
         (Some(t), _, _) => {
             let text = std::fs::read_to_string(t)
                 .with_context(|| format!("{}: cannot read the targets file", t.display()))?;
-            let f: TargetsFile = toml::from_str(&text)
-                .map_err(|e| anyhow!("{}: {}", t.display(), e.to_string().replace('\n', " ")))?;
+            let f: TargetsFile = toml::from_str(&text).map_err(|e| {
+                super::invalid(anyhow!(
+                    "{}: {}",
+                    t.display(),
+                    e.to_string().replace('\n', " ")
+                ))
+            })?;
             let base = t.parent().unwrap_or(Path::new(".")).to_path_buf();
             (t.clone(), base, (f.defaults, f.target))
         }
-        (None, Some(c), Some(fr)) => (c.clone(), PathBuf::from("."), entries_from_catalog(c, fr)?),
+        (None, Some(c), Some(fr)) => (
+            c.clone(),
+            PathBuf::from("."),
+            entries_from_catalog(c, fr, rep)?,
+        ),
         _ => bail!("give a targets file, or --catalog FILE --frames DIR"),
     };
     let rel = |p: &Path| {
@@ -222,7 +254,9 @@ fn plan(a: &BatchCmd, dir: &Path) -> Result<Plan> {
     let mut targets = vec![];
     for e in entries {
         let what = || format!("{}: target '{}'", origin.display(), e.name);
-        batch::check_name(&e.name).with_context(what)?;
+        batch::check_name(&e.name)
+            .with_context(what)
+            .map_err(super::invalid)?;
         let mut file = PipelineFile {
             input: None,
             out: None,
@@ -240,7 +274,9 @@ fn plan(a: &BatchCmd, dir: &Path) -> Result<Plan> {
             settings: s,
         });
     }
-    Plan::new(targets).with_context(|| format!("{}", origin.display()))
+    Plan::new(targets)
+        .with_context(|| format!("{}", origin.display()))
+        .map_err(super::invalid)
 }
 
 fn counts(rows: &[Status]) -> String {
@@ -331,7 +367,7 @@ pub fn batch_cmd(a: &BatchCmd, rep: &Reporter) -> Result<()> {
     // Tasks may run elsewhere (Slurm) or from another folder: absolute paths.
     let dir = std::path::absolute(out)
         .with_context(|| format!("{}: not a usable folder", out.display()))?;
-    let plan = plan(a, &dir)?;
+    let plan = plan(a, &dir, rep)?;
     let _lock = lock_out(&dir)?;
     let job_file = dir.join("slurm").join("job_id");
     if let Ok(id) = std::fs::read_to_string(&job_file)
@@ -404,8 +440,10 @@ pub fn batch_cmd(a: &BatchCmd, rep: &Reporter) -> Result<()> {
                 idx.len(),
                 dir.display()
             ));
+            // With --wait the batch's result comes at its end.
+            let kind = if a.wait { "submitted" } else { "result" };
             rep.json(
-                serde_json::json!({"command": "batch", "engine": "slurm", "job": job, "out": dir}),
+                serde_json::json!({"type": kind, "command": "batch", "engine": "slurm", "job": job, "out": dir}),
             );
             if !a.wait {
                 return Ok(());
@@ -502,5 +540,15 @@ fn task_cmd(dir: &Path, key: &str, in_slurm: bool, rep: &Reporter) -> Result<()>
         slurm::requeue_self()?;
         rep.say(format!("{}: requeued", t.name));
     }
-    result.map(drop)
+    match result {
+        // A --max-time stop is resumable, not done: the engine hears 75.
+        Ok(o) if !o.complete => Err(anyhow::Error::new(super::Coded {
+            code: interrupt::EXIT_INTERRUPTED,
+            error: anyhow!(
+                "{}: stopped by --max-time; the next batch resumes it",
+                t.name
+            ),
+        })),
+        r => r.map(drop),
+    }
 }

@@ -8,6 +8,7 @@ pub mod devices;
 pub mod export;
 pub mod isolate;
 pub mod prepare;
+pub mod ranges;
 pub mod reconstruct;
 pub mod render;
 pub mod synth;
@@ -41,7 +42,7 @@ Examples:
     after_help = EXAMPLES
 )]
 pub struct Cli {
-    /// Print nothing but errors.
+    /// Print nothing but errors and warnings (a warning changes what a result means).
     #[arg(long, short, global = true)]
     pub quiet: bool,
     /// Print one JSON object per result on standard output (machine-readable log).
@@ -113,21 +114,52 @@ pub enum Command {
 pub struct Reporter {
     quiet: bool,
     json: bool,
+    /// The `type` of this reporter's result lines: "result", or "step" inside a
+    /// command that prints its own result (`run`), so every command ends with one.
+    result_type: &'static str,
 }
 
 impl Reporter {
+    pub fn new(quiet: bool, json: bool) -> Self {
+        Self {
+            quiet,
+            json,
+            result_type: "result",
+        }
+    }
+
+    /// The same reporter for a part of a command: its results are `step` lines.
+    pub fn step(&self) -> Self {
+        Self {
+            result_type: "step",
+            ..*self
+        }
+    }
+
     pub fn say(&self, msg: impl AsRef<str>) {
         if !self.quiet {
             eprintln!("{}", msg.as_ref());
         }
     }
 
+    /// A warning changes what a result means: it is printed even with --quiet, and
+    /// with --json it is also a `{"type": "warning", "message": ...}` line.
+    pub fn warn(&self, msg: impl AsRef<str>) {
+        let msg = msg.as_ref();
+        let msg = msg.strip_prefix("warning: ").unwrap_or(msg);
+        eprintln!("warning: {msg}");
+        if self.json {
+            println!("{}", serde_json::json!({"type": "warning", "message": msg}));
+        }
+    }
+
     /// One JSON line on standard output with --json. Every line has a `type`: the
-    /// caller's ("sweep", "device"), else "result" (a command's final line).
+    /// caller's ("sweep", "device"), else "result" (a command's final line; "step"
+    /// for a part of a command).
     pub fn json(&self, mut value: serde_json::Value) {
         if self.json {
             if let Some(obj) = value.as_object_mut() {
-                obj.entry("type").or_insert_with(|| "result".into());
+                obj.entry("type").or_insert_with(|| self.result_type.into());
             }
             println!("{value}");
         }
@@ -177,9 +209,29 @@ pub fn exit_code(e: &anyhow::Error) -> u8 {
 /// Parses the command line. Negative numbers are values (`--albedo -1` reaches the
 /// option's own check and its message, not "unexpected argument").
 pub fn parse() -> std::result::Result<Cli, clap::Error> {
-    use clap::{CommandFactory, FromArgMatches};
-    let cmd = Cli::command().mut_subcommands(|c| c.allow_negative_numbers(true));
-    Cli::from_arg_matches(&cmd.try_get_matches()?)
+    use clap::FromArgMatches;
+    Cli::from_arg_matches(&command().try_get_matches()?)
+}
+
+/// Parses `args` (with the program name first) as the command line.
+pub fn parse_from<I, T>(args: I) -> std::result::Result<Cli, clap::Error>
+where
+    I: IntoIterator<Item = T>,
+    T: Into<std::ffi::OsString> + Clone,
+{
+    use clap::FromArgMatches;
+    Cli::from_arg_matches(&command().try_get_matches_from(args)?)
+}
+
+/// The command line's definition, with negative numbers as values (`--albedo -1`
+/// reaches the option's own check) and every range in its option's help.
+pub fn command() -> clap::Command {
+    use clap::CommandFactory;
+    Cli::command().mut_subcommands(|c| {
+        c.allow_negative_numbers(true)
+            .mut_args(ranges::annotate)
+            .mut_subcommands(|s| s.mut_args(ranges::annotate))
+    })
 }
 
 /// A clap error in one line: its first line, with the tip and the command's help.
@@ -210,10 +262,7 @@ pub fn main() -> Result<()> {
 
 /// Runs the parsed command line.
 pub fn run(cli: Cli) -> Result<()> {
-    let rep = Reporter {
-        quiet: cli.quiet,
-        json: cli.json,
-    };
+    let rep = Reporter::new(cli.quiet, cli.json);
     match cli.command {
         Command::Render(a) => render(&a, &rep),
         Command::Prepare(a) => prepare_cmd(&a, &rep),
@@ -225,33 +274,40 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Devices => devices(&rep),
         Command::Synth(a) => synth_cmd(&a, &rep),
         Command::ProbeHdf5 { kind, path } => isolate::probe_cmd(kind, &path),
-        Command::Bench(a) => match a.what.as_str() {
-            "render" => bench::render(
-                &a.sizes,
-                a.runs,
-                &a.backends,
-                a.device,
-                &a.illumination,
-                &rep,
-            ),
-            "illumination" => bench::illumination(&a.sizes, &a.backends, a.device, &rep),
-            "adjoint" => bench::adjoint(
-                &a.sizes,
-                a.runs,
-                &a.backends,
-                a.device,
-                &a.illumination,
-                &rep,
-            ),
-            "reconstruct" => bench::reconstruct(&a.sizes, &rep),
-            "depth" => bench::depth(&a.sizes, &a.kinds, &a.variants, &rep),
-            "presets" => bench::presets(&a.sizes, &rep),
-            other => {
-                bail!(
-                    "unknown benchmark '{other}'; available: render, illumination, adjoint, reconstruct, depth, presets"
-                )
-            }
-        },
+        Command::Bench(a) => {
+            bench_cmd(&a, &rep)?;
+            rep.json(serde_json::json!({"command": "bench", "what": a.what, "sizes": a.sizes}));
+            Ok(())
+        }
+    }
+}
+
+fn bench_cmd(a: &BenchArgs, rep: &Reporter) -> Result<()> {
+    let rep = &rep.step();
+    match a.what.as_str() {
+        "render" => bench::render(
+            &a.sizes,
+            a.runs,
+            &a.backends,
+            a.device,
+            &a.illumination,
+            rep,
+        ),
+        "illumination" => bench::illumination(&a.sizes, &a.backends, a.device, rep),
+        "adjoint" => bench::adjoint(
+            &a.sizes,
+            a.runs,
+            &a.backends,
+            a.device,
+            &a.illumination,
+            rep,
+        ),
+        "reconstruct" => bench::reconstruct(&a.sizes, rep),
+        "depth" => bench::depth(&a.sizes, &a.kinds, &a.variants, rep),
+        "presets" => bench::presets(&a.sizes, rep),
+        other => Err(invalid(anyhow!(
+            "unknown benchmark '{other}'; available: render, illumination, adjoint, reconstruct, depth, presets"
+        ))),
     }
 }
 

@@ -199,6 +199,7 @@ impl VolumeFile {
         write_f64(root, "final_error", p.final_error)?;
         self.write_provenance(root)?;
         self.write_physical(root)?;
+        write_str(root, CHECKSUM_ATTR, &self.checksum())?;
         if !self.bands.is_empty() {
             let group = file.create_group("bands")?;
             for band in &self.bands {
@@ -272,6 +273,16 @@ impl VolumeFile {
             .read_raw::<f32>()
             .map_err(|e| anyhow!("'/density' cannot be read as float32: {e}"))?;
         let volume = Volume::from_density(nx, ny, nz, voxel_size, density)?;
+        // Files of other tools may have no checksum; one that cannot even list its
+        // attributes is damaged, and must not pass for one without.
+        let names = root
+            .attr_names()
+            .map_err(|_| anyhow!("its attributes cannot be listed: the file is damaged"))?;
+        let stored = if names.iter().any(|n| n == CHECKSUM_ATTR) {
+            Some(read_str(root, CHECKSUM_ATTR)?)
+        } else {
+            None
+        };
         let provenance = Provenance {
             program_version: read_opt_str(root, "program_version"),
             input_file: read_opt_str(root, "input_file"),
@@ -289,7 +300,7 @@ impl VolumeFile {
                 bands.push(BandDust { name, dust });
             }
         }
-        Ok(Self {
+        let vf = Self {
             volume,
             length_unit,
             dust,
@@ -304,7 +315,11 @@ impl VolumeFile {
             calibration: Calibration::default(),
             frame_pixel: None,
         }
-        .with_physical(root))
+        .with_physical(root);
+        if let Some(stored) = stored {
+            vf.verify(&stored)?;
+        }
+        Ok(vf)
     }
 }
 
@@ -477,6 +492,70 @@ impl VolumeFile {
             luminosity_guess: read_f64(root, "luminosity_guess").is_ok_and(|v| v != 0.0),
         };
         self
+    }
+}
+
+/// Root attribute holding `VolumeFile::checksum` (files of other tools may lack it).
+pub const CHECKSUM_ATTR: &str = "checksum_sha256";
+
+/// "sha256:HEX" of the parts, each prefixed by its length so that no two different
+/// lists of parts hash alike.
+pub fn sha256_parts(parts: &[&[u8]]) -> String {
+    use sha2::{Digest, Sha256};
+    let mut h = Sha256::new();
+    for p in parts {
+        h.update((p.len() as u64).to_le_bytes());
+        h.update(p);
+    }
+    let hex: String = h.finalize().iter().map(|b| format!("{b:02x}")).collect();
+    format!("sha256:{hex}")
+}
+
+/// Densities as little-endian float32 bytes, in the file's (z, y, x) order.
+pub fn f32_bytes(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+impl VolumeFile {
+    /// SHA-256 over the densities, the shape and the physics a render uses (voxel
+    /// size, dust, star) and the settings the volume was made with: a flipped bit in
+    /// any of them is refused on read instead of rendering as zeros.
+    pub fn checksum(&self) -> String {
+        let v = &self.volume;
+        let mut nums: Vec<u8> = Vec::new();
+        for x in [v.nx, v.ny, v.nz] {
+            nums.extend((x as u64).to_le_bytes());
+        }
+        let s = self.star_position;
+        for x in [
+            v.voxel_size,
+            self.dust.kappa,
+            self.dust.albedo,
+            self.dust.g(),
+            self.star_luminosity,
+            s.x,
+            s.y,
+            s.z,
+        ] {
+            nums.extend(x.to_le_bytes());
+        }
+        sha256_parts(&[
+            &f32_bytes(&v.density),
+            &nums,
+            self.length_unit.as_bytes(),
+            self.provenance.optimizer_settings.as_bytes(),
+        ])
+    }
+
+    fn verify(&self, stored: &str) -> Result<()> {
+        if stored != self.checksum() {
+            bail!(
+                "checksum mismatch: the densities, the dust, the star or the settings are \
+                 not what nebula3d wrote (the file is damaged or was edited); \
+                 write it again from its run"
+            );
+        }
+        Ok(())
     }
 }
 
