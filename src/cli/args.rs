@@ -276,7 +276,7 @@ pub struct ReconstructArgs {
     pub uncertainty: Option<crate::fit::uncertainty::Mode>,
     /// Distance in pc (default the --target's): lengths in pc from the frame's WCS,
     /// and with a zero point the star in L_sun and the dust in g cm^-3 and M_sun.
-    #[arg(long, conflicts_with_all = ["cube_side", "length_unit"])]
+    #[arg(long, conflicts_with_all = ["cube_side", "length_unit"], value_parser = super::ranges::real_in("distance"), allow_hyphen_values = true)]
     pub distance: Option<f64>,
     /// The frame's photometric band, U B V R I J H K (default the header's FILTER):
     /// turns a zero point into L_sun.
@@ -635,6 +635,7 @@ impl ReconstructArgs {
             ("smooth", self.smooth),
             ("masked-weight", self.masked_weight),
             ("teff", self.teff),
+            ("distance", self.distance),
         ] {
             check_opt(k, v)?;
         }

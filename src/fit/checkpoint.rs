@@ -108,14 +108,19 @@ fn checksum(settings_json: &str, c: &Checkpoint, log_text: &str) -> String {
         }
         gradient.extend(g.memory.iterations.to_le_bytes());
     }
-    crate::io::volume::sha256_parts(&[
-        &crate::io::volume::f32_bytes(&c.density),
+    let density = crate::io::volume::f32_bytes(&c.density);
+    let mut parts: Vec<&[u8]> = vec![
+        &density,
         settings_json.as_bytes(),
         &nums,
         c.input_checksum.as_bytes(),
         log_text.as_bytes(),
-        &gradient,
-    ])
+    ];
+    // Only where there is one, so Powell checkpoints keep their checksums.
+    if c.gradient.is_some() {
+        parts.push(&gradient);
+    }
+    crate::io::volume::sha256_parts(&parts)
 }
 
 fn log_text(log: &[LogLine]) -> String {
