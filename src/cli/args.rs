@@ -481,6 +481,11 @@ pub struct PrepareArgs {
     /// Sky model: auto (default: a mesh where the frame has a gradient, else constant), constant, plane, mesh or none.
     #[arg(long, value_parser = clap::value_parser!(crate::prepare::Background))]
     pub background: Option<crate::prepare::Background>,
+    /// The central star's light: subtract (default: its model subtracted, masked where
+    /// the model's error exceeds the noise), mask (left in, masked out to where it falls
+    /// below the noise) or keep (left in the target for a fit that models it).
+    #[arg(long, value_parser = clap::value_parser!(crate::prepare::CentralMode))]
+    pub central_star: Option<crate::prepare::CentralMode>,
 }
 
 impl PrepareArgs {
@@ -507,6 +512,7 @@ impl PrepareArgs {
             psf_fwhm: self.psf_fwhm.or(base.psf_fwhm),
             detect_sigma: self.detect_sigma.or(base.detect_sigma),
             background: self.background.or(base.background),
+            central_star: self.central_star.or(base.central_star),
         }
     }
 }
@@ -568,6 +574,9 @@ impl PrepareArgs {
             psf_fwhm: self.psf_fwhm,
             detect_sigma,
             background: self.background.unwrap_or(crate::prepare::Background::Auto),
+            central_star: self
+                .central_star
+                .unwrap_or(PrepareOptions::default().central_star),
         })
     }
 }

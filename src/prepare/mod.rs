@@ -11,13 +11,16 @@
 //! gradient, a mesh.
 
 mod locate;
+mod masks;
 mod outputs;
 pub mod psf;
 mod sky;
 mod stars;
 pub mod stats;
+mod subtract;
 
 pub use outputs::{checksum, provenance_cards, write_mask_png, write_outputs};
+use psf::moffat_fwhm;
 pub use psf::{Psf, moffat_alpha, moffat_radius};
 pub use sky::Background;
 pub use stats::{box_mean, clipped_stats, gaussian};
@@ -25,7 +28,6 @@ pub use stats::{box_mean, clipped_stats, gaussian};
 use crate::ingest::wcs::Wcs;
 use crate::ingest::{Frame, ReadOptions, read_frame};
 use anyhow::{Result, anyhow, bail};
-use stars::{FitKind, StarModel};
 use std::path::{Path, PathBuf};
 
 /// Mask bits (the MASK extension of target.fits).
@@ -62,6 +64,45 @@ pub struct PrepareOptions {
     /// Detection threshold of foreground stars, in sigma of the matched filter.
     pub detect_sigma: f64,
     pub background: Background,
+    /// What becomes of the central star's light.
+    pub central_star: CentralMode,
+}
+
+/// What prepare does with the central star's light.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CentralMode {
+    /// Its model is subtracted; masked where the model's error exceeds the noise.
+    Subtract,
+    /// Left in the frame and masked out to where its light falls below the noise.
+    Mask,
+    /// Left in the target for the fit to model (`Prepared::central`); only blank and
+    /// saturated pixels are masked.
+    Keep,
+}
+
+crate::keywords!(CentralMode {
+    Subtract => "subtract",
+    Mask => "mask",
+    Keep => "keep",
+});
+
+/// The central star as prepare modelled it, for a fit that models its light.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CentralStar {
+    /// Centre relative to the centre of the crop, fine (frame) pixels, as
+    /// `Prepared::star_offset_fine`.
+    pub x: f64,
+    pub y: f64,
+    /// PSF FWHM (fine pixels) and Moffat beta of its model.
+    pub fwhm: f64,
+    pub beta: f64,
+    /// Total counts (frame units summed over its PSF).
+    pub flux: f64,
+    /// Whether its core was clipped (the flux then comes from its wings).
+    pub saturated: bool,
+    /// Whether its light was left in the target (`--central-star keep` or `mask`).
+    pub left_in_target: bool,
 }
 
 impl Default for PrepareOptions {
@@ -77,6 +118,7 @@ impl Default for PrepareOptions {
             psf_fwhm: None,
             detect_sigma: 5.0,
             background: Background::Auto,
+            central_star: CentralMode::Mask,
         }
     }
 }
@@ -223,6 +265,8 @@ pub struct Prepared {
     /// whether it was saturated (then the flux comes from its wings).
     pub star_flux: Option<f64>,
     pub star_saturated: bool,
+    /// The central star's model (None where none was fitted).
+    pub central: Option<CentralStar>,
     /// Star in the frame, FITS 1-based.
     pub star_frame: (f64, f64),
     /// How the star was located, for the user.
@@ -272,6 +316,36 @@ impl Prepared {
         self.sources.iter().filter(|s| s.kind == kind).count()
     }
 
+    /// The central star's image for unit total counts on the `n × n` level, resampled
+    /// from the fine crop exactly as `at_resolution(n)` resamples the target (surface
+    /// brightness per fine pixel, row 0 at the bottom); the Moffat is sampled at pixel
+    /// centres, as its fit and subtraction were. None without a model.
+    pub fn central_psf_at(&self, n: usize) -> Result<Option<Vec<f64>>> {
+        let Some(c) = self.central else {
+            return Ok(None);
+        };
+        let s = self.fine.side;
+        let alpha = moffat_alpha(c.fwhm, c.beta);
+        let amp = (c.beta - 1.0) / (std::f64::consts::PI * alpha * alpha);
+        // Fine pixel (i, j) has its centre at offset (i + 0.5 - s/2, j + 0.5 - s/2).
+        let value: Vec<f32> = (0..s * s)
+            .map(|k| {
+                let dx = (k % s) as f64 + 0.5 - s as f64 / 2.0 - c.x;
+                let dy = (k / s) as f64 + 0.5 - s as f64 / 2.0 - c.y;
+                (amp * (1.0 + (dx * dx + dy * dy) / (alpha * alpha)).powf(-c.beta)) as f32
+            })
+            .collect();
+        let img = WeightedImage {
+            side: s,
+            value,
+            variance: vec![1.0; s * s],
+            mask: vec![0; s * s],
+        };
+        Ok(Some(
+            img.resample(n)?.value.iter().map(|&v| v as f64).collect(),
+        ))
+    }
+
     /// The target at another resolution, with its WCS.
     pub fn at_resolution(&self, n: usize) -> Result<(WeightedImage, Option<Wcs>)> {
         let img = self.fine.resample(n)?;
@@ -281,31 +355,270 @@ impl Prepared {
     }
 }
 
-/// A modelled star on its way to the mask.
-struct Entry {
-    model: Option<StarModel>,
-    kind: u8,
-    /// Saturated part it came from (index into the saturation's parts).
-    part: Option<usize>,
-    r_core: f64,
-    fit: FitKind,
-    /// Relative uncertainty of the model (the PSF's, more for blends).
-    eps: f64,
+/// Measurements of a fallback PSF on the modelled stars (each with a provisional
+/// profile from the one before).
+const REMEASURE_TRIES: usize = 3;
+
+/// The whole preparation, a chain of stages that each do one thing (the functions
+/// below and the stage modules): read, saturation, sky, PSF, detection, the central
+/// star and crop, star models, the glare policy, masks, the target. Nothing is
+/// written here; see `write_outputs`.
+pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
+    check_options(opts)?;
+    let frame = read_frame(input, &opts.read)?;
+    let ctx = |msg: String| anyhow!("{}: {msg}", input.display());
+    require_signal(&frame).map_err(ctx)?;
+    let (wcs, wcs_note) = frame_wcs(&frame, opts.star).map_err(ctx)?;
+    let (w, h) = (frame.width, frame.height);
+    let gain = frame.key_f64("GAIN").filter(|g| g.is_finite() && *g > 0.0);
+    let unit = frame.key("BUNIT").unwrap_or_else(|| "adu".into());
+
+    let sat = saturation(&frame);
+    let (sky, data, sky_sigma) = background(&frame, &sat, opts.background).map_err(ctx)?;
+    // Detection and star fits see blank pixels filled from their neighbours (a blank
+    // on a star's peak would hide the star); fits leave them out, the target masks them.
+    let blank: Vec<bool> = data.iter().map(|v| !v.is_finite()).collect();
+    let filled = stats::fill_blanks(&data, w, h);
+    let (psf, psf_note) = measure_psf(&data, &filled, w, h, &sat, sky_sigma, opts.psf_fwhm);
+    let detect = |psf: &Psf, img: &[f32]| {
+        let r_hp = ((3.0 * psf.fwhm).ceil() as usize).max(8);
+        let hp = stars::high_pass(img, w, h, r_hp, sky_sigma);
+        stars::candidates(
+            &hp,
+            w,
+            h,
+            sky_sigma,
+            psf.fwhm,
+            opts.detect_sigma,
+            &sky.free,
+            psf.stars == 0,
+        )
+    };
+    let cands = detect(&psf, &filled);
+
+    let (star_frame, star_note) = locate::locate(
+        opts.star,
+        &frame,
+        wcs.as_ref(),
+        &sat,
+        &cands,
+        psf.fwhm,
+        input,
+    )?;
+    let (sx, sy) = star_frame;
+    if !(sx >= 0.5 && sx <= w as f64 + 0.5 && sy >= 0.5 && sy <= h as f64 + 0.5) {
+        bail!(
+            "{}: the star at pixel ({sx:.1}, {sy:.1}) is outside the {w}x{h} frame",
+            input.display()
+        );
+    }
+    let (x0, y0, side, resolution) = locate::crop(opts, star_frame, w, h, input)?;
+    let star0 = (sx - 1.0, sy - 1.0);
+
+    let sat_skip = stats::dilate(&sat.pixels, w, h, 1.5);
+    let skip: Vec<bool> = sat_skip.iter().zip(&blank).map(|(a, b)| *a || *b).collect();
+    let scene = subtract::Scene {
+        w,
+        h,
+        psf: &psf,
+        sigma: sky_sigma,
+        skip: &skip,
+        sat_skip: &sat_skip,
+        star: star0,
+        sky_level: sky.level,
+    };
+    let mut modelled = if opts.mask_stars {
+        subtract::model_stars(&scene, &filled, &sat, cands.clone(), |i| detect(&psf, i))
+    } else {
+        subtract::Modelled {
+            entries: vec![],
+            work: filled.clone(),
+            subtracted: vec![0f32; w * h],
+        }
+    };
+    // A fallback PSF is measured again on the stars just modelled, each with its
+    // neighbours subtracted, and the stars are modelled again with the measurement.
+    // Where too few stars fit well, their median profile (not a measurement) models
+    // the neighbours for one more try.
+    let mut psf = psf;
+    let mut psf_note = psf_note;
+    if opts.mask_stars && psf.stars == 0 {
+        let bad = stats::dilate(&sat.pixels, w, h, 3.0);
+        let mut trial = psf;
+        for _ in 0..REMEASURE_TRIES {
+            let sc = subtract::Scene {
+                psf: &trial,
+                ..scene
+            };
+            match subtract::remeasure_psf(&sc, &modelled, &bad, opts.psf_fwhm) {
+                Ok(p2) => {
+                    psf_note = format!(
+                        "PSF FWHM {:.2} px, Moffat beta {:.2}, measured on {} stars with their neighbours' models subtracted (too few isolated stars on the frame as read)",
+                        p2.fwhm, p2.beta, p2.stars
+                    );
+                    psf = p2;
+                    let sc = subtract::Scene { psf: &psf, ..scene };
+                    let cands = detect(&psf, &filled);
+                    modelled =
+                        subtract::model_stars(&sc, &filled, &sat, cands, |i| detect(&psf, i));
+                    break;
+                }
+                Err(Some((fwhm, beta))) => {
+                    trial = Psf {
+                        fwhm: opts.psf_fwhm.unwrap_or(fwhm),
+                        beta,
+                        ..psf
+                    };
+                    let sc = subtract::Scene {
+                        psf: &trial,
+                        ..scene
+                    };
+                    let cands = detect(&trial, &filled);
+                    modelled =
+                        subtract::model_stars(&sc, &filled, &sat, cands, |i| detect(&trial, i));
+                }
+                Err(None) => break,
+            }
+        }
+        if psf.stars == 0 && trial != psf {
+            // Not a measurement: the first models with the stated fallback stand.
+            let cands = detect(&psf, &filled);
+            modelled = subtract::model_stars(&scene, &filled, &sat, cands, |i| detect(&psf, i));
+        }
+    }
+    // The sky again, on the frame without the star models: faint stars' wings and
+    // blends no longer raise its boxes (nor its noise).
+    let (sky, data, sky_sigma) = if opts.mask_stars {
+        let clean: Vec<f32> = frame
+            .data
+            .iter()
+            .zip(&modelled.subtracted)
+            .map(|(v, m)| v - m)
+            .collect();
+        let mut f2 = frame.clone();
+        f2.data = clean;
+        let (sky2, _, sigma2) = background(&f2, &sat, opts.background).map_err(ctx)?;
+        for ((wk, old), new) in modelled.work.iter_mut().zip(&sky.model).zip(&sky2.model) {
+            *wk += old - new;
+        }
+        let data: Vec<f32> = frame
+            .data
+            .iter()
+            .zip(&sky2.model)
+            .map(|(v, b)| v - b)
+            .collect();
+        (sky2, data, sigma2)
+    } else {
+        (sky, data, sky_sigma)
+    };
+    let glare = masks::central_policy(opts.central_star, &mut modelled, w, h, 0.01 * sky_sigma);
+
+    // Masks cover only where a star's model is uncertain by more than the noise of a
+    // target pixel, which averages (crop / resolution)² frame pixels.
+    let binning = (side as f64 / resolution as f64).max(1.0);
+    let msc = masks::MaskScene {
+        w,
+        h,
+        psf: &psf,
+        sat: &sat,
+        floor: sky_sigma / binning,
+        scale: opts.mask_radius_scale,
+        central: opts.central_star,
+        star: star0,
+    };
+    let mut mask = vec![0u8; w * h];
+    masks::blank_mask(&frame.data, &mut mask);
+    let sources = masks::star_masks(&msc, &modelled.entries, &mut mask);
+    if opts.mask_stars {
+        masks::grow_masks(&msc, &modelled.work, sky_sigma, &sources, &mut mask);
+    }
+    if let Some(mpath) = &opts.user_mask {
+        user_mask(mpath, w, h, &mut mask)?;
+    }
+
+    let fine = crop_target(
+        &modelled.work,
+        &data,
+        &mask,
+        (x0, y0, side),
+        w,
+        sky_sigma,
+        gain,
+    );
+    if fine.variance.iter().all(|v| !v.is_finite()) {
+        bail!(
+            "{}: every pixel of the crop is masked; loosen the masks (--mask-radius-scale, --mask-stars off)",
+            input.display()
+        );
+    }
+    let target = fine.resample(resolution)?;
+    let glare_entry = glare.map(|k| modelled.entries[k]);
+    let star_flux = glare_entry.and_then(|e| e.model.map(|m| m.flux));
+    let star_saturated = glare_entry.is_some_and(|e| e.part.is_some());
+    let central = glare_entry.and_then(|e| e.model).map(|m| CentralStar {
+        x: m.x + 0.5 - x0 as f64 - side as f64 / 2.0,
+        y: m.y + 0.5 - y0 as f64 - side as f64 / 2.0,
+        fwhm: moffat_fwhm(m.alpha, m.beta),
+        beta: m.beta,
+        flux: m.flux,
+        saturated: star_saturated,
+        left_in_target: opts.central_star != CentralMode::Subtract,
+    });
+    let f = side as f64 / resolution as f64;
+    let wcs_fine = wcs
+        .as_ref()
+        .map(|w| w.crop_resample(x0 as f64, y0 as f64, 1.0));
+    let wcs_target = wcs
+        .as_ref()
+        .map(|w| w.crop_resample(x0 as f64, y0 as f64, f));
+    Ok(Prepared {
+        frame_path: input.to_path_buf(),
+        frame_origin: frame.origin.clone(),
+        frame_size: (w, h),
+        checksum: checksum(input)?,
+        unit,
+        sky: sky.level,
+        sky_sigma,
+        gain,
+        psf_fwhm: psf.fwhm,
+        psf_beta: psf.beta,
+        psf_stars: psf.stars,
+        psf_note,
+        background: sky.kind,
+        sky_model: sky.model,
+        subtracted: modelled.subtracted,
+        star_flux,
+        star_saturated,
+        central,
+        star_frame,
+        star_note: match wcs_note {
+            Some(n) => format!("{star_note}; {n}"),
+            None => star_note,
+        },
+        crop_origin: (x0, y0),
+        fine,
+        target,
+        wcs: wcs_target,
+        wcs_fine,
+        sources,
+        frame,
+        frame_mask: mask,
+    })
 }
 
-/// The whole preparation. Nothing is written here; see `write_outputs`.
-pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
+fn check_options(opts: &PrepareOptions) -> Result<()> {
     if let Some(0) = opts.resolution {
         bail!("resolution must be at least 1 pixel");
     }
     if !(opts.mask_radius_scale.is_finite() && opts.mask_radius_scale > 0.0) {
         bail!("--mask-radius-scale must be a positive number");
     }
-    let frame = read_frame(input, &opts.read)?;
-    let ctx = |msg: String| anyhow!("{}: {msg}", input.display());
-    let (w, h) = (frame.width, frame.height);
-    // A constant, zero or negative frame has nothing a nebula could explain; say so
-    // before any sky or mask is fitted to it.
+    Ok(())
+}
+
+/// A constant, zero or negative frame has nothing a nebula could explain; said before
+/// any sky or mask is fitted to it.
+fn require_signal(frame: &Frame) -> std::result::Result<(), String> {
     let (lo, hi) = frame
         .data
         .iter()
@@ -314,51 +627,79 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
             (a.min(v), b.max(v))
         });
     if lo == hi || hi <= 0.0 {
-        return Err(ctx(format!(
+        return Err(format!(
             "the image holds no signal: its pixels range over [{lo}, {hi}] (a constant, zero or negative frame)"
-        )));
+        ));
     }
-    // A WCS we cannot use only matters when the star is given by sky position: with
-    // --star-pixel (or found automatically) the run goes on without it and says so.
-    let (wcs, wcs_note) = match Wcs::from_cards(&frame.cards) {
-        Ok(w) => (w, None),
-        Err(e) if !matches!(opts.star, StarLocator::RaDec(..)) => {
-            (None, Some(format!("WCS not used: {e}")))
-        }
-        Err(e) => return Err(ctx(format!("{e}"))),
-    };
-    let gain = frame.key_f64("GAIN").filter(|g| g.is_finite() && *g > 0.0);
-    let unit = frame.key("BUNIT").unwrap_or_else(|| "adu".into());
+    Ok(())
+}
 
-    // Saturation candidates, the sky without them, then the candidates' shape test.
+/// The frame's WCS. One we cannot use only matters when the star is given by sky
+/// position: with --star-pixel (or found automatically) the run goes on without it
+/// and says so.
+fn frame_wcs(
+    frame: &Frame,
+    star: StarLocator,
+) -> std::result::Result<(Option<Wcs>, Option<String>), String> {
+    match Wcs::from_cards(&frame.cards) {
+        Ok(w) => Ok((w, None)),
+        Err(e) if !matches!(star, StarLocator::RaDec(..)) => {
+            Ok((None, Some(format!("WCS not used: {e}"))))
+        }
+        Err(e) => Err(format!("{e}")),
+    }
+}
+
+/// Saturated pixels: candidates, then the shape test against a rough sky.
+fn saturation(frame: &Frame) -> stars::Saturation {
+    let (w, h) = (frame.width, frame.height);
     let header_sat = frame.key_f64("SATURATE").filter(|s| s.is_finite());
     let mut sat = stars::saturation_candidates(&frame.data, w, h, header_sat);
     let rough_sky = stats::median(&frame.data).unwrap_or(0.0);
     stars::saturation_confirm(&mut sat, &frame.data, w, h, rough_sky);
+    sat
+}
+
+/// The sky model (saturation left out), the frame without it, and the sky's noise.
+fn background(
+    frame: &Frame,
+    sat: &stars::Saturation,
+    choice: Background,
+) -> std::result::Result<(sky::Sky, Vec<f32>, f64), String> {
+    let (w, h) = (frame.width, frame.height);
     let near_sat = stats::dilate(&sat.pixels, w, h, 2.0);
-    let sky = sky::estimate(&frame.data, &near_sat, w, h, opts.background)
-        .map_err(|e| ctx(format!("{e}")))?;
+    let sky = sky::estimate(&frame.data, &near_sat, w, h, choice).map_err(|e| format!("{e}"))?;
     let data: Vec<f32> = frame
         .data
         .iter()
         .zip(&sky.model)
         .map(|(v, b)| v - b)
         .collect();
-    let sky_sigma = if sky.sigma > 0.0 {
+    let sigma = if sky.sigma > 0.0 {
         sky.sigma
     } else {
         1e-12_f64.max(stats::mad_sigma(&data))
     };
+    Ok((sky, data, sigma))
+}
 
-    // The PSF, measured on isolated unsaturated stars.
-    let hp0 = stars::high_pass(&data, w, h, 8, sky_sigma);
+/// The PSF measured on isolated, unsaturated stars, and what it rests on for the user.
+fn measure_psf(
+    data: &[f32],
+    filled: &[f32],
+    w: usize,
+    h: usize,
+    sat: &stars::Saturation,
+    sky_sigma: f64,
+    given: Option<f64>,
+) -> (Psf, String) {
+    let hp0 = stars::high_pass(filled, w, h, 8, sky_sigma);
     let pre = gaussian(&hp0, w, h, 1.0);
     let prelim = stars::find_peaks(&hp0, &pre, w, h, 10.0 * stats::mad_sigma(&pre).max(1e-30));
     let bad = stats::dilate(&sat.pixels, w, h, 3.0);
     let start = psf::half_max_fwhm(&hp0, w, h, &prelim, &bad);
-    let psf = psf::measure(&data, w, h, &prelim, &bad, sky_sigma, start, opts.psf_fwhm);
-    let fwhm = psf.fwhm;
-    let psf_note = match (psf.stars, opts.psf_fwhm) {
+    let psf = psf::measure(data, w, h, &prelim, &bad, sky_sigma, start, given);
+    let note = match (psf.stars, given) {
         (0, Some(f)) => format!(
             "PSF FWHM {f:.2} px as given, beta {:.2} (default: fewer than {} isolated, unsaturated, well-fitted stars for a measurement)",
             psf.beta,
@@ -386,297 +727,40 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
             psf.fwhm, psf.beta
         ),
     };
-    let r_hp = ((3.0 * fwhm).ceil() as usize).max(8);
-    let hp = if r_hp > 8 {
-        stars::high_pass(&data, w, h, r_hp, sky_sigma)
-    } else {
-        hp0
-    };
-    let cands = stars::candidates(
-        &hp,
-        w,
-        h,
-        sky_sigma,
-        fwhm,
-        opts.detect_sigma,
-        &sky.free,
-        psf.stars == 0,
-    );
+    (psf, note)
+}
 
-    // The illuminating star.
-    let (star_frame, star_note) =
-        locate::locate(opts.star, &frame, wcs.as_ref(), &sat, &cands, fwhm, input)?;
-    let (sx, sy) = star_frame;
-    if !(sx >= 0.5 && sx <= w as f64 + 0.5 && sy >= 0.5 && sy <= h as f64 + 0.5) {
+/// The user's mask file: every non-zero or blank pixel is masked.
+fn user_mask(path: &Path, w: usize, h: usize, mask: &mut [u8]) -> Result<()> {
+    let m = read_frame(path, &ReadOptions::default())?;
+    if (m.width, m.height) != (w, h) {
         bail!(
-            "{}: the star at pixel ({sx:.1}, {sy:.1}) is outside the {w}x{h} frame",
-            input.display()
+            "{}: the mask is {}x{} but the frame is {w}x{h}",
+            path.display(),
+            m.width,
+            m.height
         );
     }
-    let (x0, y0, side, resolution) = locate::crop(opts, star_frame, w, h, input)?;
-    // Masks cover only where a star's model is uncertain by more than the noise of a
-    // target pixel, which averages (crop / resolution)² frame pixels.
-    let binning = (side as f64 / resolution as f64).max(1.0);
-    let floor = sky_sigma / binning;
-    let (s0x, s0y) = (sx - 1.0, sy - 1.0);
+    for (o, v) in mask.iter_mut().zip(&m.data) {
+        if !v.is_finite() || *v != 0.0 {
+            *o |= MASK_USER;
+        }
+    }
+    Ok(())
+}
 
-    // Star models, subtracted one after another (brightest first), then refitted
-    // once each on the frame without its neighbours.
-    let mut work = data.clone();
-    let mut subtracted = vec![0f32; w * h];
-    let sub_floor = 0.01 * sky_sigma;
-    let skip = stats::dilate(&sat.pixels, w, h, 1.5);
-    let mut entries: Vec<Entry> = vec![];
-    let central_tol = (0.5 * fwhm).max(1.5);
-    if opts.mask_stars {
-        let sat_level = sat.level.unwrap_or(0.0);
-        let mut parts: Vec<(usize, f64, f64, f64)> = sat
-            .parts
-            .iter()
-            .enumerate()
-            .map(|(k, c)| {
-                let (x, y, r) = stars::part_centre(c, w);
-                (k, x, y, r)
-            })
-            .collect();
-        parts.sort_by(|a, b| b.3.total_cmp(&a.3));
-        for (k, cx, cy, r_eq) in parts {
-            let contains = sat.parts[k].iter().any(|&i| {
-                ((i % w) as f64 - s0x).abs() <= 1.5 && ((i / w) as f64 - s0y).abs() <= 1.5
-            }) || (cx - s0x).hypot(cy - s0y) <= r_eq + 1.5;
-            let amp0 = (sat_level - sky.level).max(sky_sigma)
-                * (1.0 + (r_eq / psf.alpha()).powi(2)).powf(psf.beta);
-            let fit = FitKind::Wings { r_core: r_eq };
-            let model = stars::fit_star(&work, w, h, &skip, cx, cy, amp0, &psf, sky_sigma, fit)
-                .map(|(m, _)| m)
-                .filter(|m| m.amp > 0.0);
-            if let Some(m) = &model {
-                m.add_to(&mut work, w, h, -1.0, sub_floor);
-                m.add_to(&mut subtracted, w, h, 1.0, sub_floor);
-            }
-            entries.push(Entry {
-                model,
-                kind: if contains { MASK_GLARE } else { MASK_SATURATED },
-                part: Some(k),
-                r_core: r_eq,
-                fit,
-                eps: psf.epsilon,
-            });
-        }
-        let glare_done = entries.iter().any(|e| e.kind == MASK_GLARE);
-        for &(x, y, _, _) in &cands {
-            // On a saturated star (or within its core), or a second peak of a star
-            // already modelled.
-            if skip[y * w + x] {
-                continue;
-            }
-            let taken = entries.iter().any(|e| {
-                e.model.is_some_and(|m| {
-                    (m.x - x as f64).hypot(m.y - y as f64) < (0.6 * fwhm).max(e.r_core + 0.5 * fwhm)
-                })
-            });
-            if taken {
-                continue;
-            }
-            let amp0 = stars::start_amp(&work, w, h, x, y, fwhm);
-            if amp0 <= 0.0 {
-                continue;
-            }
-            let (xf, yf) = (x as f64, y as f64);
-            let Some((shape, sf)) = stars::fit_star(
-                &work,
-                w,
-                h,
-                &skip,
-                xf,
-                yf,
-                amp0,
-                &psf,
-                sky_sigma,
-                FitKind::Shape,
-            ) else {
-                continue;
-            };
-            if !stars::is_point_source(&sf, &psf) {
-                continue;
-            }
-            let Some((m, _)) = stars::fit_star(
-                &work,
-                w,
-                h,
-                &skip,
-                shape.x,
-                shape.y,
-                shape.amp,
-                &psf,
-                sky_sigma,
-                FitKind::Fixed,
-            ) else {
-                continue;
-            };
-            if m.amp <= 0.0 {
-                continue;
-            }
-            let central = !glare_done && (m.x - s0x).hypot(m.y - s0y) <= central_tol;
-            m.add_to(&mut work, w, h, -1.0, sub_floor);
-            m.add_to(&mut subtracted, w, h, 1.0, sub_floor);
-            entries.push(Entry {
-                model: Some(m),
-                kind: if central { MASK_GLARE } else { MASK_STAR },
-                part: None,
-                r_core: 0.0,
-                fit: FitKind::Fixed,
-                eps: if stars::fits_psf(&sf, &psf) {
-                    psf.epsilon
-                } else {
-                    psf.epsilon.max(0.5)
-                },
-            });
-        }
-        // Refit each star with its neighbours subtracted.
-        for e in entries.iter_mut() {
-            let Some(old) = e.model else { continue };
-            old.add_to(&mut work, w, h, 1.0, sub_floor);
-            old.add_to(&mut subtracted, w, h, -1.0, sub_floor);
-            let new = stars::fit_star(
-                &work, w, h, &skip, old.x, old.y, old.amp, &psf, sky_sigma, e.fit,
-            )
-            .map(|(m, _)| m)
-            .filter(|m| m.amp > 0.0 && (m.x - old.x).hypot(m.y - old.y) < fwhm.max(e.r_core))
-            .unwrap_or(old);
-            new.add_to(&mut work, w, h, -1.0, sub_floor);
-            new.add_to(&mut subtracted, w, h, 1.0, sub_floor);
-            e.model = Some(new);
-        }
-        // The central star found neither saturated nor among the point sources: a
-        // fit at its place, kept only when it is a point source.
-        if !entries.iter().any(|e| e.kind == MASK_GLARE) {
-            let (ix, iy) = (
-                s0x.round().clamp(0.0, (w - 1) as f64) as usize,
-                s0y.round().clamp(0.0, (h - 1) as f64) as usize,
-            );
-            let amp0 = stars::start_amp(&work, w, h, ix, iy, fwhm);
-            let model = (amp0 > 0.0)
-                .then(|| {
-                    stars::fit_star(
-                        &work,
-                        w,
-                        h,
-                        &skip,
-                        s0x,
-                        s0y,
-                        amp0,
-                        &psf,
-                        sky_sigma,
-                        FitKind::Shape,
-                    )
-                })
-                .flatten()
-                .filter(|(_, f)| stars::is_point_source(f, &psf))
-                .and_then(|(m, _)| {
-                    stars::fit_star(
-                        &work,
-                        w,
-                        h,
-                        &skip,
-                        m.x,
-                        m.y,
-                        m.amp,
-                        &psf,
-                        sky_sigma,
-                        FitKind::Fixed,
-                    )
-                })
-                .map(|(m, _)| m)
-                .filter(|m| m.amp > 0.0);
-            if let Some(m) = &model {
-                m.add_to(&mut work, w, h, -1.0, sub_floor);
-                m.add_to(&mut subtracted, w, h, 1.0, sub_floor);
-            }
-            entries.push(Entry {
-                model,
-                kind: MASK_GLARE,
-                part: None,
-                r_core: 0.0,
-                fit: FitKind::Fixed,
-                eps: psf.epsilon,
-            });
-        }
-    }
-
-    // Masks: blanks, each star's uncertain core, saturated parts and their trails,
-    // the user's mask.
-    let mut mask = vec![0u8; w * h];
-    for (m, v) in mask.iter_mut().zip(&frame.data) {
-        if !v.is_finite() {
-            *m |= MASK_BLANK;
-        }
-    }
-    let mut sources = vec![];
-    let scale = opts.mask_radius_scale;
-    let (mut star_flux, mut star_saturated) = (None, false);
-    for e in &entries {
-        let mut r = e
-            .model
-            .map(|m| m.uncertain_radius(e.eps, floor))
-            .unwrap_or(0.0);
-        if let Some(k) = e.part {
-            let mut on = vec![false; w * h];
-            for &i in &sat.parts[k] {
-                on[i] = true;
-            }
-            let grown = stats::dilate(&on, w, h, (1.0 + 0.5 * fwhm) * scale);
-            for (m, g) in mask.iter_mut().zip(&grown) {
-                if *g {
-                    *m |= e.kind;
-                }
-            }
-            r = r.max(e.r_core + fwhm);
-        }
-        if e.kind == MASK_GLARE {
-            r = r.max(fwhm);
-            star_flux = e.model.map(|m| m.flux);
-            star_saturated = e.part.is_some();
-        }
-        r *= scale;
-        let (cx, cy) = match (e.model, e.part) {
-            (Some(m), _) => (m.x, m.y),
-            (None, Some(k)) => {
-                let (x, y, _) = stars::part_centre(&sat.parts[k], w);
-                (x, y)
-            }
-            (None, None) => (s0x, s0y),
-        };
-        if r > 0.0 {
-            stats::paint_disc(&mut mask, w, h, cx, cy, r, e.kind);
-        }
-        sources.push(Source {
-            x: cx + 1.0,
-            y: cy + 1.0,
-            peak: e.model.map(|m| m.amp).unwrap_or(0.0),
-            radius: r,
-            kind: e.kind,
-            flux: e.model.map(|m| m.flux).unwrap_or(0.0),
-            subtracted: e.model.is_some(),
-        });
-    }
-    if let Some(mpath) = &opts.user_mask {
-        let m = read_frame(mpath, &ReadOptions::default())?;
-        if (m.width, m.height) != (w, h) {
-            bail!(
-                "{}: the mask is {}x{} but the frame is {w}x{h}",
-                mpath.display(),
-                m.width,
-                m.height
-            );
-        }
-        for (o, v) in mask.iter_mut().zip(&m.data) {
-            if !v.is_finite() || *v != 0.0 {
-                *o |= MASK_USER;
-            }
-        }
-    }
-
+/// The crop at full resolution: the frame without its sky and star models, with the
+/// noise of every unmasked pixel (the sky's, plus the photon noise of everything that
+/// fell on it, stars included, where the gain is known).
+fn crop_target(
+    work: &[f32],
+    data: &[f32],
+    mask: &[u8],
+    (x0, y0, side): (usize, usize, usize),
+    w: usize,
+    sky_sigma: f64,
+    gain: Option<f64>,
+) -> WeightedImage {
     let mut fine = WeightedImage {
         side,
         value: vec![0.0; side * side],
@@ -688,61 +772,14 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
             let i = (y + y0) * w + x + x0;
             let o = y * side + x;
             fine.mask[o] = mask[i];
-            let v = work[i];
-            if v.is_finite() {
-                fine.value[o] = v;
+            if data[i].is_finite() {
+                fine.value[o] = work[i];
                 if mask[i] == 0 {
-                    // Photon noise of everything that fell on the pixel, stars included.
                     let poisson = gain.map(|g| (data[i] as f64).max(0.0) / g).unwrap_or(0.0);
                     fine.variance[o] = (sky_sigma * sky_sigma + poisson) as f32;
                 }
             }
         }
     }
-    if fine.variance.iter().all(|v| !v.is_finite()) {
-        bail!(
-            "{}: every pixel of the crop is masked; loosen the masks (--mask-radius-scale, --mask-stars off)",
-            input.display()
-        );
-    }
-    let target = fine.resample(resolution)?;
-    let f = side as f64 / resolution as f64;
-    let wcs_fine = wcs
-        .as_ref()
-        .map(|w| w.crop_resample(x0 as f64, y0 as f64, 1.0));
-    let wcs_target = wcs
-        .as_ref()
-        .map(|w| w.crop_resample(x0 as f64, y0 as f64, f));
-    Ok(Prepared {
-        frame_path: input.to_path_buf(),
-        frame_origin: frame.origin.clone(),
-        frame_size: (w, h),
-        checksum: checksum(input)?,
-        unit,
-        sky: sky.level,
-        sky_sigma,
-        gain,
-        psf_fwhm: fwhm,
-        psf_beta: psf.beta,
-        psf_stars: psf.stars,
-        psf_note,
-        background: sky.kind,
-        sky_model: sky.model,
-        subtracted,
-        star_flux,
-        star_saturated,
-        star_frame,
-        star_note: match wcs_note {
-            Some(n) => format!("{star_note}; {n}"),
-            None => star_note,
-        },
-        crop_origin: (x0, y0),
-        fine,
-        target,
-        wcs: wcs_target,
-        wcs_fine,
-        sources,
-        frame,
-        frame_mask: mask,
-    })
+    fine
 }

@@ -93,7 +93,9 @@ pub fn stamp(
     Stamp { px, cx, cy }
 }
 
-/// Parameters: amplitude, x0, y0, alpha, beta, background, its x and y slopes.
+/// Parameters: amplitude, x0, y0, alpha, beta, background, its x and y slopes, and
+/// its curvature (x², xy, y²: nebulosity under a star is rarely a plane).
+pub const NP: usize = 11;
 pub const A: usize = 0;
 pub const X: usize = 1;
 pub const Y: usize = 2;
@@ -102,14 +104,14 @@ pub const BETA: usize = 4;
 
 #[derive(Debug, Clone, Copy)]
 pub struct Fit {
-    pub p: [f64; 8],
-    pub err: [f64; 8],
+    pub p: [f64; NP],
+    pub err: [f64; NP],
     /// Reduced chi² with the stamp's noise sigma.
     pub chi2: f64,
     pub n: usize,
 }
 
-fn eval(p: &[f64; 8], cx: f64, cy: f64, x: f64, y: f64, jac: Option<&mut [f64; 8]>) -> f64 {
+fn eval(p: &[f64; NP], cx: f64, cy: f64, x: f64, y: f64, jac: Option<&mut [f64; NP]>) -> f64 {
     let (dx, dy) = (x - p[X], y - p[Y]);
     let a2 = p[ALPHA] * p[ALPHA];
     let r2 = dx * dx + dy * dy;
@@ -125,8 +127,12 @@ fn eval(p: &[f64; 8], cx: f64, cy: f64, x: f64, y: f64, jac: Option<&mut [f64; 8
         j[5] = 1.0;
         j[6] = x - cx;
         j[7] = y - cy;
+        j[8] = (x - cx) * (x - cx);
+        j[9] = (x - cx) * (y - cy);
+        j[10] = (y - cy) * (y - cy);
     }
-    p[A] * ub + p[5] + p[6] * (x - cx) + p[7] * (y - cy)
+    let (u, v) = (x - cx, y - cy);
+    p[A] * ub + p[5] + p[6] * u + p[7] * v + p[8] * u * u + p[9] * u * v + p[10] * v * v
 }
 
 /// Levenberg–Marquardt fit of the free parameters; alpha and beta are kept within
@@ -134,23 +140,23 @@ fn eval(p: &[f64; 8], cx: f64, cy: f64, x: f64, y: f64, jac: Option<&mut [f64; 8
 /// of its start. None when the stamp is too small or the fit goes nowhere.
 pub fn fit_moffat(
     s: &Stamp,
-    init: [f64; 8],
-    free: [bool; 8],
+    init: [f64; NP],
+    free: [bool; NP],
     sigma: f64,
     bounds: (f64, f64, f64, f64),
     max_shift: f64,
 ) -> Option<Fit> {
-    let idx: Vec<usize> = (0..8).filter(|&k| free[k]).collect();
+    let idx: Vec<usize> = (0..NP).filter(|&k| free[k]).collect();
     let k = idx.len();
     if s.px.len() < k + 3 {
         return None;
     }
-    let chi = |p: &[f64; 8]| -> f64 {
+    let chi = |p: &[f64; NP]| -> f64 {
         s.px.iter()
             .map(|&(x, y, v)| (v - eval(p, s.cx, s.cy, x, y, None)).powi(2))
             .sum()
     };
-    let clamp = |p: &mut [f64; 8]| {
+    let clamp = |p: &mut [f64; NP]| {
         p[ALPHA] = p[ALPHA].clamp(bounds.0, bounds.1);
         p[BETA] = p[BETA].clamp(bounds.2, bounds.3);
         let (dx, dy) = (p[X] - init[X], p[Y] - init[Y]);
@@ -164,10 +170,10 @@ pub fn fit_moffat(
     clamp(&mut p);
     let mut c = chi(&p);
     let mut lambda = 1e-3;
-    let normal = |p: &[f64; 8]| {
+    let normal = |p: &[f64; NP]| {
         let mut jtj = vec![0.0; k * k];
         let mut jtr = vec![0.0; k];
-        let mut j = [0.0; 8];
+        let mut j = [0.0; NP];
         for &(x, y, v) in &s.px {
             let r = v - eval(p, s.cx, s.cy, x, y, Some(&mut j));
             for (a, &ia) in idx.iter().enumerate() {
@@ -220,7 +226,7 @@ pub fn fit_moffat(
     let dof = (s.px.len() - k) as f64;
     let chi2 = c / dof / (sigma * sigma).max(1e-300);
     let (jtj, _) = normal(&p);
-    let mut err = [0.0; 8];
+    let mut err = [0.0; NP];
     for (a, &ia) in idx.iter().enumerate() {
         let mut e = vec![0.0; k];
         e[a] = 1.0;
@@ -377,29 +383,158 @@ fn fit_stars(
         let (bg, _) = annulus_medians(data, data, w, h, p.0, p.1, 0.8 * r_fit, r_fit);
         let amp = data[p.1 * w + p.0] as f64 - bg;
         let b0 = 3.0;
-        let init = [amp, x, y, moffat_alpha(f0, b0), b0, bg, 0.0, 0.0];
-        let mut free = [true; 8];
+        let init = [
+            amp,
+            x,
+            y,
+            moffat_alpha(f0, b0),
+            b0,
+            bg,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+        ];
+        // A plane under the star: curvature trades against the wings' beta on a stamp
+        // this small.
+        let mut free = [true; NP];
+        for f in free.iter_mut().skip(8) {
+            *f = false;
+        }
         if given_fwhm.is_some() {
             free[ALPHA] = false;
         }
         let Some(f) = fit_moffat(&s, init, free, sigma, (0.2, 60.0, 1.05, 15.0), 2.0) else {
             continue;
         };
-        let fw = moffat_fwhm(f.p[ALPHA], f.p[BETA]);
-        // Plausible profiles only, and a fit that describes the star: its residual
-        // rms within the noise or a few per cent of the peak (a knot on structured
-        // nebulosity, or a processed star, is neither).
-        let rms = f.chi2.max(0.0).sqrt() * sigma;
-        if f.p[A] > 0.8 * snr * sigma
-            && (1.0..30.0).contains(&fw)
-            && (1.5..=10.0).contains(&f.p[BETA])
-            && f.err[BETA] < 0.5 * f.p[BETA]
-            && (f.chi2 < 4.0 || rms < 0.03 * f.p[A])
-        {
+        if accept(&f, snr, sigma) {
             fits.push(f);
         }
     }
     fits
+}
+
+/// Plausible profiles only, and a fit that describes the star: its residual rms
+/// within the noise or a few per cent of the peak (a knot on structured nebulosity,
+/// or a processed star, is neither).
+fn accept(f: &Fit, snr: f64, sigma: f64) -> bool {
+    let fw = moffat_fwhm(f.p[ALPHA], f.p[BETA]);
+    let rms = f.chi2.max(0.0).sqrt() * sigma;
+    f.p[A] > 0.8 * snr * sigma
+        && (1.0..30.0).contains(&fw)
+        && (1.5..=10.0).contains(&f.p[BETA])
+        && f.err[BETA] < 0.5 * f.p[BETA]
+        && (f.chi2 < 4.0 || rms < 0.03 * f.p[A])
+}
+
+/// The PSF from stars already modelled, each on its stamp of the frame with every
+/// other star's model subtracted (so neighbours and blends no longer disturb it):
+/// (stamp, peak, x, y). Stars of 25 sigma first, 10 sigma when too few qualify; None
+/// when still too few, with the median profile of the plausible fits that did not
+/// describe their stars well enough (a provisional profile to model the neighbours
+/// with before measuring again, not a measurement).
+pub fn measure_on_stamps(
+    stamps: &[(Stamp, f64)],
+    sigma: f64,
+    f0: f64,
+    given_fwhm: Option<f64>,
+) -> Result<Psf, Option<(f64, f64)>> {
+    let mut rough = (vec![], vec![]);
+    for snr in [25.0, 10.0] {
+        let mut fits = vec![];
+        let mut used = vec![];
+        rough = (vec![], vec![]);
+        for (s, amp) in stamps.iter().filter(|(_, a)| *a > snr * sigma).take(80) {
+            let b0 = 3.0;
+            let init = [
+                *amp,
+                s.cx,
+                s.cy,
+                moffat_alpha(f0, b0),
+                b0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+            ];
+            let mut free = [true; NP];
+            for f in free.iter_mut().skip(8) {
+                *f = false;
+            }
+            if given_fwhm.is_some() {
+                free[ALPHA] = false;
+            }
+            let fit = fit_moffat(s, init, free, sigma, (0.2, 60.0, 1.05, 15.0), 2.0);
+            if let Some(f) = fit {
+                let fw = moffat_fwhm(f.p[ALPHA], f.p[BETA]);
+                if (1.0..30.0).contains(&fw)
+                    && (1.5..=10.0).contains(&f.p[BETA])
+                    && f.err[BETA] < 0.5 * f.p[BETA]
+                {
+                    rough.0.push(fw);
+                    rough.1.push(f.p[BETA]);
+                }
+                if accept(&f, snr, sigma) {
+                    fits.push(f);
+                    used.push(s);
+                }
+            }
+        }
+        if enough(&fits) {
+            return Ok(summarize(&fits, &used, sigma, given_fwhm));
+        }
+    }
+    Err((rough.0.len() >= 2).then(|| (median_f64(&mut rough.0), median_f64(&mut rough.1))))
+}
+
+/// Medians of the fits' FWHM and beta, and the common profile's relative error in
+/// each star's core (the stars refitted with it on their stamps).
+fn summarize(fits: &[Fit], stamps: &[&Stamp], sigma: f64, given_fwhm: Option<f64>) -> Psf {
+    let mut fw: Vec<f64> = fits
+        .iter()
+        .map(|f| moffat_fwhm(f.p[ALPHA], f.p[BETA]))
+        .collect();
+    let mut be: Vec<f64> = fits.iter().map(|f| f.p[BETA]).collect();
+    let fwhm = given_fwhm.unwrap_or_else(|| median_f64(&mut fw));
+    let beta = median_f64(&mut be);
+    let alpha = moffat_alpha(fwhm, beta);
+    let mut eps = vec![];
+    for (f, s) in fits.iter().zip(stamps) {
+        let mut init = f.p;
+        init[ALPHA] = alpha;
+        init[BETA] = beta;
+        let free = [
+            true, true, true, false, false, true, true, true, false, false, false,
+        ];
+        if let Some(g) = fit_moffat(s, init, free, sigma, (alpha, alpha, beta, beta), 1.0) {
+            let core = (1.5 * fwhm).max(2.0);
+            let (mut s2, mut n) = (0.0, 0);
+            for &(x, y, v) in &s.px {
+                if (x - g.p[X]).hypot(y - g.p[Y]) <= core {
+                    s2 += (v - eval(&g.p, s.cx, s.cy, x, y, None)).powi(2);
+                    n += 1;
+                }
+            }
+            if n > 0 && g.p[A] > 0.0 {
+                eps.push((s2 / n as f64 - sigma * sigma).max(0.0).sqrt() / g.p[A]);
+            }
+        }
+    }
+    let epsilon = if eps.is_empty() {
+        0.1
+    } else {
+        median_f64(&mut eps).clamp(0.02, 0.5)
+    };
+    Psf {
+        fwhm,
+        beta,
+        stars: fits.len(),
+        provisional: 0,
+        epsilon,
+    }
 }
 
 /// Measures FWHM and beta by fitting Moffat profiles (all eight parameters free) to
@@ -470,49 +605,12 @@ pub fn measure(
             epsilon: 0.1,
         };
     }
-    let mut fw: Vec<f64> = fits
-        .iter()
-        .map(|f| moffat_fwhm(f.p[ALPHA], f.p[BETA]))
-        .collect();
-    let mut be: Vec<f64> = fits.iter().map(|f| f.p[BETA]).collect();
-    let fwhm = given_fwhm.unwrap_or_else(|| median_f64(&mut fw));
-    let beta = median_f64(&mut be);
     let r_fit = (4.0 * f0).clamp(5.0, 30.0);
-    // The common profile's relative error in each star's core.
-    let alpha = moffat_alpha(fwhm, beta);
-    let mut eps = vec![];
-    for f in &fits {
-        let s = stamp(data, w, h, f.p[X], f.p[Y], r_fit, None);
-        let mut init = f.p;
-        init[ALPHA] = alpha;
-        init[BETA] = beta;
-        let free = [true, true, true, false, false, true, true, true];
-        if let Some(g) = fit_moffat(&s, init, free, sigma, (alpha, alpha, beta, beta), 1.0) {
-            let core = (1.5 * fwhm).max(2.0);
-            let (mut s2, mut n) = (0.0, 0);
-            for &(x, y, v) in &s.px {
-                if (x - g.p[X]).hypot(y - g.p[Y]) <= core {
-                    s2 += (v - eval(&g.p, s.cx, s.cy, x, y, None)).powi(2);
-                    n += 1;
-                }
-            }
-            if n > 0 && g.p[A] > 0.0 {
-                eps.push((s2 / n as f64 - sigma * sigma).max(0.0).sqrt() / g.p[A]);
-            }
-        }
-    }
-    let epsilon = if eps.is_empty() {
-        0.1
-    } else {
-        median_f64(&mut eps).clamp(0.02, 0.5)
-    };
-    Psf {
-        fwhm,
-        beta,
-        stars: fits.len(),
-        provisional: 0,
-        epsilon,
-    }
+    let stamps: Vec<Stamp> = fits
+        .iter()
+        .map(|f| stamp(data, w, h, f.p[X], f.p[Y], r_fit, None))
+        .collect();
+    summarize(&fits, &stamps.iter().collect::<Vec<_>>(), sigma, given_fwhm)
 }
 
 #[cfg(test)]
@@ -544,8 +642,8 @@ mod tests {
         let s = stamp(&data, w, h, 20.0, 20.0, 15.0, None);
         let f = fit_moffat(
             &s,
-            [400.0, 20.0, 20.0, 2.0, 2.5, 0.0, 0.0, 0.0],
-            [true; 8],
+            [400.0, 20.0, 20.0, 2.0, 2.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            [true; NP],
             1.0,
             (0.2, 60.0, 1.05, 15.0),
             3.0,

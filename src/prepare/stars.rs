@@ -3,7 +3,9 @@
 //! filaments, and each star's model (measured PSF, flux from its unsaturated
 //! wings), subtracted from the frame.
 
-use super::psf::{A, ALPHA, BETA, Fit, Psf, X, Y, fit_moffat, moffat_flux, moffat_radius, stamp};
+use super::psf::{
+    A, ALPHA, BETA, Fit, NP, Psf, X, Y, fit_moffat, moffat_flux, moffat_radius, stamp,
+};
 use super::stats::{
     annulus_medians, box_mean, centroid, components, dilate, gaussian, mad_sigma, median,
 };
@@ -111,11 +113,21 @@ pub fn candidates(
         .into_iter()
         .filter_map(|(x, y, _, a)| {
             let f = filt[y * w + x] as f64;
-            let (fb, ab) = annulus_medians(&filt, hp, w, h, x, y, r_in, r_out);
+            // The nearer of two annuli where the farther one falls on a brighter
+            // neighbour (another star's glare, a knot): a star's own light in the
+            // nearer one is a few per cent of its peak.
+            let (fb, ab) = {
+                let far = annulus_medians(&filt, hp, w, h, x, y, r_in, r_out);
+                let near = annulus_medians(&filt, hp, w, h, x, y, 1.5 * fwhm, r_in);
+                if near.0 < far.0 { near } else { far }
+            };
             let (f, a) = (f - fb, a - ab);
             // A point source filtered at its own width keeps about half its peak;
             // extended nebulosity keeps nearly all of it, a single hot pixel far less.
-            if !(f > detect_sigma * filt_sigma && a > 0.0 && (0.25..=0.85).contains(&(f / a))) {
+            // The lower bound is loose: the high-pass and the annulus take a wide
+            // star's wings from both (0.15 for a FWHM of 4.6 px beside a bright
+            // star); the point-source fit then decides.
+            if !(f > detect_sigma * filt_sigma && a > 0.0 && (0.1..=0.85).contains(&(f / a))) {
                 return None;
             }
             // The peak must also stand above the local texture's scatter (the
@@ -182,9 +194,22 @@ pub fn saturation_candidates(data: &[f32], w: usize, h: usize, header: Option<f6
         .iter()
         .map(|&v| v.is_finite() && v as f64 >= cut)
         .collect();
+    // Without `SATURATE`, a part is a clipped top only if two or more of its pixels
+    // share the maximum exactly (clipping makes them equal) or it is wider than an
+    // unclipped peak's top 3% can be: an unsaturated star centred on a pixel corner
+    // puts four nearly equal pixels within 3% of its peak.
+    let exact = 1e-6 * (max - med).abs() + 4.0 * f32::EPSILON as f64 * max.abs();
     let parts: Vec<Vec<usize>> = components(&pixels, w, h)
         .into_iter()
-        .filter(|c| c.len() >= 2 || header.is_some())
+        .filter(|c| {
+            header.is_some()
+                || c.len() >= 9
+                || c.len() >= 2
+                    && c.iter()
+                        .filter(|&&i| (max - data[i] as f64) <= exact)
+                        .count()
+                        >= 2
+        })
         .collect();
     let mut keep = vec![false; w * h];
     for c in &parts {
@@ -353,17 +378,28 @@ pub fn fit_star(
         median(&v).unwrap_or(0.0)
     };
     let _ = (ix, iy);
-    let init = [amp0, x, y, alpha, beta, bg, 0.0, 0.0];
-    let (free, bounds) = match kind {
+    let init = [amp0, x, y, alpha, beta, bg, 0.0, 0.0, 0.0, 0.0, 0.0];
+    // A plane under small stamps; the wide stamp of a saturated star's wings also
+    // gets the curvature of the nebulosity under it.
+    let curved = matches!(kind, FitKind::Wings { .. });
+    let (mut free, bounds) = match kind {
         FitKind::Shape => (
-            [true, true, true, true, false, true, true, true],
+            [
+                true, true, true, true, false, true, true, true, false, false, false,
+            ],
             (0.3 * alpha, 4.0 * alpha, beta, beta),
         ),
         _ => (
-            [true, true, true, false, false, true, true, true],
+            [
+                true, true, true, false, false, true, true, true, false, false, false,
+            ],
             (alpha, alpha, beta, beta),
         ),
     };
+    for f in free.iter_mut().skip(8) {
+        *f = curved;
+    }
+    debug_assert_eq!(free.len(), NP);
     let f = fit_moffat(&s, init, free, sigma, bounds, shift)?;
     Some((StarModel::from_fit(&f), f))
 }

@@ -342,6 +342,47 @@ pub fn solve_linear(mut a: Vec<f64>, mut b: Vec<f64>) -> Option<Vec<f64>> {
     x.iter().all(|v| v.is_finite()).then_some(x)
 }
 
+/// Blank (non-finite) pixels with at least three finite neighbours get the mean of
+/// those neighbours (two passes), so a blank on a star's peak neither hides the star
+/// from detection nor leaves a hole in its fit's start; wider blank areas stay blank.
+pub fn fill_blanks(data: &[f32], w: usize, h: usize) -> Vec<f32> {
+    let mut out = data.to_vec();
+    for _ in 0..2 {
+        let src = out.clone();
+        for y in 0..h {
+            for x in 0..w {
+                if src[y * w + x].is_finite() {
+                    continue;
+                }
+                let (mut s, mut n) = (0.0f64, 0);
+                for (dx, dy) in [
+                    (-1, -1),
+                    (0, -1),
+                    (1, -1),
+                    (-1, 0),
+                    (1, 0),
+                    (-1, 1),
+                    (0, 1),
+                    (1, 1),
+                ] {
+                    let (nx, ny) = (x as isize + dx, y as isize + dy);
+                    if nx >= 0 && ny >= 0 && (nx as usize) < w && (ny as usize) < h {
+                        let v = src[ny as usize * w + nx as usize];
+                        if v.is_finite() {
+                            s += v as f64;
+                            n += 1;
+                        }
+                    }
+                }
+                if n >= 3 {
+                    out[y * w + x] = (s / n as f64) as f32;
+                }
+            }
+        }
+    }
+    out
+}
+
 /// Pixels within `r` of any `on` pixel (a disc dilation).
 pub fn dilate(on: &[bool], w: usize, h: usize, r: f64) -> Vec<bool> {
     let mut out = on.to_vec();

@@ -1,0 +1,182 @@
+//! The masking stages: the central star's glare by the chosen policy, each star's
+//! uncertain core, saturated parts, blanks and the user's mask, then masks grown where
+//! a subtracted star still leaves a residual above the noise.
+
+use super::psf::{Psf, moffat_radius};
+use super::stars::{Saturation, high_pass};
+use super::stats::{self, gaussian};
+use super::subtract::{Entry, Modelled};
+use super::{CentralMode, MASK_BLANK, MASK_GLARE, Source};
+
+/// The central star's entry after the glare policy: its model is added back to the
+/// frame unless the policy subtracts it. Returns the entry's index.
+pub(super) fn central_policy(
+    mode: CentralMode,
+    st: &mut Modelled,
+    w: usize,
+    h: usize,
+    floor: f64,
+) -> Option<usize> {
+    let k = st.entries.iter().position(|e| e.kind == MASK_GLARE)?;
+    if mode != CentralMode::Subtract
+        && let Some(m) = st.entries[k].model
+    {
+        // The same reach as its subtraction, so the frame gets back exactly its light.
+        m.add_to(&mut st.work, w, h, 1.0, floor);
+        m.add_to(&mut st.subtracted, w, h, -1.0, floor);
+    }
+    Some(k)
+}
+
+/// The fixed inputs of the masks.
+pub(super) struct MaskScene<'a> {
+    pub w: usize,
+    pub h: usize,
+    pub psf: &'a Psf,
+    pub sat: &'a Saturation,
+    /// The noise of a target pixel, in frame units: what a model's error must stay under.
+    pub floor: f64,
+    pub scale: f64,
+    pub central: CentralMode,
+    /// The central star, 0-based (where no model was fitted).
+    pub star: (f64, f64),
+}
+
+/// Paints every entry's mask, returns the sources in the order of the entries.
+pub(super) fn star_masks(sc: &MaskScene, entries: &[Entry], mask: &mut [u8]) -> Vec<Source> {
+    let (w, h, fwhm) = (sc.w, sc.h, sc.psf.fwhm);
+    let mut sources = vec![];
+    for e in entries {
+        let glare = e.kind == MASK_GLARE;
+        let mut r = match (e.model, glare, sc.central) {
+            // Left in the frame, masked out to where its light falls below the noise.
+            (Some(m), true, CentralMode::Mask) => moffat_radius(m.amp, sc.floor, m.alpha, m.beta),
+            // Left in the frame for the fit to model: only the clipped core is masked.
+            (_, true, CentralMode::Keep) => 0.0,
+            (Some(m), _, _) => m.uncertain_radius(e.eps, sc.floor),
+            (None, _, _) => 0.0,
+        };
+        if let Some(k) = e.part {
+            let mut on = vec![false; w * h];
+            for &i in &sc.sat.parts[k] {
+                on[i] = true;
+            }
+            let grown = stats::dilate(&on, w, h, (1.0 + 0.5 * fwhm) * sc.scale);
+            for (m, g) in mask.iter_mut().zip(&grown) {
+                if *g {
+                    *m |= e.kind;
+                }
+            }
+            if !(glare && sc.central == CentralMode::Keep) {
+                r = r.max(e.r_core + fwhm);
+            }
+        }
+        if glare && sc.central != CentralMode::Keep {
+            r = r.max(fwhm);
+        }
+        r *= sc.scale;
+        let (cx, cy) = match (e.model, e.part) {
+            (Some(m), _) => (m.x, m.y),
+            (None, Some(k)) => {
+                let (x, y, _) = super::stars::part_centre(&sc.sat.parts[k], w);
+                (x, y)
+            }
+            (None, None) => sc.star,
+        };
+        if r > 0.0 {
+            stats::paint_disc(mask, w, h, cx, cy, r, e.kind);
+        }
+        let subtracted = e.model.is_some() && !(glare && sc.central != CentralMode::Subtract);
+        sources.push(Source {
+            x: cx + 1.0,
+            y: cy + 1.0,
+            peak: e.model.map(|m| m.amp).unwrap_or(0.0),
+            radius: r,
+            kind: e.kind,
+            flux: e.model.map(|m| m.flux).unwrap_or(0.0),
+            subtracted,
+        });
+    }
+    sources
+}
+
+/// Blank pixels.
+pub(super) fn blank_mask(data: &[f32], mask: &mut [u8]) {
+    for (m, v) in mask.iter_mut().zip(data) {
+        if !v.is_finite() {
+            *m |= MASK_BLANK;
+        }
+    }
+}
+
+/// Grows each subtracted star's mask over the pixels around it where the residual,
+/// filtered at the PSF's scale and freed of the nebula's smooth light, stands above
+/// 3 times its noise (a star model that is off by more than the noise), out to 2 FWHM
+/// beyond its mask. Returns the pixels added.
+pub(super) fn grow_masks(
+    sc: &MaskScene,
+    work: &[f32],
+    sigma: f64,
+    sources: &[Source],
+    mask: &mut [u8],
+) -> usize {
+    let (w, h, fwhm) = (sc.w, sc.h, sc.psf.fwhm);
+    let r_hp = ((3.0 * fwhm).ceil() as usize).max(8);
+    let s = fwhm / 2.3548;
+    let filt = gaussian(&high_pass(work, w, h, r_hp, sigma), w, h, s);
+    // The noise through the kernel (sum of k² = 1/(4 pi s²)).
+    let thresh = 3.0 * sigma / (2.0 * s * std::f64::consts::PI.sqrt());
+    let mut added = 0;
+    // Not the central star: around it the nebula's own structure at the PSF's
+    // scale stands above the noise.
+    for src in sources
+        .iter()
+        .filter(|s| s.subtracted && s.kind != MASK_GLARE)
+    {
+        let (cx, cy) = (src.x - 1.0, src.y - 1.0);
+        // No farther than the star's light reaches above the noise.
+        let light = moffat_radius(src.peak, sc.floor, sc.psf.alpha(), sc.psf.beta);
+        let reach = (src.radius + 2.0 * fwhm + 1.0).min(light.max(src.radius));
+        let (x0, x1) = (
+            (cx - reach).floor().max(0.0) as usize,
+            ((cx + reach).ceil().max(0.0) as usize).min(w - 1),
+        );
+        let (y0, y1) = (
+            (cy - reach).floor().max(0.0) as usize,
+            ((cy + reach).ceil().max(0.0) as usize).min(h - 1),
+        );
+        // Breadth-first from the star's own mask (or its centre) over significant pixels.
+        let mut queue: Vec<(usize, usize)> = vec![];
+        let mut seen = std::collections::HashSet::new();
+        for y in y0..=y1 {
+            for x in x0..=x1 {
+                let d = (x as f64 - cx).hypot(y as f64 - cy);
+                if d <= src.radius.max(0.5) {
+                    queue.push((x, y));
+                    seen.insert((x, y));
+                }
+            }
+        }
+        while let Some((x, y)) = queue.pop() {
+            for (dx, dy) in [(-1isize, 0isize), (1, 0), (0, -1), (0, 1)] {
+                let (nx, ny) = (x as isize + dx, y as isize + dy);
+                if nx < x0 as isize || ny < y0 as isize || nx > x1 as isize || ny > y1 as isize {
+                    continue;
+                }
+                let (nx, ny) = (nx as usize, ny as usize);
+                if (nx as f64 - cx).hypot(ny as f64 - cy) > reach || !seen.insert((nx, ny)) {
+                    continue;
+                }
+                let i = ny * w + nx;
+                if filt[i].is_finite() && (filt[i] as f64).abs() > thresh {
+                    if mask[i] & src.kind == 0 {
+                        added += 1;
+                    }
+                    mask[i] |= src.kind;
+                    queue.push((nx, ny));
+                }
+            }
+        }
+    }
+    added
+}

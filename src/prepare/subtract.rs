@@ -1,0 +1,300 @@
+//! The star-modelling stage: every star (saturated ones, point sources, the central
+//! star) modelled with the PSF and subtracted; stars hidden by brighter neighbours
+//! are found again on the residual, and neighbours are refitted together (each with
+//! the others' current models subtracted) until the blend settles.
+
+use super::psf::Psf;
+use super::stars::{self, FitKind, Saturation, StarModel};
+use super::{MASK_GLARE, MASK_SATURATED, MASK_STAR};
+
+/// A modelled star on its way to the mask.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Entry {
+    pub model: Option<StarModel>,
+    pub kind: u8,
+    /// Saturated part it came from (index into the saturation's parts).
+    pub part: Option<usize>,
+    pub r_core: f64,
+    pub fit: FitKind,
+    /// Relative uncertainty of the model (the PSF's, more for blends).
+    pub eps: f64,
+}
+
+/// What the stage leaves: the frame without the star models, and the models.
+pub(super) struct Modelled {
+    pub entries: Vec<Entry>,
+    /// Sky-subtracted frame minus every model (blanks filled).
+    pub work: Vec<f32>,
+    /// Sum of the models subtracted.
+    pub subtracted: Vec<f32>,
+}
+
+/// The fixed inputs of the stage.
+pub(super) struct Scene<'a> {
+    pub w: usize,
+    pub h: usize,
+    pub psf: &'a Psf,
+    pub sigma: f64,
+    /// Pixels no fit uses (saturated cores, blanks).
+    pub skip: &'a [bool],
+    /// Saturated cores only (a candidate there belongs to the saturated star).
+    pub sat_skip: &'a [bool],
+    /// The central star, 0-based.
+    pub star: (f64, f64),
+    pub sky_level: f64,
+}
+
+/// Passes of detection on the residual after the first (stars hidden in blends).
+const REDETECT_PASSES: usize = 2;
+/// Refits of every star with its neighbours' models subtracted, per pass.
+const REFITS: usize = 2;
+
+impl Modelled {
+    fn apply(&mut self, m: &StarModel, sign: f32, floor: f64, w: usize, h: usize) {
+        m.add_to(&mut self.work, w, h, -sign, floor);
+        m.add_to(&mut self.subtracted, w, h, sign, floor);
+    }
+}
+
+/// Candidates: (x, y, filtered value, peak), brightest first.
+pub(super) type Candidates = Vec<(usize, usize, f64, f64)>;
+
+/// Models and subtracts every star: `cands` found on the frame first, then what
+/// `detect` finds on the residual.
+pub(super) fn model_stars(
+    sc: &Scene,
+    filled: &[f32],
+    sat: &Saturation,
+    cands: Candidates,
+    detect: impl Fn(&[f32]) -> Candidates,
+) -> Modelled {
+    let (w, h) = (sc.w, sc.h);
+    let psf = sc.psf;
+    let floor = 0.01 * sc.sigma;
+    let mut st = Modelled {
+        entries: vec![],
+        work: filled.to_vec(),
+        subtracted: vec![0f32; w * h],
+    };
+    let (s0x, s0y) = sc.star;
+    saturated_stars(sc, sat, &mut st);
+    let glare_done = st.entries.iter().any(|e| e.kind == MASK_GLARE);
+    let central_tol = (0.5 * psf.fwhm).max(1.5);
+    let mut first = Some(cands);
+    for pass in 0..=REDETECT_PASSES {
+        let cands = first.take().unwrap_or_else(|| detect(&st.work));
+        let before = st.entries.len();
+        for (x, y, _, _) in cands {
+            if sc.sat_skip[y * w + x] {
+                continue;
+            }
+            // A second peak of a star already modelled.
+            let taken = st.entries.iter().any(|e| {
+                e.model.is_some_and(|m| {
+                    (m.x - x as f64).hypot(m.y - y as f64)
+                        < (0.6 * psf.fwhm).max(e.r_core + 0.5 * psf.fwhm)
+                })
+            });
+            if taken {
+                continue;
+            }
+            let Some((m, fits_psf)) = point_source(sc, &st.work, x, y) else {
+                continue;
+            };
+            let central = !glare_done
+                && !st.entries.iter().any(|e| e.kind == MASK_GLARE)
+                && (m.x - s0x).hypot(m.y - s0y) <= central_tol;
+            st.apply(&m, 1.0, floor, w, h);
+            st.entries.push(Entry {
+                model: Some(m),
+                kind: if central { MASK_GLARE } else { MASK_STAR },
+                part: None,
+                r_core: 0.0,
+                fit: FitKind::Fixed,
+                eps: if fits_psf {
+                    psf.epsilon
+                } else {
+                    psf.epsilon.max(0.5)
+                },
+            });
+        }
+        let new = st.entries.len() > before;
+        if new || pass == 0 {
+            for _ in 0..REFITS {
+                refit_all(sc, &mut st);
+            }
+        }
+        if !new && pass > 0 {
+            break;
+        }
+    }
+    if !st.entries.iter().any(|e| e.kind == MASK_GLARE) {
+        central_at_position(sc, &mut st);
+    }
+    st
+}
+
+/// Saturated parts, largest first: the PSF's profile on their unsaturated wings.
+fn saturated_stars(sc: &Scene, sat: &Saturation, st: &mut Modelled) {
+    let (w, h, psf) = (sc.w, sc.h, sc.psf);
+    let (s0x, s0y) = sc.star;
+    let sat_level = sat.level.unwrap_or(0.0);
+    let mut parts: Vec<(usize, f64, f64, f64)> = sat
+        .parts
+        .iter()
+        .enumerate()
+        .map(|(k, c)| {
+            let (x, y, r) = stars::part_centre(c, w);
+            (k, x, y, r)
+        })
+        .collect();
+    parts.sort_by(|a, b| b.3.total_cmp(&a.3));
+    for (k, cx, cy, r_eq) in parts {
+        let contains = sat.parts[k]
+            .iter()
+            .any(|&i| ((i % w) as f64 - s0x).abs() <= 1.5 && ((i / w) as f64 - s0y).abs() <= 1.5)
+            || (cx - s0x).hypot(cy - s0y) <= r_eq + 1.5;
+        let amp0 = (sat_level - sc.sky_level).max(sc.sigma)
+            * (1.0 + (r_eq / psf.alpha()).powi(2)).powf(psf.beta);
+        let fit = FitKind::Wings { r_core: r_eq };
+        let model = stars::fit_star(&st.work, w, h, sc.skip, cx, cy, amp0, psf, sc.sigma, fit)
+            .map(|(m, _)| m)
+            .filter(|m| m.amp > 0.0);
+        if let Some(m) = &model {
+            st.apply(m, 1.0, 0.01 * sc.sigma, w, h);
+        }
+        st.entries.push(Entry {
+            model,
+            kind: if contains { MASK_GLARE } else { MASK_SATURATED },
+            part: Some(k),
+            r_core: r_eq,
+            fit,
+            eps: psf.epsilon,
+        });
+    }
+}
+
+/// A candidate's model if it is a point source (width test with a free width, then
+/// photometry with the PSF), and whether its width is the PSF's.
+fn point_source(sc: &Scene, work: &[f32], x: usize, y: usize) -> Option<(StarModel, bool)> {
+    let (w, h, psf) = (sc.w, sc.h, sc.psf);
+    let amp0 = stars::start_amp(work, w, h, x, y, psf.fwhm);
+    if !(amp0 > 0.0) {
+        return None;
+    }
+    let (xf, yf) = (x as f64, y as f64);
+    let (shape, sf) = stars::fit_star(
+        work,
+        w,
+        h,
+        sc.skip,
+        xf,
+        yf,
+        amp0,
+        psf,
+        sc.sigma,
+        FitKind::Shape,
+    )?;
+    if !stars::is_point_source(&sf, psf) {
+        return None;
+    }
+    let (m, _) = stars::fit_star(
+        work,
+        w,
+        h,
+        sc.skip,
+        shape.x,
+        shape.y,
+        shape.amp,
+        psf,
+        sc.sigma,
+        FitKind::Fixed,
+    )?;
+    (m.amp > 0.0).then_some((m, stars::fits_psf(&sf, psf)))
+}
+
+/// Each star refitted on the frame with every other model subtracted.
+fn refit_all(sc: &Scene, st: &mut Modelled) {
+    let (w, h) = (sc.w, sc.h);
+    let floor = 0.01 * sc.sigma;
+    for k in 0..st.entries.len() {
+        let e = st.entries[k];
+        let Some(old) = e.model else { continue };
+        st.apply(&old, -1.0, floor, w, h);
+        let new = stars::fit_star(
+            &st.work, w, h, sc.skip, old.x, old.y, old.amp, sc.psf, sc.sigma, e.fit,
+        )
+        .map(|(m, _)| m)
+        .filter(|m| m.amp > 0.0 && (m.x - old.x).hypot(m.y - old.y) < sc.psf.fwhm.max(e.r_core))
+        .unwrap_or(old);
+        st.apply(&new, 1.0, floor, w, h);
+        st.entries[k].model = Some(new);
+    }
+}
+
+/// The central star found neither saturated nor among the point sources: a fit at
+/// its place, kept only when it is a point source.
+fn central_at_position(sc: &Scene, st: &mut Modelled) {
+    let (w, h) = (sc.w, sc.h);
+    let (s0x, s0y) = sc.star;
+    let (ix, iy) = (
+        s0x.round().clamp(0.0, (w - 1) as f64) as usize,
+        s0y.round().clamp(0.0, (h - 1) as f64) as usize,
+    );
+    let model = point_source(sc, &st.work, ix, iy).map(|(m, _)| m);
+    if let Some(m) = &model {
+        st.apply(m, 1.0, 0.01 * sc.sigma, w, h);
+    }
+    st.entries.push(Entry {
+        model,
+        kind: MASK_GLARE,
+        part: None,
+        r_core: 0.0,
+        fit: FitKind::Fixed,
+        eps: sc.psf.epsilon,
+    });
+}
+
+/// The PSF measured again on the modelled point sources, each on the residual with
+/// only its own model added back (neighbours, blends and faint companions removed),
+/// away from saturation (`bad`) and the frame's edge. When too few qualify: the
+/// provisional profile of `psf::measure_on_stamps`.
+pub(super) fn remeasure_psf(
+    sc: &Scene,
+    st: &Modelled,
+    bad: &[bool],
+    given_fwhm: Option<f64>,
+) -> Result<Psf, Option<(f64, f64)>> {
+    let (w, h) = (sc.w, sc.h);
+    let f0 = sc.psf.fwhm;
+    let r_fit = (4.0 * f0).clamp(5.0, 30.0);
+    let mut models: Vec<StarModel> = st
+        .entries
+        .iter()
+        // Point sources, the central star included when it is not saturated (its
+        // core stands far above the nebula under it).
+        .filter(|e| e.kind == MASK_STAR || (e.kind == MASK_GLARE && e.part.is_none()))
+        .filter_map(|e| e.model)
+        .filter(|m| {
+            m.x >= r_fit && m.y >= r_fit && m.x < w as f64 - r_fit && m.y < h as f64 - r_fit
+        })
+        .collect();
+    models.sort_by(|a, b| b.amp.total_cmp(&a.amp));
+    let stamps: Vec<(super::psf::Stamp, f64)> = models
+        .iter()
+        .filter_map(|m| {
+            let mut s = super::psf::stamp(&st.work, w, h, m.x, m.y, r_fit, Some(sc.skip));
+            let a2 = m.alpha * m.alpha;
+            let mut touches_bad = false;
+            for p in s.px.iter_mut() {
+                touches_bad |= bad[p.1 as usize * w + p.0 as usize];
+                let d2 = (p.0 - m.x).powi(2) + (p.1 - m.y).powi(2);
+                p.2 += m.amp * (1.0 + d2 / a2).powf(-m.beta);
+            }
+            // A stamp cut by blanks or saturation says too little about the wings.
+            let full = std::f64::consts::PI * r_fit * r_fit;
+            (!touches_bad && s.px.len() as f64 > 0.9 * full).then_some((s, m.amp))
+        })
+        .collect();
+    super::psf::measure_on_stamps(&stamps, sc.sigma, f0, given_fwhm)
+}
