@@ -36,6 +36,8 @@ pub(super) struct MaskScene<'a> {
     pub sat: &'a Saturation,
     /// The noise of a target pixel, in frame units: what a model's error must stay under.
     pub floor: f64,
+    /// The local pixel noise over the sky's (`stats::local_noise`, at least 1).
+    pub noise_factor: &'a [f32],
     pub scale: f64,
     pub central: CentralMode,
     /// The central star, 0-based (where no model was fitted).
@@ -48,12 +50,21 @@ pub(super) fn star_masks(sc: &MaskScene, entries: &[Entry], mask: &mut [u8]) -> 
     let mut sources = vec![];
     for e in entries {
         let glare = e.kind == MASK_GLARE;
+        // The noise where a foreground star sits (the central star's own light
+        // raises the local estimate around it: the sky's there).
+        let floor = e.model.filter(|_| !glare).map_or(sc.floor, |m| {
+            let (ix, iy) = (
+                m.x.round().clamp(0.0, (w - 1) as f64) as usize,
+                m.y.round().clamp(0.0, (h - 1) as f64) as usize,
+            );
+            sc.floor * sc.noise_factor[iy * w + ix] as f64
+        });
         let mut r = match (e.model, glare, sc.central) {
             // Left in the frame, masked out to where its light falls below the noise.
-            (Some(m), true, CentralMode::Mask) => moffat_radius(m.amp, sc.floor, m.alpha, m.beta),
+            (Some(m), true, CentralMode::Mask) => moffat_radius(m.amp, floor, m.alpha, m.beta),
             // Left in the frame for the fit to model: only the clipped core is masked.
             (_, true, CentralMode::Keep) => 0.0,
-            (Some(m), _, _) => m.uncertain_radius(e.eps, sc.floor),
+            (Some(m), _, _) => m.uncertain_radius(e.eps, floor),
             (None, _, _) => 0.0,
         };
         if let Some(k) = e.part {
@@ -135,7 +146,12 @@ pub(super) fn grow_masks(
     {
         let (cx, cy) = (src.x - 1.0, src.y - 1.0);
         // No farther than the star's light reaches above the noise.
-        let light = moffat_radius(src.peak, sc.floor, sc.psf.alpha(), sc.psf.beta);
+        let (ix, iy) = (
+            cx.round().clamp(0.0, (w - 1) as f64) as usize,
+            cy.round().clamp(0.0, (h - 1) as f64) as usize,
+        );
+        let floor = sc.floor * sc.noise_factor[iy * w + ix] as f64;
+        let light = moffat_radius(src.peak, floor, sc.psf.alpha(), sc.psf.beta);
         let reach = (src.radius + 2.0 * fwhm + 1.0).min(light.max(src.radius));
         let (x0, x1) = (
             (cx - reach).floor().max(0.0) as usize,
@@ -168,7 +184,7 @@ pub(super) fn grow_masks(
                     continue;
                 }
                 let i = ny * w + nx;
-                if filt[i].is_finite() && (filt[i] as f64).abs() > thresh {
+                if filt[i].is_finite() && (filt[i] as f64).abs() > thresh * sc.noise_factor[i] as f64 {
                     if mask[i] & src.kind == 0 {
                         added += 1;
                     }

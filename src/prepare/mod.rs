@@ -511,12 +511,19 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
     } else {
         (sky, data, sky_sigma)
     };
+    // The local noise, on the frame without any star (the central one's profile
+    // would count as noise).
+    let noise_factor: Vec<f32> = stats::local_noise(&modelled.work, w, h, 32, sky_sigma)
+        .iter()
+        .map(|v| (*v as f64 / sky_sigma) as f32)
+        .collect();
     let glare = masks::central_policy(opts.central_star, &mut modelled, w, h, 0.01 * sky_sigma);
 
     // Masks cover only where a star's model is uncertain by more than the noise of a
     // target pixel, which averages (crop / resolution)² frame pixels.
     let binning = (side as f64 / resolution as f64).max(1.0);
     let msc = masks::MaskScene {
+        noise_factor: &noise_factor,
         w,
         h,
         psf: &psf,

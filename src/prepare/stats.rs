@@ -383,6 +383,36 @@ pub fn fill_blanks(data: &[f32], w: usize, h: usize) -> Vec<f32> {
     out
 }
 
+/// The pixel noise around each pixel, at least `floor`: the robust sigma of the
+/// differences of horizontally adjacent pixels (MAD / sqrt 2) in boxes of `b` pixels,
+/// so a frame whose sky is almost noiseless but whose nebula is not (a processed
+/// photograph) is judged by the noise where each star sits.
+pub fn local_noise(data: &[f32], w: usize, h: usize, b: usize, floor: f64) -> Vec<f32> {
+    let b = b.max(8);
+    let (nx, ny) = (w.div_ceil(b), h.div_ceil(b));
+    let mut boxes = vec![floor as f32; nx * ny];
+    for by in 0..ny {
+        for bx in 0..nx {
+            let mut d = vec![];
+            for y in by * b..((by + 1) * b).min(h) {
+                for x in bx * b..((bx + 1) * b).min(w).saturating_sub(1) {
+                    let (p, q) = (data[y * w + x], data[y * w + x + 1]);
+                    if p.is_finite() && q.is_finite() {
+                        d.push(p - q);
+                    }
+                }
+            }
+            if d.len() >= 16 {
+                let s = mad_sigma(&d) / std::f64::consts::SQRT_2;
+                boxes[by * nx + bx] = s.max(floor) as f32;
+            }
+        }
+    }
+    (0..w * h)
+        .map(|i| boxes[((i / w) / b) * nx + (i % w) / b])
+        .collect()
+}
+
 /// Pixels within `r` of any `on` pixel (a disc dilation).
 pub fn dilate(on: &[bool], w: usize, h: usize, r: f64) -> Vec<bool> {
     let mut out = on.to_vec();
