@@ -184,7 +184,9 @@ pub(super) fn grow_masks(
                     continue;
                 }
                 let i = ny * w + nx;
-                if filt[i].is_finite() && (filt[i] as f64).abs() > thresh * sc.noise_factor[i] as f64 {
+                if filt[i].is_finite()
+                    && (filt[i] as f64).abs() > thresh * sc.noise_factor[i] as f64
+                {
                     if mask[i] & src.kind == 0 {
                         added += 1;
                     }
