@@ -179,7 +179,7 @@ fn saturated_stars(sc: &Scene, sat: &Saturation, st: &mut Modelled) {
 fn point_source(sc: &Scene, work: &[f32], x: usize, y: usize) -> Option<(StarModel, bool)> {
     let (w, h, psf) = (sc.w, sc.h, sc.psf);
     let amp0 = stars::start_amp(work, w, h, x, y, psf.fwhm);
-    if !(amp0 > 0.0) {
+    if amp0.is_nan() || amp0 <= 0.0 {
         return None;
     }
     let (xf, yf) = (x as f64, y as f64);
