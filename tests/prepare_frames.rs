@@ -453,9 +453,8 @@ fn score_outside(name: &str, opts: PrepareOptions) -> (usize, usize, f64, f64, f
 /// Issue 18's floors on the outside generator's frames (`shared/frames`), scored
 /// against their truth: at least 95% of the injected stars masked or subtracted, at
 /// most 10% of star-free pixels lost, (target - truth)/noise rms at most 1.3 and mean
-/// within ±0.35, the unsaturated central star's flux within 5%. Not met: widepsf64's
-/// mean (+0.49 when this was written: the wide PSF's wings of faint, undetected stars
-/// add light), asserted at 0.6 instead.
+/// within ±0.35, the unsaturated central star's flux within 5% (all met when this was
+/// written; widepsf64's mean, +0.33, is the closest).
 #[test]
 fn outside_frames_meet_the_floors() {
     for name in [
@@ -474,11 +473,7 @@ fn outside_frames_meet_the_floors() {
         );
         assert!(lost <= 0.10, "{name}: {lost} of the star-free pixels lost");
         assert!(rms <= 1.3, "{name}: residual rms {rms} noise");
-        let mean_floor = if name == "widepsf64" { 0.6 } else { 0.35 };
-        assert!(
-            mean.abs() <= mean_floor,
-            "{name}: residual mean {mean} noise"
-        );
+        assert!(mean.abs() <= 0.35, "{name}: residual mean {mean} noise");
         if name == "unsaturated64" {
             assert!(
                 (flux - 1.0).abs() <= 0.05,

@@ -481,9 +481,10 @@ pub struct PrepareArgs {
     /// Sky model: auto (default: a mesh where the frame has a gradient, else constant), constant, plane, mesh or none.
     #[arg(long, value_parser = clap::value_parser!(crate::prepare::Background))]
     pub background: Option<crate::prepare::Background>,
-    /// The central star's light: subtract (default: its model subtracted, masked where
-    /// the model's error exceeds the noise), mask (left in, masked out to where it falls
-    /// below the noise) or keep (left in the target for a fit that models it).
+    /// The central star's light: mask (default: its model subtracted and the star
+    /// masked out to where its light falls below the noise, at most a quarter of the
+    /// crop), subtract (masked only where the model's error exceeds the noise) or keep
+    /// (left in the target for a fit that models it).
     #[arg(long, value_parser = clap::value_parser!(crate::prepare::CentralMode))]
     pub central_star: Option<crate::prepare::CentralMode>,
 }

@@ -9,7 +9,7 @@ use super::subtract::{Entry, Modelled};
 use super::{CentralMode, MASK_BLANK, MASK_GLARE, Source};
 
 /// The central star's entry after the glare policy: its model is added back to the
-/// frame unless the policy subtracts it. Returns the entry's index.
+/// frame where the policy keeps its light. Returns the entry's index.
 pub(super) fn central_policy(
     mode: CentralMode,
     st: &mut Modelled,
@@ -18,7 +18,7 @@ pub(super) fn central_policy(
     floor: f64,
 ) -> Option<usize> {
     let k = st.entries.iter().position(|e| e.kind == MASK_GLARE)?;
-    if mode != CentralMode::Subtract
+    if mode == CentralMode::Keep
         && let Some(m) = st.entries[k].model
     {
         // The same reach as its subtraction, so the frame gets back exactly its light.
@@ -42,6 +42,8 @@ pub(super) struct MaskScene<'a> {
     pub central: CentralMode,
     /// The central star, 0-based (where no model was fitted).
     pub star: (f64, f64),
+    /// The crop's side, frame pixels.
+    pub crop: usize,
 }
 
 /// Paints every entry's mask, returns the sources in the order of the entries.
@@ -60,8 +62,13 @@ pub(super) fn star_masks(sc: &MaskScene, entries: &[Entry], mask: &mut [u8]) -> 
             sc.floor * sc.noise_factor[iy * w + ix] as f64
         });
         let mut r = match (e.model, glare, sc.central) {
-            // Left in the frame, masked out to where its light falls below the noise.
-            (Some(m), true, CentralMode::Mask) => moffat_radius(m.amp, floor, m.alpha, m.beta),
+            // Subtracted, and masked out to where its light falls below the noise (so
+            // what is left of it beyond is a model error on light below the noise),
+            // but no farther than a quarter of the crop: a small crop around a bright
+            // star would be masked whole.
+            (Some(m), true, CentralMode::Mask) => moffat_radius(m.amp, floor, m.alpha, m.beta)
+                .min(sc.crop as f64 / 4.0)
+                .max(m.uncertain_radius(e.eps, floor)),
             // Left in the frame for the fit to model: only the clipped core is masked.
             (_, true, CentralMode::Keep) => 0.0,
             (Some(m), _, _) => m.uncertain_radius(e.eps, floor),
@@ -97,7 +104,7 @@ pub(super) fn star_masks(sc: &MaskScene, entries: &[Entry], mask: &mut [u8]) -> 
         if r > 0.0 {
             stats::paint_disc(mask, w, h, cx, cy, r, e.kind);
         }
-        let subtracted = e.model.is_some() && !(glare && sc.central != CentralMode::Subtract);
+        let subtracted = e.model.is_some() && !(glare && sc.central == CentralMode::Keep);
         sources.push(Source {
             x: cx + 1.0,
             y: cy + 1.0,

@@ -74,7 +74,8 @@ pub struct PrepareOptions {
 pub enum CentralMode {
     /// Its model is subtracted; masked where the model's error exceeds the noise.
     Subtract,
-    /// Left in the frame and masked out to where its light falls below the noise.
+    /// Its model is subtracted and it is masked out to where its light falls below
+    /// the noise (at most a quarter of the crop).
     Mask,
     /// Left in the target for the fit to model (`Prepared::central`); only blank and
     /// saturated pixels are masked.
@@ -101,7 +102,7 @@ pub struct CentralStar {
     pub flux: f64,
     /// Whether its core was clipped (the flux then comes from its wings).
     pub saturated: bool,
-    /// Whether its light was left in the target (`--central-star keep` or `mask`).
+    /// Whether its light was left in the target (`--central-star keep`).
     pub left_in_target: bool,
 }
 
@@ -532,6 +533,7 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
         scale: opts.mask_radius_scale,
         central: opts.central_star,
         star: star0,
+        crop: side,
     };
     let mut mask = vec![0u8; w * h];
     masks::blank_mask(&frame.data, &mut mask);
@@ -569,7 +571,7 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
         beta: m.beta,
         flux: m.flux,
         saturated: star_saturated,
-        left_in_target: opts.central_star != CentralMode::Subtract,
+        left_in_target: opts.central_star == CentralMode::Keep,
     });
     let f = side as f64 / resolution as f64;
     let wcs_fine = wcs
