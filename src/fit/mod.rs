@@ -738,46 +738,22 @@ fn nuisance_at(p: &Prepared, s: &Settings, n: usize) -> Result<Nuisance> {
     let star = match s.fit_star_flux {
         Switch::On => true,
         Switch::Off => false,
-        Switch::Auto => star_light_left(p),
+        Switch::Auto => p.central.is_some_and(|c| c.left_in_target),
+    };
+    let star_psf = if star {
+        Some(p.central_psf_at(n)?.ok_or_else(|| {
+            anyhow!(
+                "--fit-star-flux on: prepare has no model of the central star to fit (its \
+                 PSF and position); use --fit-star-flux off"
+            )
+        })?)
+    } else {
+        None
     };
     Ok(Nuisance {
         sky: s.fit_sky == Switch::On,
-        star_psf: if star { Some(star_psf_at(p, n)) } else { None },
+        star_psf,
     })
-}
-
-/// Whether prepare left the central star's light in the target (then `auto` fits
-/// its flux). Prepare subtracts the star's model today.
-fn star_light_left(_p: &Prepared) -> bool {
-    false
-}
-
-/// The central star's image on the level-`n` target for unit total counts: the
-/// measured Moffat PSF at the star, averaged over each level pixel (the target is a
-/// surface brightness in frame units per frame pixel, and resampling averages).
-fn star_psf_at(p: &Prepared, n: usize) -> Vec<f64> {
-    let side = p.fine.side as f64;
-    let (ox, oy) = p.star_offset_fine();
-    let alpha = crate::prepare::psf::moffat_alpha(p.psf_fwhm, p.psf_beta);
-    let beta = p.psf_beta;
-    let norm = (beta - 1.0) / (std::f64::consts::PI * alpha * alpha);
-    let f = side / n as f64;
-    // Sub-samples per level pixel and axis: 4 per fine pixel, at least 4.
-    let k = ((4.0 * f).ceil() as usize).clamp(4, 64);
-    (0..n * n)
-        .map(|q| {
-            let (i, j) = ((q % n) as f64, (q / n) as f64);
-            let mut acc = 0.0;
-            for b in 0..k {
-                for a in 0..k {
-                    let x = (i + (a as f64 + 0.5) / k as f64) * f - side / 2.0 - ox;
-                    let y = (j + (b as f64 + 0.5) / k as f64) * f - side / 2.0 - oy;
-                    acc += norm * (1.0 + (x * x + y * y) / (alpha * alpha)).powf(-beta);
-                }
-            }
-            acc / (k * k) as f64
-        })
-        .collect()
 }
 
 /// ", sky plane a + b x + c y (unit), central star flux F" for a level's line.
