@@ -220,6 +220,16 @@ impl Strategy for Gradient {
         Volume::from_density(n, n, n, self.problem.h, self.density()).expect("densities stay valid")
     }
 
+    /// The check renders with the illumination the fit used (fast and exact differ
+    /// by 0.3-2.4%, docs/BENCHMARKS.md), then restores the backend's.
+    fn check_against(&self, backend: &mut dyn crate::render::Backend) -> Result<f64> {
+        let before = backend.illumination();
+        backend.set_illumination(self.objective.model.illumination);
+        let r = super::strategy::check_image(self, backend);
+        backend.set_illumination(before);
+        r
+    }
+
     fn gradient_state(&self) -> Option<GradientState> {
         Some(GradientState {
             x: self.point.x.clone(),

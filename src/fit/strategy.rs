@@ -80,19 +80,24 @@ pub trait Strategy {
 
     /// Relative L2 between the strategy's image and a full render by `backend`.
     fn check_against(&self, backend: &mut dyn Backend) -> Result<f64> {
-        let vol = self.volume();
-        let p = self.problem();
-        let stars = [p.star];
-        let scene = Scene::new(&vol, p.dust, &stars)?;
-        let cam = Camera::new(ViewSpec::Front, &vol, None, Some(1))?;
-        let img = backend.render(&scene, &cam)?;
-        Ok(crate::render::relative_l2_of(
-            self.image()
-                .iter()
-                .zip(&img.data)
-                .map(|(a, b)| (*a as f32 as f64, *b as f64)),
-        ))
+        check_image(self, backend)
     }
+}
+
+/// Relative L2 between a strategy's image and a full render of its volume.
+pub fn check_image<S: Strategy + ?Sized>(s: &S, backend: &mut dyn Backend) -> Result<f64> {
+    let vol = s.volume();
+    let p = s.problem();
+    let stars = [p.star];
+    let scene = Scene::new(&vol, p.dust, &stars)?;
+    let cam = Camera::new(ViewSpec::Front, &vol, None, Some(1))?;
+    let img = backend.render(&scene, &cam)?;
+    Ok(crate::render::relative_l2_of(
+        s.image()
+            .iter()
+            .zip(&img.data)
+            .map(|(a, b)| (*a as f32 as f64, *b as f64)),
+    ))
 }
 
 /// The Powell strategy: the per-voxel optimizer, on an OpenCL device when given one.
