@@ -284,10 +284,15 @@ fn outputs_into_a_file_or_a_missing_folder_say_so() {
 }
 
 /// A fast fit of the bundled example at 8³, one level.
+/// A fast fit of the bundled photograph that succeeds: these tests are about files
+/// and exit codes, so prepare's star masks (which on this photograph's thousands of
+/// sources leave an 8² fit `poor`) are off.
 fn quick_fit(out: &Path, extra: &[&str]) -> std::process::Output {
     let mut args = vec![
         "reconstruct",
         EXAMPLE,
+        "--mask-stars",
+        "off",
         "--star-radec",
         STAR,
         "--resolution",
@@ -854,11 +859,13 @@ fn a_max_time_stop_exits_75_and_resumes() {
     assert_eq!(code(&o), 0, "{}", stderr(&o));
 }
 
-/// `quick_fit` at 16³ over two levels.
+/// `quick_fit` at 16³ over two levels (star masks off, as there).
 fn fit16(out: &Path, extra: &[&str]) -> std::process::Output {
     let mut args = vec![
         "reconstruct",
         EXAMPLE,
+        "--mask-stars",
+        "off",
         "--star-radec",
         STAR,
         "--resolution",
