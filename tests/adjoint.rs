@@ -4,21 +4,11 @@
 use glam::DVec3;
 use nebula3d::model::dust::Dust;
 use nebula3d::model::scene::{Camera, Scene, Star, ViewSpec};
+use nebula3d::model::synth::Rng;
 use nebula3d::model::volume::Volume;
 use nebula3d::render::adjoint::FrontModel;
 use nebula3d::render::cpu::CpuBackend;
 use nebula3d::render::{Backend, Illumination};
-
-/// A small deterministic generator (xorshift), so failures reproduce.
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> f64 {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 7;
-        self.0 ^= self.0 << 17;
-        (self.0 >> 11) as f64 / (1u64 << 53) as f64
-    }
-}
 
 struct Case {
     name: &'static str,
@@ -110,10 +100,10 @@ fn model(case: &Case) -> FrontModel {
 fn random_tau(rng: &mut Rng, len: usize, tau_max: f64) -> Vec<f64> {
     (0..len)
         .map(|_| {
-            if rng.next() < 0.2 {
+            if rng.uniform() < 0.2 {
                 0.0
             } else {
-                tau_max * rng.next()
+                tau_max * rng.uniform()
             }
         })
         .collect()
@@ -121,12 +111,12 @@ fn random_tau(rng: &mut Rng, len: usize, tau_max: f64) -> Vec<f64> {
 
 #[test]
 fn adjoint_matches_finite_differences() {
-    let mut rng = Rng(0x9e3779b97f4a7c15);
+    let mut rng = Rng::new(0x9e3779b97f4a7c15);
     for case in cases() {
         let m = model(&case);
         let x = random_tau(&mut rng, m.len(), case.tau_max);
         // E = Σ G I, a linear functional with random weights of both signs.
-        let gw: Vec<f64> = (0..case.n * case.n).map(|_| rng.next() - 0.3).collect();
+        let gw: Vec<f64> = (0..case.n * case.n).map(|_| rng.uniform() - 0.3).collect();
         let e = |x: &[f64]| -> f64 {
             let f = m.forward(x);
             f.image.iter().zip(&gw).map(|(i, g)| i * g).sum()
@@ -171,7 +161,7 @@ fn adjoint_matches_finite_differences() {
 /// The forward pass is MODEL.md's front view: it equals the renderer's.
 #[test]
 fn forward_equals_the_renderer() {
-    let mut rng = Rng(12345);
+    let mut rng = Rng::new(12345);
     for case in cases()
         .iter()
         .filter(|c| c.illumination == Illumination::Exact)
@@ -207,7 +197,7 @@ fn forward_equals_the_renderer() {
 fn fast_forward_equals_the_fast_renderer() {
     let n = 24;
     let h = 1.0 / n as f64;
-    let mut rng = Rng(777);
+    let mut rng = Rng::new(777);
     let x = random_tau(&mut rng, n * n * n, 0.5);
     let density: Vec<f32> = x.iter().map(|t| (t / h) as f32).collect();
     let x32: Vec<f64> = density.iter().map(|&d| d as f64 * h).collect();

@@ -7,20 +7,10 @@ mod common;
 use glam::DVec3;
 use nebula3d::model::dust::Dust;
 use nebula3d::model::scene::Star;
+use nebula3d::model::synth::Rng;
 use nebula3d::render::adjoint::FrontModel;
 use nebula3d::render::cpu::tau_field;
 use nebula3d::render::{Illumination, Precision, relative_l2_of};
-
-/// A small deterministic generator (xorshift), so failures reproduce.
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> f64 {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 7;
-        self.0 ^= self.0 << 17;
-        (self.0 >> 11) as f64 / (1u64 << 53) as f64
-    }
-}
 
 struct Case {
     name: &'static str,
@@ -87,10 +77,10 @@ fn model(case: &Case) -> FrontModel {
 fn random_tau(rng: &mut Rng, len: usize, tau_max: f64) -> Vec<f64> {
     (0..len)
         .map(|_| {
-            if rng.next() < 0.2 {
+            if rng.uniform() < 0.2 {
                 0.0
             } else {
-                tau_max * rng.next()
+                tau_max * rng.uniform()
             }
         })
         .collect()
@@ -110,12 +100,12 @@ fn agree(precision: Precision, tolerance: f64) {
     let Some(mut cl) = common::opencl(precision) else {
         return;
     };
-    let mut rng = Rng(0x2545f4914f6cdd1d);
+    let mut rng = Rng::new(0x2545f4914f6cdd1d);
     let (mut worst_image, mut worst_grad) = (0.0f64, 0.0f64);
     for case in cases() {
         let m = model(&case);
         let x = random_tau(&mut rng, m.len(), case.tau_max);
-        let gw: Vec<f64> = (0..case.n * case.n).map(|_| rng.next() - 0.3).collect();
+        let gw: Vec<f64> = (0..case.n * case.n).map(|_| rng.uniform() - 0.3).collect();
         let fwd = m.forward(&x);
         let grad = m.gradient(&x, &fwd, &gw);
         let mut dev = cl.front_upload(&m).unwrap();
@@ -187,12 +177,12 @@ fn float64_kernels_match_float64_geometry() {
     let Some(mut cl) = common::opencl(Precision::F64) else {
         return;
     };
-    let mut rng = Rng(0x51ed2701);
+    let mut rng = Rng::new(0x51ed2701);
     let (mut worst_image, mut worst_dir) = (0.0f64, 0.0f64);
     for case in cases() {
         let m = model(&case);
         let x = random_tau(&mut rng, m.len(), case.tau_max);
-        let gw: Vec<f64> = (0..case.n * case.n).map(|_| rng.next() - 0.3).collect();
+        let gw: Vec<f64> = (0..case.n * case.n).map(|_| rng.uniform() - 0.3).collect();
         let mut dev = cl.front_upload(&m).unwrap();
         let (image, grad) = cl.front_gradient(&mut dev, &x, &gw).unwrap();
         let ei = rel(&image, &image_f64(&m, &x));
@@ -205,7 +195,7 @@ fn float64_kernels_match_float64_geometry() {
         for _ in 0..3 {
             // Relative directions keep x >= 0 at every step (empty voxels stay empty;
             // the comparison with the CPU covers them).
-            let dir: Vec<f64> = x.iter().map(|&v| v * (rng.next() - 0.5)).collect();
+            let dir: Vec<f64> = x.iter().map(|&v| v * (rng.uniform() - 0.5)).collect();
             let mut central = |h: f64| {
                 let xp: Vec<f64> = x.iter().zip(&dir).map(|(a, d)| a + h * d).collect();
                 let xm: Vec<f64> = x.iter().zip(&dir).map(|(a, d)| a - h * d).collect();
@@ -249,9 +239,9 @@ fn float32_gradient_survives_extreme_scales() {
     let dust = Dust::new(0.6, 0.6, 1.0).unwrap();
     let stars = [Star::new(DVec3::new(0.02, 0.01, -0.03), 1e50).unwrap()];
     let m = FrontModel::new(n, h, dust, &stars, Illumination::Exact).unwrap();
-    let mut rng = Rng(99);
+    let mut rng = Rng::new(99);
     let x = random_tau(&mut rng, m.len(), 1.0);
-    let gw: Vec<f64> = (0..n * n).map(|_| 1e-60 * (rng.next() - 0.3)).collect();
+    let gw: Vec<f64> = (0..n * n).map(|_| 1e-60 * (rng.uniform() - 0.3)).collect();
     let fwd = m.forward(&x);
     let grad = m.gradient(&x, &fwd, &gw);
     let mut dev = cl.front_upload(&m).unwrap();

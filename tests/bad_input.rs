@@ -284,10 +284,10 @@ fn outputs_into_a_file_or_a_missing_folder_say_so() {
 }
 
 /// A fast fit of the bundled example at 8³, one level.
-/// A fast fit of the bundled photograph that succeeds: these tests are about files
-/// and exit codes, so prepare's star masks (which on this photograph's thousands of
-/// sources leave an 8² fit `poor`) are off.
-fn quick_fit(out: &Path, extra: &[&str]) -> std::process::Output {
+/// A fast fit of the bundled photograph that succeeds, at side `n` over `levels`:
+/// these tests are about files and exit codes, so prepare's star masks (which on this
+/// photograph's thousands of sources leave an 8² fit `poor`) are off.
+fn fit_at(out: &Path, n: &str, levels: &str, extra: &[&str]) -> std::process::Output {
     let mut args = vec![
         "reconstruct",
         EXAMPLE,
@@ -296,9 +296,9 @@ fn quick_fit(out: &Path, extra: &[&str]) -> std::process::Output {
         "--star-radec",
         STAR,
         "--resolution",
-        "8",
+        n,
         "--levels",
-        "1",
+        levels,
         "--preset",
         "fast",
         "--backend",
@@ -310,6 +310,11 @@ fn quick_fit(out: &Path, extra: &[&str]) -> std::process::Output {
     ];
     args.extend_from_slice(extra);
     nebula3d(&args)
+}
+
+/// One 8² level.
+fn quick_fit(out: &Path, extra: &[&str]) -> std::process::Output {
+    fit_at(out, "8", "1", extra)
 }
 
 #[test]
@@ -859,30 +864,9 @@ fn a_max_time_stop_exits_75_and_resumes() {
     assert_eq!(code(&o), 0, "{}", stderr(&o));
 }
 
-/// `quick_fit` at 16³ over two levels (star masks off, as there).
+/// `quick_fit` at 16³ over two levels.
 fn fit16(out: &Path, extra: &[&str]) -> std::process::Output {
-    let mut args = vec![
-        "reconstruct",
-        EXAMPLE,
-        "--mask-stars",
-        "off",
-        "--star-radec",
-        STAR,
-        "--resolution",
-        "16",
-        "--levels",
-        "2",
-        "--preset",
-        "fast",
-        "--backend",
-        "cpu",
-        "--out",
-        out.to_str().unwrap(),
-        "-q",
-        "--json",
-    ];
-    args.extend_from_slice(extra);
-    nebula3d(&args)
+    fit_at(out, "16", "2", extra)
 }
 
 /// A long enough fit to signal in the middle of.

@@ -8,18 +8,9 @@ use nebula3d::fit::objective::{Nuisance, Objective};
 use nebula3d::fit::optimize::Prior;
 use nebula3d::model::dust::Dust;
 use nebula3d::model::scene::Star;
+use nebula3d::model::synth::Rng;
 use nebula3d::render::Illumination;
 use nebula3d::render::adjoint::FrontModel;
-
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> f64 {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 7;
-        self.0 ^= self.0 << 17;
-        (self.0 >> 11) as f64 / (1u64 << 53) as f64
-    }
-}
 
 const N: usize = 10;
 
@@ -58,10 +49,10 @@ fn truth() -> Vec<f64> {
 #[test]
 fn the_whole_objective_matches_finite_differences() {
     let m = model();
-    let mut rng = Rng(42);
-    let x: Vec<f64> = (0..m.len()).map(|_| 0.4 * rng.next()).collect();
-    let target: Vec<f64> = (0..N * N).map(|_| 1e-3 * rng.next()).collect();
-    let weight: Vec<f64> = (0..N * N).map(|_| 1e6 * (0.5 + rng.next())).collect();
+    let mut rng = Rng::new(42);
+    let x: Vec<f64> = (0..m.len()).map(|_| 0.4 * rng.uniform()).collect();
+    let target: Vec<f64> = (0..N * N).map(|_| 1e-3 * rng.uniform()).collect();
+    let weight: Vec<f64> = (0..N * N).map(|_| 1e6 * (0.5 + rng.uniform())).collect();
     for prior in [Prior::None, Prior::Smooth, Prior::Tv, Prior::Mass] {
         let o = Objective {
             model: m.clone(),
