@@ -205,14 +205,18 @@ fn every_command_keeps_one_exit_code_contract() {
     std::fs::write(
         &pipeline,
         format!(
-            "input = \"{}\"\nout = \"piped\"\n[prepare]\nstar_radec = \"{STAR}\"\nresolution = 8\n\
+            "input = \"{}\"\nout = \"piped\"\n[prepare]\nstar_radec = \"{STAR}\"\nresolution = 8\nmask_stars = \"off\"\n\
              [reconstruct]\nbackend = \"cpu\"\nlevels = 1\npreset = \"fast\"\nstar_luminosity = 1e4\n\
              [[render]]\nout = \"f.png\"\n[[export]]\nformat = \"fits\"\nout = \"d.fits\"\n",
             std::fs::canonicalize(EXAMPLE).unwrap().display()
         ),
     )
     .unwrap();
+    // Star masks off: an 8² fit of the photograph with prepare's masks grades poor
+    // (exit 3), and these cases are about the contract, not the fit.
     let quick = [
+        "--mask-stars",
+        "off",
         "--star-radec",
         STAR,
         "--resolution",
@@ -373,7 +377,7 @@ fn every_command_ends_its_json_with_one_result_line() {
     std::fs::write(
         &p,
         format!(
-            "input = \"{}\"\nout = \"piped\"\n[prepare]\nstar_radec = \"{STAR}\"\nresolution = 8\n\
+            "input = \"{}\"\nout = \"piped\"\n[prepare]\nstar_radec = \"{STAR}\"\nresolution = 8\nmask_stars = \"off\"\n\
              [reconstruct]\nbackend = \"cpu\"\nlevels = 1\npreset = \"fast\"\n\
              [[render]]\nout = \"f.png\"\n[[render]]\nout = \"f.fits\"\n[[export]]\nformat = \"fits\"\nout = \"d.fits\"\n",
             std::fs::canonicalize(EXAMPLE).unwrap().display()

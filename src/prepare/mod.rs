@@ -65,7 +65,14 @@ pub struct PrepareOptions {
     pub detect_sigma: f64,
     pub background: Background,
     /// What becomes of the central star's light.
+    /// Settings from before the choice existed (checkpoints, volume files) meant a
+    /// subtracted star.
+    #[serde(default = "central_before_choice")]
     pub central_star: CentralMode,
+}
+
+fn central_before_choice() -> CentralMode {
+    CentralMode::Subtract
 }
 
 /// What prepare does with the central star's light.
