@@ -121,9 +121,13 @@ fn resume_refuses_a_changed_input_and_unreachable_targets_are_explained() {
     let input = dir.path().join("frame.fits");
     std::fs::copy(EXAMPLE, &input).unwrap();
     let out = dir.path().join("run");
+    // Star masks off: a 16² fit of the photograph with prepare's masks grades poor,
+    // and this test is about resuming, not the fit.
     let o = run(&[
         "reconstruct",
         input.to_str().unwrap(),
+        "--mask-stars",
+        "off",
         "--star-radec",
         STAR,
         "--star-luminosity",

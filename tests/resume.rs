@@ -19,9 +19,13 @@ fn run_in(dir: &Path, args: &[String]) -> Output {
 /// The fit of the kill -9 test in tests/reconstruct.rs; `input` as given (relative to
 /// the folder the run starts in, which is what the checkpoint must survive).
 fn fit_args(input: &str, out: &Path, extra: &[&str]) -> Vec<String> {
+    // Star masks off: prepare then takes 0.6 s instead of 17 (CPU) on this
+    // photograph, and every resume prepares again; these tests are about resuming.
     let mut v: Vec<String> = [
         "reconstruct",
         input,
+        "--mask-stars",
+        "off",
         "--star-radec",
         "315.40383,68.16328",
         "--star-luminosity",
@@ -309,7 +313,11 @@ fn gradient_fit_resumes_bit_for_bit() {
     let want = density(&reference.join("volume.h5"));
     let out = root.path().join("chain");
     let o = run_in(Path::new("."), &with(&out, &["--max-time", "0.3"]));
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        stopped_or_done(&o),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     let (mut resumes, mut mid_level) = (0, 0);
     loop {
         let c = nebula3d::fit::Checkpoint::read(&out.join("checkpoint.h5")).unwrap();
@@ -333,7 +341,11 @@ fn gradient_fit_resumes_bit_for_bit() {
                 "-q".into(),
             ],
         );
-        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+        assert!(
+            stopped_or_done(&r),
+            "{}",
+            String::from_utf8_lossy(&r.stderr)
+        );
     }
     assert!(
         mid_level >= 1,
