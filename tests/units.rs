@@ -396,11 +396,15 @@ fn the_catalogs_distance_and_refused_values() {
         assert_eq!(r.status.code(), Some(2), "{args:?}: {}", common::stderr(&r));
         assert!(common::stderr(&r).contains(what), "{}", common::stderr(&r));
     }
+    // Star masks off: an 8² fit of the photograph with prepare's masks grades poor,
+    // and this test reads the catalog's distance, not the fit.
     nebula3d_ok(&[
         "reconstruct",
         f,
         "--out",
         o,
+        "--mask-stars",
+        "off",
         "--target",
         "NGC 7023",
         "--resolution",
