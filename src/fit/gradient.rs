@@ -124,7 +124,8 @@ impl Strategy for Gradient {
         _device: Option<&mut crate::render::opencl::OpenClBackend>,
     ) -> Result<SweepStats> {
         let t0 = Instant::now();
-        let start = (self.point.clone(), self.memory.clone(), self.terms.clone());
+        // The sweep's start, to go back to when the deadline stops it (only then).
+        let start = deadline.map(|_| (self.point.clone(), self.memory.clone(), self.terms.clone()));
         let err_before = self.terms.chi2;
         let mut evaluations = 0;
         let objective = &self.objective;
@@ -142,7 +143,9 @@ impl Strategy for Gradient {
                 && Instant::now() >= dl
             {
                 // Back to the sweep boundary: a checkpoint holds only whole sweeps.
-                (self.point, self.memory, self.terms) = start;
+                if let Some(start) = start {
+                    (self.point, self.memory, self.terms) = start;
+                }
                 return Ok(SweepStats {
                     err_before,
                     err_after: self.terms.chi2,
@@ -196,9 +199,7 @@ impl Strategy for Gradient {
     }
 
     fn prior_sum(&self, prior: Prior) -> f64 {
-        let mut o = self.objective.clone();
-        o.prior = prior;
-        o.prior_value_and_gradient(&self.point.x, None)
+        super::objective::prior_terms(prior, 1.0, self.n(), &self.point.x, None)
     }
 
     fn set_rules(&mut self, rules: Rules) {

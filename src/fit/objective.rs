@@ -220,74 +220,84 @@ impl Objective {
         (chi2, dimage, sky, star)
     }
 
-    /// R(x) per unit of λ, adding λ ∂R/∂x to `grad` when given. Smooth and tv sum
-    /// over the six-neighbour pairs, each once (as the Powell fit's prior does).
+    /// R(x) per unit of λ, adding λ ∂R/∂x to `grad` when given.
     pub fn prior_value_and_gradient(&self, x: &[f64], grad: Option<&mut Vec<f64>>) -> f64 {
-        let n = self.n();
-        let lambda = self.prior_weight;
-        match self.prior {
-            Prior::None => 0.0,
-            Prior::Mass => {
-                if let Some(g) = grad {
-                    g.par_iter_mut().for_each(|v| *v += lambda);
-                }
-                x.iter().sum()
+        prior_terms(self.prior, self.prior_weight, self.n(), x, grad)
+    }
+}
+
+/// λ R(x)'s parts for prior `prior` on an `n³` cube: returns R(x) per unit of λ and
+/// adds λ ∂R/∂x to `grad` when given. Smooth and tv sum over the six-neighbour pairs,
+/// each once (as the Powell fit's prior does).
+pub fn prior_terms(
+    prior: Prior,
+    lambda: f64,
+    n: usize,
+    x: &[f64],
+    grad: Option<&mut Vec<f64>>,
+) -> f64 {
+    match prior {
+        Prior::None => 0.0,
+        Prior::Mass => {
+            if let Some(g) = grad {
+                g.par_iter_mut().for_each(|v| *v += lambda);
             }
-            Prior::Smooth | Prior::Tv => {
-                let tv = self.prior == Prior::Tv;
-                // (value, derivative) of one pair's term in d = x_a - x_b.
-                let pair = |d: f64| {
-                    if tv {
-                        let s = (d * d + TV_EPSILON * TV_EPSILON).sqrt();
-                        (s - TV_EPSILON, d / s)
-                    } else {
-                        (d * d, 2.0 * d)
+            x.iter().sum()
+        }
+        Prior::Smooth | Prior::Tv => {
+            let tv = prior == Prior::Tv;
+            // (value, derivative) of one pair's term in d = x_a - x_b.
+            let pair = |d: f64| {
+                if tv {
+                    let s = (d * d + TV_EPSILON * TV_EPSILON).sqrt();
+                    (s - TV_EPSILON, d / s)
+                } else {
+                    (d * d, 2.0 * d)
+                }
+            };
+            let nxy = n * n;
+            // Per voxel: the pairs to its +x, +y, +z neighbours (value), and the
+            // derivative of every pair it belongs to (gathered, so it is parallel
+            // and deterministic).
+            let per_voxel: Vec<(f64, f64)> = (0..n * nxy)
+                .into_par_iter()
+                .map(|v| {
+                    let (px, py, pz) = (v % n, (v / n) % n, v / nxy);
+                    let (mut val, mut der) = (0.0, 0.0);
+                    let mut with = |u: usize, forward: bool| {
+                        let (p, dp) = pair(x[v] - x[u]);
+                        if forward {
+                            val += p;
+                        }
+                        der += dp;
+                    };
+                    if px + 1 < n {
+                        with(v + 1, true)
                     }
-                };
-                let nxy = n * n;
-                // Per voxel: the pairs to its +x, +y, +z neighbours (value), and the
-                // derivative of every pair it belongs to (gathered, so it is parallel
-                // and deterministic).
-                let per_voxel: Vec<(f64, f64)> = (0..n * nxy)
-                    .into_par_iter()
-                    .map(|v| {
-                        let (px, py, pz) = (v % n, (v / n) % n, v / nxy);
-                        let (mut val, mut der) = (0.0, 0.0);
-                        let mut with = |u: usize, forward: bool| {
-                            let (p, dp) = pair(x[v] - x[u]);
-                            if forward {
-                                val += p;
-                            }
-                            der += dp;
-                        };
-                        if px + 1 < n {
-                            with(v + 1, true)
-                        }
-                        if py + 1 < n {
-                            with(v + n, true)
-                        }
-                        if pz + 1 < n {
-                            with(v + nxy, true)
-                        }
-                        if px > 0 {
-                            with(v - 1, false)
-                        }
-                        if py > 0 {
-                            with(v - n, false)
-                        }
-                        if pz > 0 {
-                            with(v - nxy, false)
-                        }
-                        (val, der)
-                    })
-                    .collect();
-                if let Some(g) = grad {
-                    g.par_iter_mut()
-                        .zip(per_voxel.par_iter())
-                        .for_each(|(g, (_, d))| *g += lambda * d);
-                }
-                per_voxel.iter().map(|(v, _)| v).sum()
+                    if py + 1 < n {
+                        with(v + n, true)
+                    }
+                    if pz + 1 < n {
+                        with(v + nxy, true)
+                    }
+                    if px > 0 {
+                        with(v - 1, false)
+                    }
+                    if py > 0 {
+                        with(v - n, false)
+                    }
+                    if pz > 0 {
+                        with(v - nxy, false)
+                    }
+                    (val, der)
+                })
+                .collect();
+            if let Some(g) = grad {
+                g.par_iter_mut()
+                    .zip(per_voxel.par_iter())
+                    .for_each(|(g, (_, d))| *g += lambda * d);
             }
+            per_voxel.iter().map(|(v, _)| v).sum()
         }
     }
 }
