@@ -193,6 +193,36 @@ fn octant_range(sc: [i64; 3], n: [usize; 3], a: usize, sign: i64) -> Vec<i64> {
     }
 }
 
+/// The swept (not exact) voxels of one octant, in the order the sweep visits them:
+/// outward from the star's cell along z, then y, then x. `tau_field` and the
+/// illumination operator share it, so the operator is the sweep it stores.
+fn octant_sweep_order(sc: [i64; 3], n: [usize; 3], sign: [i64; 3], radius: i64) -> Vec<[i64; 3]> {
+    let rx = octant_range(sc, n, 0, sign[0]);
+    let ry = octant_range(sc, n, 1, sign[1]);
+    let rz = octant_range(sc, n, 2, sign[2]);
+    let mut out = Vec::with_capacity(rx.len() * ry.len() * rz.len());
+    for &z in &rz {
+        for &y in &ry {
+            for &x in &rx {
+                let i = [x, y, z];
+                if !exact_cell(i, sc, n, radius) {
+                    out.push(i);
+                }
+            }
+        }
+    }
+    out
+}
+
+/// The grid cell of linear voxel index `v`.
+fn cell_of(v: usize, n: [usize; 3]) -> [i64; 3] {
+    [
+        (v % n[0]) as i64,
+        ((v / n[0]) % n[1]) as i64,
+        (v / (n[0] * n[1])) as i64,
+    ]
+}
+
 /// `tau_star` of every voxel for star `s` (grid units), as the plan's illumination
 /// says: exact traversal, or the short-characteristics sweep (`Illumination::Fast`).
 /// Zero everywhere when the plan sees no extinction.
@@ -233,25 +263,14 @@ pub fn tau_field<D: Density>(plan: &Plan, density: &[D], s: DVec3) -> Vec<f64> {
     let geometry = SweepGeometry { n, s, sc, step };
     let ptr = Shared(tau.as_mut_ptr());
     let ptr = &ptr;
-    octant_signs().par_iter().for_each(|sign| {
-        let rx = octant_range(sc, n, 0, sign[0]);
-        let ry = octant_range(sc, n, 1, sign[1]);
-        let rz = octant_range(sc, n, 2, sign[2]);
-        for &z in &rz {
-            for &y in &ry {
-                for &x in &rx {
-                    let i = [x, y, z];
-                    if exact_cell(i, sc, n, radius) {
-                        continue;
-                    }
-                    let st = stencil(&geometry, i);
-                    // SAFETY: reads and writes stay in this octant's voxels or the
-                    // exact ones, which no octant writes (see above).
-                    let v = sweep_cell(&st, density, n, spec.kh, |j| unsafe { *ptr.0.add(j) });
-                    let idx = x as usize + n[0] * (y as usize + n[1] * z as usize);
-                    unsafe { *ptr.0.add(idx) = v };
-                }
-            }
+    octant_signs().par_iter().for_each(|&sign| {
+        for i in octant_sweep_order(sc, n, sign, radius) {
+            let st = stencil(&geometry, i);
+            // SAFETY: reads and writes stay in this octant's voxels or the exact
+            // ones, which no octant writes (see above).
+            let v = sweep_cell(&st, density, n, spec.kh, |j| unsafe { *ptr.0.add(j) });
+            let idx = i[0] as usize + n[0] * (i[1] as usize + n[1] * i[2] as usize);
+            unsafe { *ptr.0.add(idx) = v };
         }
     });
     tau
@@ -444,11 +463,7 @@ impl IlluminationOperator {
         let mut exact = vec![];
         let mut rays = Segments::default();
         for k in 0..total {
-            let i = [
-                (k % n[0]) as i64,
-                ((k / n[0]) % n[1]) as i64,
-                (k / (n[0] * n[1])) as i64,
-            ];
+            let i = cell_of(k, n);
             if fast && !exact_cell(i, sc, n, radius) {
                 continue;
             }
@@ -476,26 +491,15 @@ impl IlluminationOperator {
                     cell_box: vec![],
                 };
                 let b = OctantBuffer::new(sc, n, sign);
-                let rx = octant_range(sc, n, 0, sign[0]);
-                let ry = octant_range(sc, n, 1, sign[1]);
-                let rz = octant_range(sc, n, 2, sign[2]);
-                for &z in &rz {
-                    for &y in &ry {
-                        for &x in &rx {
-                            let i = [x, y, z];
-                            if exact_cell(i, sc, n, radius) {
-                                continue;
-                            }
-                            let st = stencil(&geometry, i);
-                            o.voxel.push(
-                                (x as usize + n[0] * (y as usize + n[1] * z as usize)) as u32,
-                            );
-                            o.node.push(st.node.map(|v| v as u32));
-                            o.w.push(st.w.map(|v| v as f32));
-                            o.local
-                                .push(Walk::new(st.p, st.seg, n, 0.0, 1.0), st.seg.length());
-                        }
-                    }
+                for i in octant_sweep_order(sc, n, sign, radius) {
+                    let st = stencil(&geometry, i);
+                    o.voxel.push(
+                        (i[0] as usize + n[0] * (i[1] as usize + n[1] * i[2] as usize)) as u32,
+                    );
+                    o.node.push(st.node.map(|v| v as u32));
+                    o.w.push(st.w.map(|v| v as f32));
+                    o.local
+                        .push(Walk::new(st.p, st.seg, n, 0.0, 1.0), st.seg.length());
                 }
                 o.voxel_box = o
                     .voxel
@@ -516,20 +520,13 @@ impl IlluminationOperator {
                 octants.push(o);
             }
         }
-        let ijk = |v: usize| {
-            [
-                (v % n[0]) as i64,
-                ((v / n[0]) % n[1]) as i64,
-                (v / (n[0] * n[1])) as i64,
-            ]
-        };
         let boxes: Vec<OctantBuffer> = octant_signs()
             .into_iter()
             .map(|sign| OctantBuffer::new(sc, n, sign))
             .collect();
         let exact_octant: Vec<u8> = exact
             .iter()
-            .map(|&v| octant_of(ijk(v as usize), sc) as u8)
+            .map(|&v| octant_of(cell_of(v as usize, n), sc) as u8)
             .collect();
         let mut ray_cells_box = vec![0u32; rays.cell.len()];
         for (k, &o) in exact_octant.iter().enumerate() {
