@@ -147,30 +147,7 @@ fn signals_and_max_time_leave_checkpoints_that_resume_to_the_uninterrupted_volum
         "{}",
         String::from_utf8_lossy(&o.stderr)
     );
-    let mut resumes = 0;
-    loop {
-        let c = nebula3d::fit::Checkpoint::read(&out.join("checkpoint.h5")).unwrap();
-        if c.finished {
-            break;
-        }
-        resumes += 1;
-        assert!(resumes < 60, "resume --max-time makes no progress");
-        let r = run_in(
-            &elsewhere,
-            &[
-                "resume".into(),
-                out.display().to_string(),
-                "--max-time".into(),
-                "1".into(),
-                "-q".into(),
-            ],
-        );
-        assert!(
-            stopped_or_done(&r),
-            "{}",
-            String::from_utf8_lossy(&r.stderr)
-        );
-    }
+    let resumes = resume_chain(&elsewhere, &out, "1", 60, |_| {});
     assert!(
         resumes >= 1,
         "the budget was too large to test anything ({resumes} resumes)"
@@ -185,6 +162,43 @@ fn signals_and_max_time_leave_checkpoints_that_resume_to_the_uninterrupted_volum
 }
 
 /// A --max-time run ends done (0) or stopped and resumable (75), never otherwise.
+/// Runs `resume OUT --max-time BUDGET` from `cwd` until the checkpoint is finished
+/// (at most `limit` times), showing `look` every unfinished checkpoint; returns the
+/// number of resumes.
+fn resume_chain(
+    cwd: &Path,
+    out: &Path,
+    budget: &str,
+    limit: usize,
+    mut look: impl FnMut(&nebula3d::fit::Checkpoint),
+) -> usize {
+    let mut resumes = 0;
+    loop {
+        let c = nebula3d::fit::Checkpoint::read(&out.join("checkpoint.h5")).unwrap();
+        if c.finished {
+            return resumes;
+        }
+        look(&c);
+        resumes += 1;
+        assert!(resumes < limit, "resume --max-time makes no progress");
+        let r = run_in(
+            cwd,
+            &[
+                "resume".into(),
+                out.display().to_string(),
+                "--max-time".into(),
+                budget.into(),
+                "-q".into(),
+            ],
+        );
+        assert!(
+            stopped_or_done(&r),
+            "{}",
+            String::from_utf8_lossy(&r.stderr)
+        );
+    }
+}
+
 fn stopped_or_done(o: &Output) -> bool {
     matches!(o.status.code(), Some(0 | 75))
 }
@@ -318,35 +332,14 @@ fn gradient_fit_resumes_bit_for_bit() {
         "{}",
         String::from_utf8_lossy(&o.stderr)
     );
-    let (mut resumes, mut mid_level) = (0, 0);
-    loop {
-        let c = nebula3d::fit::Checkpoint::read(&out.join("checkpoint.h5")).unwrap();
-        if c.finished {
-            break;
-        }
+    let mut mid_level = 0;
+    let resumes = resume_chain(Path::new("."), &out, "0.3", 80, |c| {
         if let Some(g) = &c.gradient {
             mid_level += 1;
             let n = c.settings.levels[c.level];
             assert_eq!(g.x.len(), n * n * n);
         }
-        resumes += 1;
-        assert!(resumes < 80, "resume --max-time makes no progress");
-        let r = run_in(
-            Path::new("."),
-            &[
-                "resume".into(),
-                out.display().to_string(),
-                "--max-time".into(),
-                "0.3".into(),
-                "-q".into(),
-            ],
-        );
-        assert!(
-            stopped_or_done(&r),
-            "{}",
-            String::from_utf8_lossy(&r.stderr)
-        );
-    }
+    });
     assert!(
         mid_level >= 1,
         "no checkpoint stopped a gradient level mid-way ({resumes} resumes)"
