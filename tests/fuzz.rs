@@ -888,3 +888,35 @@ fn seeds_are_read() {
         }
     }
 }
+
+/// Every past finding (tests/corpus/*/found-*) is now read or refused, never a panic,
+/// a crash or a hang: the inputs CI's longer runs found stay fixed.
+#[test]
+fn past_findings_are_handled() {
+    let scratch = tempfile::tempdir().unwrap();
+    let mut seen = 0;
+    for target in ["fits", "toml", "volume", "checkpoint", "options"] {
+        let Ok(entries) = std::fs::read_dir(corpus_dir(target)) else {
+            continue;
+        };
+        for entry in entries {
+            let path = entry.unwrap().path();
+            let name = path.file_name().unwrap().to_string_lossy().into_owned();
+            if !name.starts_with("found-") {
+                continue;
+            }
+            let mut data = std::fs::read(&path).unwrap();
+            if target == "options" {
+                // Saved one argument a line; run_one takes them NUL-separated.
+                data = String::from_utf8(data)
+                    .unwrap()
+                    .replace('\n', "\0")
+                    .into_bytes();
+            }
+            let r = std::panic::catch_unwind(|| run_one(target, &data, scratch.path(), None));
+            assert!(r.is_ok(), "{target}/{name} still panics");
+            seen += 1;
+        }
+    }
+    assert!(seen > 0, "no past findings under tests/corpus");
+}

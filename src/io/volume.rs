@@ -275,9 +275,12 @@ impl VolumeFile {
         let volume = Volume::from_density(nx, ny, nz, voxel_size, density)?;
         // Files of other tools may have no checksum; one that cannot even list its
         // attributes is damaged, and must not pass for one without.
-        let names = root
-            .attr_names()
-            .map_err(|_| anyhow!("its attributes cannot be listed: the file is damaged"))?;
+        // hdf5-metno panics (and re-raises the panic) on some damaged attribute
+        // tables, so the listing is caught here rather than crash the reader.
+        let names = crate::io::catch_quietly(|| root.attr_names())
+            .ok()
+            .and_then(|r| r.ok())
+            .ok_or_else(|| anyhow!("its attributes cannot be listed: the file is damaged"))?;
         let stored = if names.iter().any(|n| n == CHECKSUM_ATTR) {
             Some(read_str(root, CHECKSUM_ATTR)?)
         } else {
