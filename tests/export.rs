@@ -582,8 +582,12 @@ fn radmc3d_against_the_front_view(vf: &VolumeFile, exe: &std::path::Path) -> (f6
     let _lambda = t.next();
     let radmc: Vec<f64> = t.collect();
     assert_eq!(radmc.len(), nx * ny);
-    let star = vf.star().unwrap();
-    let front = render_cpu(&vf.volume, vf.dust, &[star], ViewSpec::Front);
+    let front = render_cpu(
+        &vf.volume,
+        vf.dust,
+        &vf.scene_stars().unwrap(),
+        ViewSpec::Front,
+    );
     let cgs = vf.quantities().intensity_cgs.unwrap();
     let ours: Vec<f64> = front.data.iter().map(|&v| v as f64 * cgs).collect();
     let (sr, so): (f64, f64) = (radmc.iter().sum(), ours.iter().sum());
@@ -595,13 +599,22 @@ fn radmc3d_against_the_front_view(vf: &VolumeFile, exe: &std::path::Path) -> (f6
 }
 
 /// `vol` with no dust within `r` voxels (centre distance) of the star at the centre.
-fn cavity(mut vol: Volume, r: f64) -> Volume {
+fn cavity(vol: Volume, r: f64) -> Volume {
+    cavities(vol, r, &[[0.0; 3]])
+}
+
+/// `vol` with no dust within `r` voxels of each of `stars` (voxels from the centre).
+fn cavities(mut vol: Volume, r: f64, stars: &[[f64; 3]]) -> Volume {
     let (nx, ny, nz) = (vol.nx, vol.ny, vol.nz);
     for z in 0..nz {
         for y in 0..ny {
             for x in 0..nx {
-                let d = |i: usize, n: usize| i as f64 + 0.5 - n as f64 / 2.0;
-                if (d(x, nx).powi(2) + d(y, ny).powi(2) + d(z, nz).powi(2)).sqrt() < r {
+                let d = |i: usize, n: usize, s: f64| i as f64 + 0.5 - n as f64 / 2.0 - s;
+                if stars.iter().any(|s| {
+                    (d(x, nx, s[0]).powi(2) + d(y, ny, s[1]).powi(2) + d(z, nz, s[2]).powi(2))
+                        .sqrt()
+                        < r
+                }) {
                     vol.density[(z * ny + y) * nx + x] = 0.0;
                 }
             }
@@ -657,14 +670,40 @@ fn radmc3d_renders_the_deck_to_the_front_view_in_absolute_flux() {
     ] {
         let vf = calibrated(vol);
         let (ratio, worst) = radmc3d_against_the_front_view(&vf, &exe);
-        eprintln!(
-            "{what}: RADMC-3D / nebula3d total flux {ratio:.4}, rms pixel difference {worst:.3}"
-        );
-        if let Some(f) = floor {
-            assert!((ratio - 1.0).abs() < f, "{what}: flux ratio {ratio}");
-            assert!(worst < 0.1, "{what}: rms pixel difference {worst}");
-        } else {
-            assert!((ratio - 1.0).abs() < 0.3, "{what}: flux ratio {ratio}");
-        }
+        report(what, ratio, worst, floor);
+    }
+    // Two stars (stars.inp lists both; the second 0.3 as bright, 5 voxels off in x and
+    // 3 in y, a third of the first's temperature lower).
+    let mut vf = calibrated(cavities(
+        random_volume(16, 16, 16, 3, 0.3),
+        2.5,
+        &[[0.0; 3], [5.0, 3.0, 0.0]],
+    ));
+    let h = vf.volume.voxel_size;
+    let first = vf.star_records()[0].clone();
+    let second = nebula3d::io::volume::StarRecord {
+        position: glam::DVec3::new(5.0 * h, 3.0 * h, 0.0),
+        luminosity: 0.3 * first.luminosity,
+        teff: Some(10000.0),
+        origin: "test".into(),
+    };
+    vf.set_stars(vec![first, second]).unwrap();
+    let (ratio, worst) = radmc3d_against_the_front_view(&vf, &exe);
+    report(
+        "16³, two stars, no dust within 2.5 voxels of either",
+        ratio,
+        worst,
+        Some(0.05),
+    );
+}
+
+/// Prints one case and holds it to its floor (else to 30%).
+fn report(what: &str, ratio: f64, worst: f64, floor: Option<f64>) {
+    eprintln!("{what}: RADMC-3D / nebula3d total flux {ratio:.4}, rms pixel difference {worst:.3}");
+    if let Some(f) = floor {
+        assert!((ratio - 1.0).abs() < f, "{what}: flux ratio {ratio}");
+        assert!(worst < 0.1, "{what}: rms pixel difference {worst}");
+    } else {
+        assert!((ratio - 1.0).abs() < 0.3, "{what}: flux ratio {ratio}");
     }
 }

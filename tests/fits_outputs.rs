@@ -184,6 +184,7 @@ fn renders_at_any_size_keep_the_sky_wcs_and_history() {
         bands: vec![],
         calibration: Default::default(),
         frame_pixel: None,
+        stars: vec![],
     };
     vf.provenance.wcs = wcs;
     vf.provenance.input_file = format!("/data/{}/frame.fits", "long-folder-name".repeat(6));

@@ -106,7 +106,13 @@ fn blue_red(vol: &Volume, lum: f64) -> (f64, f64) {
     )
     .unwrap();
     let cam = Camera::new(ViewSpec::Front, vol, None, None).unwrap();
-    let imgs = render_bands(&mut CpuBackend::new(), vol, DVec3::ZERO, &setups, &cam).unwrap();
+    let imgs = render_bands(
+        &mut CpuBackend::new(),
+        vol,
+        &[(DVec3::ZERO, setups.clone())],
+        &cam,
+    )
+    .unwrap();
     (imgs[0].sum() / imgs[2].sum(), imgs[1].sum())
 }
 

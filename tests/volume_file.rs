@@ -48,6 +48,7 @@ fn sample() -> VolumeFile {
             luminosity_guess: false,
         },
         frame_pixel: Some(0.5),
+        stars: vec![],
     }
 }
 

@@ -400,6 +400,7 @@ pub fn reconstruct(sizes: &[usize], rep: &Reporter) -> Result<()> {
             bands: vec![],
             calibration: Default::default(),
             frame_pixel: None,
+            stars: vec![],
         }
         .write(&std::path::Path::new(&d).join("truth.h5"))?;
     }

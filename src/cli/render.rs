@@ -141,13 +141,16 @@ pub fn render(a: &RenderArgs, rep: &Reporter) -> Result<()> {
         a.kappa.unwrap_or(vf.dust.kappa),
     )
     .map_err(|e| super::invalid(e.into()))?;
+    // --star-luminosity and --star-position change star 0 (the only one, mostly).
+    let mut records = vf.star_records();
     if let Some(l) = a.luminosity {
-        vf.star_luminosity = l;
+        records[0].luminosity = l;
     }
     if let Some(s) = &a.star {
-        vf.star_position = parse_vec3(s, "--star-position")?;
+        records[0].position = parse_vec3(s, "--star-position")?;
     }
-    let stars = [vf.star()?];
+    vf.set_stars(records).map_err(super::invalid)?;
+    let stars = vf.scene_stars()?;
     let setups = if a.bands.is_empty() {
         None
     } else {
@@ -155,18 +158,21 @@ pub fn render(a: &RenderArgs, rep: &Reporter) -> Result<()> {
             Some(p) => crate::model::catalog::DustModel::load(p)?,
             None => crate::model::catalog::DustModel::default_model(),
         };
-        let teff = a.teff.or(vf.star_teff).ok_or_else(|| {
-            anyhow!("--bands needs the star's temperature: give --teff KELVIN (the volume file has no star_teff)")
-        })?;
-        let s = band_setups(
-            &model,
-            &a.bands,
-            &a.input_band,
-            vf.dust.kappa,
-            vf.star_luminosity,
-            teff,
-        )?;
-        if formats.contains(&ImageFormat::Png) && s.len() < 3 {
+        // Each star in its own colour: --teff stands in for the stars the file
+        // gives no temperature.
+        let s: Vec<(glam::DVec3, Vec<_>)> = vf
+            .star_records()
+            .iter()
+            .enumerate()
+            .map(|(k, r)| {
+                let teff = r.teff.or(a.teff).or(vf.star_teff).ok_or_else(|| {
+                    anyhow!("--bands needs star {}'s temperature: give --teff KELVIN (the volume file has none)", k + 1)
+                })?;
+                let s = band_setups(&model, &a.bands, &a.input_band, vf.dust.kappa, r.luminosity, teff)?;
+                Ok((r.position, s))
+            })
+            .collect::<Result<_>>()?;
+        if formats.contains(&ImageFormat::Png) && s[0].1.len() < 3 {
             bail!("a colour PNG needs at least 3 bands (e.g. --bands B,V,R)");
         }
         Some(s)
@@ -210,12 +216,12 @@ pub fn render(a: &RenderArgs, rep: &Reporter) -> Result<()> {
             )?;
         }
         let images = match &setups {
-            Some(s) => render_bands(backend.as_mut(), &vf.volume, vf.star_position, s, &camera),
+            Some(s) => render_bands(backend.as_mut(), &vf.volume, s, &camera),
             None => backend.render(&scene, &camera).map(|i| vec![i]),
         }
         .with_context(|| format!("{}: rendering", a.volume.display()))?;
         let mut header = image_header(&vf, &stars[0], &camera, &a.volume, &backend.describe());
-        if let Some(s) = &setups {
+        if let Some((_, s)) = setups.as_ref().and_then(|s| s.first()) {
             for (i, b) in s.iter().enumerate() {
                 header.push(card(
                     &format!("BAND{}", i + 1),
@@ -249,13 +255,13 @@ pub fn render(a: &RenderArgs, rep: &Reporter) -> Result<()> {
                     let mut shown = images.clone();
                     if a.starfield > 0 {
                         let wl: Vec<f64> = match &setups {
-                            Some(s) => s.iter().map(|b| b.wavelength_um).collect(),
+                            Some(s) => s[0].1.iter().map(|b| b.wavelength_um).collect(),
                             None => vec![0.55],
                         };
                         add_starfield(&mut shown, &wl, &scene, &camera, a.starfield, a.seed);
                     }
                     if let Some(s) = &setups {
-                        let [r, g, b] = rgb_order(s);
+                        let [r, g, b] = rgb_order(&s[0].1);
                         output::write_rgb_png(path, [&shown[r], &shown[g], &shown[b]])?
                     } else {
                         output::write_png(path, &shown[0])?
@@ -271,7 +277,8 @@ pub fn render(a: &RenderArgs, rep: &Reporter) -> Result<()> {
     if a.record_bands
         && let Some(s) = &setups
     {
-        vf.bands = s
+        vf.bands = s[0]
+            .1
             .iter()
             .map(|b| crate::io::volume::BandDust {
                 name: b.name.clone(),
@@ -289,7 +296,8 @@ pub fn render(a: &RenderArgs, rep: &Reporter) -> Result<()> {
     let what = match &setups {
         Some(s) => format!(
             "bands {}",
-            s.iter()
+            s[0].1
+                .iter()
                 .map(|b| b.name.as_str())
                 .collect::<Vec<_>>()
                 .join(",")

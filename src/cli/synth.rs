@@ -108,6 +108,7 @@ fn write(
         bands: vec![],
         calibration: Default::default(),
         frame_pixel: None,
+        stars: vec![],
     };
     vf.write(&a.out)?;
     rep.say(format!(

@@ -851,10 +851,11 @@ fn finish(
         bands: vec![],
         calibration: Default::default(),
         frame_pixel: None,
+        stars: vec![],
     };
     luminosity::stamp(&mut vf, settings, prepared);
     vf.write(&out.join("volume.h5"))?;
-    let stars = [vf.star()?];
+    let stars = vf.scene_stars()?;
     let scene = Scene::new(&vf.volume, vf.dust, &stars)?;
     let front_cam = Camera::new(ViewSpec::Front, &vf.volume, None, Some(1))?;
     let front = backend.render(&scene, &front_cam)?;

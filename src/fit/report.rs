@@ -250,7 +250,7 @@ pub fn write_all(
     let half = settings.cube_side / 2.0;
     let lu = &settings.length_unit;
     let unit = &prepared.unit;
-    let stars = [vf.star()?];
+    let stars = vf.scene_stars()?;
     let scene = Scene::new(v, vf.dust, &stars)?;
     let side = backend.render(&scene, &Camera::new(ViewSpec::Side, v, None, Some(1))?)?;
     let top = backend.render(

@@ -162,6 +162,7 @@ pub fn write_fits(vf: &VolumeFile, path: &Path, opacity_cgs: f64) -> Result<Stri
         card("STARZ", Card::Real(vf.star_position.z), ""),
         card("PROGRAM", Card::Text(crate::version_string()), ""),
     ]);
+    hdr.extend(extra_star_cards(vf));
     hdr.extend(physical_cards(vf));
     hdr.extend(provenance_cards(
         &vf.provenance,
@@ -200,7 +201,7 @@ pub struct RadmcOptions {
     pub teff: Option<f64>,
 }
 
-use crate::model::units::{M_SUN_G, R_SUN_CM};
+use crate::model::units::{M_SUN_G, R_SUN_CM, planck_nu};
 /// Dust temperature written so `radmc3d image` runs without `mctherm`: at 10 K the
 /// dust emits nothing at optical and near-infrared wavelengths.
 const COLD_DUST_K: f64 = 10.0;
@@ -239,6 +240,32 @@ fn write_cells(
         }
         Ok(())
     })
+}
+
+/// NSTARS and, for stars 2.., LSTARk and STARkX/Y/Z (star 1 is LSTAR, STARX/Y/Z);
+/// nothing for a one-star volume.
+fn extra_star_cards(vf: &VolumeFile) -> Header {
+    let stars = vf.star_records();
+    if stars.len() < 2 {
+        return vec![];
+    }
+    let mut cards = vec![card(
+        "NSTARS",
+        Card::Int(stars.len() as i64),
+        "illuminating stars",
+    )];
+    for (k, r) in stars.iter().enumerate().skip(1) {
+        let k = k + 1;
+        cards.push(card(&format!("LSTAR{k}"), Card::Real(r.luminosity), ""));
+        for (axis, x) in [
+            ("X", r.position.x),
+            ("Y", r.position.y),
+            ("Z", r.position.z),
+        ] {
+            cards.push(card(&format!("STAR{k}{axis}"), Card::Real(x), ""));
+        }
+    }
+    cards
 }
 
 /// A RADMC-3D deck (manual of RADMC-3D 2.0, chapter "Main input and output files"):
@@ -330,21 +357,35 @@ pub fn write_radmc3d(vf: &VolumeFile, dir: &Path, o: &RadmcOptions) -> Result<St
         writeln!(f, "{}", lams.len())?;
         lams.iter().try_for_each(|l| writeln!(f, "{l}"))
     })?;
-    let s = vf.star_position * cm;
+    // Every star: its own temperature (else --teff / star 0's), and a radius that
+    // keeps its luminosity relative to star 0's at the fitted band (R² ∝ L / B_ν(T)).
+    let lam = fitted.wavelength_um;
+    let stars: Vec<(glam::DVec3, f64, f64)> = vf
+        .star_records()
+        .iter()
+        .map(|r| {
+            let t = r.teff.or(o.teff).unwrap_or(teff);
+            let ratio =
+                (r.luminosity / vf.star_luminosity) * planck_nu(lam, teff) / planck_nu(lam, t);
+            (r.position * cm, radius * ratio.sqrt(), t)
+        })
+        .collect();
     write_text(&dir.join("stars.inp"), |f| {
-        writeln!(f, "2\n1 {}", lams.len())?;
-        writeln!(
-            f,
-            "{:.9e} {:.9e} {:.9e} {:.9e} {:.9e}",
-            radius * R_SUN_CM,
-            M_SUN_G,
-            s.x,
-            s.y,
-            s.z
-        )?;
+        writeln!(f, "2\n{} {}", stars.len(), lams.len())?;
+        for (s, r, _) in &stars {
+            writeln!(
+                f,
+                "{:.9e} {:.9e} {:.9e} {:.9e} {:.9e}",
+                r * R_SUN_CM,
+                M_SUN_G,
+                s.x,
+                s.y,
+                s.z
+            )?;
+        }
         lams.iter().try_for_each(|l| writeln!(f, "{l}"))?;
         // A negative first flux is the star's blackbody temperature.
-        writeln!(f, "-{teff}")
+        stars.iter().try_for_each(|(_, _, t)| writeln!(f, "-{t}"))
     })?;
     write_text(&dir.join(format!("dustkappa_{}.inp", o.dust_name)), |f| {
         writeln!(f, "# {} ({})", o.dust.name, o.dust.source)?;
@@ -492,6 +533,18 @@ pub fn write_vtk(vf: &VolumeFile, path: &Path, opacity_cgs: f64) -> Result<Strin
         ("albedo", vec![vf.dust.albedo]),
         ("g", vec![vf.dust.g()]),
     ];
+    let stars = vf.star_records();
+    if stars.len() > 1 {
+        numbers.push(("n_stars", vec![stars.len() as f64]));
+        let flat = |f: &dyn Fn(&crate::io::volume::StarRecord) -> Vec<f64>| {
+            stars.iter().flat_map(f).collect::<Vec<f64>>()
+        };
+        numbers.push((
+            "stars_position",
+            flat(&|r| vec![r.position.x, r.position.y, r.position.z]),
+        ));
+        numbers.push(("stars_luminosity", flat(&|r| vec![r.luminosity])));
+    }
     for (name, value) in [
         ("star_teff", vf.star_teff),
         ("distance", vf.calibration.distance_pc),

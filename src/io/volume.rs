@@ -43,6 +43,26 @@ pub struct Provenance {
     pub star_sky_frame: String,
 }
 
+/// One illuminating star as the volume file records it (`/stars`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct StarRecord {
+    /// Length units, box centred on the origin.
+    pub position: DVec3,
+    /// Image units times length² (MODEL.md).
+    pub luminosity: f64,
+    /// Effective temperature in kelvin, when known.
+    pub teff: Option<f64>,
+    /// How the star was found and its luminosity set, in words (e.g. "catalog HD 200775;
+    /// luminosity fitted"); empty when unknown.
+    pub origin: String,
+}
+
+impl StarRecord {
+    pub fn star(&self) -> Result<Star> {
+        Star::new(self.position, self.luminosity)
+    }
+}
+
 /// Band-dependent dust stored under `/bands/<name>`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct BandDust {
@@ -73,6 +93,10 @@ pub struct VolumeFile {
     /// Side of one pixel of the input frame in length units (the `a` of L = 4 pi a^2 C);
     /// None when unknown (volumes not fitted to a frame).
     pub frame_pixel: Option<f64>,
+    /// Every star when the scene has several (star 0 is the one `star_position`,
+    /// `star_luminosity` and `star_teff` describe, which one-star readers see); empty
+    /// for a one-star volume. Set it with `set_stars`, which keeps the two agreeing.
+    pub stars: Vec<StarRecord>,
 }
 
 fn vlu(s: &str) -> Result<VarLenUnicode> {
@@ -200,6 +224,7 @@ impl VolumeFile {
         self.write_provenance(root)?;
         self.write_physical(root)?;
         write_str(root, CHECKSUM_ATTR, &self.checksum())?;
+        self.write_stars(&file)?;
         if !self.bands.is_empty() {
             let group = file.create_group("bands")?;
             for band in &self.bands {
@@ -295,6 +320,7 @@ impl VolumeFile {
             final_error: read_f64(root, "final_error").unwrap_or(f64::NAN),
             ..Default::default()
         };
+        let stars = read_stars(&file, &names)?;
         let mut bands = Vec::new();
         if let Ok(group) = file.group("bands") {
             for name in group.member_names()? {
@@ -317,8 +343,10 @@ impl VolumeFile {
             bands,
             calibration: Calibration::default(),
             frame_pixel: None,
+            stars,
         }
         .with_physical(root);
+        vf.check_stars()?;
         if let Some(stored) = stored {
             vf.verify(&stored)?;
         }
@@ -542,6 +570,13 @@ impl VolumeFile {
         ] {
             nums.extend(x.to_le_bytes());
         }
+        // The other stars (a one-star file's checksum stays what it always was).
+        for r in self.stars.iter().skip(1) {
+            let t = r.teff.unwrap_or(f64::NAN);
+            for x in [r.luminosity, r.position.x, r.position.y, r.position.z, t] {
+                nums.extend(x.to_le_bytes());
+            }
+        }
         sha256_parts(&[
             &f32_bytes(&v.density),
             &nums,
@@ -584,14 +619,166 @@ impl VolumeFile {
         out.star_luminosity = self.star_luminosity * s * s;
         out.frame_pixel = self.frame_pixel.map(|a| a * s);
         check_luminosity(out.star_luminosity)?;
+        for r in &mut out.stars {
+            r.position *= s;
+            r.luminosity *= s * s;
+            check_luminosity(r.luminosity)?;
+        }
         for b in &mut out.bands {
             b.dust = scale(&b.dust)?;
         }
         Ok(out)
     }
 
-    /// The illuminating star the file records.
+    /// The first (or only) illuminating star: the one the crop is centred on.
     pub fn star(&self) -> Result<Star> {
         Star::new(self.star_position, self.star_luminosity)
     }
+
+    /// Every illuminating star, star 0 first.
+    pub fn star_records(&self) -> Vec<StarRecord> {
+        if self.stars.is_empty() {
+            vec![StarRecord {
+                position: self.star_position,
+                luminosity: self.star_luminosity,
+                teff: self.star_teff,
+                origin: String::new(),
+            }]
+        } else {
+            self.stars.clone()
+        }
+    }
+
+    /// Every illuminating star, as the renderer takes them.
+    pub fn scene_stars(&self) -> Result<Vec<Star>> {
+        self.star_records().iter().map(StarRecord::star).collect()
+    }
+
+    /// Sets the stars; star 0 also becomes `star_position`, `star_luminosity` and
+    /// `star_teff` (what one-star readers use). One star is stored the old way.
+    pub fn set_stars(&mut self, stars: Vec<StarRecord>) -> Result<()> {
+        let Some(first) = stars.first() else {
+            bail!("a volume needs at least one star");
+        };
+        for r in &stars {
+            r.star()?;
+        }
+        self.star_position = first.position;
+        self.star_luminosity = first.luminosity;
+        self.star_teff = first.teff;
+        self.stars = if stars.len() > 1 { stars } else { vec![] };
+        Ok(())
+    }
+
+    /// Star 0 of `/stars` and the root attributes describe one star.
+    fn check_stars(&self) -> Result<()> {
+        if let Some(first) = self.stars.first()
+            && (first.position != self.star_position || first.luminosity != self.star_luminosity)
+        {
+            bail!(
+                "'/stars' star 0 (position {}, luminosity {:e}) disagrees with the root \
+                 attributes star_position {} and star_luminosity {:e}",
+                first.position,
+                first.luminosity,
+                self.star_position,
+                self.star_luminosity
+            );
+        }
+        Ok(())
+    }
+
+    /// `/stars`: one row per star (datasets `position` (N, 3), `luminosity`, `teff`
+    /// (NaN where unknown) and `origin`), and the root attribute `n_stars`. Written
+    /// only for several stars.
+    fn write_stars(&self, file: &hdf5::File) -> Result<()> {
+        self.check_stars().context("internal")?;
+        if self.stars.len() < 2 {
+            return Ok(());
+        }
+        let n = self.stars.len();
+        write_f64(file, "n_stars", n as f64)?;
+        let g = file.create_group("stars")?;
+        let pos: Vec<f64> = self
+            .stars
+            .iter()
+            .flat_map(|r| [r.position.x, r.position.y, r.position.z])
+            .collect();
+        g.new_dataset_builder()
+            .with_data(&ndarray::Array2::from_shape_vec((n, 3), pos)?)
+            .create("position")?;
+        let lum: Vec<f64> = self.stars.iter().map(|r| r.luminosity).collect();
+        g.new_dataset_builder()
+            .with_data(&lum)
+            .create("luminosity")?;
+        let teff: Vec<f64> = self
+            .stars
+            .iter()
+            .map(|r| r.teff.unwrap_or(f64::NAN))
+            .collect();
+        g.new_dataset_builder().with_data(&teff).create("teff")?;
+        let origin: Vec<VarLenUnicode> = self
+            .stars
+            .iter()
+            .map(|r| vlu(&r.origin))
+            .collect::<Result<_>>()?;
+        g.new_dataset_builder()
+            .with_data(&origin)
+            .create("origin")?;
+        write_str(
+            &g,
+            "units",
+            &format!(
+                "position: {0}; luminosity: {1} {0}2; teff: K",
+                self.length_unit, self.image_unit
+            ),
+        )?;
+        Ok(())
+    }
+}
+
+/// Reads `/stars` where the file has it (`names`: the root's attributes).
+fn read_stars(file: &hdf5::File, names: &[String]) -> Result<Vec<StarRecord>> {
+    let Ok(g) = file.group("stars") else {
+        if names.iter().any(|n| n == "n_stars") {
+            bail!("attribute n_stars is set but the group '/stars' is missing");
+        }
+        return Ok(vec![]);
+    };
+    let f64s = |name: &str| -> Result<Vec<f64>> {
+        g.dataset(name)
+            .map_err(|_| anyhow!("'/stars' has no dataset '{name}'"))?
+            .read_raw::<f64>()
+            .map_err(|e| anyhow!("'/stars/{name}' is not numeric: {e}"))
+    };
+    let pos = f64s("position")?;
+    let lum = f64s("luminosity")?;
+    let n = lum.len();
+    if n == 0 || pos.len() != 3 * n {
+        bail!(
+            "'/stars' holds {n} luminosities and {} position numbers (expected 3 per star)",
+            pos.len()
+        );
+    }
+    let teff = f64s("teff").unwrap_or_else(|_| vec![f64::NAN; n]);
+    if teff.len() != n {
+        bail!("'/stars/teff' holds {} values for {n} stars", teff.len());
+    }
+    let origin: Vec<String> = g
+        .dataset("origin")
+        .and_then(|d| d.read_raw::<VarLenUnicode>())
+        .map(|v| v.iter().map(|s| s.as_str().to_string()).collect())
+        .unwrap_or_else(|_| vec![String::new(); n]);
+    let stars: Vec<StarRecord> = (0..n)
+        .map(|k| {
+            let r = StarRecord {
+                position: DVec3::new(pos[3 * k], pos[3 * k + 1], pos[3 * k + 2]),
+                luminosity: lum[k],
+                teff: Some(teff[k]).filter(|t| t.is_finite() && *t > 0.0),
+                origin: origin.get(k).cloned().unwrap_or_default(),
+            };
+            r.star().with_context(|| format!("'/stars' star {k}"))?;
+            Ok(r)
+        })
+        .collect::<Result<_>>()?;
+    Ok(if stars.len() > 1 { stars } else { vec![] })
 }

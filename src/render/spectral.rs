@@ -53,19 +53,25 @@ pub fn band_setups(
         .collect()
 }
 
-/// Renders every band with the grayscale renderer and that band's dust and star.
+/// Renders every band with the grayscale renderer, that band's dust and every star:
+/// `stars` holds each star's position and its band setups (`band_setups` with that
+/// star's luminosity and temperature); the dust is the same for all stars.
 pub fn render_bands(
     backend: &mut dyn Backend,
     volume: &Volume,
-    star_position: glam::DVec3,
-    setups: &[BandSetup],
+    stars: &[(glam::DVec3, Vec<BandSetup>)],
     camera: &Camera,
 ) -> Result<Vec<Image>> {
-    setups
-        .iter()
-        .map(|s| {
-            let stars = [Star::new(star_position, s.luminosity)?];
-            let scene = Scene::new(volume, s.dust, &stars)?;
+    let Some((_, first)) = stars.first() else {
+        anyhow::bail!("a spectral render needs at least one star");
+    };
+    (0..first.len())
+        .map(|i| {
+            let lit = stars
+                .iter()
+                .map(|(p, s)| Star::new(*p, s[i].luminosity))
+                .collect::<Result<Vec<_>>>()?;
+            let scene = Scene::new(volume, first[i].dust, &lit)?;
             backend.render(&scene, camera)
         })
         .collect()

@@ -78,6 +78,7 @@ pub fn volume_file(
         bands: vec![],
         calibration: Default::default(),
         frame_pixel: None,
+        stars: vec![],
     }
 }
 
