@@ -461,9 +461,14 @@ fn run_one(target: &str, data: &[u8], scratch: &Path, seed_digest: Option<&str>)
             match end {
                 ChildEnd::Exited(0, _) => {
                     // Read as other numbers than the seed's: a corruption the
-                    // checksum let through.
+                    // checksum let through. A volume that lost its checksum attribute
+                    // reads as another tool's file, which has none to check
+                    // (docs/RELIABILITY.md).
+                    let unverified = digest
+                        .as_deref()
+                        .is_some_and(|d| d.ends_with(" unverified"));
                     assert!(
-                        seed_digest.is_none() || digest.as_deref() == seed_digest,
+                        seed_digest.is_none() || unverified || digest.as_deref() == seed_digest,
                         "accepted corruption: read as {digest:?}, the seed as {seed_digest:?}"
                     );
                     Outcome::Read
@@ -866,6 +871,27 @@ fn write_seed_corpus() {
         "-q",
     ]);
     std::fs::copy(run.path().join("checkpoint.h5"), ck.join("level4.h5")).unwrap();
+    write_star_seed();
+}
+
+/// The two-star volume seed (`/stars`), added after the others: written on its own
+/// (`cargo test --release --test fuzz -- --ignored write_star_seed`) so the older
+/// seeds keep their bytes and every index its input.
+#[test]
+#[ignore = "writes tests/corpus/volume/stars2.h5; run by hand"]
+fn write_star_seed() {
+    use nebula3d::io::volume::{StarRecord, VolumeFile};
+    let vol = corpus_dir("volume");
+    let mut vf = VolumeFile::read(&vol.join("synth4.h5")).unwrap();
+    let mut stars = vf.star_records();
+    stars.push(StarRecord {
+        position: glam::DVec3::new(0.2, -0.1, 0.05),
+        luminosity: 0.3 * stars[0].luminosity,
+        teff: Some(9000.0),
+        origin: "seed".into(),
+    });
+    vf.set_stars(stars).unwrap();
+    vf.write(&vol.join("stars2.h5")).unwrap();
 }
 
 /// Every seed is a valid input, so the mutants start next to what the readers accept.

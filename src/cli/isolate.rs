@@ -33,7 +33,19 @@ fn limit() -> Duration {
 /// there, so a damaged file read as other numbers can be told from the original.
 pub fn probe_cmd(kind: Kind, path: &Path) -> Result<()> {
     let digest = match kind {
-        Kind::Volume => VolumeFile::read(path)?.checksum(),
+        Kind::Volume => {
+            let digest = VolumeFile::read(path)?.checksum();
+            // A file read without a checksum (another tool's, or one whose checksum
+            // attribute was lost) cannot have its numbers vouched for: say so.
+            let checked = hdf5_metno::File::open(path)
+                .and_then(|f| f.attr(crate::io::volume::CHECKSUM_ATTR))
+                .is_ok();
+            if checked {
+                digest
+            } else {
+                format!("{digest} unverified")
+            }
+        }
         Kind::Checkpoint => {
             let c = Checkpoint::read(path)?;
             crate::io::volume::sha256_parts(&[

@@ -306,6 +306,21 @@ impl VolumeFile {
             .ok()
             .and_then(|r| r.ok())
             .ok_or_else(|| anyhow!("its attributes cannot be listed: the file is damaged"))?;
+        // A name that is not text is a damaged header (and may be the checksum's).
+        if let Some(n) = names.iter().find(|n| {
+            n.chars()
+                .any(|c| c == char::REPLACEMENT_CHARACTER || c.is_control())
+        }) {
+            bail!("an attribute name ({n:?}) is not text: the file is damaged");
+        }
+        // What the checksum covers must be read as written or not be there at all.
+        let present_str = |name: &str| -> Result<String> {
+            if names.iter().any(|n| n == name) {
+                read_str(root, name).map_err(|e| anyhow!("{e}: the file is damaged"))
+            } else {
+                Ok(String::new())
+            }
+        };
         let stored = if names.iter().any(|n| n == CHECKSUM_ATTR) {
             Some(read_str(root, CHECKSUM_ATTR)?)
         } else {
@@ -316,7 +331,7 @@ impl VolumeFile {
             input_file: read_opt_str(root, "input_file"),
             input_checksum: read_opt_str(root, "input_checksum"),
             wcs: read_opt_str(root, "wcs"),
-            optimizer_settings: read_opt_str(root, "optimizer_settings"),
+            optimizer_settings: present_str("optimizer_settings")?,
             final_error: read_f64(root, "final_error").unwrap_or(f64::NAN),
             ..Default::default()
         };
