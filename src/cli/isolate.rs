@@ -37,7 +37,7 @@ pub fn probe_cmd(kind: Kind, path: &Path) -> Result<()> {
             let digest = VolumeFile::read(path)?.checksum();
             // A file read without a checksum (another tool's, or one whose checksum
             // attribute was lost) cannot have its numbers vouched for: say so.
-            let checked = hdf5_metno::File::open(path)
+            let checked = crate::io::h5::open(path)
                 .and_then(|f| f.attr(crate::io::volume::CHECKSUM_ATTR))
                 .is_ok();
             if checked {

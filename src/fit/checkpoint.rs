@@ -145,7 +145,7 @@ fn check_levels(s: &Settings) -> Result<()> {
 impl Checkpoint {
     pub fn write(&self, path: &Path) -> Result<()> {
         atomic::write_with(path, |tmp| {
-            let f = hdf5::File::create(tmp)?;
+            let f = crate::io::h5::create(tmp)?;
             self.write_density(&f)?;
             let root: &hdf5::Location = &f;
             let settings = serde_json::to_string(&self.settings)?;
@@ -210,7 +210,7 @@ impl Checkpoint {
             if path.is_dir() {
                 bail!("is a folder, not a checkpoint file");
             }
-            let f = hdf5::File::open(path).map_err(|_| anyhow!("not a readable HDF5 file"))?;
+            let f = crate::io::h5::open(path).map_err(|_| anyhow!("not a readable HDF5 file"))?;
             let root: &hdf5::Location = &f;
             let int = |k: &str| -> Result<i64> {
                 root.attr(k)

@@ -286,7 +286,7 @@ impl Ensemble {
         let v = &vf.volume;
         atomic::write_with(&path, |tmp| {
             std::fs::copy(&path, tmp)?;
-            let file = hdf5::File::open_rw(tmp)?;
+            let file = crate::io::h5::open_rw(tmp)?;
             for (name, data) in [
                 ("density_lo", &self.lo),
                 ("density_hi", &self.hi),

@@ -29,3 +29,31 @@ pub fn catch_quietly<T>(f: impl FnOnce() -> T) -> std::thread::Result<T> {
     QUIET.with(|q| q.set(was));
     r
 }
+
+/// Opens HDF5 files without HDF5's own file locks. Our writes are atomic (a temporary
+/// file, then a rename) and run folders have their own lock (`io::lock`), so the locks
+/// protect nothing here, and they do harm: HDF5 opens files without close-on-exec, so
+/// a child process started while a file is open inherits its lock, and a later open of
+/// that file, in any process, fails until the child ends.
+pub mod h5 {
+    use hdf5_metno as hdf5;
+    use std::path::Path;
+
+    fn builder() -> hdf5::FileBuilder {
+        let mut b = hdf5::File::with_options();
+        b.with_fapl(|p| p.file_locking(false));
+        b
+    }
+
+    pub fn open(path: &Path) -> hdf5::Result<hdf5::File> {
+        builder().open(path)
+    }
+
+    pub fn open_rw(path: &Path) -> hdf5::Result<hdf5::File> {
+        builder().open_rw(path)
+    }
+
+    pub fn create(path: &Path) -> hdf5::Result<hdf5::File> {
+        builder().create(path)
+    }
+}

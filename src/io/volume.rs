@@ -177,7 +177,7 @@ impl VolumeFile {
 
     fn write_to(&self, path: &Path) -> Result<()> {
         let v = &self.volume;
-        let file = hdf5::File::create(path)?;
+        let file = crate::io::h5::create(path)?;
         let arr = Array3::from_shape_vec((v.nz, v.ny, v.nx), v.density.clone())?;
         let ds = file
             .new_dataset_builder()
@@ -250,7 +250,7 @@ impl VolumeFile {
         if !path.exists() {
             bail!("no such file");
         }
-        let file = hdf5::File::open(path).map_err(|_| anyhow!("not a readable HDF5 file"))?;
+        let file = crate::io::h5::open(path).map_err(|_| anyhow!("not a readable HDF5 file"))?;
         let ds = file
             .dataset("density")
             .map_err(|_| anyhow!("no dataset '/density'"))?;
