@@ -126,40 +126,32 @@ fn one_star_volumes_are_written_as_before() {
     assert_eq!(vf.star().unwrap(), Star::new(DVec3::ZERO, 2.0).unwrap());
 }
 
-#[test]
-fn edited_star_records_are_refused() {
+/// The three-star file with `/stars/luminosity` overwritten (and, with `keep_checksum`
+/// false, without its checksum, as another tool's file): the reader's error.
+fn read_edited(luminosity: [f64; 3], keep_checksum: bool) -> String {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("v.h5");
     three_stars().write(&path).unwrap();
     {
         let f = hdf5::File::open_rw(&path).unwrap();
+        if !keep_checksum {
+            f.delete_attr("checksum_sha256").unwrap();
+        }
         let ds = f.group("stars").unwrap().dataset("luminosity").unwrap();
-        ds.write_raw(&[2.0f64, 0.7, 0.3]).unwrap();
+        ds.write_raw(&luminosity).unwrap();
     }
-    let e = format!("{:#}", VolumeFile::read(&path).unwrap_err());
+    format!("{:#}", VolumeFile::read(&path).unwrap_err())
+}
+
+#[test]
+fn edited_star_records_are_refused() {
+    let e = read_edited([2.0, 0.7, 0.3], true);
     assert!(e.contains("checksum mismatch") && e.contains("v.h5"), "{e}");
-
-    // Without the checksum (another tool's file), star 0 must still agree with the
-    // root attributes.
-    three_stars().write(&path).unwrap();
-    {
-        let f = hdf5::File::open_rw(&path).unwrap();
-        f.delete_attr("checksum_sha256").unwrap();
-        let ds = f.group("stars").unwrap().dataset("luminosity").unwrap();
-        ds.write_raw(&[2.5f64, 0.6, 0.3]).unwrap();
-    }
-    let e = format!("{:#}", VolumeFile::read(&path).unwrap_err());
+    // Without the checksum, star 0 must still agree with the root attributes.
+    let e = read_edited([2.5, 0.6, 0.3], false);
     assert!(e.contains("disagrees"), "{e}");
-
     // A negative luminosity is refused by name.
-    three_stars().write(&path).unwrap();
-    {
-        let f = hdf5::File::open_rw(&path).unwrap();
-        f.delete_attr("checksum_sha256").unwrap();
-        let ds = f.group("stars").unwrap().dataset("luminosity").unwrap();
-        ds.write_raw(&[2.0f64, -0.6, 0.3]).unwrap();
-    }
-    let e = format!("{:#}", VolumeFile::read(&path).unwrap_err());
+    let e = read_edited([2.0, -0.6, 0.3], false);
     assert!(e.contains("star 1"), "{e}");
 }
 
