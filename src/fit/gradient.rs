@@ -54,7 +54,7 @@ impl Gradient {
     ) -> Result<Self> {
         let n = problem.n;
         let kh = problem.dust.kappa * problem.h;
-        let model = FrontModel::new(n, problem.h, problem.dust, &[problem.star], illumination)?;
+        let model = FrontModel::new(n, problem.h, problem.dust, &problem.stars, illumination)?;
         let objective = Objective {
             model,
             target: problem.target.clone(),

@@ -40,11 +40,11 @@ pub fn least_reachable(problem: &Problem) -> Result<f64> {
         }
     }
     if ratios.is_empty() {
-        return Ok(problem.star.luminosity);
+        return Ok(problem.star().luminosity);
     }
     ratios.sort_by(f64::total_cmp);
     let k = ((ratios.len() as f64 * 0.99) as usize).min(ratios.len() - 1);
-    Ok(problem.star.luminosity * ratios[k].max(1e-300))
+    Ok(problem.star().luminosity * ratios[k].max(1e-300))
 }
 
 /// How the luminosity was found.

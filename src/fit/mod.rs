@@ -148,7 +148,7 @@ pub fn problem_at(p: &Prepared, s: &Settings, n: usize) -> Result<Problem> {
         n,
         h: s.cube_side / n as f64,
         dust: s.dust()?,
-        star,
+        stars: vec![star],
         target,
         weight,
     })
@@ -228,13 +228,13 @@ fn check_reachable(problem: &Problem, unit: &str) -> Result<()> {
     }
     if valid > 0 && ratios.len() as f64 > 0.01 * valid as f64 {
         ratios.sort_by(f64::total_cmp);
-        let need = problem.star.luminosity * ratios[(ratios.len() as f64 * 0.99) as usize].max(1.0);
+        let need = problem.star().luminosity * ratios[(ratios.len() as f64 * 0.99) as usize].max(1.0);
         bail!(
             "the star is too faint to light this image: {:.1}% of the pixels are brighter than any dust \
              lit by a star of luminosity {:e} can be (in {unit}); a luminosity of at least {need:.3e} \
              would fit (--star-luminosity {need:.3e})",
             100.0 * ratios.len() as f64 / valid as f64,
-            problem.star.luminosity
+            problem.star().luminosity
         );
     }
     Ok(())
@@ -414,9 +414,13 @@ pub fn run(
             Some(d) if d.len() == n * n * n => d,
             Some(d) => {
                 let prev = settings.levels[level - 1];
-                let star = crate::model::volume::Volume::new(n, n, n, problem.h)?
-                    .to_grid(problem.star.position);
-                upsample(&d, prev, n, settings.smooth, star, SMOOTH_KEEP_RADIUS)
+                let grid = crate::model::volume::Volume::new(n, n, n, problem.h)?;
+                let stars: Vec<DVec3> = problem
+                    .stars
+                    .iter()
+                    .map(|s| grid.to_grid(s.position))
+                    .collect();
+                upsample(&d, prev, n, settings.smooth, &stars, SMOOTH_KEEP_RADIUS)
             }
             None => vec![rho_step as f32; n * n * n],
         };
@@ -835,7 +839,7 @@ fn finish(
         volume: vol,
         length_unit: settings.length_unit.clone(),
         dust: settings.dust()?,
-        star_position: opt.problem().star.position,
+        star_position: opt.problem().star().position,
         star_luminosity: settings.star_luminosity,
         image_unit: prepared.unit.clone(),
         star_teff: settings.teff,
@@ -868,7 +872,7 @@ fn finish(
     crate::io::output::write_fits(&out.join("front.fits"), &[&front], &header)?;
     let masked = report::masked_pixels(prepared, n)?;
     let h = opt.problem().h;
-    let star = opt.problem().star.position;
+    let star = opt.problem().star().position;
     let quality = quality::assess(
         opt.problem(),
         &front,

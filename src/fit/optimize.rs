@@ -103,16 +103,29 @@ pub struct Problem {
     pub n: usize,
     pub h: f64,
     pub dust: Dust,
-    pub star: Star,
+    /// The illuminating stars; `stars[0]` is the primary (the crop's centre). Never empty.
+    pub stars: Vec<Star>,
     /// Target surface brightness, `n × n`, row 0 at the bottom.
     pub target: Vec<f64>,
     /// 1/sigma² per pixel; 0 where the pixel carries no information.
     pub weight: Vec<f64>,
 }
 
-/// Geometry of one level: shadow lists and the unattenuated source per voxel.
+impl Problem {
+    /// The primary star (the one the crop is centred on).
+    pub fn star(&self) -> Star {
+        self.stars[0]
+    }
+}
+
+/// Geometry of one level: per star, its shadow lists and unattenuated source.
 struct Geometry {
     kh: f64,
+    stars: Vec<StarGeometry>,
+}
+
+/// One star's part of a level's geometry.
+struct StarGeometry {
     /// albedo · P · L / (4π r²) per voxel (physical units): the source before extinction.
     source0: Vec<f64>,
     /// Path from where the star's ray enters the voxel to its centre (grid units).
@@ -126,9 +139,26 @@ struct Geometry {
 
 impl Geometry {
     fn build(p: &Problem) -> Result<Self> {
+        if p.stars.is_empty() {
+            bail!("internal: a fitting problem needs at least one star");
+        }
+        let stars = p
+            .stars
+            .iter()
+            .map(|&star| StarGeometry::build(p, star))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self {
+            kh: p.dust.kappa * p.h,
+            stars,
+        })
+    }
+}
+
+impl StarGeometry {
+    fn build(p: &Problem, star: Star) -> Result<Self> {
         let n = p.n;
         let vol = Volume::new(n, n, n, p.h)?;
-        let stars = [p.star];
+        let stars = [star];
         let scene = Scene::new(&vol, p.dust, &stars)?;
         let cam = Camera::new(ViewSpec::Front, &vol, None, Some(1))?;
         let plan = Plan::new(&scene, &cam, true);
@@ -137,7 +167,7 @@ impl Geometry {
             .iter()
             .map(|s| s * plan.scale)
             .collect();
-        let s = vol.to_grid(p.star.position);
+        let s = vol.to_grid(star.position);
         let dims = [n, n, n];
         let nn = n * n * n;
         let centre = |u: usize| {
@@ -199,7 +229,6 @@ impl Geometry {
             });
         }
         Ok(Self {
-            kh: p.dust.kappa * p.h,
             source0,
             l_self,
             start: count,
@@ -235,7 +264,10 @@ pub struct Optimizer {
     pub problem: Problem,
     geo: Geometry,
     pub rho: Vec<f32>,
-    tau_ext: Vec<f64>,
+    /// Per star: the optical depth from it outside each voxel.
+    tau_ext: Vec<Vec<f64>>,
+    /// Per star: each voxel's emission lit by it; `j` is their sum.
+    jk: Vec<Vec<f64>>,
     j: Vec<f64>,
     t: Vec<f64>,
     image: Vec<f64>,
@@ -269,9 +301,15 @@ impl Optimizer {
             bail!("internal: problem sizes disagree");
         }
         let geo = Geometry::build(&problem)?;
-        let s = Volume::new(n, n, n, problem.h)?.to_grid(problem.star.position);
+        let vol = Volume::new(n, n, n, problem.h)?;
+        let grid: Vec<DVec3> = problem
+            .stars
+            .iter()
+            .map(|s| vol.to_grid(s.position))
+            .collect();
         let mut idx: Vec<u32> = (0..(n * n * n) as u32).collect();
         if order == Order::Shells {
+            // Shells around the nearest star: each star's dust is fitted from it outward.
             let d2 = |u: u32| {
                 let u = u as usize;
                 let c = DVec3::new(
@@ -279,16 +317,20 @@ impl Optimizer {
                     ((u / n) % n) as f64 + 0.5,
                     (u / (n * n)) as f64 + 0.5,
                 );
-                (c - s).length_squared()
+                grid.iter()
+                    .map(|&s| (c - s).length_squared())
+                    .fold(f64::INFINITY, f64::min)
             };
             idx.sort_by(|&a, &b| d2(a).total_cmp(&d2(b)).then(a.cmp(&b)));
         }
         let nn = n * n * n;
+        let ns = problem.stars.len();
         let mut o = Self {
             problem,
             geo,
             rho,
-            tau_ext: vec![0.0; nn],
+            tau_ext: vec![vec![0.0; nn]; ns],
+            jk: vec![vec![0.0; nn]; ns],
             j: vec![0.0; nn],
             t: vec![0.0; nn],
             image: vec![0.0; n * n],
@@ -332,13 +374,59 @@ impl Optimizer {
         }
     }
 
-    fn emission(&self, u: usize, rho: f32) -> f64 {
+    /// Voxel u's emission lit by star `k` alone, at density `rho`.
+    fn emission_of(&self, k: usize, u: usize, rho: f32) -> f64 {
         let kr = self.geo.kh * rho as f64;
+        let g = &self.geo.stars[k];
         emission(
-            self.geo.source0[u],
-            self.tau_ext[u] + kr * self.geo.l_self[u] as f64,
+            g.source0[u],
+            self.tau_ext[k][u] + kr * g.l_self[u] as f64,
             kr,
         )
+    }
+
+    /// Voxel u's emission lit by all stars, at density `rho`.
+    fn emission(&self, u: usize, rho: f32) -> f64 {
+        (1..self.geo.stars.len()).fold(self.emission_of(0, u, rho), |a, k| {
+            a + self.emission_of(k, u, rho)
+        })
+    }
+
+    /// Sets voxel u's per-star and total emission for its density.
+    fn set_emission(&mut self, u: usize) {
+        let r = self.rho[u];
+        for k in 0..self.geo.stars.len() {
+            self.jk[k][u] = self.emission_of(k, u, r);
+        }
+        self.j[u] = self.sum_emission(u);
+    }
+
+    fn sum_emission(&self, u: usize) -> f64 {
+        (1..self.jk.len()).fold(self.jk[0][u], |a, k| a + self.jk[k][u])
+    }
+
+    /// Footprint entries of voxel v over all stars.
+    fn footprint(&self, v: usize) -> u64 {
+        self.geo
+            .stars
+            .iter()
+            .map(|g| g.start[v + 1] - g.start[v])
+            .sum()
+    }
+
+    /// The front view lit by each star alone (`Σ_z T J_k`), in star order: the image is
+    /// their sum, linear in each star's luminosity at fixed densities.
+    pub fn star_images(&self) -> Vec<Vec<f64>> {
+        let n = self.n();
+        let nxy = n * n;
+        self.jk
+            .iter()
+            .map(|jk| {
+                (0..nxy)
+                    .map(|p| (0..n).rev().map(|z| self.t[z * nxy + p] * jk[z * nxy + p]).sum())
+                    .collect()
+            })
+            .collect()
     }
 
     fn column(&mut self, p: usize) {
@@ -368,18 +456,20 @@ impl Optimizer {
     fn rebuild(&mut self) {
         let n = self.n();
         let nn = n * n * n;
-        self.tau_ext.iter_mut().for_each(|t| *t = 0.0);
-        for v in 0..nn {
-            let kr = self.geo.kh * self.rho[v] as f64;
-            if kr == 0.0 {
-                continue;
-            }
-            for k in self.geo.entries(v) {
-                self.tau_ext[self.geo.shadow_u[k] as usize] += kr * self.geo.shadow_l[k] as f64;
+        for (g, tau) in self.geo.stars.iter().zip(&mut self.tau_ext) {
+            tau.iter_mut().for_each(|t| *t = 0.0);
+            for v in 0..nn {
+                let kr = self.geo.kh * self.rho[v] as f64;
+                if kr == 0.0 {
+                    continue;
+                }
+                for k in g.entries(v) {
+                    tau[g.shadow_u[k] as usize] += kr * g.shadow_l[k] as f64;
+                }
             }
         }
         for u in 0..nn {
-            self.j[u] = self.emission(u, self.rho[u]);
+            self.set_emission(u);
         }
         for p in 0..n * n {
             self.column(p);
@@ -393,35 +483,13 @@ impl Optimizer {
     /// fixed chunks on all threads; the chunks and their order depend only on the
     /// footprint, so the result is the same on every run.
     fn delta_err(&self, v: usize, rho_new: f32, behind: f64) -> f64 {
-        use rayon::prelude::*;
         let nxy = self.n() * self.n();
         let pv = v % nxy;
         let d = self.geo.kh * (rho_new as f64 - self.rho[v] as f64);
-        let range = self.geo.entries(v);
-        let (mut derr, own) = if range.len() > 2 * CHUNK {
-            // Chunk boundaries at pixel changes, so no pixel is split between chunks.
-            let mut bounds = vec![range.start];
-            let mut k = range.start + CHUNK;
-            while k < range.end {
-                while k < range.end
-                    && self.geo.shadow_u[k] as usize % nxy
-                        == self.geo.shadow_u[k - 1] as usize % nxy
-                {
-                    k += 1;
-                }
-                if k < range.end {
-                    bounds.push(k);
-                }
-                k += CHUNK;
-            }
-            bounds.push(range.end);
-            let parts: Vec<(f64, f64)> = bounds
-                .par_windows(2)
-                .map(|w| self.shadow_part(v, d, w[0]..w[1]))
-                .collect();
-            parts.iter().fold((0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1))
+        let (mut derr, own) = if self.geo.stars.len() == 1 {
+            self.shadow_err(v, d, 0)
         } else {
-            self.shadow_part(v, d, range)
+            self.shadow_err_stars(v, d)
         };
         let (tgt, wgt) = (&self.problem.target, &self.problem.weight);
         if wgt[pv] > 0.0 {
@@ -433,28 +501,116 @@ impl Optimizer {
         derr
     }
 
-    /// ΔErr over the pixels of shadow entries `range` other than v's own column, and
-    /// the change those entries make to v's own pixel.
-    fn shadow_part(&self, v: usize, d: f64, range: std::ops::Range<usize>) -> (f64, f64) {
+    /// Chunk boundaries of star k's shadow entries of v for summing on all threads, at
+    /// pixel changes so that no pixel is split between chunks; the chunks depend only
+    /// on the footprint, so sums over them are the same on every run.
+    fn chunks(&self, v: usize, k: usize) -> Vec<usize> {
         let nxy = self.n() * self.n();
+        let g = &self.geo.stars[k];
+        let range = g.entries(v);
+        let mut bounds = vec![range.start];
+        if range.len() > 2 * CHUNK {
+            let mut i = range.start + CHUNK;
+            while i < range.end {
+                while i < range.end
+                    && g.shadow_u[i] as usize % nxy == g.shadow_u[i - 1] as usize % nxy
+                {
+                    i += 1;
+                }
+                if i < range.end {
+                    bounds.push(i);
+                }
+                i += CHUNK;
+            }
+        }
+        bounds.push(range.end);
+        bounds
+    }
+
+    /// ΔErr over the shadow of v from star k (pixels other than v's own column) and
+    /// the change that shadow makes to v's own pixel. Large footprints (the voxels
+    /// next to the star shadow a good part of the volume) are summed in fixed chunks
+    /// on all threads.
+    fn shadow_err(&self, v: usize, d: f64, k: usize) -> (f64, f64) {
+        use rayon::prelude::*;
+        let bounds = self.chunks(v, k);
+        if bounds.len() > 2 {
+            let parts: Vec<(f64, f64)> = bounds
+                .par_windows(2)
+                .map(|w| self.shadow_part(v, d, k, w[0]..w[1], &mut |_, _| {}))
+                .collect();
+            parts.iter().fold((0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1))
+        } else {
+            self.shadow_part(v, d, k, bounds[0]..bounds[1], &mut |_, _| {})
+        }
+    }
+
+    /// `shadow_err` for several stars: a pixel may lie in the shadow of v from more
+    /// than one star, so the changes to each pixel are summed over the stars first
+    /// (in star order, then by pixel: deterministic) and squared once.
+    fn shadow_err_stars(&self, v: usize, d: f64) -> (f64, f64) {
+        let mut changes: Vec<(usize, f64)> = vec![];
+        let mut own = 0.0;
+        for k in 0..self.geo.stars.len() {
+            let r = self.geo.stars[k].entries(v);
+            own += self
+                .shadow_part(v, d, k, r, &mut |p, di| changes.push((p, di)))
+                .1;
+        }
+        changes.sort_by_key(|c| c.0);
+        let (tgt, wgt) = (&self.problem.target, &self.problem.weight);
+        let mut derr = 0.0;
+        let mut i = 0;
+        while i < changes.len() {
+            let p = changes[i].0;
+            let mut di = 0.0;
+            while i < changes.len() && changes[i].0 == p {
+                di += changes[i].1;
+                i += 1;
+            }
+            if wgt[p] > 0.0 {
+                let r = self.image[p] - tgt[p];
+                derr += wgt[p] * ((r + di) * (r + di) - r * r);
+            }
+        }
+        (derr, own)
+    }
+
+    /// ΔErr over the pixels of star k's shadow entries `range` other than v's own
+    /// column, and the change those entries make to v's own pixel; each pixel's
+    /// change goes to `change` too (pixel, ΔI).
+    fn shadow_part(
+        &self,
+        v: usize,
+        d: f64,
+        k: usize,
+        range: std::ops::Range<usize>,
+        change: &mut dyn FnMut(usize, f64),
+    ) -> (f64, f64) {
+        let nxy = self.n() * self.n();
+        let g = &self.geo.stars[k];
+        let jk = &self.jk[k];
         let (pv, zv) = (v % nxy, v / nxy);
         let (tgt, wgt) = (&self.problem.target, &self.problem.weight);
         let absorb_behind = (-d).exp();
         let (mut derr, mut own, mut di) = (0.0, 0.0, 0.0);
         let mut cur = usize::MAX;
-        let flush = |p: usize, di: f64, derr: &mut f64| {
-            if p != usize::MAX && wgt[p] > 0.0 {
-                let r = self.image[p] - tgt[p];
-                *derr += wgt[p] * ((r + di) * (r + di) - r * r);
+        let mut flush = |p: usize, di: f64, derr: &mut f64| {
+            if p != usize::MAX {
+                change(p, di);
+                if wgt[p] > 0.0 {
+                    let r = self.image[p] - tgt[p];
+                    *derr += wgt[p] * ((r + di) * (r + di) - r * r);
+                }
             }
         };
-        for k in range {
-            let u = self.geo.shadow_u[k] as usize;
+        for i in range {
+            let u = g.shadow_u[i] as usize;
             let p = u % nxy;
-            let f = (-d * self.geo.shadow_l[k] as f64).exp();
+            let f = (-d * g.shadow_l[i] as f64).exp();
             if p == pv {
                 let behind_factor = if u / nxy < zv { absorb_behind } else { 1.0 };
-                own += self.t[u] * self.j[u] * (f * behind_factor - 1.0);
+                own += self.t[u] * jk[u] * (f * behind_factor - 1.0);
                 continue;
             }
             if p != cur {
@@ -462,7 +618,7 @@ impl Optimizer {
                 cur = p;
                 di = 0.0;
             }
-            di += self.t[u] * self.j[u] * (f - 1.0);
+            di += self.t[u] * jk[u] * (f - 1.0);
         }
         flush(cur, di, &mut derr);
         (derr, own)
@@ -476,10 +632,12 @@ impl Optimizer {
         let mut sum: f64 = (0..zv)
             .map(|z| self.t[z * nxy + pv] * self.j[z * nxy + pv])
             .sum();
-        for k in self.geo.entries(v) {
-            let u = self.geo.shadow_u[k] as usize;
-            if u % nxy == pv && u / nxy < zv {
-                sum -= self.t[u] * self.j[u];
+        for (g, jk) in self.geo.stars.iter().zip(&self.jk) {
+            for k in g.entries(v) {
+                let u = g.shadow_u[k] as usize;
+                if u % nxy == pv && u / nxy < zv {
+                    sum -= self.t[u] * jk[u];
+                }
             }
         }
         sum
@@ -498,29 +656,33 @@ impl Optimizer {
         let mut derr = 0.0;
         let mut cur = usize::MAX;
         let mut old_cur = 0.0;
-        for k in self.geo.entries(v) {
-            let u = self.geo.shadow_u[k] as usize;
-            let p = u % nxy;
-            self.tau_ext[u] += d * self.geo.shadow_l[k] as f64;
-            let j_new = self.emission(u, self.rho[u]);
-            if p != pv {
-                if p != cur {
-                    if cur != usize::MAX {
-                        derr += old_err_px(self, cur) - old_cur;
+        let single = self.geo.stars.len() == 1;
+        for s in 0..self.geo.stars.len() {
+            for k in self.geo.stars[s].entries(v) {
+                let u = self.geo.stars[s].shadow_u[k] as usize;
+                let p = u % nxy;
+                self.tau_ext[s][u] += d * self.geo.stars[s].shadow_l[k] as f64;
+                let j_new = self.emission_of(s, u, self.rho[u]);
+                if p != pv {
+                    if p != cur {
+                        if cur != usize::MAX {
+                            derr += old_err_px(self, cur) - old_cur;
+                        }
+                        cur = p;
+                        old_cur = old_err_px(self, p);
                     }
-                    cur = p;
-                    old_cur = old_err_px(self, p);
+                    self.image[p] += self.t[u] * (j_new - self.jk[s][u]);
                 }
-                self.image[p] += self.t[u] * (j_new - self.j[u]);
+                self.jk[s][u] = j_new;
+                self.j[u] = if single { j_new } else { self.sum_emission(u) };
             }
-            self.j[u] = j_new;
         }
         if cur != usize::MAX {
             derr += old_err_px(self, cur) - old_cur;
         }
         let before = old_err_px(self, pv);
         self.rho[v] = rho_new;
-        self.j[v] = self.emission(v, rho_new);
+        self.set_emission(v);
         self.column(pv);
         derr += old_err_px(self, pv) - before;
         self.err += derr;
@@ -701,7 +863,7 @@ impl Optimizer {
                 // Threads pay off only for enough work.
                 let work: u64 = voxels
                     .iter()
-                    .map(|&v| me.geo.start[v + 1] - me.geo.start[v] + me.n() as u64)
+                    .map(|&v| me.footprint(v) + me.n() as u64)
                     .sum();
                 let found: Vec<(f32, f64, u64, Decision)> =
                     if voxels.len() > 1 && work > PARALLEL_WORK {
@@ -850,12 +1012,14 @@ impl Optimizer {
             let v = v as usize;
             pixels.clear();
             pixels.push(v % nxy);
-            let mut last = usize::MAX;
-            for k in self.geo.entries(v) {
-                let p = self.geo.shadow_u[k] as usize % nxy;
-                if p != last {
-                    pixels.push(p);
-                    last = p;
+            for g in &self.geo.stars {
+                let mut last = usize::MAX;
+                for k in g.entries(v) {
+                    let p = g.shadow_u[k] as usize % nxy;
+                    if p != last {
+                        pixels.push(p);
+                        last = p;
+                    }
                 }
             }
             // A prior reads the neighbours' densities: their columns must not change
@@ -891,11 +1055,17 @@ impl Optimizer {
         cl: &mut crate::render::opencl::OpenClBackend,
         deadline: Option<Instant>,
     ) -> Result<SweepStats> {
+        if self.geo.stars.len() != 1 {
+            bail!(
+                "internal: the OpenCL line searches take one star ({} given); several stars run on the CPU",
+                self.geo.stars.len()
+            );
+        }
         let t0 = Instant::now();
         let err_before = self.err;
         let n = self.n();
         let vol = Volume::new(n, n, n, self.problem.h)?;
-        let stars = [self.problem.star];
+        let stars = [self.problem.star()];
         let scene = Scene::new(&vol, self.problem.dust, &stars)?;
         let cam = Camera::new(ViewSpec::Front, &vol, None, Some(1))?;
         // The rules as constants: a kernel is built once per level and rule set.
@@ -915,17 +1085,17 @@ impl Optimizer {
         let job = crate::render::opencl::OptimizeJob {
             options: &options,
             rho: &self.rho,
-            tau_ext: &self.tau_ext,
+            tau_ext: &self.tau_ext[0],
             j: &self.j,
             t: &self.t,
             image: &self.image,
             target: &self.problem.target,
             weight: &self.problem.weight,
-            source: &self.geo.source0,
-            l_self: &self.geo.l_self,
-            start: &self.geo.start,
-            shadow_u: &self.geo.shadow_u,
-            shadow_l: &self.geo.shadow_l,
+            source: &self.geo.stars[0].source0,
+            l_self: &self.geo.stars[0].l_self,
+            start: &self.geo.stars[0].start,
+            shadow_u: &self.geo.stars[0].shadow_u,
+            shadow_l: &self.geo.stars[0].shadow_l,
             order: &self.order,
             runs: &self.runs,
             rho_step: self.rho_step,
@@ -948,8 +1118,7 @@ impl Optimizer {
     /// Relative L2 between the state's image and a full render by `backend`.
     pub fn check_against(&self, backend: &mut dyn crate::render::Backend) -> Result<f64> {
         let vol = self.volume();
-        let stars = [self.problem.star];
-        let scene = Scene::new(&vol, self.problem.dust, &stars)?;
+        let scene = Scene::new(&vol, self.problem.dust, &self.problem.stars)?;
         let cam = Camera::new(ViewSpec::Front, &vol, None, Some(1))?;
         let img = backend.render(&scene, &cam)?;
         let mine = crate::render::Image {
@@ -967,10 +1136,10 @@ impl Optimizer {
 pub fn brightness_bound(p: &Problem) -> Result<Vec<f64>> {
     let n = p.n;
     let vol = Volume::new(n, n, n, p.h)?;
-    let stars = [p.star];
-    let scene = Scene::new(&vol, p.dust, &stars)?;
+    let scene = Scene::new(&vol, p.dust, &p.stars)?;
     let cam = Camera::new(ViewSpec::Front, &vol, None, Some(1))?;
     let plan = Plan::new(&scene, &cam, true);
+    // All stars' unattenuated sources summed: a column gives at most its largest.
     let g = source(&plan, &vol.density, DVec3::Z);
     Ok((0..n * n)
         .map(|px| (0..n).map(|z| g[z * n * n + px]).fold(0.0, f64::max) * plan.scale)

@@ -236,7 +236,7 @@ mod tests {
             n,
             h: 1.0 / n as f64,
             dust: Dust::new(0.6, 0.6, 1.0).unwrap(),
-            star: Star::new(glam::DVec3::ZERO, 1.0).unwrap(),
+            stars: vec![Star::new(glam::DVec3::ZERO, 1.0).unwrap()],
             weight: vec![1.0 / (sigma * sigma); target.len()],
             target,
         }

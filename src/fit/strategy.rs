@@ -88,8 +88,7 @@ pub trait Strategy {
 pub fn check_image<S: Strategy + ?Sized>(s: &S, backend: &mut dyn Backend) -> Result<f64> {
     let vol = s.volume();
     let p = s.problem();
-    let stars = [p.star];
-    let scene = Scene::new(&vol, p.dust, &stars)?;
+    let scene = Scene::new(&vol, p.dust, &p.stars)?;
     let cam = Camera::new(ViewSpec::Front, &vol, None, Some(1))?;
     let img = backend.render(&scene, &cam)?;
     Ok(crate::render::relative_l2_of(
@@ -122,8 +121,10 @@ impl Strategy for Powell {
         device: Option<&mut OpenClBackend>,
     ) -> Result<SweepStats> {
         match device {
-            Some(cl) => self.0.sweep_opencl(cl, deadline),
-            None => Ok(self.0.sweep(deadline)),
+            // The OpenCL line searches take one star; several run on the CPU (the
+            // driver says so).
+            Some(cl) if self.0.problem.stars.len() == 1 => self.0.sweep_opencl(cl, deadline),
+            _ => Ok(self.0.sweep(deadline)),
         }
     }
 

@@ -5,7 +5,7 @@ use glam::DVec3;
 
 /// Splits every voxel into 8 and smooths with a 3D Gaussian (sigma in new voxels),
 /// the paper's step between levels; for sizes that are not double, nearest voxel.
-/// Voxels within `keep` new voxels of `star` (grid units of the new level) keep their
+/// Voxels within `keep` new voxels of any of `stars` (grid units of the new level) keep their
 /// split value: the star's light falls as 1/r², so smoothing the dust right next to it
 /// changes the image far more than anywhere else (measured in docs/BENCHMARKS.md).
 pub fn upsample(
@@ -13,7 +13,7 @@ pub fn upsample(
     n_old: usize,
     n_new: usize,
     sigma: f64,
-    star: DVec3,
+    stars: &[DVec3],
     keep: f64,
 ) -> Vec<f32> {
     let mut out = vec![0f32; n_new * n_new * n_new];
@@ -63,7 +63,7 @@ pub fn upsample(
         for y in 0..n_new {
             for x in 0..n_new {
                 let c = DVec3::new(x as f64 + 0.5, y as f64 + 0.5, z as f64 + 0.5);
-                if (c - star).length() <= keep {
+                if stars.iter().any(|&s| (c - s).length() <= keep) {
                     let i = (z * n_new + y) * n_new + x;
                     out[i] = split[i];
                 }
