@@ -29,7 +29,7 @@ fn image_problem(n: usize, tau: f64) -> Problem {
         n,
         h: truth.voxel_size,
         dust,
-        star,
+        stars: vec![star],
         target: img.data.iter().map(|&v| v as f64).collect(),
         weight: vec![1.0 / (sigma * sigma); n * n],
     }

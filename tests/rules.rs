@@ -22,7 +22,7 @@ fn problem(n: usize, target_scale: f64, weight: f64) -> Problem {
         n,
         h: truth.voxel_size,
         dust,
-        star,
+        stars: vec![star],
         target: img.data.iter().map(|&v| v as f64 * target_scale).collect(),
         weight: vec![weight; n * n],
     }

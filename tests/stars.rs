@@ -87,3 +87,310 @@ fn one_star_fits_give_the_numbers_they_gave_before() {
         );
     }
 }
+
+/// The floor scene: a synthetic nebula lit by two stars of luminosities 1 and
+/// 0.3, 0.25 cube sides apart, seen from the front (noise-free target, sigma 1e-3 of
+/// the brightest pixel).
+struct TwoStars {
+    truth: Vec<f32>,
+    /// The dust's image alone (the target of fits that do not model the stars' light).
+    problem: Problem,
+    /// The image with the stars' own light (a PSF of unit sum times L / (4π h²)).
+    with_stars: Vec<f64>,
+    /// Each star's own image at unit luminosity.
+    points: Vec<Vec<f64>>,
+}
+
+/// A star's own light at unit luminosity in an `n × n` image of pixel side `h`: a
+/// Gaussian PSF (sigma 1 pixel) of unit sum times 1 / (4π h²) (MODEL.md's L = 4π a² C).
+fn point_image(n: usize, h: f64, at: DVec3) -> Vec<f64> {
+    let (cx, cy) = (at.x / h + n as f64 / 2.0, at.y / h + n as f64 / 2.0);
+    let mut v: Vec<f64> = (0..n * n)
+        .map(|p| {
+            let (x, y) = ((p % n) as f64 + 0.5 - cx, (p / n) as f64 + 0.5 - cy);
+            (-(x * x + y * y) / 2.0).exp()
+        })
+        .collect();
+    let s: f64 = v.iter().sum();
+    v.iter_mut()
+        .for_each(|a| *a /= s * 4.0 * std::f64::consts::PI * h * h);
+    v
+}
+
+fn two_stars(n: usize) -> TwoStars {
+    let truth = synth::nebula(n, n, n, 11, 1.0, 1.0).unwrap();
+    let dust = Dust::default();
+    let stars = vec![
+        Star::new(DVec3::new(-0.125, 0.0, 0.0), 1.0).unwrap(),
+        Star::new(DVec3::new(0.125, 0.0, 0.0), 0.3).unwrap(),
+    ];
+    let scene = Scene::new(&truth, dust, &stars).unwrap();
+    let cam = Camera::new(ViewSpec::Front, &truth, None, Some(1)).unwrap();
+    let img = CpuBackend::new().render(&scene, &cam).unwrap();
+    let sigma = 1e-3 * img.max() as f64;
+    let h = truth.voxel_size;
+    let target: Vec<f64> = img.data.iter().map(|&v| v as f64).collect();
+    let points: Vec<Vec<f64>> = stars.iter().map(|s| point_image(n, h, s.position)).collect();
+    let mut with_stars = target.clone();
+    for (s, p) in stars.iter().zip(&points) {
+        with_stars.iter_mut().zip(p).for_each(|(a, b)| *a += s.luminosity * b);
+    }
+    TwoStars {
+        truth: truth.density.clone(),
+        problem: Problem {
+            n,
+            h,
+            dust,
+            stars,
+            target,
+            weight: vec![1.0 / (sigma * sigma); n * n],
+        },
+        with_stars,
+        points,
+    }
+}
+
+/// sqrt(Σ w (I − t)² / Σ w t²) of the dust's image against the truth's.
+fn rms_against(image: &[f64], p: &Problem) -> f64 {
+    let (mut num, mut den) = (0.0, 0.0);
+    for ((i, t), w) in image.iter().zip(&p.target).zip(&p.weight) {
+        num += w * (i - t) * (i - t);
+        den += w * t * t;
+    }
+    (num / den).sqrt()
+}
+
+/// sqrt(Σ (ρ − ρ_true)² / Σ ρ_true²).
+fn error_3d(rho: &[f32], truth: &[f32]) -> f64 {
+    let (mut num, mut den) = (0.0, 0.0);
+    for (&a, &b) in rho.iter().zip(truth) {
+        num += (a as f64 - b as f64).powi(2);
+        den += (b as f64).powi(2);
+    }
+    (num / den).sqrt()
+}
+
+/// Which stars a fit knows and whose luminosities it fits.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Fit {
+    /// The primary only, at its true luminosity.
+    OneStar,
+    /// Both stars, both luminosities fitted (from 1 each) on the dust's image alone.
+    BothFitted,
+    /// Both stars, the primary's given, the second's fitted (from 1), dust alone.
+    SecondFitted,
+    /// Both fitted on the image that keeps the stars' own light.
+    BothFittedStarsKept,
+    /// The primary only, its luminosity fitted, on the image with the stars' light.
+    OneStarKept,
+    /// Both stars at their true luminosities.
+    Truth,
+}
+
+struct Result3 {
+    rms: f64,
+    err3d: f64,
+    lums: Vec<f64>,
+    /// The fit's dust over the truth's.
+    mass: f64,
+}
+
+fn fit(s: &TwoStars, how: Fit, gradient: bool, sweeps: usize) -> Result3 {
+    use nebula3d::fit::luminosity::{StarLuminosity, star_luminosities};
+    let mut p = s.problem.clone();
+    let specs = match how {
+        Fit::OneStar => {
+            p.stars.truncate(1);
+            vec![StarLuminosity::Given(1.0)]
+        }
+        Fit::OneStarKept => {
+            p.stars.truncate(1);
+            vec![StarLuminosity::Fit]
+        }
+        Fit::BothFitted | Fit::BothFittedStarsKept => {
+            vec![StarLuminosity::Fit, StarLuminosity::Fit]
+        }
+        Fit::SecondFitted => vec![StarLuminosity::Given(1.0), StarLuminosity::Fit],
+        Fit::Truth => vec![StarLuminosity::Given(1.0), StarLuminosity::Given(0.3)],
+    };
+    let (lums, groups) = star_luminosities(&specs, 1.0).unwrap();
+    let mut free = nebula3d::fit::luminosity::Free {
+        groups,
+        points: vec![],
+    };
+    let kept = matches!(how, Fit::BothFittedStarsKept | Fit::OneStarKept);
+    if kept {
+        p.target = s.with_stars.clone();
+        free.points = s.points[..p.stars.len()].iter().cloned().map(Some).collect();
+    }
+    // The image residual against the image the fit was given (with the stars' light
+    // where it was kept, the fitted stars' light added to the dust's image).
+    let rms = |image: &[f64], lums: &[f64]| {
+        let mut model = image.to_vec();
+        if kept {
+            for (l, pt) in lums.iter().zip(&s.points) {
+                model.iter_mut().zip(pt).for_each(|(a, b)| *a += l * b);
+            }
+        }
+        let mut q = s.problem.clone();
+        if kept {
+            q.target = s.with_stars.clone();
+        }
+        rms_against(&model, &q)
+    };
+    for (st, l) in p.stars.iter_mut().zip(&lums) {
+        st.luminosity = *l;
+    }
+    let n = p.n;
+    let step = 1e-3;
+    let start = vec![step as f32; n * n * n];
+    if gradient {
+        let mut g = Gradient::new(
+            p,
+            &start,
+            Illumination::Exact,
+            Nuisance::default(),
+            Rules::default(),
+            None,
+        )
+        .unwrap();
+        g.set_free_luminosities(free.clone(), false).unwrap();
+        for _ in 0..sweeps {
+            g.sweep(None, None).unwrap();
+        }
+        let lums: Vec<f64> = g.problem.stars.iter().map(|s| s.luminosity).collect();
+        Result3 {
+            rms: rms(&g.image(), &lums),
+            err3d: error_3d(&g.density(), &s.truth),
+            lums,
+            mass: g.density().iter().map(|&r| r as f64).sum::<f64>()
+                / s.truth.iter().map(|&r| r as f64).sum::<f64>(),
+        }
+    } else {
+        let mut o = Optimizer::new(p, start, Order::Shells, step, 3e-3).unwrap();
+        o.set_free_luminosities(free.clone(), false).unwrap();
+        for _ in 0..sweeps {
+            o.sweep(None);
+        }
+        let mut cpu = CpuBackend::new();
+        let check = o.check_against(&mut cpu).unwrap();
+        assert!(check < 1e-5, "{how:?}: the state differs from a full render by {check}");
+        let lums: Vec<f64> = o.problem.stars.iter().map(|s| s.luminosity).collect();
+        Result3 {
+            rms: rms(o.image(), &lums),
+            err3d: error_3d(&o.rho, &s.truth),
+            lums,
+            mass: o.rho.iter().map(|&r| r as f64).sum::<f64>()
+                / s.truth.iter().map(|&r| r as f64).sum::<f64>(),
+        }
+    }
+}
+
+/// The floor, both strategies: on the image that keeps the stars' own light,
+/// the two-star fit with both luminosities fitted recovers them within 15%, and its
+/// image residual and 3D error beat the one-star fit's (the primary alone, its
+/// luminosity fitted the same way). On the dust's image alone (stars removed, as
+/// prepare does) the two-star fit at given luminosities beats the one-star fit too.
+#[test]
+fn two_stars_recover_their_luminosities_and_beat_one() {
+    let s = two_stars(16);
+    for gradient in [false, true] {
+        let name = if gradient { "gradient" } else { "powell" };
+        let sweeps = 10;
+        let one = fit(&s, Fit::OneStarKept, gradient, sweeps);
+        let two = fit(&s, Fit::BothFittedStarsKept, gradient, sweeps);
+        for (k, (&got, want)) in two.lums.iter().zip([1.0, 0.3]).enumerate() {
+            assert!(
+                (got / want - 1.0).abs() < 0.15,
+                "{name}: star {} luminosity {got} against the truth's {want}",
+                k + 1
+            );
+        }
+        assert!(two.rms < one.rms, "{name}: residual {} vs one star's {}", two.rms, one.rms);
+        assert!(two.err3d < one.err3d, "{name}: 3D error {} vs one star's {}", two.err3d, one.err3d);
+        let one = fit(&s, Fit::OneStar, gradient, sweeps);
+        let two = fit(&s, Fit::Truth, gradient, sweeps);
+        assert!(two.rms < one.rms, "{name}, dust alone: residual {} vs {}", two.rms, one.rms);
+        assert!(two.err3d < one.err3d, "{name}, dust alone: 3D error {} vs {}", two.err3d, one.err3d);
+    }
+}
+
+/// With two stars the Powell bookkeeping (per-star optical depths and emission, a
+/// pixel in both shadows) agrees with full renders, and the parallel sweep with the
+/// one-by-one sweep, bit for bit.
+#[test]
+fn two_star_powell_bookkeeping_is_exact() {
+    let s = two_stars(12);
+    let n = s.problem.n;
+    let step = 1e-3;
+    let start = vec![step as f32; n * n * n];
+    let mut a = Optimizer::new(s.problem.clone(), start.clone(), Order::Shells, step, 3e-3).unwrap();
+    let mut b = Optimizer::new(s.problem.clone(), start, Order::Shells, step, 3e-3).unwrap();
+    let mut cpu = CpuBackend::new();
+    for _ in 0..3 {
+        let sa = a.sweep(None);
+        let sb = b.sweep_in_order();
+        assert!(sa.drift < 1e-9, "drift {}", sa.drift);
+        assert_eq!(sa.err_after.to_bits(), sb.err_after.to_bits());
+        assert_eq!(a.rho, b.rho);
+        let check = a.check_against(&mut cpu).unwrap();
+        assert!(check < 1e-5, "the state differs from a full render by {check}");
+    }
+    // The per-star images add up to the image.
+    let parts = a.star_images();
+    for (p, &i) in a.image().iter().enumerate() {
+        let sum = parts[0][p] + parts[1][p];
+        assert!((sum - i).abs() <= 1e-12 * i.abs().max(1e-300), "pixel {p}: {sum} vs {i}");
+    }
+}
+
+/// Ties, chains of ties and loops among the luminosity specs.
+#[test]
+fn luminosity_specs_resolve_ties() {
+    use nebula3d::fit::luminosity::{StarLuminosity as S, star_luminosities};
+    // Star 1's luminosity is the primary's as its route found it.
+    let (l, g) = star_luminosities(&[S::Given(2.0), S::Tied { to: 0, dmag: 2.5 }], 2.0).unwrap();
+    assert_eq!(l[0], 2.0);
+    assert!((l[1] / l[0] - 0.1).abs() < 1e-12, "{l:?}");
+    assert!(g.is_empty());
+    let (l, g) = star_luminosities(
+        &[S::Fit, S::Tied { to: 0, dmag: 1.0 }, S::Tied { to: 1, dmag: 1.5 }],
+        3.0,
+    )
+    .unwrap();
+    assert_eq!(g.len(), 1);
+    assert_eq!(g[0].len(), 3);
+    assert!((l[2] / l[0] - 10f64.powf(-1.0)).abs() < 1e-12);
+    assert!(star_luminosities(&[S::Given(1.0), S::Tied { to: 1, dmag: 1.0 }], 1.0).is_err());
+    assert!(star_luminosities(&[S::Given(1.0), S::Tied { to: 5, dmag: 1.0 }], 1.0).is_err());
+}
+
+/// The measured numbers of the floor (printed; `cargo test --release --test stars
+/// measure -- --ignored --nocapture`).
+#[test]
+#[ignore]
+fn measure_two_stars() {
+    let s = two_stars(16);
+    for gradient in [false, true] {
+        for how in [
+            Fit::OneStar,
+            Fit::BothFitted,
+            Fit::SecondFitted,
+            Fit::Truth,
+            Fit::OneStarKept,
+            Fit::BothFittedStarsKept,
+        ] {
+            let t = std::time::Instant::now();
+            let r = fit(&s, how, gradient, if gradient { 10 } else { 10 });
+            println!(
+                "{} {how:?}: rel rms {:.4e}, 3D error {:.4}, mass ratio {:.3}, L {:?} ({:.1} s)",
+                if gradient { "gradient" } else { "powell" },
+                r.rms,
+                r.err3d,
+                r.mass,
+                r.lums,
+                t.elapsed().as_secs_f64()
+            );
+        }
+    }
+}

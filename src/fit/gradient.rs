@@ -38,6 +38,12 @@ pub struct Gradient {
     memory: Memory,
     kh: f64,
     upper: f64,
+    /// Stars whose luminosities are fitted, and each star's model at unit
+    /// luminosity (built when some are).
+    free: super::luminosity::Free,
+    /// The target with the stars' own light, where `free` has some.
+    target_full: Option<Vec<f64>>,
+    unit_models: Vec<FrontModel>,
 }
 
 impl Gradient {
@@ -88,7 +94,77 @@ impl Gradient {
             memory,
             kh,
             upper,
+            free: Default::default(),
+            target_full: None,
+            unit_models: vec![],
         })
+    }
+
+    /// Fits the luminosities of the stars in `groups` from now on: solved for the
+    /// optical depths after every sweep, and here where `now` (see
+    /// `Optimizer::set_free_luminosities`): variable projection at the sweep
+    /// boundaries, so they stay a function of the state a checkpoint holds.
+    pub fn set_free_luminosities(
+        &mut self,
+        free: super::luminosity::Free,
+        now: bool,
+    ) -> Result<()> {
+        let p = &self.problem;
+        self.unit_models = if free.is_empty() {
+            vec![]
+        } else {
+            p.stars
+                .iter()
+                .map(|s| {
+                    let unit = crate::model::scene::Star::new(s.position, 1.0)?;
+                    FrontModel::new(p.n, p.h, p.dust, &[unit], self.objective.model.illumination)
+                })
+                .collect::<Result<_>>()?
+        };
+        if free.points.iter().any(|p| p.is_some()) {
+            let full = self.target_full.take().unwrap_or_else(|| self.problem.target.clone());
+            let lums: Vec<f64> = self.problem.stars.iter().map(|s| s.luminosity).collect();
+            self.problem.target = free.dust_target(&full, &lums);
+            self.objective.target = self.problem.target.clone();
+            self.target_full = Some(full);
+            self.memory.reset();
+            self.reevaluate();
+        }
+        self.free = free;
+        if now {
+            self.project_luminosities()?;
+        }
+        Ok(())
+    }
+
+    fn project_luminosities(&mut self) -> Result<()> {
+        if self.free.is_empty() {
+            return Ok(());
+        }
+        let unit: Vec<Vec<f64>> = self
+            .unit_models
+            .iter()
+            .map(|m| m.forward(&self.point.x).image)
+            .collect();
+        let lums: Vec<f64> = self.problem.stars.iter().map(|s| s.luminosity).collect();
+        let full = self.target_full.as_ref().unwrap_or(&self.problem.target);
+        let new = self.free.solve(unit, &lums, full, &self.problem.weight);
+        if new != lums {
+            if let Some(full) = &self.target_full {
+                self.problem.target = self.free.dust_target(full, &new);
+                self.objective.target = self.problem.target.clone();
+            }
+            for (s, &l) in self.problem.stars.iter_mut().zip(&new) {
+                *s = crate::model::scene::Star::new(s.position, l)?;
+            }
+            let p = &self.problem;
+            self.objective.model =
+                FrontModel::new(p.n, p.h, p.dust, &p.stars, self.objective.model.illumination)?;
+            // The curvature pairs belong to the old objective.
+            self.memory.reset();
+            self.reevaluate();
+        }
+        Ok(())
     }
 
     fn reevaluate(&mut self) {
@@ -173,6 +249,7 @@ impl Strategy for Gradient {
             }
             _ => self.reevaluate(),
         }
+        self.project_luminosities()?;
         let ceiling = self.upper;
         Ok(SweepStats {
             err_before,

@@ -256,3 +256,255 @@ pub fn physical_note(vf: &crate::io::volume::VolumeFile) -> String {
     }
     format!("physical units: {}", parts.join("; "))
 }
+
+/// How one star's luminosity is set in a fit with several stars.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StarLuminosity {
+    /// A number (`--star-luminosity L`; for the primary also `auto`, by the routes above).
+    Given(f64),
+    /// Fitted with the density: the image is linear in each star's luminosity at
+    /// fixed densities, so the luminosities are solved exactly (non-negative least
+    /// squares) for the densities at every sweep boundary (variable projection).
+    Fit,
+    /// `dmag` magnitudes fainter than star `to` (0-based): L = L_to 10^(-0.4 dmag).
+    Tied { to: usize, dmag: f64 },
+}
+
+/// The stars whose luminosities move together: per free parameter, its stars and
+/// each one's factor (1 for the fitted star, 10^(-0.4 dmag) for those tied to it).
+pub type FreeGroups = Vec<Vec<(usize, f64)>>;
+
+/// What fits the luminosities: the groups, and per star its own image in the target
+/// at unit luminosity where the target keeps the star's light (its PSF times
+/// 1/(4π h²), MODEL.md's L = 4π a² C per level pixel of side h). Dust alone hardly
+/// tells a star's luminosity (a brighter star lights less dust the same), its own
+/// light does; a star's light in the target is taken out of the density's target.
+#[derive(Debug, Clone, Default)]
+pub struct Free {
+    pub groups: FreeGroups,
+    pub points: Vec<Option<Vec<f64>>>,
+}
+
+impl Free {
+    pub fn is_empty(&self) -> bool {
+        self.groups.is_empty()
+    }
+
+    /// The unit images of the stars with their own light added where it is kept.
+    fn with_points(&self, mut unit: Vec<Vec<f64>>) -> Vec<Vec<f64>> {
+        for (u, p) in unit.iter_mut().zip(&self.points) {
+            if let Some(p) = p {
+                u.iter_mut().zip(p).for_each(|(a, b)| *a += b);
+            }
+        }
+        unit
+    }
+
+    /// `target` less the stars' own light at luminosities `lums`.
+    pub fn dust_target(&self, target: &[f64], lums: &[f64]) -> Vec<f64> {
+        let mut t = target.to_vec();
+        for (p, l) in self.points.iter().zip(lums) {
+            if let Some(p) = p {
+                t.iter_mut().zip(p).for_each(|(a, b)| *a -= l * b);
+            }
+        }
+        t
+    }
+
+    /// The luminosities that best fit `target` (the target with the stars' light) for
+    /// the dust's images `unit` of each star at unit luminosity (`project`).
+    pub fn solve(&self, unit: Vec<Vec<f64>>, lums: &[f64], target: &[f64], weight: &[f64]) -> Vec<f64> {
+        project(&self.with_points(unit), lums, &self.groups, target, weight)
+    }
+}
+
+/// Resolves every star's starting luminosity and the free groups from the specs:
+/// `primary` is star 0's luminosity as `resolve` found it (also the start of fitted
+/// stars); ties may chain but not loop.
+pub fn star_luminosities(
+    specs: &[StarLuminosity],
+    primary: f64,
+) -> Result<(Vec<f64>, FreeGroups)> {
+    let n = specs.len().max(1);
+    // Each star's root (a given or fitted star) and its factor relative to it.
+    let root = |k: usize| -> Result<(usize, f64)> {
+        let (mut i, mut f, mut hops) = (k, 1.0, 0);
+        while let Some(StarLuminosity::Tied { to, dmag }) = specs.get(i).copied() {
+            if to >= n {
+                anyhow::bail!(
+                    "star {} is tied to star {} by --star-dmag, and there are only {n} stars",
+                    i + 1,
+                    to + 1
+                );
+            }
+            if !dmag.is_finite() {
+                anyhow::bail!("--star-dmag for star {}: {dmag} is not a magnitude", i + 1);
+            }
+            f *= 10f64.powf(-0.4 * dmag);
+            i = to;
+            hops += 1;
+            if hops > n {
+                anyhow::bail!("--star-dmag ties star {} to itself (through a loop)", k + 1);
+            }
+        }
+        Ok((i, f))
+    };
+    let mut lums = vec![0.0; n];
+    let mut groups: FreeGroups = vec![];
+    let mut group_of = vec![usize::MAX; n];
+    for k in 0..n {
+        let (r, f) = root(k)?;
+        let base = match specs.get(r).copied() {
+            Some(StarLuminosity::Given(l)) if r > 0 => l,
+            _ => primary,
+        };
+        lums[k] = base * f;
+        crate::model::volume::check_luminosity(lums[k])
+            .map_err(|e| anyhow::anyhow!("star {}: {e}", k + 1))?;
+        if specs.get(r) == Some(&StarLuminosity::Fit) {
+            if group_of[r] == usize::MAX {
+                group_of[r] = groups.len();
+                groups.push(vec![]);
+            }
+            groups[group_of[r]].push((k, f));
+        }
+    }
+    Ok((lums, groups))
+}
+
+/// How each star's luminosity was set, in words (log line, report).
+pub fn star_routes(specs: &[StarLuminosity], n: usize, primary: &str) -> Vec<String> {
+    (0..n)
+        .map(|k| match specs.get(k) {
+            Some(StarLuminosity::Fit) => "fitted (non-negative least squares at fixed densities)".into(),
+            Some(StarLuminosity::Tied { to, dmag }) => {
+                format!("tied: {dmag} mag fainter than star {}", to + 1)
+            }
+            _ if k == 0 => primary.to_string(),
+            _ => "given".into(),
+        })
+        .collect()
+}
+
+/// Luminosities that best fit `target` for images `unit[k]` of each star at unit
+/// luminosity: stars outside `groups` keep `lums`, each group's scale is found by
+/// non-negative weighted least squares (every support tried; groups are few). A
+/// group whose best scale is 0 keeps a trace (1e-9 of the brightest star), since a
+/// star needs a positive luminosity.
+pub fn project(
+    unit: &[Vec<f64>],
+    lums: &[f64],
+    groups: &FreeGroups,
+    target: &[f64],
+    weight: &[f64],
+) -> Vec<f64> {
+    let m = groups.len();
+    if m == 0 || m > 12 {
+        return lums.to_vec();
+    }
+    let free: Vec<bool> = (0..lums.len())
+        .map(|k| groups.iter().any(|g| g.iter().any(|e| e.0 == k)))
+        .collect();
+    let npx = target.len();
+    // The residual the free stars must explain, and their columns.
+    let rest: Vec<f64> = (0..npx)
+        .map(|p| {
+            target[p]
+                - (0..lums.len())
+                    .filter(|&k| !free[k])
+                    .map(|k| lums[k] * unit[k][p])
+                    .sum::<f64>()
+        })
+        .collect();
+    let cols: Vec<Vec<f64>> = groups
+        .iter()
+        .map(|g| {
+            (0..npx)
+                .map(|p| g.iter().map(|&(k, f)| f * unit[k][p]).sum())
+                .collect()
+        })
+        .collect();
+    let dot = |a: &[f64], b: &[f64]| -> f64 {
+        a.iter()
+            .zip(b)
+            .zip(weight)
+            .map(|((x, y), w)| w * x * y)
+            .sum()
+    };
+    let ata: Vec<Vec<f64>> = cols
+        .iter()
+        .map(|a| cols.iter().map(|b| dot(a, b)).collect())
+        .collect();
+    let atb: Vec<f64> = cols.iter().map(|a| dot(a, &rest)).collect();
+    // Err(a) - Σ w rest² = aᵀ AᵀA a - 2 aᵀ Aᵀb.
+    let value = |a: &[f64]| -> f64 {
+        let mut v = 0.0;
+        for i in 0..m {
+            v -= 2.0 * a[i] * atb[i];
+            for j in 0..m {
+                v += a[i] * ata[i][j] * a[j];
+            }
+        }
+        v
+    };
+    let mut best = vec![0.0; m];
+    let mut best_v = 0.0;
+    for mask in 1u32..(1 << m) {
+        let idx: Vec<usize> = (0..m).filter(|&i| mask & (1 << i) != 0).collect();
+        let Some(x) = solve(
+            idx.iter()
+                .map(|&i| idx.iter().map(|&j| ata[i][j]).collect())
+                .collect(),
+            idx.iter().map(|&i| atb[i]).collect(),
+        ) else {
+            continue;
+        };
+        if x.iter().any(|&v| !(v >= 0.0 && v.is_finite())) {
+            continue;
+        }
+        let mut a = vec![0.0; m];
+        for (&i, &v) in idx.iter().zip(&x) {
+            a[i] = v;
+        }
+        let v = value(&a);
+        if v < best_v {
+            (best, best_v) = (a, v);
+        }
+    }
+    let floor = 1e-9 * lums.iter().fold(0.0f64, |a, &b| a.max(b));
+    let mut out = lums.to_vec();
+    for (g, &a) in groups.iter().zip(&best) {
+        for &(k, f) in g {
+            out[k] = (a * f).max(floor);
+        }
+    }
+    out
+}
+
+/// Gaussian elimination with partial pivoting; None where the system is singular.
+fn solve(mut a: Vec<Vec<f64>>, mut b: Vec<f64>) -> Option<Vec<f64>> {
+    let m = b.len();
+    let scale = a.iter().flatten().fold(0.0f64, |s, v| s.max(v.abs()));
+    for c in 0..m {
+        let p = (c..m).max_by(|&i, &j| a[i][c].abs().total_cmp(&a[j][c].abs()))?;
+        if !(a[p][c].abs() > 1e-13 * scale) {
+            return None;
+        }
+        a.swap(c, p);
+        b.swap(c, p);
+        for r in c + 1..m {
+            let f = a[r][c] / a[c][c];
+            for k in c..m {
+                a[r][k] -= f * a[c][k];
+            }
+            b[r] -= f * b[c];
+        }
+    }
+    let mut x = vec![0.0; m];
+    for c in (0..m).rev() {
+        let s: f64 = (c + 1..m).map(|k| a[c][k] * x[k]).sum();
+        x[c] = (b[c] - s) / a[c][c];
+    }
+    Some(x)
+}

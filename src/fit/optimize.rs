@@ -280,6 +280,11 @@ pub struct Optimizer {
     /// Relative tolerance of each line search.
     pub line_tol: f64,
     pub rules: Rules,
+    /// Stars whose luminosities are fitted (`luminosity::project` at every sweep
+    /// boundary); empty: all given.
+    free: super::luminosity::Free,
+    /// The target with the stars' own light, where `free` has some.
+    target_full: Option<Vec<f64>>,
 }
 
 /// Footprint entries per chunk when one voxel's ΔErr is summed on all threads.
@@ -340,6 +345,8 @@ impl Optimizer {
             rho_step,
             line_tol,
             rules: Rules::default(),
+            free: Default::default(),
+            target_full: None,
         };
         o.rebuild();
         o.runs = o.independent_runs();
@@ -403,6 +410,72 @@ impl Optimizer {
 
     fn sum_emission(&self, u: usize) -> f64 {
         (1..self.jk.len()).fold(self.jk[0][u], |a, k| a + self.jk[k][u])
+    }
+
+    /// Fits the luminosities of the stars in `groups` from now on: solved for the
+    /// densities after every sweep, and here where `now` (densities that were fitted,
+    /// not the flat start: from there the best luminosities would light a near-empty
+    /// volume, dust and luminosity trading against each other), so they stay a
+    /// function of the densities at every sweep boundary (a resumed run finds the same).
+    pub fn set_free_luminosities(
+        &mut self,
+        free: super::luminosity::Free,
+        now: bool,
+    ) -> Result<()> {
+        if free.points.iter().any(|p| p.is_some()) {
+            let full = self.target_full.take().unwrap_or_else(|| self.problem.target.clone());
+            let lums: Vec<f64> = self.problem.stars.iter().map(|s| s.luminosity).collect();
+            self.problem.target = free.dust_target(&full, &lums);
+            self.target_full = Some(full);
+        }
+        self.free = free;
+        self.rebuild();
+        if now {
+            self.project_luminosities()?;
+        }
+        Ok(())
+    }
+
+    fn project_luminosities(&mut self) -> Result<()> {
+        if self.free.is_empty() {
+            return Ok(());
+        }
+        let lums: Vec<f64> = self.problem.stars.iter().map(|s| s.luminosity).collect();
+        let unit: Vec<Vec<f64>> = self
+            .star_images()
+            .into_iter()
+            .zip(&lums)
+            .map(|(img, l)| img.iter().map(|v| v / l).collect())
+            .collect();
+        let full = self.target_full.as_ref().unwrap_or(&self.problem.target);
+        let new = self.free.solve(unit, &lums, full, &self.problem.weight);
+        if let Some(full) = &self.target_full {
+            self.problem.target = self.free.dust_target(full, &new);
+            self.rebuild();
+        }
+        self.set_luminosities(&new)
+    }
+
+    /// Sets the stars' luminosities (the unattenuated sources scale with them) and
+    /// rebuilds the state.
+    pub fn set_luminosities(&mut self, lums: &[f64]) -> Result<()> {
+        if lums.len() != self.problem.stars.len() {
+            bail!("internal: {} luminosities for {} stars", lums.len(), self.problem.stars.len());
+        }
+        let mut changed = false;
+        for (k, &l) in lums.iter().enumerate() {
+            let old = self.problem.stars[k].luminosity;
+            if l != old {
+                self.problem.stars[k] = Star::new(self.problem.stars[k].position, l)?;
+                let f = l / old;
+                self.geo.stars[k].source0.iter_mut().for_each(|s| *s *= f);
+                changed = true;
+            }
+        }
+        if changed {
+            self.rebuild();
+        }
+        Ok(())
     }
 
     /// Footprint entries of voxel v over all stars.
@@ -984,6 +1057,9 @@ impl Optimizer {
         let incremental = self.image.clone();
         self.rebuild();
         let drift = relative_l2_of(incremental.iter().copied().zip(self.image.iter().copied()));
+        // Positive luminosities of positions that are valid: cannot fail.
+        self.project_luminosities()
+            .expect("fitted luminosities stay valid");
         let ceiling = self.rho_max() as f32;
         SweepStats {
             err_before,
