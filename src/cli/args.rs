@@ -131,8 +131,10 @@ pub fn parse_step<T: clap::Args + clap::FromArgMatches>(
 }
 
 /// `star_radec = "315.4,68.16"`, `star_radec = [315.4, 68.16]` or
-/// `["21:01:36.9", "+68:09:48"]` in a pipeline file: all become the flag's text.
-fn pair_text<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<String>, D::Error> {
+/// `["21:01:36.9", "+68:09:48"]` in a pipeline file: all become the flag's text; a
+/// list of such (`[[315.4, 68.16], "315.5,68.2"]`, or texts that each hold a comma)
+/// gives several stars, the first the primary.
+fn pair_text<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<String>, D::Error> {
     #[derive(serde::Deserialize)]
     #[serde(untagged)]
     enum Part {
@@ -141,26 +143,81 @@ fn pair_text<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<String>, D
     }
     #[derive(serde::Deserialize)]
     #[serde(untagged)]
-    enum Pair {
+    enum Item {
+        Num(f64),
         Text(String),
         List(Vec<Part>),
     }
-    let p: Option<Pair> = serde::Deserialize::deserialize(d)?;
-    Ok(p.map(|p| match p {
-        Pair::Text(s) => s,
-        Pair::List(parts) => parts
+    #[derive(serde::Deserialize)]
+    #[serde(untagged)]
+    enum Pair {
+        Text(String),
+        List(Vec<Item>),
+    }
+    let join = |parts: Vec<Part>| {
+        parts
             .into_iter()
             .map(|x| match x {
                 Part::Num(v) => v.to_string(),
                 Part::Text(t) => t,
             })
             .collect::<Vec<_>>()
-            .join(","),
-    }))
+            .join(",")
+    };
+    let p: Option<Pair> = serde::Deserialize::deserialize(d)?;
+    Ok(match p {
+        None => vec![],
+        Some(Pair::Text(s)) => vec![s],
+        Some(Pair::List(items)) => {
+            // One pair: two numbers or two texts without a comma.
+            let one = items.iter().all(|i| match i {
+                Item::Num(_) => true,
+                Item::Text(t) => !t.contains(','),
+                Item::List(_) => false,
+            });
+            if one {
+                vec![join(
+                    items
+                        .into_iter()
+                        .map(|i| match i {
+                            Item::Num(v) => Part::Num(v),
+                            Item::Text(t) => Part::Text(t),
+                            Item::List(_) => unreachable!(),
+                        })
+                        .collect(),
+                )]
+            } else {
+                items
+                    .into_iter()
+                    .map(|i| match i {
+                        Item::Num(v) => v.to_string(),
+                        Item::Text(t) => t,
+                        Item::List(p) => join(p),
+                    })
+                    .collect()
+            }
+        }
+    })
 }
 
-/// `--star-luminosity`: a number (image units × length²) or `auto`; in a pipeline
-/// file a number or the string "auto".
+/// `star_luminosity = 1e4` or a list, one per star (`[1e4, "fit", 300]`).
+fn luminosity_list<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<Luminosity>, D::Error> {
+    #[derive(serde::Deserialize)]
+    #[serde(untagged)]
+    enum One {
+        One(Luminosity),
+        Many(Vec<Luminosity>),
+    }
+    let v: Option<One> = serde::Deserialize::deserialize(d)?;
+    Ok(match v {
+        None => vec![],
+        Some(One::One(l)) => vec![l],
+        Some(One::Many(l)) => l,
+    })
+}
+
+/// `--star-luminosity`: a number (image units × length²), `auto` (the first star) or
+/// `fit`; in a pipeline file a number or the string "auto" or "fit".
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(untagged)]
 pub enum Luminosity {
@@ -172,6 +229,7 @@ pub enum Luminosity {
 #[serde(rename_all = "lowercase")]
 pub enum AutoWord {
     Auto,
+    Fit,
 }
 
 impl std::str::FromStr for Luminosity {
@@ -180,9 +238,12 @@ impl std::str::FromStr for Luminosity {
         if s == "auto" {
             return Ok(Self::Word(AutoWord::Auto));
         }
+        if s == "fit" {
+            return Ok(Self::Word(AutoWord::Fit));
+        }
         let v = s
             .parse::<f64>()
-            .map_err(|_| format!("'{s}' is not a number or auto"))?;
+            .map_err(|_| format!("'{s}' is not a number, auto or fit"))?;
         super::ranges::check("star-luminosity", v)
             .map(Self::Value)
             .map_err(|e| e.to_string())
@@ -198,8 +259,15 @@ pub struct ReconstructArgs {
     pub levels: Option<usize>,
     /// Star luminosity, image units × length², or auto (default): from the star's
     /// counts, from --star-mag with a zero point, else a guess the run warns about.
-    #[arg(long, value_parser = clap::value_parser!(Luminosity))]
-    pub star_luminosity: Option<Luminosity>,
+    /// With several stars, once per star in their order; `fit` fits one with the
+    /// density (e.g. --star-luminosity auto --star-luminosity fit).
+    #[arg(long, value_parser = clap::value_parser!(Luminosity), action = clap::ArgAction::Append)]
+    #[serde(deserialize_with = "luminosity_list")]
+    pub star_luminosity: Vec<Luminosity>,
+    /// Ties a star's luminosity to the first star's: K=D makes star K (from 1) D
+    /// magnitudes fainter (e.g. --star-dmag 2=1.3); may be given for several stars.
+    #[arg(long, allow_hyphen_values = true, action = clap::ArgAction::Append)]
+    pub star_dmag: Vec<String>,
     /// The star's magnitude in the frame's band (for --star-luminosity auto; default
     /// the --target's V magnitude).
     #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::real_in("star-mag"))]
@@ -305,7 +373,16 @@ impl ReconstructArgs {
     pub fn over(&self, b: &Self) -> Self {
         Self {
             levels: self.levels.or(b.levels),
-            star_luminosity: self.star_luminosity.or(b.star_luminosity),
+            star_luminosity: if self.star_luminosity.is_empty() {
+                b.star_luminosity.clone()
+            } else {
+                self.star_luminosity.clone()
+            },
+            star_dmag: if self.star_dmag.is_empty() {
+                b.star_dmag.clone()
+            } else {
+                self.star_dmag.clone()
+            },
             star_mag: self.star_mag.or(b.star_mag),
             zero_point: self.zero_point.or(b.zero_point),
             prior: self.prior.or(b.prior),
@@ -375,14 +452,23 @@ fn settings_checked(
 ) -> Result<crate::fit::Settings> {
     use crate::fit::{Preset, Settings, level_sizes_from};
     let mut prep = prep.over(&file.prepare);
-    let rec = rec.over(&file.reconstruct);
+    let mut rec = rec.over(&file.reconstruct);
     let mut teff = rec.teff;
     let mut star_mag = rec.star_mag;
     let mut distance = rec.distance;
     if let Some(name) = &rec.target {
         let neb = crate::model::catalog::find_nebula(name)?;
-        if prep.star_radec.is_none() && prep.star_pixel.is_none() {
-            prep.star_radec = Some(format!("{},{}", neb.ra_deg, neb.dec_deg));
+        if prep.star_radec.is_empty() && prep.star_pixel.is_empty() {
+            prep.star_radec = neb.star_radecs();
+            // The catalog's further stars: tied to the first by their V magnitudes
+            // where no luminosity is given for them.
+            for (k, s) in neb.other_stars.iter().enumerate() {
+                if rec.star_luminosity.len() <= k + 1
+                    && !rec.star_dmag.iter().any(|d| d.starts_with(&format!("{}=", k + 2)))
+                {
+                    rec.star_dmag.push(format!("{}={}", k + 2, s.v_mag - neb.v_mag));
+                }
+            }
         }
         teff = teff.or(Some(neb.teff_k));
         star_mag = star_mag.or(Some(neb.v_mag));
@@ -426,10 +512,11 @@ fn settings_checked(
         prepare: prep.options()?,
         resolution,
         levels: level_sizes_from(resolution, rec.levels, preset.coarsest())?,
-        star_luminosity: match rec.star_luminosity {
-            Some(Luminosity::Value(l)) => positive(Some(l), 1.0, "--star-luminosity")?,
+        star_luminosity: match rec.star_luminosity.first() {
+            Some(Luminosity::Value(l)) => positive(Some(*l), 1.0, "--star-luminosity")?,
             _ => 1.0,
         },
+        star_luminosities: star_specs(&rec, prep.star_radec.len().max(prep.star_pixel.len()))?,
         albedo: rec.albedo.unwrap_or(DEFAULT_ALBEDO),
         g: rec.g.unwrap_or(DEFAULT_G),
         kappa: positive(rec.kappa, DEFAULT_KAPPA, "--kappa")?,
@@ -467,7 +554,7 @@ fn settings_checked(
             v => v.unwrap_or(0.05),
         },
         luminosity_default: false,
-        luminosity_auto: !matches!(rec.star_luminosity, Some(Luminosity::Value(_))),
+        luminosity_auto: !matches!(rec.star_luminosity.first(), Some(Luminosity::Value(_))),
         star_mag: finite(star_mag, "--star-mag")?,
         zero_point: finite(rec.zero_point, "--zero-point")?,
         prior: rec.prior.unwrap_or(crate::fit::optimize::Prior::Smooth),
@@ -554,14 +641,15 @@ pub struct PrepareArgs {
     #[arg(long, value_parser = super::ranges::int_in::<usize>("plane"))]
     pub plane: Option<usize>,
     /// Illuminating star by ICRS sky position RA,DEC: degrees, or sexagesimal
-    /// hours and degrees (21:01:36.9,+68:09:48); needs a WCS.
-    #[arg(long, allow_hyphen_values = true, conflicts_with = "star_pixel")]
+    /// hours and degrees (21:01:36.9,+68:09:48); needs a WCS. Given again for each
+    /// further star (the crop is centred on the first).
+    #[arg(long, allow_hyphen_values = true, conflicts_with = "star_pixel", action = clap::ArgAction::Append)]
     #[serde(deserialize_with = "pair_text")]
-    pub star_radec: Option<String>,
-    /// Illuminating star by FITS 1-based pixel X,Y.
-    #[arg(long, allow_hyphen_values = true)]
+    pub star_radec: Vec<String>,
+    /// Illuminating star by FITS 1-based pixel X,Y; given again for each further star.
+    #[arg(long, allow_hyphen_values = true, action = clap::ArgAction::Append)]
     #[serde(deserialize_with = "pair_text")]
-    pub star_pixel: Option<String>,
+    pub star_pixel: Vec<String>,
     /// Mask foreground stars, saturation and the central glare: on (default) or off.
     #[arg(long)]
     pub mask_stars: Option<String>,
@@ -598,16 +686,16 @@ impl PrepareArgs {
             resolution: self.resolution.or(base.resolution),
             hdu: self.hdu.clone().or(base.hdu.clone()),
             plane: self.plane.or(base.plane),
-            star_radec: self.star_radec.clone().or(if self.star_pixel.is_some() {
-                None
+            star_radec: if !self.star_radec.is_empty() || !self.star_pixel.is_empty() {
+                self.star_radec.clone()
             } else {
                 base.star_radec.clone()
-            }),
-            star_pixel: self.star_pixel.clone().or(if self.star_radec.is_some() {
-                None
+            },
+            star_pixel: if !self.star_radec.is_empty() || !self.star_pixel.is_empty() {
+                self.star_pixel.clone()
             } else {
                 base.star_pixel.clone()
-            }),
+            },
             mask_stars: self.mask_stars.clone().or(base.mask_stars.clone()),
             mask_radius_scale: self.mask_radius_scale.or(base.mask_radius_scale),
             mask: self.mask.clone().or(base.mask.clone()),
@@ -620,14 +708,71 @@ impl PrepareArgs {
     }
 }
 
+/// Each star's luminosity spec from `--star-luminosity` (one per star, in order)
+/// and `--star-dmag K=D` (star K, from 1, D magnitudes fainter than the first);
+/// empty for one star given or found the usual way (the settings of old runs).
+fn star_specs(
+    rec: &ReconstructArgs,
+    stars: usize,
+) -> Result<Vec<crate::fit::luminosity::StarLuminosity>> {
+    use crate::fit::luminosity::StarLuminosity as S;
+    let stars = stars.max(1);
+    if rec.star_luminosity.len() > stars {
+        bail!(
+            "{} --star-luminosity values for {stars} star{} (one per star, in the order of --star-pixel/--star-radec)",
+            rec.star_luminosity.len(),
+            if stars == 1 { "" } else { "s" }
+        );
+    }
+    let mut specs: Vec<Option<S>> = (0..stars)
+        .map(|k| match rec.star_luminosity.get(k) {
+            Some(Luminosity::Value(l)) => Some(S::Given(*l)),
+            Some(Luminosity::Word(AutoWord::Fit)) => Some(S::Fit),
+            Some(Luminosity::Word(AutoWord::Auto)) if k == 0 => Some(S::Given(1.0)),
+            None if k == 0 => Some(S::Given(1.0)),
+            _ => None,
+        })
+        .collect();
+    if rec.star_luminosity.iter().skip(1).any(|l| *l == Luminosity::Word(AutoWord::Auto)) {
+        bail!("--star-luminosity auto is for the first star; give the others a number, fit, or --star-dmag");
+    }
+    for d in &rec.star_dmag {
+        let bad = || anyhow!("--star-dmag '{d}' is not K=D (star K, from 2, D magnitudes fainter than star 1; e.g. 2=1.3)");
+        let (k, m) = d.split_once('=').ok_or_else(bad)?;
+        let k: usize = k.trim().parse().map_err(|_| bad())?;
+        let m: f64 = m.trim().parse().map_err(|_| bad())?;
+        if !m.is_finite() {
+            return Err(bad());
+        }
+        if k < 2 || k > stars {
+            bail!("--star-dmag {d}: there is no star {k} to tie (stars 2..{stars} can be tied to star 1)");
+        }
+        if rec.star_luminosity.len() >= k {
+            bail!("--star-dmag {d}: star {k} has a --star-luminosity already; give one or the other");
+        }
+        specs[k - 1] = Some(S::Tied { to: 0, dmag: m });
+    }
+    if let Some(k) = specs.iter().position(|s| s.is_none()) {
+        bail!(
+            "star {} has no luminosity: give --star-luminosity once per star (a number or fit) or --star-dmag {}=D",
+            k + 1,
+            k + 1
+        );
+    }
+    let specs: Vec<S> = specs.into_iter().flatten().collect();
+    Ok(if stars == 1 && specs[0] == S::Given(1.0) { vec![] } else { specs })
+}
+
 impl ReconstructArgs {
     /// The table's ranges for values that did not come through clap (pipeline files).
     pub fn check_ranges(&self) -> Result<()> {
         use super::ranges::{check, check_int, check_opt};
         check_int("levels", self.levels)?;
         check_int("sweeps", self.sweeps)?;
-        if let Some(Luminosity::Value(l)) = self.star_luminosity {
-            check("star-luminosity", l)?;
+        for l in &self.star_luminosity {
+            if let Luminosity::Value(l) = l {
+                check("star-luminosity", *l)?;
+            }
         }
         for (k, v) in [
             ("star-mag", self.star_mag),
@@ -677,17 +822,20 @@ impl PrepareArgs {
                 None => Ok(None),
             }
         };
-        let star = match (&self.star_radec, &self.star_pixel) {
-            (Some(s), _) => {
-                let (ra, dec) = parse_radec(s, "--star-radec")?;
-                StarLocator::RaDec(ra, dec)
-            }
-            (None, Some(p)) => {
-                let (x, y) = parse_pair(p, "--star-pixel")?;
-                StarLocator::Pixel(x, y)
-            }
-            (None, None) => StarLocator::Auto,
-        };
+        if !self.star_radec.is_empty() && !self.star_pixel.is_empty() {
+            bail!("give every star by --star-radec or every star by --star-pixel, not both");
+        }
+        let mut stars = vec![];
+        for s in &self.star_radec {
+            let (ra, dec) = parse_radec(s, "--star-radec")?;
+            stars.push(StarLocator::RaDec(ra, dec));
+        }
+        for p in &self.star_pixel {
+            let (x, y) = parse_pair(p, "--star-pixel")?;
+            stars.push(StarLocator::Pixel(x, y));
+        }
+        let star = stars.first().copied().unwrap_or(StarLocator::Auto);
+        let other_stars = stars.iter().skip(1).copied().collect();
         let mask_stars = match self.mask_stars.as_deref().unwrap_or("on") {
             "on" => true,
             "off" => false,
@@ -726,6 +874,7 @@ impl PrepareArgs {
             central_star: self
                 .central_star
                 .unwrap_or(PrepareOptions::default().central_star),
+            other_stars,
         })
     }
 }

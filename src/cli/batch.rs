@@ -199,7 +199,7 @@ fn entries_from_catalog(
                 name: squash(&n.name),
                 input: f.clone(),
                 prepare: PrepareArgs {
-                    star_radec: Some(format!("{},{}", n.ra_deg, n.dec_deg)),
+                    star_radec: vec![format!("{},{}", n.ra_deg, n.dec_deg)],
                     ..Default::default()
                 },
                 reconstruct: ReconstructArgs {

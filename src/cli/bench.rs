@@ -627,6 +627,7 @@ fn synthetic_settings(
         resolution: n,
         levels: crate::fit::level_sizes_from(n, None, preset.coarsest())?,
         star_luminosity: 1.0,
+        star_luminosities: vec![],
         albedo: dust.albedo,
         g: dust.g(),
         kappa: dust.kappa,

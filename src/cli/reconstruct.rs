@@ -217,6 +217,7 @@ pub fn reconstruct_cmd(
         "prior_weight": prior_weight,
         "star_luminosity": o.luminosity,
         "luminosity_route": route_name(&o.luminosity_route),
+        "stars": crate::fit::report::StarNumbers::list(&o),
         "column_tau_median": tau_med,
         "column_tau_p99": tau_p99,
         "voxel_tau_max": tau_voxel,

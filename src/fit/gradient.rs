@@ -293,6 +293,10 @@ impl Strategy for Gradient {
         }
     }
 
+    fn set_free_luminosities(&mut self, free: super::luminosity::Free, now: bool) -> Result<()> {
+        Gradient::set_free_luminosities(self, free, now)
+    }
+
     fn volume(&self) -> Volume {
         let n = self.n();
         Volume::from_density(n, n, n, self.problem.h, self.density()).expect("densities stay valid")

@@ -257,6 +257,18 @@ pub fn physical_note(vf: &crate::io::volume::VolumeFile) -> String {
     format!("physical units: {}", parts.join("; "))
 }
 
+/// A route in a few words (the per-star list of a run with several stars).
+pub fn route_words(r: &Route) -> String {
+    match r {
+        Route::Given => "given".into(),
+        Route::StarCounts { counts } => format!("from the star's counts ({counts:.4e})"),
+        Route::Magnitude { mag, zero_point, .. } => {
+            format!("from magnitude {mag} and zero point {zero_point}")
+        }
+        Route::Reachable { .. } => "a guess (4 x the least reachable)".into(),
+    }
+}
+
 /// How one star's luminosity is set in a fit with several stars.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]

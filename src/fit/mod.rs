@@ -65,6 +65,9 @@ pub struct Outcome {
     /// The luminosity used and how it was found.
     pub luminosity: f64,
     pub luminosity_route: luminosity::Route,
+    /// Every star (the primary first) at the luminosity the fit ended with, and how
+    /// that luminosity was set.
+    pub stars: Vec<(Star, String)>,
     /// The largest disagreement of the optimizer's image with a full render, and
     /// whether it exceeded the bound for the renderer's precision (the volume is
     /// written either way).
@@ -127,18 +130,50 @@ fn weighted_pixels(p: &Problem) -> usize {
     p.weight.iter().filter(|&&w| w > 0.0).count().max(1)
 }
 
-/// The star in length units: the crop centre is the box centre, the star in the
-/// box's mid-plane (z = 0) at its offset from the crop centre.
-fn star_position(p: &Prepared, side: f64) -> DVec3 {
-    let (ox, oy) = p.star_offset_fine();
+/// The stars in length units, the primary first: the crop centre is the box centre,
+/// each star in the box's mid-plane (z = 0) at its offset from the crop centre (a
+/// star beyond the crop lights the box from outside it: the renderer and the fit
+/// take stars anywhere).
+fn star_positions(p: &Prepared, side: f64) -> Vec<DVec3> {
     let f = side / p.fine.side as f64;
-    DVec3::new(ox * f, oy * f, 0.0)
+    p.star_offsets_fine()
+        .into_iter()
+        .map(|(ox, oy)| DVec3::new(ox * f, oy * f, 0.0))
+        .collect()
+}
+
+/// The stars of a run: positions from prepare, luminosities from the settings (the
+/// fitted ones start at the primary's).
+fn stars_of(p: &Prepared, s: &Settings) -> Result<Vec<Star>> {
+    let pos = star_positions(p, s.cube_side);
+    if !s.star_luminosities.is_empty() && s.star_luminosities.len() != pos.len() {
+        bail!(
+            "internal: {} luminosity specs for {} stars",
+            s.star_luminosities.len(),
+            pos.len()
+        );
+    }
+    let (lums, _) = luminosity::star_luminosities(&s.star_luminosities, s.star_luminosity)?;
+    pos.iter()
+        .enumerate()
+        .map(|(k, &x)| Star::new(x, lums.get(k).copied().unwrap_or(s.star_luminosity)))
+        .collect()
+}
+
+/// The stars whose luminosities the fit finds. Prepare masks the stars' own light,
+/// so the dust's light alone fits them (no point images).
+fn free_of(s: &Settings) -> Result<luminosity::Free> {
+    let (_, groups) = luminosity::star_luminosities(&s.star_luminosities, s.star_luminosity)?;
+    Ok(luminosity::Free {
+        groups,
+        points: vec![],
+    })
 }
 
 /// The fitting problem of level `n`: the prepared target resampled, masked pixels filled.
 pub fn problem_at(p: &Prepared, s: &Settings, n: usize) -> Result<Problem> {
     let (img, _) = p.at_resolution(n)?;
-    let star = Star::new(star_position(p, s.cube_side), s.star_luminosity)?;
+    let stars = stars_of(p, s)?;
     let mut target: Vec<f64> = img.value.iter().map(|&v| v as f64).collect();
     let mut weight: Vec<f64> = img.weight().iter().map(|&w| w as f64).collect();
     if s.masked_weight > 0.0 {
@@ -148,7 +183,7 @@ pub fn problem_at(p: &Prepared, s: &Settings, n: usize) -> Result<Problem> {
         n,
         h: s.cube_side / n as f64,
         dust: s.dust()?,
-        stars: vec![star],
+        stars,
         target,
         weight,
     })
@@ -303,6 +338,37 @@ pub fn run(
         ..settings.clone()
     };
     let settings = &resolved;
+    let free = free_of(settings)?;
+    let start_stars = stars_of(&prepared, settings)?;
+    let routes = luminosity::star_routes(
+        &settings.star_luminosities,
+        start_stars.len(),
+        &luminosity::route_words(&route),
+    );
+    if start_stars.len() > 1 {
+        let list: Vec<String> = start_stars
+            .iter()
+            .zip(&routes)
+            .enumerate()
+            .map(|(k, (s, r))| {
+                format!(
+                    "star {} at ({:.4}, {:.4}) {}: luminosity {:.4e}{}, {r}",
+                    k + 1,
+                    s.position.x,
+                    s.position.y,
+                    settings.length_unit,
+                    s.luminosity,
+                    if free.groups.iter().flatten().any(|e| e.0 == k) { " to start" } else { "" }
+                )
+            })
+            .collect();
+        progress.note(&format!("{} stars: {}", start_stars.len(), list.join("; ")));
+        if !free.is_empty() {
+            progress.note(
+                "warning: fitted luminosities come from the dust's light alone (prepare masks the stars' own light):                  a brighter star lighting less dust looks much the same, so they are poorly determined;                  give them (--star-luminosity) or tie them (--star-dmag) where you can",
+            );
+        }
+    }
     let final_problem = problem_at(&prepared, settings, last_n)?;
     check_reachable(&final_problem, &prepared.unit).map_err(|e| match route {
         // A luminosity the data gave that cannot light the image: say where it came
@@ -324,6 +390,14 @@ pub fn run(
     } else {
         optimizer_device(settings)?
     };
+    if start_stars.len() > 1 && device_opt.is_some() {
+        // kernels/optimize.cl keeps one star's optical depths per voxel.
+        device_opt = None;
+        progress.note(&format!(
+            "{} stars: the Powell line searches run on the CPU (the OpenCL kernel takes one star)",
+            start_stars.len()
+        ));
+    }
     progress.note(&format!(
         "{} optimizer on {}; full re-renders on {}",
         settings.optimizer,
@@ -435,6 +509,9 @@ pub fn run(
         // The uniform-depth fit runs on the Powell optimizer (its column line
         // searches need the footprints); a gradient fit starts from its densities.
         let mut powell = None;
+        // Fitted luminosities start from these densities unless they are the flat
+        // start (see `Optimizer::set_free_luminosities`).
+        let fitted_start = level > 0 || sweep0 > 0 || settings.init.columns_at(level);
         // A level resumed mid-way has its uniform-depth start in its densities already.
         let rho = if settings.init.columns_at(level) && sweep0 == 0 {
             let mut columns =
@@ -494,6 +571,9 @@ pub fn run(
                 )?)
             }
         };
+        if !free.is_empty() {
+            opt.set_free_luminosities(free.clone(), fitted_start)?;
+        }
         if lambda.is_none() {
             // A function of the densities only, so a resume finds the same λ.
             let sum = opt.prior_sum(settings.prior);
@@ -660,7 +740,7 @@ pub fn run(
                 prior_weight: lambda.unwrap_or(0.0),
                 ..Rules::default()
             };
-            match settings.optimizer {
+            let mut o: Box<dyn Strategy> = match settings.optimizer {
                 OptimizerKind::Powell => Box::new(Powell(Optimizer::new(
                     problem,
                     d,
@@ -676,7 +756,11 @@ pub fn run(
                     rules,
                     None,
                 )?),
+            };
+            if !free.is_empty() {
+                o.set_free_luminosities(free.clone(), true)?;
             }
+            o
         }
     };
     let mut o = finish(
@@ -689,6 +773,17 @@ pub fn run(
         complete,
     )?;
     progress.note(&luminosity::physical_note(&o.volume_file));
+    o.stars = opt.problem().stars.iter().copied().zip(routes).collect();
+    if o.stars.len() > 1 || !free.is_empty() {
+        let list: Vec<String> = o
+            .stars
+            .iter()
+            .enumerate()
+            .map(|(k, (s, r))| format!("star {}: luminosity {:.4e} ({r})", k + 1, s.luminosity))
+            .collect();
+        progress.note(&list.join("; "));
+    }
+    o.luminosity = opt.problem().star().luminosity;
     o.luminosity_route = route;
     o.render_check = worst_check;
     o.render_check_exceeded = exceeded;
@@ -839,8 +934,10 @@ fn finish(
         volume: vol,
         length_unit: settings.length_unit.clone(),
         dust: settings.dust()?,
+        // TODO(stars): every star into the volume file's `stars` once
+        // io::volume::VolumeFile has them (the lead's StarRecord); star 0 here.
         star_position: opt.problem().star().position,
-        star_luminosity: settings.star_luminosity,
+        star_luminosity: opt.problem().star().luminosity,
         image_unit: prepared.unit.clone(),
         star_teff: settings.teff,
         provenance: Provenance {
@@ -858,7 +955,7 @@ fn finish(
     };
     luminosity::stamp(&mut vf, settings, prepared);
     vf.write(&out.join("volume.h5"))?;
-    let stars = [vf.star()?];
+    let stars = opt.problem().stars.clone();
     let scene = Scene::new(&vf.volume, vf.dust, &stars)?;
     let front_cam = Camera::new(ViewSpec::Front, &vf.volume, None, Some(1))?;
     let front = backend.render(&scene, &front_cam)?;
@@ -907,8 +1004,9 @@ fn finish(
         luminosity_scale: scale,
         complete,
         log,
-        luminosity: settings.star_luminosity,
+        luminosity: opt.problem().star().luminosity,
         luminosity_route: luminosity::Route::Given,
+        stars: vec![],
         render_check: 0.0,
         render_check_exceeded: false,
         quality,

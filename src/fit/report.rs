@@ -23,6 +23,28 @@ pub const REPORT_PNG: &str = "report.png";
 pub const REPORT_JSON: &str = "report.json";
 pub const THUMB_PNG: &str = "thumb.png";
 
+/// One star of the run: where, how bright, and how its luminosity was set.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StarNumbers {
+    /// Position in length units (box centred on the origin).
+    pub position: [f64; 3],
+    pub luminosity: f64,
+    pub route: String,
+}
+
+impl StarNumbers {
+    pub fn list(o: &Outcome) -> Vec<Self> {
+        o.stars
+            .iter()
+            .map(|(s, r)| Self {
+                position: s.position.to_array(),
+                luminosity: s.luminosity,
+                route: r.clone(),
+            })
+            .collect()
+    }
+}
+
 /// The numbers that matter, as report.json has them.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Numbers {
@@ -32,6 +54,9 @@ pub struct Numbers {
     pub quality: Quality,
     pub star_luminosity: f64,
     pub luminosity_route: String,
+    /// Every star, the primary first (reports from before stars were a list have none).
+    #[serde(default)]
+    pub stars: Vec<StarNumbers>,
     pub column_tau_median: f64,
     pub column_tau_p99: f64,
     pub voxel_tau_max: f64,
@@ -250,8 +275,7 @@ pub fn write_all(
     let half = settings.cube_side / 2.0;
     let lu = &settings.length_unit;
     let unit = &prepared.unit;
-    let stars = [vf.star()?];
-    let scene = Scene::new(v, vf.dust, &stars)?;
+    let scene = Scene::new(v, vf.dust, &problem.stars)?;
     let side = backend.render(&scene, &Camera::new(ViewSpec::Side, v, None, Some(1))?)?;
     let top = backend.render(
         &scene,
@@ -274,6 +298,7 @@ pub fn write_all(
         quality: q.clone(),
         star_luminosity: o.luminosity,
         luminosity_route: route_text(&o.luminosity_route),
+        stars: StarNumbers::list(o),
         column_tau_median: tau_med,
         column_tau_p99: tau_p99,
         voxel_tau_max: tau_voxel,

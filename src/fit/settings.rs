@@ -174,6 +174,10 @@ pub struct Settings {
     /// left the star's light in the target).
     #[serde(default = "switch_auto")]
     pub fit_star_flux: Switch,
+    /// Per star (the primary first, as prepare places them): how its luminosity is
+    /// set; star 0's `Given` means `star_luminosity` as found. Empty: one star.
+    #[serde(default)]
+    pub star_luminosities: Vec<crate::fit::luminosity::StarLuminosity>,
 }
 
 /// The strategy the command line uses when `--optimizer` is not given.

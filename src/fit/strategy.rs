@@ -57,6 +57,9 @@ pub trait Strategy {
     /// The prior's sum for the current densities, per unit of λ.
     fn prior_sum(&self, prior: Prior) -> f64;
     fn set_rules(&mut self, rules: Rules);
+    /// Fits the luminosities of `free`'s stars from now on (at every sweep boundary;
+    /// here too where `now`: see `Optimizer::set_free_luminosities`).
+    fn set_free_luminosities(&mut self, free: crate::fit::luminosity::Free, now: bool) -> Result<()>;
     fn volume(&self) -> Volume;
     /// State beyond the densities that a checkpoint must hold (None: the densities
     /// determine everything).
@@ -146,6 +149,10 @@ impl Strategy for Powell {
 
     fn set_rules(&mut self, rules: Rules) {
         self.0.set_rules(rules)
+    }
+
+    fn set_free_luminosities(&mut self, free: crate::fit::luminosity::Free, now: bool) -> Result<()> {
+        self.0.set_free_luminosities(free, now)
     }
 
     fn volume(&self) -> Volume {

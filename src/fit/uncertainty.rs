@@ -159,8 +159,7 @@ pub fn estimate(
         areas.push(
             p.dust.kappa * v.density.iter().map(|&d| d as f64).sum::<f64>() * v.voxel_size.powi(3),
         );
-        let stars = [vf.star()?];
-        let scene = Scene::new(&v, vf.dust, &stars)?;
+        let scene = Scene::new(&v, vf.dust, &p.stars)?;
         sides.push(backend.render(&scene, &Camera::new(ViewSpec::Side, &v, None, Some(1))?)?);
     }
     let c = half_width_factor(members);

@@ -144,6 +144,29 @@ pub struct Nebula {
     pub v_mag: f64,
     #[serde(default)]
     pub distance_pc: f64,
+    /// Further illuminating stars (`[[nebula.other_stars]]`), after `star`.
+    #[serde(default)]
+    pub other_stars: Vec<CatalogStar>,
+}
+
+/// A further star of a nebula in the catalog.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+pub struct CatalogStar {
+    pub name: String,
+    pub ra_deg: f64,
+    pub dec_deg: f64,
+    /// Apparent V magnitude: ties the star's luminosity to the first star's.
+    pub v_mag: f64,
+}
+
+impl Nebula {
+    /// Every star's "RA,Dec" (degrees), the primary first.
+    pub fn star_radecs(&self) -> Vec<String> {
+        std::iter::once((self.ra_deg, self.dec_deg))
+            .chain(self.other_stars.iter().map(|s| (s.ra_deg, s.dec_deg)))
+            .map(|(r, d)| format!("{r},{d}"))
+            .collect()
+    }
 }
 
 #[derive(Debug, Deserialize)]
@@ -166,7 +189,12 @@ pub fn nebulae() -> Result<Vec<Nebula>> {
             && (-90.0..=90.0).contains(&n.dec_deg)
             && (2000.0..=60000.0).contains(&n.teff_k)
             && (-2.0..=20.0).contains(&n.v_mag)
-            && n.distance_pc >= 0.0;
+            && n.distance_pc >= 0.0
+            && n.other_stars.iter().all(|s| {
+                (0.0..360.0).contains(&s.ra_deg)
+                    && (-90.0..=90.0).contains(&s.dec_deg)
+                    && (-2.0..=20.0).contains(&s.v_mag)
+            });
         if !ok {
             bail!(
                 "catalogs/nebulae.toml: entry '{}' has a value out of range",

@@ -69,6 +69,10 @@ pub struct PrepareOptions {
     /// subtracted star.
     #[serde(default = "central_before_choice")]
     pub central_star: CentralMode,
+    /// Further illuminating stars (by pixel or sky position), after `star`: placed
+    /// in the box from their positions in the frame; the crop stays on `star`.
+    #[serde(default)]
+    pub other_stars: Vec<StarLocator>,
 }
 
 fn central_before_choice() -> CentralMode {
@@ -127,6 +131,7 @@ impl Default for PrepareOptions {
             detect_sigma: 5.0,
             background: Background::Auto,
             central_star: CentralMode::Mask,
+            other_stars: vec![],
         }
     }
 }
@@ -279,6 +284,8 @@ pub struct Prepared {
     pub star_frame: (f64, f64),
     /// How the star was located, for the user.
     pub star_note: String,
+    /// The further stars in the frame (`PrepareOptions::other_stars`), FITS 1-based.
+    pub other_stars_frame: Vec<(f64, f64)>,
     /// Crop: 0-based lower-left pixel and side.
     pub crop_origin: (usize, usize),
     /// The crop at full resolution: the source of every resampled level.
@@ -305,10 +312,23 @@ impl Prepared {
 
     /// Star position relative to the centre of the crop, in crop pixels (fine).
     pub fn star_offset_fine(&self) -> (f64, f64) {
+        self.offset_fine(self.star_frame)
+    }
+
+    /// Every star's position relative to the centre of the crop (the primary first),
+    /// in crop pixels (fine).
+    pub fn star_offsets_fine(&self) -> Vec<(f64, f64)> {
+        std::iter::once(self.star_frame)
+            .chain(self.other_stars_frame.iter().copied())
+            .map(|f| self.offset_fine(f))
+            .collect()
+    }
+
+    fn offset_fine(&self, frame: (f64, f64)) -> (f64, f64) {
         let s = self.fine.side as f64;
         (
-            self.star_frame.0 - 0.5 - self.crop_origin.0 as f64 - s / 2.0,
-            self.star_frame.1 - 0.5 - self.crop_origin.1 as f64 - s / 2.0,
+            frame.0 - 0.5 - self.crop_origin.0 as f64 - s / 2.0,
+            frame.1 - 0.5 - self.crop_origin.1 as f64 - s / 2.0,
         )
     }
 
@@ -419,6 +439,23 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
             "{}: the star at pixel ({sx:.1}, {sy:.1}) is outside the {w}x{h} frame",
             input.display()
         );
+    }
+    let mut other_stars_frame = vec![];
+    let mut star_note = star_note;
+    for (k, &how) in opts.other_stars.iter().enumerate() {
+        if how == StarLocator::Auto {
+            bail!("star {}: give its position (--star-pixel or --star-radec)", k + 2);
+        }
+        let ((x, y), note) = locate::locate(how, &frame, wcs.as_ref(), &sat, &cands, psf.fwhm, input)?;
+        if !(x >= 0.5 && x <= w as f64 + 0.5 && y >= 0.5 && y <= h as f64 + 0.5) {
+            bail!(
+                "{}: star {} at pixel ({x:.1}, {y:.1}) is outside the {w}x{h} frame",
+                input.display(),
+                k + 2
+            );
+        }
+        star_note += &format!("; star {}: {note}", k + 2);
+        other_stars_frame.push((x, y));
     }
     let (x0, y0, side, resolution) = locate::crop(opts, star_frame, w, h, input)?;
     let star0 = (sx - 1.0, sy - 1.0);
@@ -607,6 +644,7 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
         star_saturated,
         central,
         star_frame,
+        other_stars_frame,
         star_note: match wcs_note {
             Some(n) => format!("{star_note}; {n}"),
             None => star_note,
