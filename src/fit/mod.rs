@@ -771,6 +771,7 @@ pub fn run(
         &sum,
         log,
         complete,
+        &routes,
     )?;
     progress.note(&luminosity::physical_note(&o.volume_file));
     o.stars = opt.problem().stars.iter().copied().zip(routes).collect();
@@ -925,6 +926,7 @@ fn finish(
     sum: &str,
     log: Vec<LogLine>,
     complete: bool,
+    routes: &[String],
 ) -> Result<Outcome> {
     let out = &settings.out;
     let vol = opt.volume();
@@ -934,8 +936,7 @@ fn finish(
         volume: vol,
         length_unit: settings.length_unit.clone(),
         dust: settings.dust()?,
-        // TODO(stars): every star into the volume file's `stars` once
-        // io::volume::VolumeFile has them (the lead's StarRecord); star 0 here.
+        // Star 0 here; every star below (`set_stars`).
         star_position: opt.problem().star().position,
         star_luminosity: opt.problem().star().luminosity,
         image_unit: prepared.unit.clone(),
@@ -952,10 +953,35 @@ fn finish(
         bands: vec![],
         calibration: Default::default(),
         frame_pixel: None,
+        stars: vec![],
     };
     luminosity::stamp(&mut vf, settings, prepared);
+    let p = opt.problem();
+    if p.stars.len() > 1 {
+        let how = |k: usize| {
+            let placed = if k == 0 {
+                "the crop's centre star".to_string()
+            } else {
+                format!("star {} placed from its frame position", k + 1)
+            };
+            format!("{placed}; luminosity {}", routes.get(k).map(String::as_str).unwrap_or("given"))
+        };
+        vf.set_stars(
+            p.stars
+                .iter()
+                .enumerate()
+                .map(|(k, s)| crate::io::volume::StarRecord {
+                    position: s.position,
+                    luminosity: s.luminosity,
+                    // The run's --teff is the primary's; the others' are unknown.
+                    teff: if k == 0 { settings.teff } else { None },
+                    origin: how(k),
+                })
+                .collect(),
+        )?;
+    }
     vf.write(&out.join("volume.h5"))?;
-    let stars = opt.problem().stars.clone();
+    let stars = vf.scene_stars()?;
     let scene = Scene::new(&vf.volume, vf.dust, &stars)?;
     let front_cam = Camera::new(ViewSpec::Front, &vf.volume, None, Some(1))?;
     let front = backend.render(&scene, &front_cam)?;
