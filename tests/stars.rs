@@ -1,6 +1,10 @@
 //! Several illuminating stars in the fit (issue 22), and one-star runs pinned to the
 //! numbers they gave before stars became a list.
 
+mod common;
+
+use common::{assert_refused, nebula3d_ok};
+
 use glam::DVec3;
 use nebula3d::fit::gradient::Gradient;
 use nebula3d::fit::objective::Nuisance;
@@ -392,5 +396,202 @@ fn measure_two_stars() {
                 t.elapsed().as_secs_f64()
             );
         }
+    }
+}
+
+/// A two-star synthetic frame (synth --star twice, rendered from the front), for the
+/// command line: returns the frame's path.
+fn two_star_frame(dir: &std::path::Path) -> std::path::PathBuf {
+    let vol = dir.join("two.h5");
+    let frame = dir.join("front.fits");
+    nebula3d_ok(&[
+        "synth",
+        "--n",
+        "32",
+        "--seed",
+        "11",
+        "--star=-0.125,0,0,1",
+        "--star=0.125,0,0,0.3",
+        "--out",
+        vol.to_str().unwrap(),
+        "-q",
+    ]);
+    let vf = nebula3d::io::volume::VolumeFile::read(&vol).unwrap();
+    assert_eq!(vf.scene_stars().unwrap().len(), 2);
+    nebula3d_ok(&[
+        "render",
+        vol.to_str().unwrap(),
+        "--out",
+        frame.to_str().unwrap(),
+        "--size",
+        "64",
+        "--backend",
+        "cpu",
+        "-q",
+    ]);
+    frame
+}
+
+/// Through the binary: two stars by pixel, the second tied by a magnitude difference;
+/// prepare places it from its frame position, the fit, report.json and the volume
+/// file carry both.
+#[test]
+fn reconstruct_takes_several_stars() {
+    let dir = tempfile::tempdir().unwrap();
+    let frame = two_star_frame(dir.path());
+    let out = dir.path().join("run");
+    // 64 frame pixels over the unit box: the stars at x = -0.125 and 0.125 are at
+    // FITS pixels 24.5 and 40.5.
+    let o = nebula3d_ok(&[
+        "reconstruct",
+        frame.to_str().unwrap(),
+        "--star-pixel",
+        "24.5,32.5",
+        "--star-pixel",
+        "40.5,32.5",
+        "--star-luminosity",
+        "1",
+        "--star-dmag",
+        "2=1.3072",
+        "--resolution",
+        "16",
+        "--backend",
+        "cpu",
+        "--json",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let text = String::from_utf8_lossy(&o.stdout);
+    let json: serde_json::Value = text
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .find(|v| v["command"] == "reconstruct")
+        .expect("the reconstruct line");
+    let stars = json["stars"].as_array().unwrap();
+    assert_eq!(stars.len(), 2, "{json}");
+    let l2 = stars[1]["luminosity"].as_f64().unwrap();
+    assert!((l2 - 0.3).abs() < 1e-4, "tied luminosity {l2}");
+    assert!(stars[1]["route"].as_str().unwrap().contains("1.3072 mag fainter than star 1"));
+    // The crop is centred on star 1; star 2 sits to its right, inside the unit box.
+    let x: Vec<f64> = stars.iter().map(|s| s["position"][0].as_f64().unwrap()).collect();
+    assert!(x[0].abs() < 1e-9 && x[1] > 0.0 && x[1] < 0.5, "{x:?}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["stars"].as_array().unwrap().len(), 2);
+    let vf = nebula3d::io::volume::VolumeFile::read(&out.join("volume.h5")).unwrap();
+    let recs = vf.star_records();
+    assert_eq!(recs.len(), 2);
+    assert!((recs[1].luminosity - l2).abs() < 1e-12);
+    assert!(recs[1].origin.contains("frame position"), "{}", recs[1].origin);
+}
+
+/// Refusals of the several-stars options, each one line naming the problem.
+#[test]
+fn several_star_options_are_checked() {
+    let dir = tempfile::tempdir().unwrap();
+    let frame = dir.path().join("none.fits");
+    std::fs::write(&frame, b"").unwrap();
+    let f = frame.to_str().unwrap();
+    let out = dir.path().join("o");
+    let o = out.to_str().unwrap();
+    let base = ["reconstruct", f, "--star-pixel", "10,10", "--star-pixel", "20,20", "--out", o];
+    let run = |extra: &[&str]| {
+        let mut a: Vec<&str> = base.to_vec();
+        a.extend_from_slice(extra);
+        common::nebula3d(&a)
+    };
+    assert_refused(&run(&[]), "star 2 has no luminosity");
+    assert_refused(
+        &run(&["--star-luminosity", "1", "--star-luminosity", "2", "--star-luminosity", "3"]),
+        "3 --star-luminosity values for 2 stars",
+    );
+    assert_refused(&run(&["--star-dmag", "2:1"]), "is not K=D");
+    assert_refused(&run(&["--star-dmag", "3=1"]), "there is no star 3");
+    assert_refused(
+        &run(&["--star-luminosity", "1", "--star-luminosity", "auto"]),
+        "auto is for the first star",
+    );
+    assert_refused(
+        &run(&["--star-luminosity", "1", "--star-luminosity", "0.5", "--star-dmag", "2=1"]),
+        "give one or the other",
+    );
+}
+
+/// A fit with a luminosity fitted resumes bit for bit: the luminosities are a function
+/// of the densities at every sweep boundary, which is where checkpoints are.
+#[test]
+fn a_fitted_luminosity_resumes_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let frame = two_star_frame(dir.path());
+    let args = |out: &std::path::Path, extra: &[&str]| {
+        let mut a: Vec<String> = [
+            "reconstruct",
+            frame.to_str().unwrap(),
+            "--star-pixel",
+            "24.5,32.5",
+            "--star-pixel",
+            "40.5,32.5",
+            "--star-luminosity",
+            "1",
+            "--star-luminosity",
+            "fit",
+            "--resolution",
+            "16",
+            "--backend",
+            "cpu",
+            "--checkpoint-every",
+            "0",
+            "-q",
+            "--out",
+            out.to_str().unwrap(),
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        a.extend(extra.iter().map(|s| s.to_string()));
+        a
+    };
+    let straight = dir.path().join("straight");
+    let a = args(&straight, &[]);
+    nebula3d_ok(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    let chained = dir.path().join("chained");
+    let a = args(&chained, &["--max-time", "0.001"]);
+    let o = common::nebula3d(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(matches!(o.status.code(), Some(0 | 75)), "{}", common::stderr(&o));
+    let mut resumes = 0;
+    while !nebula3d::fit::Checkpoint::read(&chained.join("checkpoint.h5")).unwrap().finished {
+        resumes += 1;
+        assert!(resumes < 400, "resume --max-time makes no progress");
+        let o = common::nebula3d(&[
+            "resume",
+            chained.to_str().unwrap(),
+            "--max-time",
+            "0.001",
+            "-q",
+        ]);
+        assert!(matches!(o.status.code(), Some(0 | 75)), "{}", common::stderr(&o));
+    }
+    assert!(resumes > 2, "the chain stopped only {resumes} times");
+    let (va, vb) = (
+        nebula3d::io::volume::VolumeFile::read(&straight.join("volume.h5")).unwrap(),
+        nebula3d::io::volume::VolumeFile::read(&chained.join("volume.h5")).unwrap(),
+    );
+    assert!(common::same_bits(&va.volume.density, &vb.volume.density));
+    let (la, lb) = (va.star_records(), vb.star_records());
+    assert_eq!(la[1].luminosity.to_bits(), lb[1].luminosity.to_bits());
+}
+
+/// Catalog entries may list further stars (old entries, without, stay valid).
+#[test]
+fn catalog_entries_may_list_several_stars() {
+    let neb: nebula3d::model::catalog::Nebula = toml::from_str(
+        "name = \"X\"\nstar = \"A\"\nra_deg = 10.0\ndec_deg = 20.0\nspectral_type = \"B5\"\n\
+         teff_k = 15000\nv_mag = 8.0\n[[other_stars]]\nname = \"B\"\nra_deg = 10.01\n\
+         dec_deg = 20.0\nv_mag = 9.5\n",
+    )
+    .unwrap();
+    assert_eq!(neb.star_radecs(), vec!["10,20".to_string(), "10.01,20".to_string()]);
+    for n in nebula3d::model::catalog::nebulae().unwrap() {
+        assert_eq!(n.star_radecs().len(), 1 + n.other_stars.len());
     }
 }

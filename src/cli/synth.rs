@@ -42,17 +42,23 @@ pub struct SynthArgs {
     /// Star temperature in kelvin (for spectral renders).
     #[arg(long, value_parser = super::ranges::real_in("teff"), allow_hyphen_values = true)]
     pub teff: Option<f64>,
+    /// A star X,Y,Z,L: position in the box's length units (side 1, centred on the
+    /// origin) and luminosity; given once per star, the first the primary
+    /// (default: one star at the centre of luminosity --star-luminosity). E.g.
+    /// --star=-0.125,0,0,1 --star=0.125,0,0,0.3
+    #[arg(long = "star", allow_hyphen_values = true, action = clap::ArgAction::Append)]
+    pub stars: Vec<String>,
 }
 
 pub fn synth_cmd(a: &SynthArgs, rep: &Reporter) -> Result<()> {
-    let (nx, ny, nz, dust, star) = checked(a).map_err(super::invalid)?;
+    let (nx, ny, nz, dust, stars) = checked(a).map_err(super::invalid)?;
     let volume = synth::nebula(nx, ny, nz, a.seed, a.tau, a.kappa.max(1e-300))
         .context("building the synthetic nebula")?;
-    write(a, volume, dust, star, rep)
+    write(a, volume, dust, &stars, rep)
 }
 
 /// The options' values, each checked (a refusal exits with status 2).
-fn checked(a: &SynthArgs) -> Result<(usize, usize, usize, Dust, Star)> {
+fn checked(a: &SynthArgs) -> Result<(usize, usize, usize, Dust, Vec<Star>)> {
     let (nx, ny, nz) = match &a.shape {
         Some(s) => {
             let v = parse_vec3(s, "--shape")?;
@@ -79,19 +85,38 @@ fn checked(a: &SynthArgs) -> Result<(usize, usize, usize, Dust, Star)> {
     crate::model::volume::check_shape(nx, ny, nz)
         .map_err(|e| anyhow!("--n/--shape {nx},{ny},{nz}: {e}"))?;
     let dust = Dust::new(a.albedo, a.g, a.kappa)?;
-    let star = Star::new(DVec3::ZERO, a.luminosity)?;
-    Ok((nx, ny, nz, dust, star))
+    let stars = if a.stars.is_empty() {
+        vec![Star::new(DVec3::ZERO, a.luminosity)?]
+    } else {
+        a.stars
+            .iter()
+            .map(|s| {
+                let v: Vec<f64> = s
+                    .split(',')
+                    .map(|p| p.trim().parse::<f64>())
+                    .collect::<Result<_, _>>()
+                    .map_err(|_| anyhow!("--star '{s}' is not four numbers X,Y,Z,L"))?;
+                if v.len() != 4 {
+                    bail!("--star '{s}' is not four numbers X,Y,Z,L");
+                }
+                Star::new(DVec3::new(v[0], v[1], v[2]), v[3])
+                    .map_err(|e| anyhow!("--star '{s}': {e}"))
+            })
+            .collect::<Result<_>>()?
+    };
+    Ok((nx, ny, nz, dust, stars))
 }
 
 fn write(
     a: &SynthArgs,
     volume: crate::model::volume::Volume,
     dust: Dust,
-    star: Star,
+    stars: &[Star],
     rep: &Reporter,
 ) -> Result<()> {
     let (nx, ny, nz) = (volume.nx, volume.ny, volume.nz);
-    let vf = VolumeFile {
+    let star = stars[0];
+    let mut vf = VolumeFile {
         volume,
         length_unit: "cube".into(),
         dust,
@@ -110,6 +135,20 @@ fn write(
         frame_pixel: None,
         stars: vec![],
     };
+    if stars.len() > 1 {
+        vf.set_stars(
+            stars
+                .iter()
+                .enumerate()
+                .map(|(k, s)| crate::io::volume::StarRecord {
+                    position: s.position,
+                    luminosity: s.luminosity,
+                    teff: if k == 0 { a.teff } else { None },
+                    origin: "synth --star".into(),
+                })
+                .collect(),
+        )?;
+    }
     vf.write(&a.out)?;
     rep.say(format!(
         "wrote a {nx}x{ny}x{nz} synthetic nebula (seed {}, mean optical depth {} to the edge) to {}",
@@ -123,6 +162,7 @@ fn write(
         "shape_xyz": [nx, ny, nz],
         "seed": a.seed,
         "tau": a.tau,
+        "stars": stars.len(),
     }));
     Ok(())
 }

@@ -365,7 +365,12 @@ pub fn run(
         progress.note(&format!("{} stars: {}", start_stars.len(), list.join("; ")));
         if !free.is_empty() {
             progress.note(
-                "warning: fitted luminosities come from the dust's light alone (prepare masks the stars' own light):                  a brighter star lighting less dust looks much the same, so they are poorly determined;                  give them (--star-luminosity) or tie them (--star-dmag) where you can",
+                concat!(
+                    "warning: fitted luminosities come from the dust's light alone (prepare masks ",
+                    "the stars' own light): a brighter star lighting less dust looks much the same, ",
+                    "so they are poorly determined; give them (--star-luminosity) or tie them ",
+                    "(--star-dmag) where you can"
+                ),
             );
         }
     }

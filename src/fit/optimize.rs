@@ -126,6 +126,11 @@ struct Geometry {
 
 /// One star's part of a level's geometry.
 struct StarGeometry {
+    /// `source0` as built, for the star's luminosity then (`base_l`): a new
+    /// luminosity scales this, so the source does not depend on the luminosities
+    /// the fit went through (a resumed fit's are the same bits).
+    source_base: Vec<f64>,
+    base_l: f64,
     /// albedo · P · L / (4π r²) per voxel (physical units): the source before extinction.
     source0: Vec<f64>,
     /// Path from where the star's ray enters the voxel to its centre (grid units).
@@ -229,6 +234,8 @@ impl StarGeometry {
             });
         }
         Ok(Self {
+            source_base: source0.clone(),
+            base_l: star.luminosity,
             source0,
             l_self,
             start: count,
@@ -467,8 +474,11 @@ impl Optimizer {
             let old = self.problem.stars[k].luminosity;
             if l != old {
                 self.problem.stars[k] = Star::new(self.problem.stars[k].position, l)?;
-                let f = l / old;
-                self.geo.stars[k].source0.iter_mut().for_each(|s| *s *= f);
+                let g = &mut self.geo.stars[k];
+                let f = l / g.base_l;
+                for (s, b) in g.source0.iter_mut().zip(&g.source_base) {
+                    *s = b * f;
+                }
                 changed = true;
             }
         }
