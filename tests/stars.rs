@@ -48,8 +48,26 @@ fn summary(s: &dyn Strategy) -> Vec<f64> {
 /// Bits of (chi², density sum, five voxels, the densest voxel) after 3 Powell sweeps
 /// and after 2 gradient sweeps on a 14³ one-star problem, recorded on main before the
 /// fit took a list of stars (commit a496718).
-const POWELL_PIN: [u64; 8] = [0x3ff56a32589e5479, 0x403df8aa776bc000, 0x0000000000000000, 0x3f50624de0000000, 0x0000000000000000, 0x3f90873800000000, 0x3f50624de0000000, 0x3ff3b30da0000000];
-const GRADIENT_PIN: [u64; 8] = [0x3ec8fe0e696adf64, 0x405a372031b728db, 0x0000000000000000, 0x3fafb11580000000, 0x3eef5e81c0000000, 0x3f60fd3a00000000, 0x3f5aa8c340000000, 0x3ff4317960000000];
+const POWELL_PIN: [u64; 8] = [
+    0x3ff56a32589e5479,
+    0x403df8aa776bc000,
+    0x0000000000000000,
+    0x3f50624de0000000,
+    0x0000000000000000,
+    0x3f90873800000000,
+    0x3f50624de0000000,
+    0x3ff3b30da0000000,
+];
+const GRADIENT_PIN: [u64; 8] = [
+    0x3ec8fe0e696adf64,
+    0x405a372031b728db,
+    0x0000000000000000,
+    0x3fafb11580000000,
+    0x3eef5e81c0000000,
+    0x3f60fd3a00000000,
+    0x3f5aa8c340000000,
+    0x3ff4317960000000,
+];
 
 fn one_star_fits() -> (Vec<f64>, Vec<f64>) {
     let n = 14;
@@ -81,7 +99,12 @@ fn one_star_fits_give_the_numbers_they_gave_before() {
     let (powell, gradient) = one_star_fits();
     for (i, (got, &want)) in powell.iter().zip(&POWELL_PIN).enumerate() {
         // Powell is deterministic: bit for bit.
-        assert_eq!(got.to_bits(), want, "Powell value {i}: {got:e} vs {:e}", f64::from_bits(want));
+        assert_eq!(
+            got.to_bits(),
+            want,
+            "Powell value {i}: {got:e} vs {:e}",
+            f64::from_bits(want)
+        );
     }
     for (i, (got, &want)) in gradient.iter().zip(&GRADIENT_PIN).enumerate() {
         let want = f64::from_bits(want);
@@ -134,10 +157,16 @@ fn two_stars(n: usize) -> TwoStars {
     let sigma = 1e-3 * img.max() as f64;
     let h = truth.voxel_size;
     let target: Vec<f64> = img.data.iter().map(|&v| v as f64).collect();
-    let points: Vec<Vec<f64>> = stars.iter().map(|s| point_image(n, h, s.position)).collect();
+    let points: Vec<Vec<f64>> = stars
+        .iter()
+        .map(|s| point_image(n, h, s.position))
+        .collect();
     let mut with_stars = target.clone();
     for (s, p) in stars.iter().zip(&points) {
-        with_stars.iter_mut().zip(p).for_each(|(a, b)| *a += s.luminosity * b);
+        with_stars
+            .iter_mut()
+            .zip(p)
+            .for_each(|(a, b)| *a += s.luminosity * b);
     }
     TwoStars {
         truth: truth.density.clone(),
@@ -225,7 +254,11 @@ fn fit(s: &TwoStars, how: Fit, gradient: bool, sweeps: usize) -> Result3 {
     let kept = matches!(how, Fit::BothFittedStarsKept | Fit::OneStarKept);
     if kept {
         p.target = s.with_stars.clone();
-        free.points = s.points[..p.stars.len()].iter().cloned().map(Some).collect();
+        free.points = s.points[..p.stars.len()]
+            .iter()
+            .cloned()
+            .map(Some)
+            .collect();
     }
     // The image residual against the image the fit was given (with the stars' light
     // where it was kept, the fitted stars' light added to the dust's image).
@@ -278,7 +311,10 @@ fn fit(s: &TwoStars, how: Fit, gradient: bool, sweeps: usize) -> Result3 {
         }
         let mut cpu = CpuBackend::new();
         let check = o.check_against(&mut cpu).unwrap();
-        assert!(check < 1e-5, "{how:?}: the state differs from a full render by {check}");
+        assert!(
+            check < 1e-5,
+            "{how:?}: the state differs from a full render by {check}"
+        );
         let lums: Vec<f64> = o.problem.stars.iter().map(|s| s.luminosity).collect();
         Result3 {
             rms: rms(o.image(), &lums),
@@ -310,12 +346,32 @@ fn two_stars_recover_their_luminosities_and_beat_one() {
                 k + 1
             );
         }
-        assert!(two.rms < one.rms, "{name}: residual {} vs one star's {}", two.rms, one.rms);
-        assert!(two.err3d < one.err3d, "{name}: 3D error {} vs one star's {}", two.err3d, one.err3d);
+        assert!(
+            two.rms < one.rms,
+            "{name}: residual {} vs one star's {}",
+            two.rms,
+            one.rms
+        );
+        assert!(
+            two.err3d < one.err3d,
+            "{name}: 3D error {} vs one star's {}",
+            two.err3d,
+            one.err3d
+        );
         let one = fit(&s, Fit::OneStar, gradient, sweeps);
         let two = fit(&s, Fit::Truth, gradient, sweeps);
-        assert!(two.rms < one.rms, "{name}, dust alone: residual {} vs {}", two.rms, one.rms);
-        assert!(two.err3d < one.err3d, "{name}, dust alone: 3D error {} vs {}", two.err3d, one.err3d);
+        assert!(
+            two.rms < one.rms,
+            "{name}, dust alone: residual {} vs {}",
+            two.rms,
+            one.rms
+        );
+        assert!(
+            two.err3d < one.err3d,
+            "{name}, dust alone: 3D error {} vs {}",
+            two.err3d,
+            one.err3d
+        );
     }
 }
 
@@ -328,7 +384,8 @@ fn two_star_powell_bookkeeping_is_exact() {
     let n = s.problem.n;
     let step = 1e-3;
     let start = vec![step as f32; n * n * n];
-    let mut a = Optimizer::new(s.problem.clone(), start.clone(), Order::Shells, step, 3e-3).unwrap();
+    let mut a =
+        Optimizer::new(s.problem.clone(), start.clone(), Order::Shells, step, 3e-3).unwrap();
     let mut b = Optimizer::new(s.problem.clone(), start, Order::Shells, step, 3e-3).unwrap();
     let mut cpu = CpuBackend::new();
     for _ in 0..3 {
@@ -338,13 +395,19 @@ fn two_star_powell_bookkeeping_is_exact() {
         assert_eq!(sa.err_after.to_bits(), sb.err_after.to_bits());
         assert_eq!(a.rho, b.rho);
         let check = a.check_against(&mut cpu).unwrap();
-        assert!(check < 1e-5, "the state differs from a full render by {check}");
+        assert!(
+            check < 1e-5,
+            "the state differs from a full render by {check}"
+        );
     }
     // The per-star images add up to the image.
     let parts = a.star_images();
     for (p, &i) in a.image().iter().enumerate() {
         let sum = parts[0][p] + parts[1][p];
-        assert!((sum - i).abs() <= 1e-12 * i.abs().max(1e-300), "pixel {p}: {sum} vs {i}");
+        assert!(
+            (sum - i).abs() <= 1e-12 * i.abs().max(1e-300),
+            "pixel {p}: {sum} vs {i}"
+        );
     }
 }
 
@@ -358,7 +421,11 @@ fn luminosity_specs_resolve_ties() {
     assert!((l[1] / l[0] - 0.1).abs() < 1e-12, "{l:?}");
     assert!(g.is_empty());
     let (l, g) = star_luminosities(
-        &[S::Fit, S::Tied { to: 0, dmag: 1.0 }, S::Tied { to: 1, dmag: 1.5 }],
+        &[
+            S::Fit,
+            S::Tied { to: 0, dmag: 1.0 },
+            S::Tied { to: 1, dmag: 1.5 },
+        ],
         3.0,
     )
     .unwrap();
@@ -385,7 +452,7 @@ fn measure_two_stars() {
             Fit::BothFittedStarsKept,
         ] {
             let t = std::time::Instant::now();
-            let r = fit(&s, how, gradient, if gradient { 10 } else { 10 });
+            let r = fit(&s, how, gradient, 10);
             println!(
                 "{} {how:?}: rel rms {:.4e}, 3D error {:.4}, mass ratio {:.3}, L {:?} ({:.1} s)",
                 if gradient { "gradient" } else { "powell" },
@@ -471,9 +538,17 @@ fn reconstruct_takes_several_stars() {
     assert_eq!(stars.len(), 2, "{json}");
     let l2 = stars[1]["luminosity"].as_f64().unwrap();
     assert!((l2 - 0.3).abs() < 1e-4, "tied luminosity {l2}");
-    assert!(stars[1]["route"].as_str().unwrap().contains("1.3072 mag fainter than star 1"));
+    assert!(
+        stars[1]["route"]
+            .as_str()
+            .unwrap()
+            .contains("1.3072 mag fainter than star 1")
+    );
     // The crop is centred on star 1; star 2 sits to its right, inside the unit box.
-    let x: Vec<f64> = stars.iter().map(|s| s["position"][0].as_f64().unwrap()).collect();
+    let x: Vec<f64> = stars
+        .iter()
+        .map(|s| s["position"][0].as_f64().unwrap())
+        .collect();
     assert!(x[0].abs() < 1e-9 && x[1] > 0.0 && x[1] < 0.5, "{x:?}");
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
@@ -482,7 +557,11 @@ fn reconstruct_takes_several_stars() {
     let recs = vf.star_records();
     assert_eq!(recs.len(), 2);
     assert!((recs[1].luminosity - l2).abs() < 1e-12);
-    assert!(recs[1].origin.contains("frame position"), "{}", recs[1].origin);
+    assert!(
+        recs[1].origin.contains("frame position"),
+        "{}",
+        recs[1].origin
+    );
 }
 
 /// Refusals of the several-stars options, each one line naming the problem.
@@ -494,7 +573,16 @@ fn several_star_options_are_checked() {
     let f = frame.to_str().unwrap();
     let out = dir.path().join("o");
     let o = out.to_str().unwrap();
-    let base = ["reconstruct", f, "--star-pixel", "10,10", "--star-pixel", "20,20", "--out", o];
+    let base = [
+        "reconstruct",
+        f,
+        "--star-pixel",
+        "10,10",
+        "--star-pixel",
+        "20,20",
+        "--out",
+        o,
+    ];
     let run = |extra: &[&str]| {
         let mut a: Vec<&str> = base.to_vec();
         a.extend_from_slice(extra);
@@ -502,7 +590,14 @@ fn several_star_options_are_checked() {
     };
     assert_refused(&run(&[]), "star 2 has no luminosity");
     assert_refused(
-        &run(&["--star-luminosity", "1", "--star-luminosity", "2", "--star-luminosity", "3"]),
+        &run(&[
+            "--star-luminosity",
+            "1",
+            "--star-luminosity",
+            "2",
+            "--star-luminosity",
+            "3",
+        ]),
         "3 --star-luminosity values for 2 stars",
     );
     assert_refused(&run(&["--star-dmag", "2:1"]), "is not K=D");
@@ -512,7 +607,14 @@ fn several_star_options_are_checked() {
         "auto is for the first star",
     );
     assert_refused(
-        &run(&["--star-luminosity", "1", "--star-luminosity", "0.5", "--star-dmag", "2=1"]),
+        &run(&[
+            "--star-luminosity",
+            "1",
+            "--star-luminosity",
+            "0.5",
+            "--star-dmag",
+            "2=1",
+        ]),
         "give one or the other",
     );
 }
@@ -557,9 +659,16 @@ fn a_fitted_luminosity_resumes_exactly() {
     let chained = dir.path().join("chained");
     let a = args(&chained, &["--max-time", "0.001"]);
     let o = common::nebula3d(&a.iter().map(String::as_str).collect::<Vec<_>>());
-    assert!(matches!(o.status.code(), Some(0 | 75)), "{}", common::stderr(&o));
+    assert!(
+        matches!(o.status.code(), Some(0 | 75)),
+        "{}",
+        common::stderr(&o)
+    );
     let mut resumes = 0;
-    while !nebula3d::fit::Checkpoint::read(&chained.join("checkpoint.h5")).unwrap().finished {
+    while !nebula3d::fit::Checkpoint::read(&chained.join("checkpoint.h5"))
+        .unwrap()
+        .finished
+    {
         resumes += 1;
         assert!(resumes < 400, "resume --max-time makes no progress");
         let o = common::nebula3d(&[
@@ -569,7 +678,11 @@ fn a_fitted_luminosity_resumes_exactly() {
             "0.001",
             "-q",
         ]);
-        assert!(matches!(o.status.code(), Some(0 | 75)), "{}", common::stderr(&o));
+        assert!(
+            matches!(o.status.code(), Some(0 | 75)),
+            "{}",
+            common::stderr(&o)
+        );
     }
     assert!(resumes > 2, "the chain stopped only {resumes} times");
     let (va, vb) = (
@@ -590,7 +703,10 @@ fn catalog_entries_may_list_several_stars() {
          dec_deg = 20.0\nv_mag = 9.5\n",
     )
     .unwrap();
-    assert_eq!(neb.star_radecs(), vec!["10,20".to_string(), "10.01,20".to_string()]);
+    assert_eq!(
+        neb.star_radecs(),
+        vec!["10,20".to_string(), "10.01,20".to_string()]
+    );
     for n in nebula3d::model::catalog::nebulae().unwrap() {
         assert_eq!(n.star_radecs().len(), 1 + n.other_stars.len());
     }

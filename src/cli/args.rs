@@ -464,9 +464,13 @@ fn settings_checked(
             // where no luminosity is given for them.
             for (k, s) in neb.other_stars.iter().enumerate() {
                 if rec.star_luminosity.len() <= k + 1
-                    && !rec.star_dmag.iter().any(|d| d.starts_with(&format!("{}=", k + 2)))
+                    && !rec
+                        .star_dmag
+                        .iter()
+                        .any(|d| d.starts_with(&format!("{}=", k + 2)))
                 {
-                    rec.star_dmag.push(format!("{}={}", k + 2, s.v_mag - neb.v_mag));
+                    rec.star_dmag
+                        .push(format!("{}={}", k + 2, s.v_mag - neb.v_mag));
                 }
             }
         }
@@ -733,11 +737,22 @@ fn star_specs(
             _ => None,
         })
         .collect();
-    if rec.star_luminosity.iter().skip(1).any(|l| *l == Luminosity::Word(AutoWord::Auto)) {
-        bail!("--star-luminosity auto is for the first star; give the others a number, fit, or --star-dmag");
+    if rec
+        .star_luminosity
+        .iter()
+        .skip(1)
+        .any(|l| *l == Luminosity::Word(AutoWord::Auto))
+    {
+        bail!(
+            "--star-luminosity auto is for the first star; give the others a number, fit, or --star-dmag"
+        );
     }
     for d in &rec.star_dmag {
-        let bad = || anyhow!("--star-dmag '{d}' is not K=D (star K, from 2, D magnitudes fainter than star 1; e.g. 2=1.3)");
+        let bad = || {
+            anyhow!(
+                "--star-dmag '{d}' is not K=D (star K, from 2, D magnitudes fainter than star 1; e.g. 2=1.3)"
+            )
+        };
         let (k, m) = d.split_once('=').ok_or_else(bad)?;
         let k: usize = k.trim().parse().map_err(|_| bad())?;
         let m: f64 = m.trim().parse().map_err(|_| bad())?;
@@ -745,10 +760,14 @@ fn star_specs(
             return Err(bad());
         }
         if k < 2 || k > stars {
-            bail!("--star-dmag {d}: there is no star {k} to tie (stars 2..{stars} can be tied to star 1)");
+            bail!(
+                "--star-dmag {d}: there is no star {k} to tie (stars 2..{stars} can be tied to star 1)"
+            );
         }
         if rec.star_luminosity.len() >= k {
-            bail!("--star-dmag {d}: star {k} has a --star-luminosity already; give one or the other");
+            bail!(
+                "--star-dmag {d}: star {k} has a --star-luminosity already; give one or the other"
+            );
         }
         specs[k - 1] = Some(S::Tied { to: 0, dmag: m });
     }
@@ -760,7 +779,11 @@ fn star_specs(
         );
     }
     let specs: Vec<S> = specs.into_iter().flatten().collect();
-    Ok(if stars == 1 && specs[0] == S::Given(1.0) { vec![] } else { specs })
+    Ok(if stars == 1 && specs[0] == S::Given(1.0) {
+        vec![]
+    } else {
+        specs
+    })
 }
 
 impl ReconstructArgs {
@@ -977,7 +1000,26 @@ mod tests {
             "[prepare]\nstar_radec = [315.4, 68.16]\n[[render]]\nout = [\"a.png\", \"a.fits\"]\nbands = [\"B\", \"V\", \"R\"]\nrecord_bands = true\n[export]\nformat = \"fits\"\nout = \"d.fits\"\n",
         )
         .unwrap();
-        assert_eq!(f.prepare.star_radec.as_deref(), Some("315.4,68.16"));
+        assert_eq!(f.prepare.star_radec, vec!["315.4,68.16".to_string()]);
+        // Several stars: a list of pairs or of texts, and luminosities one per star.
+        let g: PipelineFile = toml::from_str(
+            "[prepare]\nstar_pixel = [[24.5, 32.5], \"40.5,32.5\"]\n[reconstruct]\nstar_luminosity = [1.0, \"fit\"]\nstar_dmag = [\"3=1.2\"]\n",
+        )
+        .unwrap();
+        assert_eq!(
+            g.prepare.star_pixel,
+            vec!["24.5,32.5".to_string(), "40.5,32.5".into()]
+        );
+        assert_eq!(
+            g.reconstruct.star_luminosity,
+            vec![Luminosity::Value(1.0), Luminosity::Word(AutoWord::Fit)]
+        );
+        let g: PipelineFile =
+            toml::from_str("[prepare]\nstar_radec = [\"21:01:36.9\", \"+68:09:48\"]\n").unwrap();
+        assert_eq!(
+            g.prepare.star_radec,
+            vec!["21:01:36.9,+68:09:48".to_string()]
+        );
         assert_eq!(f.render.len(), 1);
         assert_eq!(f.export.len(), 1);
         let argv = step_argv(&f.render[0], Path::new("run")).unwrap();

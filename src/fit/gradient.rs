@@ -122,7 +122,10 @@ impl Gradient {
                 .collect::<Result<_>>()?
         };
         if free.points.iter().any(|p| p.is_some()) {
-            let full = self.target_full.take().unwrap_or_else(|| self.problem.target.clone());
+            let full = self
+                .target_full
+                .take()
+                .unwrap_or_else(|| self.problem.target.clone());
             let lums: Vec<f64> = self.problem.stars.iter().map(|s| s.luminosity).collect();
             self.problem.target = free.dust_target(&full, &lums);
             self.objective.target = self.problem.target.clone();
@@ -158,8 +161,13 @@ impl Gradient {
                 *s = crate::model::scene::Star::new(s.position, l)?;
             }
             let p = &self.problem;
-            self.objective.model =
-                FrontModel::new(p.n, p.h, p.dust, &p.stars, self.objective.model.illumination)?;
+            self.objective.model = FrontModel::new(
+                p.n,
+                p.h,
+                p.dust,
+                &p.stars,
+                self.objective.model.illumination,
+            )?;
             // The curvature pairs belong to the old objective.
             self.memory.reset();
             self.reevaluate();

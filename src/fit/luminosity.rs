@@ -262,7 +262,9 @@ pub fn route_words(r: &Route) -> String {
     match r {
         Route::Given => "given".into(),
         Route::StarCounts { counts } => format!("from the star's counts ({counts:.4e})"),
-        Route::Magnitude { mag, zero_point, .. } => {
+        Route::Magnitude {
+            mag, zero_point, ..
+        } => {
             format!("from magnitude {mag} and zero point {zero_point}")
         }
         Route::Reachable { .. } => "a guess (4 x the least reachable)".into(),
@@ -326,7 +328,13 @@ impl Free {
 
     /// The luminosities that best fit `target` (the target with the stars' light) for
     /// the dust's images `unit` of each star at unit luminosity (`project`).
-    pub fn solve(&self, unit: Vec<Vec<f64>>, lums: &[f64], target: &[f64], weight: &[f64]) -> Vec<f64> {
+    pub fn solve(
+        &self,
+        unit: Vec<Vec<f64>>,
+        lums: &[f64],
+        target: &[f64],
+        weight: &[f64],
+    ) -> Vec<f64> {
         project(&self.with_points(unit), lums, &self.groups, target, weight)
     }
 }
@@ -334,10 +342,7 @@ impl Free {
 /// Resolves every star's starting luminosity and the free groups from the specs:
 /// `primary` is star 0's luminosity as `resolve` found it (also the start of fitted
 /// stars); ties may chain but not loop.
-pub fn star_luminosities(
-    specs: &[StarLuminosity],
-    primary: f64,
-) -> Result<(Vec<f64>, FreeGroups)> {
+pub fn star_luminosities(specs: &[StarLuminosity], primary: f64) -> Result<(Vec<f64>, FreeGroups)> {
     let n = specs.len().max(1);
     // Each star's root (a given or fitted star) and its factor relative to it.
     let root = |k: usize| -> Result<(usize, f64)> {
@@ -362,7 +367,7 @@ pub fn star_luminosities(
         }
         Ok((i, f))
     };
-    let mut lums = vec![0.0; n];
+    let mut lums = Vec::with_capacity(n);
     let mut groups: FreeGroups = vec![];
     let mut group_of = vec![usize::MAX; n];
     for k in 0..n {
@@ -371,9 +376,10 @@ pub fn star_luminosities(
             Some(StarLuminosity::Given(l)) if r > 0 => l,
             _ => primary,
         };
-        lums[k] = base * f;
-        crate::model::volume::check_luminosity(lums[k])
+        let l = base * f;
+        crate::model::volume::check_luminosity(l)
             .map_err(|e| anyhow::anyhow!("star {}: {e}", k + 1))?;
+        lums.push(l);
         if specs.get(r) == Some(&StarLuminosity::Fit) {
             if group_of[r] == usize::MAX {
                 group_of[r] = groups.len();
@@ -389,7 +395,9 @@ pub fn star_luminosities(
 pub fn star_routes(specs: &[StarLuminosity], n: usize, primary: &str) -> Vec<String> {
     (0..n)
         .map(|k| match specs.get(k) {
-            Some(StarLuminosity::Fit) => "fitted (non-negative least squares at fixed densities)".into(),
+            Some(StarLuminosity::Fit) => {
+                "fitted (non-negative least squares at fixed densities)".into()
+            }
             Some(StarLuminosity::Tied { to, dmag }) => {
                 format!("tied: {dmag} mag fainter than star {}", to + 1)
             }
@@ -500,17 +508,19 @@ fn solve(mut a: Vec<Vec<f64>>, mut b: Vec<f64>) -> Option<Vec<f64>> {
     let scale = a.iter().flatten().fold(0.0f64, |s, v| s.max(v.abs()));
     for c in 0..m {
         let p = (c..m).max_by(|&i, &j| a[i][c].abs().total_cmp(&a[j][c].abs()))?;
-        if !(a[p][c].abs() > 1e-13 * scale) {
+        if a[p][c].abs() <= 1e-13 * scale || !a[p][c].is_finite() {
             return None;
         }
         a.swap(c, p);
         b.swap(c, p);
-        for r in c + 1..m {
-            let f = a[r][c] / a[c][c];
-            for k in c..m {
-                a[r][k] -= f * a[c][k];
+        let (top, rest) = a.split_at_mut(c + 1);
+        let pivot = &top[c];
+        for (i, row) in rest.iter_mut().enumerate() {
+            let f = row[c] / pivot[c];
+            for (x, p) in row[c..].iter_mut().zip(&pivot[c..]) {
+                *x -= f * p;
             }
-            b[r] -= f * b[c];
+            b[c + 1 + i] -= f * b[c];
         }
     }
     let mut x = vec![0.0; m];

@@ -263,7 +263,8 @@ fn check_reachable(problem: &Problem, unit: &str) -> Result<()> {
     }
     if valid > 0 && ratios.len() as f64 > 0.01 * valid as f64 {
         ratios.sort_by(f64::total_cmp);
-        let need = problem.star().luminosity * ratios[(ratios.len() as f64 * 0.99) as usize].max(1.0);
+        let need =
+            problem.star().luminosity * ratios[(ratios.len() as f64 * 0.99) as usize].max(1.0);
         bail!(
             "the star is too faint to light this image: {:.1}% of the pixels are brighter than any dust \
              lit by a star of luminosity {:e} can be (in {unit}); a luminosity of at least {need:.3e} \
@@ -358,20 +359,22 @@ pub fn run(
                     s.position.y,
                     settings.length_unit,
                     s.luminosity,
-                    if free.groups.iter().flatten().any(|e| e.0 == k) { " to start" } else { "" }
+                    if free.groups.iter().flatten().any(|e| e.0 == k) {
+                        " to start"
+                    } else {
+                        ""
+                    }
                 )
             })
             .collect();
         progress.note(&format!("{} stars: {}", start_stars.len(), list.join("; ")));
         if !free.is_empty() {
-            progress.note(
-                concat!(
-                    "warning: fitted luminosities come from the dust's light alone (prepare masks ",
-                    "the stars' own light): a brighter star lighting less dust looks much the same, ",
-                    "so they are poorly determined; give them (--star-luminosity) or tie them ",
-                    "(--star-dmag) where you can"
-                ),
-            );
+            progress.note(concat!(
+                "warning: fitted luminosities come from the dust's light alone (prepare masks ",
+                "the stars' own light): a brighter star lighting less dust looks much the same, ",
+                "so they are poorly determined; give them (--star-luminosity) or tie them ",
+                "(--star-dmag) where you can"
+            ));
         }
     }
     let final_problem = problem_at(&prepared, settings, last_n)?;
@@ -923,6 +926,7 @@ fn append_log(out: &Path, line: &LogLine) -> Result<()> {
     Ok(())
 }
 
+#[allow(clippy::too_many_arguments)]
 fn finish(
     settings: &Settings,
     prepared: &Prepared,
@@ -969,7 +973,10 @@ fn finish(
             } else {
                 format!("star {} placed from its frame position", k + 1)
             };
-            format!("{placed}; luminosity {}", routes.get(k).map(String::as_str).unwrap_or("given"))
+            format!(
+                "{placed}; luminosity {}",
+                routes.get(k).map(String::as_str).unwrap_or("given")
+            )
         };
         vf.set_stars(
             p.stars

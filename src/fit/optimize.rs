@@ -430,7 +430,10 @@ impl Optimizer {
         now: bool,
     ) -> Result<()> {
         if free.points.iter().any(|p| p.is_some()) {
-            let full = self.target_full.take().unwrap_or_else(|| self.problem.target.clone());
+            let full = self
+                .target_full
+                .take()
+                .unwrap_or_else(|| self.problem.target.clone());
             let lums: Vec<f64> = self.problem.stars.iter().map(|s| s.luminosity).collect();
             self.problem.target = free.dust_target(&full, &lums);
             self.target_full = Some(full);
@@ -467,7 +470,11 @@ impl Optimizer {
     /// rebuilds the state.
     pub fn set_luminosities(&mut self, lums: &[f64]) -> Result<()> {
         if lums.len() != self.problem.stars.len() {
-            bail!("internal: {} luminosities for {} stars", lums.len(), self.problem.stars.len());
+            bail!(
+                "internal: {} luminosities for {} stars",
+                lums.len(),
+                self.problem.stars.len()
+            );
         }
         let mut changed = false;
         for (k, &l) in lums.iter().enumerate() {
@@ -506,7 +513,12 @@ impl Optimizer {
             .iter()
             .map(|jk| {
                 (0..nxy)
-                    .map(|p| (0..n).rev().map(|z| self.t[z * nxy + p] * jk[z * nxy + p]).sum())
+                    .map(|p| {
+                        (0..n)
+                            .rev()
+                            .map(|z| self.t[z * nxy + p] * jk[z * nxy + p])
+                            .sum()
+                    })
                     .collect()
             })
             .collect()

@@ -59,7 +59,11 @@ pub trait Strategy {
     fn set_rules(&mut self, rules: Rules);
     /// Fits the luminosities of `free`'s stars from now on (at every sweep boundary;
     /// here too where `now`: see `Optimizer::set_free_luminosities`).
-    fn set_free_luminosities(&mut self, free: crate::fit::luminosity::Free, now: bool) -> Result<()>;
+    fn set_free_luminosities(
+        &mut self,
+        free: crate::fit::luminosity::Free,
+        now: bool,
+    ) -> Result<()>;
     fn volume(&self) -> Volume;
     /// State beyond the densities that a checkpoint must hold (None: the densities
     /// determine everything).
@@ -151,7 +155,11 @@ impl Strategy for Powell {
         self.0.set_rules(rules)
     }
 
-    fn set_free_luminosities(&mut self, free: crate::fit::luminosity::Free, now: bool) -> Result<()> {
+    fn set_free_luminosities(
+        &mut self,
+        free: crate::fit::luminosity::Free,
+        now: bool,
+    ) -> Result<()> {
         self.0.set_free_luminosities(free, now)
     }
 

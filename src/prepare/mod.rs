@@ -444,9 +444,13 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
     let mut star_note = star_note;
     for (k, &how) in opts.other_stars.iter().enumerate() {
         if how == StarLocator::Auto {
-            bail!("star {}: give its position (--star-pixel or --star-radec)", k + 2);
+            bail!(
+                "star {}: give its position (--star-pixel or --star-radec)",
+                k + 2
+            );
         }
-        let ((x, y), note) = locate::locate(how, &frame, wcs.as_ref(), &sat, &cands, psf.fwhm, input)?;
+        let ((x, y), note) =
+            locate::locate(how, &frame, wcs.as_ref(), &sat, &cands, psf.fwhm, input)?;
         if !(x >= 0.5 && x <= w as f64 + 0.5 && y >= 0.5 && y <= h as f64 + 0.5) {
             bail!(
                 "{}: star {} at pixel ({x:.1}, {y:.1}) is outside the {w}x{h} frame",
