@@ -436,12 +436,18 @@ fn luminosity_specs_resolve_ties() {
     assert!(star_luminosities(&[S::Given(1.0), S::Tied { to: 5, dmag: 1.0 }], 1.0).is_err());
 }
 
-/// The measured numbers of the floor (printed; `cargo test --release --test stars
-/// measure -- --ignored --nocapture`).
+/// The measured numbers of the floor (printed; `STARS_N=32 cargo test --release
+/// --test stars measure -- --ignored --nocapture`).
 #[test]
 #[ignore]
 fn measure_two_stars() {
-    let s = two_stars(16);
+    // STARS_N sets the cube's side (default 16, the floor test's).
+    let n = std::env::var("STARS_N")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(16);
+    let s = two_stars(n);
+    println!("{n}³:");
     for gradient in [false, true] {
         for how in [
             Fit::OneStar,
