@@ -2,6 +2,8 @@
 //! numbers they gave before stars became a list.
 
 mod common;
+#[path = "common/frames.rs"]
+mod frames;
 
 use common::{assert_refused, nebula3d_ok};
 
@@ -609,10 +611,6 @@ fn several_star_options_are_checked() {
     assert_refused(&run(&["--star-dmag", "2:1"]), "is not K=D");
     assert_refused(&run(&["--star-dmag", "3=1"]), "there is no star 3");
     assert_refused(
-        &run(&["--star-luminosity", "1", "--star-luminosity", "auto"]),
-        "auto is for the first star",
-    );
-    assert_refused(
         &run(&[
             "--star-luminosity",
             "1",
@@ -716,4 +714,112 @@ fn catalog_entries_may_list_several_stars() {
     for n in nebula3d::model::catalog::nebulae().unwrap() {
         assert_eq!(n.star_radecs().len(), 1 + n.other_stars.len());
     }
+}
+
+/// `--star-luminosity auto` for a further star takes its counts from prepare's model
+/// of it: on frames from the independent generator (tests/common/frames.rs), the
+/// counts of isolated, unsaturated field stars named as further stars match the
+/// truth's.
+#[test]
+fn further_stars_counts_match_the_truth() {
+    use nebula3d::prepare::{PrepareOptions, StarLocator, prepare};
+    let dir = tempfile::tempdir().unwrap();
+    let mut errors = vec![];
+    let mut last = None;
+    for seed in [3u64, 8] {
+        let mut spec = frames::Spec::draw(seed, 256);
+        spec.saturation = None;
+        let path = dir.path().join(format!("f{seed}.fits"));
+        let t = frames::make_frame(&spec, seed, &path);
+        let n = spec.n as f64;
+        let fw = spec.fwhm;
+        let picks: Vec<&frames::TrueStar> = t
+            .stars
+            .iter()
+            .filter(|s| {
+                s.x > 12.0
+                    && s.y > 12.0
+                    && s.x < n - 12.0
+                    && s.y < n - 12.0
+                    && (100.0 * spec.sigma..3000.0 * spec.sigma).contains(&s.peak)
+                    && (s.x - t.central.x).hypot(s.y - t.central.y) > 8.0 * fw
+                    && t.stars.iter().all(|o| {
+                        std::ptr::eq(o, *s)
+                            || (o.x - s.x).hypot(o.y - s.y) > 5.0 * fw
+                            || o.peak < 0.02 * s.peak
+                    })
+            })
+            .take(4)
+            .collect();
+        if picks.is_empty() {
+            continue;
+        }
+        let p = prepare(
+            &path,
+            &PrepareOptions {
+                star: StarLocator::Pixel(t.central.x + 1.0, t.central.y + 1.0),
+                other_stars: picks
+                    .iter()
+                    .map(|s| StarLocator::Pixel(s.x + 1.0, s.y + 1.0))
+                    .collect(),
+                resolution: Some(32),
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        assert_eq!(p.other_stars_frame.len(), picks.len());
+        last = Some((
+            path.clone(),
+            (t.central.x + 1.0, t.central.y + 1.0),
+            (picks[0].x + 1.0, picks[0].y + 1.0, picks[0].flux),
+        ));
+        for (s, c) in picks.iter().zip(&p.other_stars_flux) {
+            let c = c.unwrap_or_else(|| {
+                panic!("seed {seed}: no counts for the star at ({}, {})", s.x, s.y)
+            });
+            errors.push(c / s.flux - 1.0);
+        }
+    }
+    eprintln!("relative count errors: {errors:?}");
+    assert!(
+        errors.len() >= 3,
+        "too few isolated stars: {}",
+        errors.len()
+    );
+    for e in &errors {
+        assert!(e.abs() < 0.1, "counts off by {e}: {errors:?}");
+    }
+    // Through the binary: star 2's luminosity is 4π a² C (a: the frame pixel's side).
+    let (path, central, star) = last.expect("a frame with an isolated star");
+    let out = dir.path().join("run");
+    let o = nebula3d_ok(&[
+        "reconstruct",
+        path.to_str().unwrap(),
+        "--star-pixel",
+        &format!("{},{}", central.0, central.1),
+        "--star-pixel",
+        &format!("{},{}", star.0, star.1),
+        "--star-luminosity",
+        "1e4",
+        "--star-luminosity",
+        "auto",
+        "--resolution",
+        "16",
+        "--backend",
+        "cpu",
+        "-q",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    drop(o);
+    let vf = nebula3d::io::volume::VolumeFile::read(&out.join("volume.h5")).unwrap();
+    let a = vf.frame_pixel.unwrap();
+    let recs = vf.star_records();
+    let want = 4.0 * std::f64::consts::PI * a * a * star.2;
+    assert!(
+        (recs[1].luminosity / want - 1.0).abs() < 0.1,
+        "{} vs {want}",
+        recs[1].luminosity
+    );
+    assert!(recs[1].origin.contains("counts"), "{}", recs[1].origin);
 }

@@ -733,20 +733,11 @@ fn star_specs(
             Some(Luminosity::Value(l)) => Some(S::Given(*l)),
             Some(Luminosity::Word(AutoWord::Fit)) => Some(S::Fit),
             Some(Luminosity::Word(AutoWord::Auto)) if k == 0 => Some(S::Given(1.0)),
+            Some(Luminosity::Word(AutoWord::Auto)) => Some(S::Counts),
             None if k == 0 => Some(S::Given(1.0)),
             _ => None,
         })
         .collect();
-    if rec
-        .star_luminosity
-        .iter()
-        .skip(1)
-        .any(|l| *l == Luminosity::Word(AutoWord::Auto))
-    {
-        bail!(
-            "--star-luminosity auto is for the first star; give the others a number, fit, or --star-dmag"
-        );
-    }
     for d in &rec.star_dmag {
         let bad = || {
             anyhow!(

@@ -283,6 +283,43 @@ pub enum StarLuminosity {
     Fit,
     /// `dmag` magnitudes fainter than star `to` (0-based): L = L_to 10^(-0.4 dmag).
     Tied { to: usize, dmag: f64 },
+    /// From the star's own counts in the frame (`--star-luminosity auto` for a
+    /// further star): L = 4π a² C, with C from prepare's model of it; resolved to
+    /// `Given` before the fit (`counts_of_others`).
+    Counts,
+}
+
+/// Resolves the further stars' `Counts` specs to `Given` from prepare's photometry,
+/// with a note per star; refuses a star prepare could not measure.
+pub fn counts_of_others(s: &Settings, p: &Prepared) -> Result<(Vec<StarLuminosity>, Vec<String>)> {
+    let a = s.cube_side / p.fine.side as f64;
+    let mut notes = vec![];
+    let specs = s
+        .star_luminosities
+        .iter()
+        .enumerate()
+        .map(|(k, spec)| match spec {
+            StarLuminosity::Counts if k > 0 => {
+                let c = p.other_stars_flux.get(k - 1).copied().flatten().ok_or_else(|| {
+                    anyhow::anyhow!(
+                        "star {}: prepare fitted no unsaturated model of it to measure its counts \
+                         (--star-luminosity auto); give its luminosity, fit, or --star-dmag {}=D",
+                        k + 1,
+                        k + 1
+                    )
+                })?;
+                let l = luminosity_from_counts(c, a);
+                notes.push(format!(
+                    "star {}: luminosity {l:.4e} from its counts ({c:.4e} {}; L = 4 pi a^2 C)",
+                    k + 1,
+                    p.unit
+                ));
+                Ok(StarLuminosity::Given(l))
+            }
+            other => Ok(*other),
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok((specs, notes))
 }
 
 /// The stars whose luminosities move together: per free parameter, its stars and
@@ -401,6 +438,7 @@ pub fn star_routes(specs: &[StarLuminosity], n: usize, primary: &str) -> Vec<Str
             Some(StarLuminosity::Tied { to, dmag }) => {
                 format!("tied: {dmag} mag fainter than star {}", to + 1)
             }
+            Some(StarLuminosity::Counts) if k > 0 => "from the star's counts".into(),
             _ if k == 0 => primary.to_string(),
             _ => "given".into(),
         })

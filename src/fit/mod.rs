@@ -334,15 +334,21 @@ pub fn run(
             "star luminosity 1 (the default; --star-luminosity sets it, in image units x length^2)",
         );
     }
+    let (others, counts_notes) = luminosity::counts_of_others(settings, &prepared)?;
+    for n in &counts_notes {
+        progress.note(n);
+    }
+    let routes_specs = settings.star_luminosities.clone();
     let resolved = Settings {
         star_luminosity: lum,
+        star_luminosities: others,
         ..settings.clone()
     };
     let settings = &resolved;
     let free = free_of(settings)?;
     let start_stars = stars_of(&prepared, settings)?;
     let routes = luminosity::star_routes(
-        &settings.star_luminosities,
+        &routes_specs,
         start_stars.len(),
         &luminosity::route_words(&route),
     );

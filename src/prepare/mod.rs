@@ -286,6 +286,9 @@ pub struct Prepared {
     pub star_note: String,
     /// The further stars in the frame (`PrepareOptions::other_stars`), FITS 1-based.
     pub other_stars_frame: Vec<(f64, f64)>,
+    /// Their total counts where a star model was fitted within a PSF FWHM of each
+    /// and it was not saturated (frame units, summed over the PSF).
+    pub other_stars_flux: Vec<Option<f64>>,
     /// Crop: 0-based lower-left pixel and side.
     pub crop_origin: (usize, usize),
     /// The crop at full resolution: the source of every resampled level.
@@ -386,6 +389,30 @@ impl Prepared {
 /// Measurements of a fallback PSF on the modelled stars (each with a provisional
 /// profile from the one before).
 const REMEASURE_TRIES: usize = 3;
+
+/// Each further star's counts: the nearest unsaturated star model within one PSF
+/// FWHM (at least 1.5 pixels) of its position (FITS 1-based), None where there is
+/// none.
+fn other_star_counts(
+    stars: &[(f64, f64)],
+    entries: &[subtract::Entry],
+    fwhm: f64,
+) -> Vec<Option<f64>> {
+    let reach = fwhm.max(1.5);
+    stars
+        .iter()
+        .map(|&(fx, fy)| {
+            entries
+                .iter()
+                .filter(|e| e.part.is_none())
+                .filter_map(|e| e.model)
+                .map(|m| ((m.x + 1.0 - fx).hypot(m.y + 1.0 - fy), m.flux))
+                .filter(|&(d, f)| d <= reach && f.is_finite() && f > 0.0)
+                .min_by(|a, b| a.0.total_cmp(&b.0))
+                .map(|(_, f)| f)
+        })
+        .collect()
+}
 
 /// The whole preparation, a chain of stages that each do one thing (the functions
 /// below and the stage modules): read, saturation, sky, PSF, detection, the central
@@ -566,6 +593,7 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
         .iter()
         .map(|v| (*v as f64 / sky_sigma) as f32)
         .collect();
+    let other_stars_flux = other_star_counts(&other_stars_frame, &modelled.entries, psf.fwhm);
     let glare = masks::central_policy(opts.central_star, &mut modelled, w, h, 0.01 * sky_sigma);
 
     // Masks cover only where a star's model is uncertain by more than the noise of a
@@ -649,6 +677,7 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
         central,
         star_frame,
         other_stars_frame,
+        other_stars_flux,
         star_note: match wcs_note {
             Some(n) => format!("{star_note}; {n}"),
             None => star_note,
