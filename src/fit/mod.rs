@@ -65,6 +65,9 @@ pub struct Outcome {
     /// The luminosity used and how it was found.
     pub luminosity: f64,
     pub luminosity_route: luminosity::Route,
+    /// Every star (the primary first) at the luminosity the fit ended with, and how
+    /// that luminosity was set.
+    pub stars: Vec<(Star, String)>,
     /// The largest disagreement of the optimizer's image with a full render, and
     /// whether it exceeded the bound for the renderer's precision (the volume is
     /// written either way).
@@ -127,18 +130,50 @@ fn weighted_pixels(p: &Problem) -> usize {
     p.weight.iter().filter(|&&w| w > 0.0).count().max(1)
 }
 
-/// The star in length units: the crop centre is the box centre, the star in the
-/// box's mid-plane (z = 0) at its offset from the crop centre.
-fn star_position(p: &Prepared, side: f64) -> DVec3 {
-    let (ox, oy) = p.star_offset_fine();
+/// The stars in length units, the primary first: the crop centre is the box centre,
+/// each star in the box's mid-plane (z = 0) at its offset from the crop centre (a
+/// star beyond the crop lights the box from outside it: the renderer and the fit
+/// take stars anywhere).
+fn star_positions(p: &Prepared, side: f64) -> Vec<DVec3> {
     let f = side / p.fine.side as f64;
-    DVec3::new(ox * f, oy * f, 0.0)
+    p.star_offsets_fine()
+        .into_iter()
+        .map(|(ox, oy)| DVec3::new(ox * f, oy * f, 0.0))
+        .collect()
+}
+
+/// The stars of a run: positions from prepare, luminosities from the settings (the
+/// fitted ones start at the primary's).
+fn stars_of(p: &Prepared, s: &Settings) -> Result<Vec<Star>> {
+    let pos = star_positions(p, s.cube_side);
+    if !s.star_luminosities.is_empty() && s.star_luminosities.len() != pos.len() {
+        bail!(
+            "internal: {} luminosity specs for {} stars",
+            s.star_luminosities.len(),
+            pos.len()
+        );
+    }
+    let (lums, _) = luminosity::star_luminosities(&s.star_luminosities, s.star_luminosity)?;
+    pos.iter()
+        .enumerate()
+        .map(|(k, &x)| Star::new(x, lums.get(k).copied().unwrap_or(s.star_luminosity)))
+        .collect()
+}
+
+/// The stars whose luminosities the fit finds. Prepare masks the stars' own light,
+/// so the dust's light alone fits them (no point images).
+fn free_of(s: &Settings) -> Result<luminosity::Free> {
+    let (_, groups) = luminosity::star_luminosities(&s.star_luminosities, s.star_luminosity)?;
+    Ok(luminosity::Free {
+        groups,
+        points: vec![],
+    })
 }
 
 /// The fitting problem of level `n`: the prepared target resampled, masked pixels filled.
 pub fn problem_at(p: &Prepared, s: &Settings, n: usize) -> Result<Problem> {
     let (img, _) = p.at_resolution(n)?;
-    let star = Star::new(star_position(p, s.cube_side), s.star_luminosity)?;
+    let stars = stars_of(p, s)?;
     let mut target: Vec<f64> = img.value.iter().map(|&v| v as f64).collect();
     let mut weight: Vec<f64> = img.weight().iter().map(|&w| w as f64).collect();
     if s.masked_weight > 0.0 {
@@ -148,7 +183,7 @@ pub fn problem_at(p: &Prepared, s: &Settings, n: usize) -> Result<Problem> {
         n,
         h: s.cube_side / n as f64,
         dust: s.dust()?,
-        star,
+        stars,
         target,
         weight,
     })
@@ -228,13 +263,14 @@ fn check_reachable(problem: &Problem, unit: &str) -> Result<()> {
     }
     if valid > 0 && ratios.len() as f64 > 0.01 * valid as f64 {
         ratios.sort_by(f64::total_cmp);
-        let need = problem.star.luminosity * ratios[(ratios.len() as f64 * 0.99) as usize].max(1.0);
+        let need =
+            problem.star().luminosity * ratios[(ratios.len() as f64 * 0.99) as usize].max(1.0);
         bail!(
             "the star is too faint to light this image: {:.1}% of the pixels are brighter than any dust \
              lit by a star of luminosity {:e} can be (in {unit}); a luminosity of at least {need:.3e} \
              would fit (--star-luminosity {need:.3e})",
             100.0 * ratios.len() as f64 / valid as f64,
-            problem.star.luminosity
+            problem.star().luminosity
         );
     }
     Ok(())
@@ -298,11 +334,55 @@ pub fn run(
             "star luminosity 1 (the default; --star-luminosity sets it, in image units x length^2)",
         );
     }
+    let (others, counts_notes) = luminosity::counts_of_others(settings, &prepared)?;
+    for n in &counts_notes {
+        progress.note(n);
+    }
+    let routes_specs = settings.star_luminosities.clone();
     let resolved = Settings {
         star_luminosity: lum,
+        star_luminosities: others,
         ..settings.clone()
     };
     let settings = &resolved;
+    let free = free_of(settings)?;
+    let start_stars = stars_of(&prepared, settings)?;
+    let routes = luminosity::star_routes(
+        &routes_specs,
+        start_stars.len(),
+        &luminosity::route_words(&route),
+    );
+    if start_stars.len() > 1 {
+        let list: Vec<String> = start_stars
+            .iter()
+            .zip(&routes)
+            .enumerate()
+            .map(|(k, (s, r))| {
+                format!(
+                    "star {} at ({:.4}, {:.4}) {}: luminosity {:.4e}{}, {r}",
+                    k + 1,
+                    s.position.x,
+                    s.position.y,
+                    settings.length_unit,
+                    s.luminosity,
+                    if free.groups.iter().flatten().any(|e| e.0 == k) {
+                        " to start"
+                    } else {
+                        ""
+                    }
+                )
+            })
+            .collect();
+        progress.note(&format!("{} stars: {}", start_stars.len(), list.join("; ")));
+        if !free.is_empty() {
+            progress.note(concat!(
+                "warning: fitted luminosities come from the dust's light alone (prepare masks ",
+                "the stars' own light): a brighter star lighting less dust looks much the same, ",
+                "so they are poorly determined; give them (--star-luminosity) or tie them ",
+                "(--star-dmag) where you can"
+            ));
+        }
+    }
     let final_problem = problem_at(&prepared, settings, last_n)?;
     check_reachable(&final_problem, &prepared.unit).map_err(|e| match route {
         // A luminosity the data gave that cannot light the image: say where it came
@@ -324,6 +404,14 @@ pub fn run(
     } else {
         optimizer_device(settings)?
     };
+    if start_stars.len() > 1 && device_opt.is_some() {
+        // kernels/optimize.cl keeps one star's optical depths per voxel.
+        device_opt = None;
+        progress.note(&format!(
+            "{} stars: the Powell line searches run on the CPU (the OpenCL kernel takes one star)",
+            start_stars.len()
+        ));
+    }
     progress.note(&format!(
         "{} optimizer on {}; full re-renders on {}",
         settings.optimizer,
@@ -414,9 +502,13 @@ pub fn run(
             Some(d) if d.len() == n * n * n => d,
             Some(d) => {
                 let prev = settings.levels[level - 1];
-                let star = crate::model::volume::Volume::new(n, n, n, problem.h)?
-                    .to_grid(problem.star.position);
-                upsample(&d, prev, n, settings.smooth, star, SMOOTH_KEEP_RADIUS)
+                let grid = crate::model::volume::Volume::new(n, n, n, problem.h)?;
+                let stars: Vec<DVec3> = problem
+                    .stars
+                    .iter()
+                    .map(|s| grid.to_grid(s.position))
+                    .collect();
+                upsample(&d, prev, n, settings.smooth, &stars, SMOOTH_KEEP_RADIUS)
             }
             None => vec![rho_step as f32; n * n * n],
         };
@@ -431,6 +523,9 @@ pub fn run(
         // The uniform-depth fit runs on the Powell optimizer (its column line
         // searches need the footprints); a gradient fit starts from its densities.
         let mut powell = None;
+        // Fitted luminosities start from these densities unless they are the flat
+        // start (see `Optimizer::set_free_luminosities`).
+        let fitted_start = level > 0 || sweep0 > 0 || settings.init.columns_at(level);
         // A level resumed mid-way has its uniform-depth start in its densities already.
         let rho = if settings.init.columns_at(level) && sweep0 == 0 {
             let mut columns =
@@ -490,6 +585,9 @@ pub fn run(
                 )?)
             }
         };
+        if !free.is_empty() {
+            opt.set_free_luminosities(free.clone(), fitted_start)?;
+        }
         if lambda.is_none() {
             // A function of the densities only, so a resume finds the same λ.
             let sum = opt.prior_sum(settings.prior);
@@ -656,7 +754,7 @@ pub fn run(
                 prior_weight: lambda.unwrap_or(0.0),
                 ..Rules::default()
             };
-            match settings.optimizer {
+            let mut o: Box<dyn Strategy> = match settings.optimizer {
                 OptimizerKind::Powell => Box::new(Powell(Optimizer::new(
                     problem,
                     d,
@@ -672,7 +770,11 @@ pub fn run(
                     rules,
                     None,
                 )?),
+            };
+            if !free.is_empty() {
+                o.set_free_luminosities(free.clone(), true)?;
             }
+            o
         }
     };
     let mut o = finish(
@@ -683,8 +785,20 @@ pub fn run(
         &sum,
         log,
         complete,
+        &routes,
     )?;
     progress.note(&luminosity::physical_note(&o.volume_file));
+    o.stars = opt.problem().stars.iter().copied().zip(routes).collect();
+    if o.stars.len() > 1 || !free.is_empty() {
+        let list: Vec<String> = o
+            .stars
+            .iter()
+            .enumerate()
+            .map(|(k, (s, r))| format!("star {}: luminosity {:.4e} ({r})", k + 1, s.luminosity))
+            .collect();
+        progress.note(&list.join("; "));
+    }
+    o.luminosity = opt.problem().star().luminosity;
     o.luminosity_route = route;
     o.render_check = worst_check;
     o.render_check_exceeded = exceeded;
@@ -818,6 +932,7 @@ fn append_log(out: &Path, line: &LogLine) -> Result<()> {
     Ok(())
 }
 
+#[allow(clippy::too_many_arguments)]
 fn finish(
     settings: &Settings,
     prepared: &Prepared,
@@ -826,6 +941,7 @@ fn finish(
     sum: &str,
     log: Vec<LogLine>,
     complete: bool,
+    routes: &[String],
 ) -> Result<Outcome> {
     let out = &settings.out;
     let vol = opt.volume();
@@ -835,8 +951,9 @@ fn finish(
         volume: vol,
         length_unit: settings.length_unit.clone(),
         dust: settings.dust()?,
-        star_position: opt.problem().star.position,
-        star_luminosity: settings.star_luminosity,
+        // Star 0 here; every star below (`set_stars`).
+        star_position: opt.problem().star().position,
+        star_luminosity: opt.problem().star().luminosity,
         image_unit: prepared.unit.clone(),
         star_teff: settings.teff,
         provenance: Provenance {
@@ -854,6 +971,33 @@ fn finish(
         stars: vec![],
     };
     luminosity::stamp(&mut vf, settings, prepared);
+    let p = opt.problem();
+    if p.stars.len() > 1 {
+        let how = |k: usize| {
+            let placed = if k == 0 {
+                "the crop's centre star".to_string()
+            } else {
+                format!("star {} placed from its frame position", k + 1)
+            };
+            format!(
+                "{placed}; luminosity {}",
+                routes.get(k).map(String::as_str).unwrap_or("given")
+            )
+        };
+        vf.set_stars(
+            p.stars
+                .iter()
+                .enumerate()
+                .map(|(k, s)| crate::io::volume::StarRecord {
+                    position: s.position,
+                    luminosity: s.luminosity,
+                    // The run's --teff is the primary's; the others' are unknown.
+                    teff: if k == 0 { settings.teff } else { None },
+                    origin: how(k),
+                })
+                .collect(),
+        )?;
+    }
     vf.write(&out.join("volume.h5"))?;
     let stars = vf.scene_stars()?;
     let scene = Scene::new(&vf.volume, vf.dust, &stars)?;
@@ -869,7 +1013,7 @@ fn finish(
     crate::io::output::write_fits(&out.join("front.fits"), &[&front], &header)?;
     let masked = report::masked_pixels(prepared, n)?;
     let h = opt.problem().h;
-    let star = opt.problem().star.position;
+    let star = opt.problem().star().position;
     let quality = quality::assess(
         opt.problem(),
         &front,
@@ -904,8 +1048,9 @@ fn finish(
         luminosity_scale: scale,
         complete,
         log,
-        luminosity: settings.star_luminosity,
+        luminosity: opt.problem().star().luminosity,
         luminosity_route: luminosity::Route::Given,
+        stars: vec![],
         render_check: 0.0,
         render_check_exceeded: false,
         quality,

@@ -57,6 +57,13 @@ pub trait Strategy {
     /// The prior's sum for the current densities, per unit of λ.
     fn prior_sum(&self, prior: Prior) -> f64;
     fn set_rules(&mut self, rules: Rules);
+    /// Fits the luminosities of `free`'s stars from now on (at every sweep boundary;
+    /// here too where `now`: see `Optimizer::set_free_luminosities`).
+    fn set_free_luminosities(
+        &mut self,
+        free: crate::fit::luminosity::Free,
+        now: bool,
+    ) -> Result<()>;
     fn volume(&self) -> Volume;
     /// State beyond the densities that a checkpoint must hold (None: the densities
     /// determine everything).
@@ -88,8 +95,7 @@ pub trait Strategy {
 pub fn check_image<S: Strategy + ?Sized>(s: &S, backend: &mut dyn Backend) -> Result<f64> {
     let vol = s.volume();
     let p = s.problem();
-    let stars = [p.star];
-    let scene = Scene::new(&vol, p.dust, &stars)?;
+    let scene = Scene::new(&vol, p.dust, &p.stars)?;
     let cam = Camera::new(ViewSpec::Front, &vol, None, Some(1))?;
     let img = backend.render(&scene, &cam)?;
     Ok(crate::render::relative_l2_of(
@@ -122,8 +128,10 @@ impl Strategy for Powell {
         device: Option<&mut OpenClBackend>,
     ) -> Result<SweepStats> {
         match device {
-            Some(cl) => self.0.sweep_opencl(cl, deadline),
-            None => Ok(self.0.sweep(deadline)),
+            // The OpenCL line searches take one star; several run on the CPU (the
+            // driver says so).
+            Some(cl) if self.0.problem.stars.len() == 1 => self.0.sweep_opencl(cl, deadline),
+            _ => Ok(self.0.sweep(deadline)),
         }
     }
 
@@ -145,6 +153,14 @@ impl Strategy for Powell {
 
     fn set_rules(&mut self, rules: Rules) {
         self.0.set_rules(rules)
+    }
+
+    fn set_free_luminosities(
+        &mut self,
+        free: crate::fit::luminosity::Free,
+        now: bool,
+    ) -> Result<()> {
+        self.0.set_free_luminosities(free, now)
     }
 
     fn volume(&self) -> Volume {
