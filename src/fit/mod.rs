@@ -2,6 +2,7 @@
 //! multiresolution schedule), checkpointing into HDF5 so a run survives crashes and
 //! batch-queue pre-emption, and write the volume, views and a report figure.
 
+pub mod bands;
 pub mod checkpoint;
 pub mod figure;
 pub mod gradient;
@@ -103,7 +104,7 @@ pub const PRIOR_WEIGHT_BOUNDS: (f64, f64) = (1e-6, 1e9);
 /// principle): a fit below the noise is smoothed more, one above it less; the step
 /// (the square root of the ratio, within 0.25..4) is damped so a sweep that has not
 /// converged cannot swing it far, yet λ can move by 10⁷ within a level of 12 sweeps.
-fn adapt_prior_weight(lambda: f64, chi2_per_pixel: f64) -> f64 {
+pub(crate) fn adapt_prior_weight(lambda: f64, chi2_per_pixel: f64) -> f64 {
     if !(chi2_per_pixel.is_finite() && chi2_per_pixel > 0.0) {
         return lambda;
     }

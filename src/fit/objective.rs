@@ -114,48 +114,9 @@ impl Objective {
         )
     }
 
-    /// Adds the prior's Hessian diagonal (λ times): smooth 2 per neighbour, tv its
-    /// smoothed curvature ε²/(d²+ε²)^{3/2} per neighbour, mass none.
+    /// Adds the prior's Hessian diagonal (λ times) to `c`.
     fn prior_curvature(&self, x: &[f64], c: &mut [f64]) {
-        let n = self.n();
-        let lambda = self.prior_weight;
-        if lambda == 0.0 || matches!(self.prior, Prior::None | Prior::Mass) {
-            return;
-        }
-        let tv = self.prior == Prior::Tv;
-        let nxy = n * n;
-        c.par_iter_mut().enumerate().for_each(|(v, c)| {
-            let (px, py, pz) = (v % n, (v / n) % n, v / nxy);
-            let mut acc = 0.0;
-            let mut with = |u: usize| {
-                acc += if tv {
-                    let d = x[v] - x[u];
-                    let e2 = TV_EPSILON * TV_EPSILON;
-                    e2 / (d * d + e2).powf(1.5)
-                } else {
-                    2.0
-                };
-            };
-            if px + 1 < n {
-                with(v + 1)
-            }
-            if py + 1 < n {
-                with(v + n)
-            }
-            if pz + 1 < n {
-                with(v + nxy)
-            }
-            if px > 0 {
-                with(v - 1)
-            }
-            if py > 0 {
-                with(v - n)
-            }
-            if pz > 0 {
-                with(v - nxy)
-            }
-            *c += lambda * acc;
-        });
+        prior_curvature(self.prior, self.prior_weight, self.n(), x, c)
     }
 
     /// The nuisance columns in a fixed order: sky offset, u, v, then the star.
@@ -302,10 +263,52 @@ pub fn prior_terms(
     }
 }
 
+/// Adds the prior's Hessian diagonal (λ times): smooth 2 per neighbour, tv its
+/// smoothed curvature ε²/(d²+ε²)^{3/2} per neighbour, mass none.
+pub fn prior_curvature(prior: Prior, lambda: f64, n: usize, x: &[f64], c: &mut [f64]) {
+    if lambda == 0.0 || matches!(prior, Prior::None | Prior::Mass) {
+        return;
+    }
+    let tv = prior == Prior::Tv;
+    let nxy = n * n;
+    c.par_iter_mut().enumerate().for_each(|(v, c)| {
+        let (px, py, pz) = (v % n, (v / n) % n, v / nxy);
+        let mut acc = 0.0;
+        let mut with = |u: usize| {
+            acc += if tv {
+                let d = x[v] - x[u];
+                let e2 = TV_EPSILON * TV_EPSILON;
+                e2 / (d * d + e2).powf(1.5)
+            } else {
+                2.0
+            };
+        };
+        if px + 1 < n {
+            with(v + 1)
+        }
+        if py + 1 < n {
+            with(v + n)
+        }
+        if pz + 1 < n {
+            with(v + nxy)
+        }
+        if px > 0 {
+            with(v - 1)
+        }
+        if py > 0 {
+            with(v - n)
+        }
+        if pz > 0 {
+            with(v - nxy)
+        }
+        *c += lambda * acc;
+    });
+}
+
 /// Weighted least squares `min_a Σ w (r - Σ a_j c_j)²` for a handful of columns
 /// (normal equations, solved by Gaussian elimination with partial pivoting in f64);
 /// a column that carries no weight gets 0.
-fn solve_amplitudes(cols: &[Vec<f64>], w: &[f64], r: &[f64]) -> Vec<f64> {
+pub(crate) fn solve_amplitudes(cols: &[Vec<f64>], w: &[f64], r: &[f64]) -> Vec<f64> {
     let k = cols.len();
     let mut a = vec![vec![0.0f64; k + 1]; k];
     for i in 0..k {

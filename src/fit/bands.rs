@@ -1,0 +1,438 @@
+//! Several bands in one fit: one density fitted to every band's image at once.
+//!
+//! The variables are the optical depths `x` in the dust model's reference band (V for
+//! the bundled model). In band `b` the dust has its own albedo and `g`, an opacity
+//! `A_b / A_ref` times the reference one (`x_b = s_b x`), and the star its blackbody
+//! brightness (`render::spectral::band_setups`). The illumination operator is in
+//! optical-depth units, so each band's front model differs only in its source; the
+//! objective is
+//!
+//! `E(x) = Σ_b Σ_p w_bp (a_b I_bp(s_b x) + sky_b(p) - t_bp)² + λ R(x) + μ Σ x`
+//!
+//! with each band's own weights (noise) and zero point: a sky plane per band and,
+//! where asked, a flux scale `a_b` (per band, or one for all bands: the star's
+//! luminosity from colour). Both enter linearly and are solved exactly for every
+//! `x` (variable projection, as in `fit::objective`), so the gradient is the chi²
+//! gradient with them held fixed: `Σ_b s_b a_b J_b^T ∂chi²/∂I_b`. With one band of
+//! `s = 1`, a fixed scale and the same options this is `fit::objective` to the bit
+//! (tests/bands.rs pins it).
+
+use super::lbfgs::{Memory, Point, projected_gradient_norm};
+use super::objective::{prior_curvature, prior_terms, solve_amplitudes};
+use super::optimize::Prior;
+use crate::model::catalog::DustModel;
+use crate::model::scene::Star;
+use crate::render::Illumination;
+use crate::render::adjoint::FrontModel;
+use anyhow::{Result, bail};
+use glam::DVec3;
+use rayon::prelude::*;
+
+/// Which flux scale each band's image is fitted with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum FluxScale {
+    /// The bands' brightness as the star's luminosity and spectrum give it.
+    #[default]
+    Fixed,
+    /// One free factor for all bands: the luminosity, found from the bands together.
+    Common,
+    /// A free factor per band (bands without a common calibration).
+    PerBand,
+}
+
+/// One band's data and physics.
+#[derive(Debug, Clone)]
+pub struct Band {
+    pub name: String,
+    /// Optical depth in this band per unit of the reference band's, `A_b / A_ref`.
+    pub tau_scale: f64,
+    /// The front view with this band's albedo, g and star brightness.
+    pub model: FrontModel,
+    /// Target, `n × n`, row 0 at the bottom, and 1/sigma² per pixel (0: no data).
+    pub target: Vec<f64>,
+    pub weight: Vec<f64>,
+}
+
+/// One band's part of the objective at a point.
+#[derive(Debug, Clone)]
+pub struct BandTerms {
+    pub name: String,
+    pub chi2: f64,
+    /// Pixels with weight, for chi² per pixel.
+    pub pixels: usize,
+    /// Sky plane (offset, per cube side in u, in v), image units.
+    pub sky: Option<[f64; 3]>,
+    /// The flux scale the band's image was multiplied by (1 when fixed).
+    pub scale: f64,
+    /// The dust's front view in this band (before scale and sky).
+    pub image: Vec<f64>,
+}
+
+/// The objective's parts at one point.
+#[derive(Debug, Clone)]
+pub struct BandsTerms {
+    pub chi2: f64,
+    pub prior_sum: f64,
+    pub prior: f64,
+    pub value: f64,
+    pub bands: Vec<BandTerms>,
+}
+
+#[derive(Debug, Clone)]
+pub struct BandsObjective {
+    pub n: usize,
+    pub bands: Vec<Band>,
+    /// A sky plane per band.
+    pub sky: bool,
+    pub flux: FluxScale,
+    pub prior: Prior,
+    pub prior_weight: f64,
+    /// `μ Σ x`, as `fit::objective::Objective::unseen_weight`.
+    pub unseen_weight: f64,
+}
+
+/// Dust and star per band from the dust model: the star of luminosity `l_ref` in the
+/// reference band at `star` (length units), a blackbody of `teff_k`.
+#[allow(clippy::too_many_arguments)]
+pub fn band_models(
+    n: usize,
+    h: f64,
+    model: &DustModel,
+    bands: &[String],
+    kappa_ref: f64,
+    star: DVec3,
+    l_ref: f64,
+    teff_k: f64,
+    illumination: Illumination,
+) -> Result<Vec<(String, f64, FrontModel)>> {
+    let setups = crate::render::spectral::band_setups(
+        model,
+        bands,
+        &model.reference_band,
+        kappa_ref,
+        l_ref,
+        teff_k,
+    )?;
+    setups
+        .iter()
+        .map(|s| {
+            let stars = [Star::new(star, s.luminosity)?];
+            let m = FrontModel::new(n, h, s.dust, &stars, illumination)?;
+            Ok((s.name.clone(), s.dust.kappa / kappa_ref, m))
+        })
+        .collect()
+}
+
+impl BandsObjective {
+    /// Checks the bands against each other: names unique, targets and weights `n²`.
+    pub fn validate(&self) -> Result<()> {
+        if self.bands.is_empty() {
+            bail!("no bands to fit");
+        }
+        for (i, b) in self.bands.iter().enumerate() {
+            if self.bands[..i]
+                .iter()
+                .any(|o| o.name.eq_ignore_ascii_case(&b.name))
+            {
+                bail!("band {} is given twice", b.name);
+            }
+            if b.model.n != self.n
+                || b.target.len() != self.n * self.n
+                || b.weight.len() != self.n * self.n
+            {
+                bail!("band {}: its image is not {}x{}", b.name, self.n, self.n);
+            }
+            if !(b.tau_scale.is_finite() && b.tau_scale > 0.0) {
+                bail!(
+                    "band {}: opacity ratio {} is not positive",
+                    b.name,
+                    b.tau_scale
+                );
+            }
+        }
+        Ok(())
+    }
+
+    pub fn pixels(&self) -> usize {
+        self.bands
+            .iter()
+            .map(|b| b.weight.iter().filter(|&&w| w > 0.0).count())
+            .sum::<usize>()
+            .max(1)
+    }
+
+    pub fn evaluate(&self, x: &[f64]) -> (BandsTerms, Vec<f64>) {
+        let (t, g, _) = self.evaluate_with_curvature(x, false);
+        (t, g)
+    }
+
+    /// Value, parts, gradient ∂E/∂x and (where `curvature`) a diagonal curvature
+    /// estimate, each band's Gauss–Newton diagonal (`fit::objective`) chained by s_b².
+    pub fn evaluate_with_curvature(
+        &self,
+        x: &[f64],
+        curvature: bool,
+    ) -> (BandsTerms, Vec<f64>, Option<Vec<f64>>) {
+        let n = self.n;
+        let per_band: Vec<(Vec<f64>, crate::render::adjoint::Forward)> = self
+            .bands
+            .iter()
+            .map(|b| {
+                let xb: Vec<f64> = if b.tau_scale == 1.0 {
+                    x.to_vec()
+                } else {
+                    x.par_iter().map(|v| v * b.tau_scale).collect()
+                };
+                let fwd = b.model.forward(&xb);
+                (xb, fwd)
+            })
+            .collect();
+        let images: Vec<&[f64]> = per_band.iter().map(|(_, f)| &f.image[..]).collect();
+        let (amps, models) = self.zero_points(&images);
+        let mut grad = vec![0.0f64; n * n * n];
+        let mut curv = curvature.then(|| vec![0.0f64; n * n * n]);
+        let mut bands = vec![];
+        let mut chi2 = 0.0;
+        for (k, (b, (xb, fwd))) in self.bands.iter().zip(&per_band).enumerate() {
+            let (scale, sky) = amps[k];
+            let mut c2 = 0.0;
+            let dimage: Vec<f64> = models[k]
+                .iter()
+                .zip(&b.target)
+                .zip(&b.weight)
+                .map(|((m, t), w)| {
+                    let r = m - t;
+                    c2 += w * r * r;
+                    2.0 * w * r * scale
+                })
+                .collect();
+            chi2 += c2;
+            let w2: Option<Vec<f64>> = curvature.then(|| {
+                if scale == 1.0 {
+                    b.weight.clone()
+                } else {
+                    b.weight.iter().map(|w| w * scale * scale).collect()
+                }
+            });
+            let (g, c) = b
+                .model
+                .gradient_and_curvature(xb, fwd, &dimage, w2.as_deref());
+            let s = b.tau_scale;
+            grad.par_iter_mut().zip(&g).for_each(|(a, g)| *a += s * g);
+            if let (Some(acc), Some(c)) = (curv.as_mut(), c) {
+                acc.par_iter_mut()
+                    .zip(&c)
+                    .for_each(|(a, c)| *a += s * s * c);
+            }
+            bands.push(BandTerms {
+                name: b.name.clone(),
+                chi2: c2,
+                pixels: b.weight.iter().filter(|&&w| w > 0.0).count(),
+                sky,
+                scale,
+                image: fwd.image.clone(),
+            });
+        }
+        if let Some(c) = curv.as_mut() {
+            prior_curvature(self.prior, self.prior_weight, n, x, c);
+        }
+        let prior_sum = prior_terms(self.prior, self.prior_weight, n, x, Some(&mut grad));
+        let mut prior = self.prior_weight * prior_sum;
+        if self.unseen_weight > 0.0 {
+            let mu = self.unseen_weight;
+            prior += mu * x.iter().sum::<f64>();
+            grad.par_iter_mut().for_each(|g| *g += mu);
+        }
+        (
+            BandsTerms {
+                chi2,
+                prior_sum,
+                prior,
+                value: chi2 + prior,
+                bands,
+            },
+            grad,
+            curv,
+        )
+    }
+
+    /// The zero points that minimise chi² for these images (one weighted least-squares
+    /// solve over all bands' pixels, as the flux scale may be shared), and each band's
+    /// model image with them: per band (scale, sky plane).
+    #[allow(clippy::type_complexity)]
+    fn zero_points(&self, images: &[&[f64]]) -> (Vec<(f64, Option<[f64; 3]>)>, Vec<Vec<f64>>) {
+        let n = self.n;
+        let np = n * n;
+        let nb = self.bands.len();
+        let total = nb * np;
+        // Columns over the concatenated pixels of all bands; a band's own columns
+        // are 0 in the other bands.
+        let mut cols: Vec<Vec<f64>> = vec![];
+        let band_col = |k: usize, f: &dyn Fn(usize) -> f64| {
+            let mut c = vec![0.0; total];
+            for p in 0..np {
+                c[k * np + p] = f(p);
+            }
+            c
+        };
+        match self.flux {
+            FluxScale::Fixed => {}
+            FluxScale::Common => {
+                cols.push(images.iter().flat_map(|i| i.iter().copied()).collect());
+            }
+            FluxScale::PerBand => {
+                for (k, img) in images.iter().enumerate() {
+                    cols.push(band_col(k, &|p| img[p]));
+                }
+            }
+        }
+        let n_scale = cols.len();
+        if self.sky {
+            let coord = |k: usize| (k as f64 + 0.5) / n as f64 - 0.5;
+            for k in 0..nb {
+                cols.push(band_col(k, &|_| 1.0));
+                cols.push(band_col(k, &|p| coord(p % n)));
+                cols.push(band_col(k, &|p| coord(p / n)));
+            }
+        }
+        // With a fixed scale the image is part of the residual, as in fit::objective.
+        let fixed = self.flux == FluxScale::Fixed;
+        let mut resid = Vec::with_capacity(total);
+        let mut weight = Vec::with_capacity(total);
+        for (b, img) in self.bands.iter().zip(images) {
+            for p in 0..np {
+                resid.push(if fixed {
+                    b.target[p] - img[p]
+                } else {
+                    b.target[p]
+                });
+                weight.push(b.weight[p]);
+            }
+        }
+        let amp = if cols.is_empty() {
+            vec![]
+        } else {
+            solve_amplitudes(&cols, &weight, &resid)
+        };
+        let scale_of = |k: usize| match self.flux {
+            FluxScale::Fixed => 1.0,
+            FluxScale::Common => amp[0],
+            FluxScale::PerBand => amp[k],
+        };
+        let mut out = vec![];
+        let mut models = vec![];
+        for (k, img) in images.iter().enumerate() {
+            let scale = scale_of(k);
+            let sky = self.sky.then(|| {
+                let j = n_scale + 3 * k;
+                [amp[j], amp[j + 1], amp[j + 2]]
+            });
+            let mut m: Vec<f64> = if fixed {
+                img.to_vec()
+            } else {
+                img.iter().map(|v| scale * v).collect()
+            };
+            if let Some(s) = sky {
+                for (j, a) in s.iter().enumerate() {
+                    if *a != 0.0 {
+                        let c = &cols[n_scale + 3 * k + j][k * np..(k + 1) * np];
+                        m.iter_mut().zip(c).for_each(|(m, b)| *m += a * b);
+                    }
+                }
+            }
+            out.push((scale, sky));
+            models.push(m);
+        }
+        (out, models)
+    }
+}
+
+/// How a bands fit went.
+#[derive(Debug, Clone)]
+pub struct BandsFit {
+    pub x: Vec<f64>,
+    pub terms: BandsTerms,
+    pub iterations: u64,
+    pub evaluations: u64,
+    /// The prior's weight at the end.
+    pub prior_weight: f64,
+}
+
+/// Projected L-BFGS on `objective` from `x0` within `[0, upper]`, `sweeps` rounds of
+/// `fit::gradient::ITERATIONS_PER_SWEEP` iterations, as the gradient strategy does:
+/// with `adapt`, λ starts at `PRIOR_START_SHARE` of the data's weight and follows
+/// chi² per pixel towards 1 once a round changed chi² by less than `ADAPT_BELOW`.
+pub fn fit(
+    objective: &mut BandsObjective,
+    x0: Vec<f64>,
+    upper: f64,
+    sweeps: usize,
+    adapt: bool,
+) -> BandsFit {
+    let npix = objective.pixels() as f64;
+    if adapt && objective.prior != Prior::None {
+        let sum = prior_terms(objective.prior, 1.0, objective.n, &x0, None);
+        objective.prior_weight = if sum > 0.0 {
+            (super::PRIOR_START_SHARE * npix / sum)
+                .clamp(super::PRIOR_WEIGHT_BOUNDS.0, super::PRIOR_WEIGHT_BOUNDS.1)
+        } else {
+            super::PRIOR_WEIGHT_START
+        };
+    }
+    let (terms, g, diag) = objective.evaluate_with_curvature(&x0, true);
+    let mut point = Point {
+        f: terms.value,
+        x: x0,
+        g,
+        diag: diag.unwrap_or_default(),
+    };
+    let mut terms = terms;
+    let mut memory = Memory::default();
+    let (mut iterations, mut evaluations) = (0u64, 0u64);
+    for _ in 0..sweeps {
+        let before = terms.chi2;
+        let first_step = (0.5 * point.x.iter().fold(0.0f64, |a, &b| a.max(b))).clamp(1e-3, 1.0);
+        let mut stalled = false;
+        {
+            let o = &*objective;
+            let mut eval = |x: &[f64]| {
+                let (t, g, d) = o.evaluate_with_curvature(x, true);
+                (t.value, g, d.unwrap_or_default())
+            };
+            for _ in 0..super::gradient::ITERATIONS_PER_SWEEP {
+                let step = memory.step(&mut point, upper, first_step, &mut eval);
+                evaluations += step.evaluations;
+                iterations += 1;
+                if !step.moved || projected_gradient_norm(&point, upper) == 0.0 {
+                    stalled = true;
+                    break;
+                }
+            }
+        }
+        terms = objective.evaluate(&point.x).0;
+        let change = (before - terms.chi2) / before.max(1e-300);
+        if adapt && objective.prior != Prior::None && change.abs() < super::gradient::ADAPT_BELOW {
+            let w = super::adapt_prior_weight(objective.prior_weight, terms.chi2 / npix);
+            if w != objective.prior_weight {
+                objective.prior_weight = w;
+                memory.reset();
+                let (t, g, d) = objective.evaluate_with_curvature(&point.x, true);
+                point.f = t.value;
+                point.g = g;
+                point.diag = d.unwrap_or_default();
+                terms = t;
+                continue;
+            }
+        }
+        if stalled {
+            break;
+        }
+    }
+    BandsFit {
+        x: point.x,
+        terms,
+        iterations,
+        evaluations,
+        prior_weight: objective.prior_weight,
+    }
+}

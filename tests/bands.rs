@@ -1,0 +1,241 @@
+//! Several bands in one fit (`fit::bands`): one band is the one-band objective to the
+//! bit, the multi-band gradient matches finite differences for every zero-point
+//! option, the zero points are recovered exactly, and bad band sets are refused.
+
+use glam::DVec3;
+use nebula3d::fit::bands::{Band, BandsObjective, FluxScale, band_models};
+use nebula3d::fit::objective::{Nuisance, Objective};
+use nebula3d::fit::optimize::Prior;
+use nebula3d::model::catalog::DustModel;
+use nebula3d::model::synth::Rng;
+use nebula3d::render::Illumination;
+
+const N: usize = 10;
+
+fn bvr() -> Vec<String> {
+    ["B", "V", "R"].iter().map(|s| s.to_string()).collect()
+}
+
+/// B, V and R of the bundled dust model around a 6000 K star near the centre.
+fn models() -> Vec<(String, f64, nebula3d::render::adjoint::FrontModel)> {
+    band_models(
+        N,
+        1.0 / N as f64,
+        &DustModel::default_model(),
+        &bvr(),
+        1.0,
+        DVec3::new(0.02, -0.03, 0.01),
+        1.0,
+        6000.0,
+        Illumination::Exact,
+    )
+    .unwrap()
+}
+
+fn random_bands(rng: &mut Rng) -> Vec<Band> {
+    models()
+        .into_iter()
+        .map(|(name, tau_scale, model)| Band {
+            name,
+            tau_scale,
+            model,
+            target: (0..N * N).map(|_| 1e-3 * rng.uniform()).collect(),
+            weight: (0..N * N).map(|_| 1e6 * (0.5 + rng.uniform())).collect(),
+        })
+        .collect()
+}
+
+#[test]
+fn the_catalog_gives_each_band_its_own_dust_and_star() {
+    let m = models();
+    let s: Vec<f64> = m.iter().map(|(_, s, _)| *s).collect();
+    // Extinction falls with wavelength (A_B/A_V > 1 > A_R/A_V) and V is the reference.
+    assert!(s[0] > 1.0 && s[1] == 1.0 && s[2] < 1.0, "{s:?}");
+    // The same optical depths look different in each band.
+    let x = vec![0.05; N * N * N];
+    let imgs: Vec<Vec<f64>> = m
+        .iter()
+        .map(|(_, s, f)| {
+            f.forward(&x.iter().map(|v| v * s).collect::<Vec<_>>())
+                .image
+        })
+        .collect();
+    assert!(imgs[0] != imgs[1] && imgs[1] != imgs[2]);
+}
+
+#[test]
+fn one_band_is_the_one_band_objective_exactly() {
+    let mut rng = Rng::new(5);
+    let x: Vec<f64> = (0..N * N * N).map(|_| 0.4 * rng.uniform()).collect();
+    let mut bands = random_bands(&mut rng);
+    let v = bands.swap_remove(1);
+    assert_eq!(v.name, "V");
+    for (prior, sky) in [
+        (Prior::Smooth, true),
+        (Prior::Tv, false),
+        (Prior::None, true),
+    ] {
+        let one = Objective {
+            model: v.model.clone(),
+            target: v.target.clone(),
+            weight: v.weight.clone(),
+            prior,
+            prior_weight: 2.5,
+            nuisance: Nuisance {
+                sky,
+                star_psf: None,
+            },
+            unseen_weight: 0.01,
+        };
+        let several = BandsObjective {
+            n: N,
+            bands: vec![v.clone()],
+            sky,
+            flux: FluxScale::Fixed,
+            prior,
+            prior_weight: 2.5,
+            unseen_weight: 0.01,
+        };
+        let (a, ga, ca) = one.evaluate_with_curvature(&x, true);
+        let (b, gb, cb) = several.evaluate_with_curvature(&x, true);
+        assert_eq!(a.chi2.to_bits(), b.chi2.to_bits(), "{prior:?}");
+        assert_eq!(a.value.to_bits(), b.value.to_bits());
+        assert_eq!(a.sky, b.bands[0].sky);
+        assert_eq!(a.image, b.bands[0].image);
+        assert_eq!(ga, gb);
+        assert_eq!(ca, cb);
+    }
+}
+
+#[test]
+fn the_multi_band_gradient_matches_finite_differences() {
+    let mut rng = Rng::new(42);
+    let x: Vec<f64> = (0..N * N * N).map(|_| 0.4 * rng.uniform()).collect();
+    let bands = random_bands(&mut rng);
+    for (flux, sky, prior) in [
+        (FluxScale::Fixed, false, Prior::Smooth),
+        (FluxScale::Fixed, true, Prior::Tv),
+        (FluxScale::Common, true, Prior::Smooth),
+        (FluxScale::PerBand, true, Prior::Mass),
+    ] {
+        let o = BandsObjective {
+            n: N,
+            bands: bands.clone(),
+            sky,
+            flux,
+            prior,
+            prior_weight: 3.0,
+            unseen_weight: 0.01,
+        };
+        o.validate().unwrap();
+        let (_, grad) = o.evaluate(&x);
+        let f = |x: &[f64]| o.evaluate(x).0.value;
+        let scale = grad.iter().fold(0.0f64, |a, g| a.max(g.abs()));
+        let mut worst = 0.0f64;
+        for v in (0..N * N * N).step_by(7) {
+            let central = |h: f64| {
+                let (mut a, mut b) = (x.clone(), x.clone());
+                a[v] += h;
+                b[v] -= h;
+                (f(&a) - f(&b)) / (2.0 * h)
+            };
+            let h = 1e-4;
+            let fd = (4.0 * central(h / 2.0) - central(h)) / 3.0;
+            worst = worst.max((fd - grad[v]).abs() / grad[v].abs().max(1e-3 * scale));
+        }
+        assert!(
+            worst < 1e-6,
+            "{flux:?} sky {sky}: worst relative error {worst:e}"
+        );
+    }
+}
+
+/// Targets made by the bands' own models with known zero points: the solve finds
+/// them exactly at the truth and chi² is 0 there.
+#[test]
+fn zero_points_are_recovered_exactly() {
+    let mut rng = Rng::new(9);
+    let x: Vec<f64> = (0..N * N * N).map(|_| 0.3 * rng.uniform()).collect();
+    let mut bands = random_bands(&mut rng);
+    let scales = [0.7, 1.3, 2.0];
+    let skies = [[1e-4, 2e-5, -3e-5], [0.0, 1e-5, 1e-5], [-2e-4, 0.0, 4e-5]];
+    for (k, b) in bands.iter_mut().enumerate() {
+        let xb: Vec<f64> = x.iter().map(|v| v * b.tau_scale).collect();
+        let img = b.model.forward(&xb).image;
+        b.target = (0..N * N)
+            .map(|p| {
+                let u = ((p % N) as f64 + 0.5) / N as f64 - 0.5;
+                let v = ((p / N) as f64 + 0.5) / N as f64 - 0.5;
+                let [a, bu, bv] = skies[k];
+                scales[k] * img[p] + a + bu * u + bv * v
+            })
+            .collect();
+    }
+    let o = BandsObjective {
+        n: N,
+        bands,
+        sky: true,
+        flux: FluxScale::PerBand,
+        prior: Prior::None,
+        prior_weight: 0.0,
+        unseen_weight: 0.0,
+    };
+    let (t, _) = o.evaluate(&x);
+    for (k, b) in t.bands.iter().enumerate() {
+        assert!(
+            (b.scale - scales[k]).abs() < 1e-9,
+            "{}: {}",
+            b.name,
+            b.scale
+        );
+        let s = b.sky.unwrap();
+        for j in 0..3 {
+            assert!((s[j] - skies[k][j]).abs() < 1e-11, "{}: {s:?}", b.name);
+        }
+    }
+    assert!(t.chi2 < 1e-12, "{}", t.chi2);
+}
+
+#[test]
+fn bad_band_sets_are_refused_in_one_line() {
+    let mut rng = Rng::new(1);
+    let mut bands = random_bands(&mut rng);
+    let mut o = BandsObjective {
+        n: N,
+        bands: bands.clone(),
+        sky: false,
+        flux: FluxScale::Fixed,
+        prior: Prior::None,
+        prior_weight: 0.0,
+        unseen_weight: 0.0,
+    };
+    bands[2].name = "b".into();
+    o.bands = bands.clone();
+    let e = o.validate().unwrap_err().to_string();
+    assert!(e.contains("given twice") && !e.contains('\n'), "{e}");
+    bands[2].name = "R".into();
+    bands[2].target.pop();
+    o.bands = bands;
+    let e = o.validate().unwrap_err().to_string();
+    assert!(e.contains("band R") && !e.contains('\n'), "{e}");
+    o.bands.clear();
+    assert!(o.validate().is_err());
+    // A band the dust model lacks is named with the ones it has.
+    let e = band_models(
+        N,
+        0.1,
+        &DustModel::default_model(),
+        &["V".into(), "Hα".into()],
+        1.0,
+        DVec3::ZERO,
+        1.0,
+        6000.0,
+        Illumination::Exact,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("Hα") && e.contains("it has") && !e.contains('\n'),
+        "{e}"
+    );
+}
