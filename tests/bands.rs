@@ -239,3 +239,110 @@ fn bad_band_sets_are_refused_in_one_line() {
         "{e}"
     );
 }
+
+mod input {
+    use nebula3d::ingest::ReadOptions;
+    use nebula3d::ingest::bands::read_bands;
+    use nebula3d::io::output::{Card, card, write_fits};
+    use nebula3d::render::Image;
+    use std::path::PathBuf;
+
+    fn plane(w: usize, h: usize, v: f32) -> Image {
+        Image {
+            width: w,
+            height: h,
+            data: (0..w * h).map(|i| v + i as f32).collect(),
+        }
+    }
+
+    fn text(k: &str, v: &str) -> (String, Card, String) {
+        card(k, Card::Text(v.into()), "")
+    }
+
+    #[test]
+    fn cube_planes_are_read_with_their_band_names() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("bvr.fits");
+        let planes = [plane(6, 5, 1.0), plane(6, 5, 100.0), plane(6, 5, 1000.0)];
+        let refs: Vec<&Image> = planes.iter().collect();
+        let h = vec![
+            text("FILTER1", "B"),
+            text("FILTER2", "V"),
+            text("FILTER3", "R"),
+        ];
+        write_fits(&p, &refs, &h).unwrap();
+        let b = read_bands(&[p.clone()], &ReadOptions::default(), None).unwrap();
+        let names: Vec<&str> = b.iter().map(|b| b.band.as_str()).collect();
+        assert_eq!(names, ["B", "V", "R"]);
+        for (k, b) in b.iter().enumerate() {
+            assert_eq!((b.frame.width, b.frame.height), (6, 5));
+            assert_eq!(b.frame.data, planes[k].data, "plane {k}");
+            assert_eq!(b.named_by, format!("FILTER{}", k + 1));
+        }
+        // --bands overrides; its count must match the planes.
+        let n: Vec<String> = ["U", "B", "V"].iter().map(|s| s.to_string()).collect();
+        let b = read_bands(&[p.clone()], &ReadOptions::default(), Some(&n)).unwrap();
+        assert_eq!(b[2].band, "V");
+        let e = read_bands(&[p], &ReadOptions::default(), Some(&n[..2]))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("2 band(s)") && e.contains("3 plane(s)") && !e.contains('\n'),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn an_rgb_photograph_is_r_v_b() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("rgb.fits");
+        let planes = [plane(4, 4, 1.0), plane(4, 4, 2.0), plane(4, 4, 3.0)];
+        let refs: Vec<&Image> = planes.iter().collect();
+        write_fits(&p, &refs, &vec![]).unwrap();
+        let b = read_bands(&[p], &ReadOptions::default(), None).unwrap();
+        let names: Vec<&str> = b.iter().map(|b| b.band.as_str()).collect();
+        assert_eq!(names, ["R", "V", "B"]);
+        assert_eq!(b[2].frame.data, planes[2].data);
+    }
+
+    #[test]
+    fn several_files_are_named_by_filter_and_bad_sets_refused() {
+        let d = tempfile::tempdir().unwrap();
+        let file = |name: &str, filter: Option<&str>, w: usize| -> PathBuf {
+            let p = d.path().join(name);
+            let h = filter.map(|f| vec![text("FILTER", f)]).unwrap_or_default();
+            write_fits(&p, &[&plane(w, 4, 1.0)], &h).unwrap();
+            p
+        };
+        let (b, v) = (file("b.fits", Some("B"), 4), file("v.fits", Some("V"), 4));
+        let got = read_bands(&[b.clone(), v.clone()], &ReadOptions::default(), None).unwrap();
+        assert_eq!((got[0].band.as_str(), got[1].band.as_str()), ("B", "V"));
+        let one_line = |r: anyhow::Result<Vec<nebula3d::ingest::bands::BandFrame>>, what: &str| {
+            let e = format!("{:#}", r.unwrap_err());
+            assert!(e.contains(what) && !e.contains('\n'), "{e}");
+        };
+        let v2 = file("v2.fits", Some("v"), 4);
+        one_line(
+            read_bands(&[b.clone(), v.clone(), v2], &ReadOptions::default(), None),
+            "given twice",
+        );
+        let wide = file("wide.fits", Some("R"), 5);
+        one_line(
+            read_bands(&[b.clone(), wide], &ReadOptions::default(), None),
+            "one pixel grid",
+        );
+        let bare = file("bare.fits", None, 4);
+        one_line(
+            read_bands(&[b.clone(), bare.clone()], &ReadOptions::default(), None),
+            "no FILTER keyword",
+        );
+        one_line(
+            read_bands(&[b, bare], &ReadOptions::default(), Some(&["B".into()])),
+            "1 band(s) for 2 input files",
+        );
+        one_line(
+            read_bands(&[d.path().join("none.fits")], &ReadOptions::default(), None),
+            "none.fits",
+        );
+    }
+}

@@ -65,7 +65,7 @@ use crate::render::cpu::column_to;
 use crate::render::{
     Backend, BackendChoice, Illumination, Plan, Precision, open_backend, relative_l2,
 };
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use glam::DVec3;
 use rayon::prelude::*;
 use std::time::Instant;
@@ -765,6 +765,23 @@ pub fn depth(sizes: &[usize], kinds: &[String], variants: &[String], rep: &Repor
             let frame = dir.join(format!("{kind}{n}.fits"));
             ideal_frame(&frame, &truth, 1e-2, 7)?;
             for variant in variants {
+                if let Some(bands) = band_variant(variant) {
+                    memory::reset_peak();
+                    let r = fit_bands_ideal(&truth, &bands, variant.starts_with("lum-"))?;
+                    table!(
+                        rep,
+                        "| {n}³ | {kind} | {variant} | {:.3} | {:.3} | {:.2} | {:.2} | {:.2} | {:.1} | {} |",
+                        r.score.error_3d,
+                        r.score.side_error,
+                        r.score.mass_ratio,
+                        r.score.peak_ratio,
+                        r.score.residual_over_noise,
+                        r.seconds,
+                        peak_mib()
+                    );
+                    table!(rep, "|   | {kind} | {variant}: {} |", r.note);
+                    continue;
+                }
                 let out = dir.join(format!("{kind}{n}-{variant}"));
                 memory::reset_peak();
                 let (o, ron, secs) =
@@ -785,6 +802,194 @@ pub fn depth(sizes: &[usize], kinds: &[String], variants: &[String], rep: &Repor
     }
     let _ = rep;
     Ok(())
+}
+
+/// The bands of a multi-band `bench depth` variant: `bands-V`, `bands-BVR` (each
+/// letter a band of the dust model), `lum-V`, `lum-BVR` (the same with the star's
+/// luminosity fitted, not given).
+fn band_variant(variant: &str) -> Option<Vec<String>> {
+    let letters = variant
+        .strip_prefix("bands-")
+        .or_else(|| variant.strip_prefix("lum-"))?;
+    Some(letters.chars().map(|c| c.to_string()).collect())
+}
+
+/// The star's temperature in the multi-band benchmark (a B9/A0 star, as many
+/// reflection nebulae have): bluer than the dust's scattering alone makes it.
+pub const BANDS_TEFF_K: f64 = 10_000.0;
+
+/// A multi-band fit's scores.
+pub struct BandsRun {
+    pub score: DepthScore,
+    pub seconds: f64,
+    /// Per band chi² per pixel, the flux scale, the prior's weight.
+    pub note: String,
+}
+
+/// Ideal multi-band targets of `truth` (box side 1, star at the centre, luminosity 1
+/// in V, a `BANDS_TEFF_K` blackbody) rendered by the CPU oracle in each band with the
+/// bundled dust model's albedo, g and opacity, noise 1% of each band's median lit
+/// pixel; on the fit's own grid (no prepare, no sky: what the bands add to the fit
+/// alone). Fitted by `fit::bands::fit` with the smooth prior (λ from the data) from
+/// the V band's uniform-depth start, the same for every band set; `fit_luminosity`:
+/// with one free flux scale for all bands (the luminosity from the data; the true
+/// one is 1).
+pub fn fit_bands_ideal(truth: &Volume, bands: &[String], fit_luminosity: bool) -> Result<BandsRun> {
+    use crate::fit::bands::{Band, BandsObjective, FluxScale, band_models};
+    use crate::model::catalog::DustModel;
+    let n = truth.nx;
+    let h = truth.voxel_size;
+    let kappa = Dust::default().kappa;
+    let model = DustModel::default_model();
+    let illumination = Illumination::default();
+    let t0 = Instant::now();
+    // The targets: every band of the dust model that is asked for, V first for the start.
+    let mut all: Vec<String> = vec!["V".into()];
+    all.extend(
+        bands
+            .iter()
+            .filter(|b| !b.eq_ignore_ascii_case("V"))
+            .cloned(),
+    );
+    let setups = crate::render::spectral::band_setups(&model, &all, "V", kappa, 1.0, BANDS_TEFF_K)?;
+    let cam = Camera::new(ViewSpec::Front, truth, None, Some(1))?;
+    let mut rng = synth::Rng::new(0xBA4D5);
+    let mut targets = vec![];
+    for s in &setups {
+        let stars = [Star::new(DVec3::ZERO, s.luminosity)?];
+        let img = crate::render::cpu::CpuBackend::new()
+            .render(&Scene::new(truth, s.dust, &stars)?, &cam)?;
+        let mut lit: Vec<f64> = img
+            .data
+            .iter()
+            .map(|&v| v as f64)
+            .filter(|&v| v > 1e-6 * img.max() as f64)
+            .collect();
+        lit.sort_by(f64::total_cmp);
+        let sigma = 1e-2 * lit[lit.len() / 2];
+        let target: Vec<f64> = img
+            .data
+            .iter()
+            .map(|&v| v as f64 + sigma * rng.normal())
+            .collect();
+        targets.push((target, vec![1.0 / (sigma * sigma); n * n]));
+    }
+    // Coarse to fine, as `reconstruct` fits: n/4, n/2, n (targets averaged in
+    // blocks, weights summed), each level from the one before upsampled; the first
+    // from the flat optical depth that fits the bands best (`scaled_start`).
+    let sweeps = 2 * crate::fit::Preset::Balanced.tolerances().2;
+    let levels: Vec<usize> = [n / 4, n / 2, n].into_iter().filter(|&m| m >= 4).collect();
+    let mut x: Option<(usize, Vec<f64>)> = None;
+    let mut last = None;
+    for &m in &levels {
+        let f = n / m;
+        let hm = 1.0 / m as f64;
+        let models = band_models(
+            m,
+            hm,
+            &model,
+            &all,
+            kappa,
+            DVec3::ZERO,
+            1.0,
+            BANDS_TEFF_K,
+            illumination,
+        )?;
+        let mut fit_bands = vec![];
+        for ((name, tau_scale, fm), (target, weight)) in models.into_iter().zip(&targets) {
+            if !bands.iter().any(|b| b.eq_ignore_ascii_case(&name)) {
+                continue;
+            }
+            // The mean of f² pixels, with the sum of their weights.
+            let mut t = vec![0.0; m * m];
+            let mut w = vec![0.0; m * m];
+            for p in 0..n * n {
+                let q = (p / n / f) * m + (p % n) / f;
+                t[q] += target[p] / (f * f) as f64;
+                w[q] += weight[p];
+            }
+            fit_bands.push(Band {
+                name,
+                tau_scale,
+                model: fm,
+                target: t,
+                weight: w,
+            });
+        }
+        let mut objective = BandsObjective {
+            n: m,
+            bands: fit_bands,
+            sky: false,
+            flux: if fit_luminosity {
+                FluxScale::Common
+            } else {
+                FluxScale::Fixed
+            },
+            prior: crate::fit::optimize::Prior::Smooth,
+            prior_weight: 0.0,
+            unseen_weight: crate::fit::optimize::TIE_CHI2,
+        };
+        objective.validate()?;
+        let x0 = match x.take() {
+            None => crate::fit::bands::scaled_start(
+                &objective,
+                &vec![1.0; m * m * m],
+                crate::fit::optimize::TAU_MAX,
+            ),
+            Some((pm, prev)) => {
+                // Densities (optical depth per voxel over the voxel's edge) carry over.
+                let rho: Vec<f32> = prev.iter().map(|&v| (v * pm as f64) as f32).collect();
+                let up = crate::fit::upsample::upsample(
+                    &rho,
+                    pm,
+                    m,
+                    0.75,
+                    DVec3::splat(m as f64 / 2.0),
+                    crate::fit::SMOOTH_KEEP_RADIUS,
+                );
+                up.iter().map(|&r| r as f64 * hm).collect()
+            }
+        };
+        let r = crate::fit::bands::fit(
+            &mut objective,
+            x0,
+            crate::fit::optimize::TAU_MAX,
+            sweeps,
+            true,
+        );
+        x = Some((m, r.x.clone()));
+        last = Some((r, objective.pixels() as f64));
+    }
+    let (r, npix) = last.context("no levels")?;
+    let volume = Volume::from_density(
+        n,
+        n,
+        n,
+        h,
+        r.x.iter().map(|&x| (x / (kappa * h)) as f32).collect(),
+    )?;
+    let score = score(truth, &volume, (r.terms.chi2 / npix).sqrt())?;
+    let per_band: Vec<String> = r
+        .terms
+        .bands
+        .iter()
+        .map(|b| format!("chi²/px {} {:.2}", b.name, b.chi2 / b.pixels.max(1) as f64))
+        .collect();
+    let lum = if fit_luminosity {
+        format!(", luminosity fitted {:.3} (true 1)", r.terms.bands[0].scale)
+    } else {
+        String::new()
+    };
+    Ok(BandsRun {
+        score,
+        seconds: t0.elapsed().as_secs_f64(),
+        note: format!(
+            "{}{lum}, {} iterations, λ {:.3e}",
+            per_band.join(", "),
+            r.iterations,
+            r.prior_weight
+        ),
+    })
 }
 
 /// `nebula3d bench presets`: time against front-view and 3D error per preset, on the

@@ -347,6 +347,50 @@ impl BandsObjective {
     }
 }
 
+/// `base` scaled by the factor (on a log grid from 1e-2 to `upper / max(base)`, 8
+/// steps a decade, refined by golden section) whose chi² over all bands is least. A
+/// start fitted to one band's brightness may be thin dust where the truth is thick
+/// (both can be as bright); the bands' colours tell them apart.
+pub fn scaled_start(objective: &BandsObjective, base: &[f64], upper: f64) -> Vec<f64> {
+    let peak = base.iter().fold(0.0f64, |a, &b| a.max(b));
+    if peak <= 0.0 {
+        return base.to_vec();
+    }
+    let scaled = |c: f64| -> Vec<f64> { base.iter().map(|&v| (v * c).min(upper)).collect() };
+    let chi2 = |c: f64| objective.evaluate(&scaled(c)).0.chi2;
+    let (lo, hi) = (1e-2f64.ln(), (upper / peak).max(2e-2).ln());
+    let steps = ((hi - lo) / std::f64::consts::LN_10 * 8.0).ceil().max(2.0) as usize;
+    let grid: Vec<f64> = (0..=steps)
+        .map(|k| (lo + (hi - lo) * k as f64 / steps as f64).exp())
+        .chain([1.0])
+        .collect();
+    let values: Vec<f64> = grid.iter().map(|&c| chi2(c)).collect();
+    let best = (0..grid.len())
+        .min_by(|&a, &b| values[a].total_cmp(&values[b]))
+        .unwrap_or(0);
+    let mut c_best = grid[best];
+    if best < grid.len() - 1 {
+        let (mut a, mut b) = (
+            grid[best.saturating_sub(1)].ln(),
+            grid[(best + 1).min(grid.len() - 2)].ln(),
+        );
+        let phi = 0.5 * (5f64.sqrt() - 1.0);
+        for _ in 0..16 {
+            let (c, d) = (b - phi * (b - a), a + phi * (b - a));
+            if chi2(c.exp()) < chi2(d.exp()) {
+                b = d;
+            } else {
+                a = c;
+            }
+        }
+        let c = (0.5 * (a + b)).exp();
+        if chi2(c) < values[best] {
+            c_best = c;
+        }
+    }
+    scaled(c_best)
+}
+
 /// How a bands fit went.
 #[derive(Debug, Clone)]
 pub struct BandsFit {

@@ -5,6 +5,7 @@
 //! FITS goes through cfitsio (`fitsio-sys`) directly so that BLANK pixels come back
 //! as NaN (cfitsio's `nulval`), which the high-level `fitsio` reader does not expose.
 
+pub mod bands;
 pub mod wcs;
 
 use anyhow::{Context, Result, anyhow, bail};
