@@ -346,3 +346,111 @@ mod input {
         );
     }
 }
+
+mod reconstruct {
+    use nebula3d::cli::bench::{ideal_bands_frame, ideal_settings};
+    use nebula3d::fit::Preset;
+    use nebula3d::fit::strategy::OptimizerKind;
+    use nebula3d::io::volume::VolumeFile;
+    use nebula3d::model::catalog::DustModel;
+
+    const N: usize = 16;
+
+    fn frame(dir: &std::path::Path) -> std::path::PathBuf {
+        let truth = nebula3d::model::nebulae::kind("shell", N, 7, 1.0).unwrap();
+        let p = dir.join("bvr.fits");
+        let bands: Vec<String> = ["B", "V", "R"].iter().map(|s| s.to_string()).collect();
+        ideal_bands_frame(&p, &truth, &bands, 1e-2, 7, 10_000.0).unwrap();
+        p
+    }
+
+    /// A 3-band cube through `reconstruct --bands`: the planes are read by their
+    /// FILTERn, each band fitted and reported, the volume file holds their dust.
+    #[test]
+    fn a_three_band_cube_round_trips_through_reconstruct() {
+        let d = tempfile::tempdir().unwrap();
+        let input = frame(d.path());
+        let out = d.path().join("run");
+        let mut s = ideal_settings(&input, &out, N, Preset::Fast).unwrap();
+        s.teff = Some(10_000.0);
+        s.optimizer = OptimizerKind::Gradient;
+        let o = nebula3d::fit::bands::reconstruct(&s, None).unwrap();
+        let names: Vec<&str> = o.terms.bands.iter().map(|b| b.name.as_str()).collect();
+        assert_eq!(names, ["B", "V", "R"]);
+        assert_eq!(o.named_by, ["FILTER1", "FILTER2", "FILTER3"]);
+        for b in &o.terms.bands {
+            let per_pixel = b.chi2 / b.pixels as f64;
+            // The true physics, 1% noise: each band explained to a few sigma.
+            assert!(
+                per_pixel.is_finite() && per_pixel < 10.0,
+                "{}: chi² per pixel {per_pixel}",
+                b.name
+            );
+            assert_eq!(b.pixels, N * N);
+        }
+        let report: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap())
+                .unwrap();
+        assert_eq!(report["bands"].as_array().unwrap().len(), 3);
+        assert_eq!(report["bands"][1]["name"], "V");
+        assert!(report["bands"][2]["chi2_per_pixel"].as_f64().unwrap() > 0.0);
+        let vf = VolumeFile::read(&out.join("volume.h5")).unwrap();
+        let model = DustModel::default_model();
+        assert_eq!(vf.bands.len(), 3);
+        for b in &vf.bands {
+            assert_eq!(
+                b.dust,
+                model.dust_for(&b.name, s.kappa).unwrap(),
+                "{}",
+                b.name
+            );
+        }
+        assert_eq!(vf.star_teff, Some(10_000.0));
+        assert_eq!(vf.volume.nx, N);
+        // The targets keep one plane per band.
+        let t = nebula3d::ingest::bands::read_bands(
+            &[out.join("targets.fits")],
+            &Default::default(),
+            None,
+        )
+        .unwrap();
+        let tn: Vec<&str> = t.iter().map(|b| b.band.as_str()).collect();
+        assert_eq!(tn, ["B", "V", "R"]);
+    }
+
+    /// Refusals on the command line: one line, exit 2, nothing written.
+    #[test]
+    fn bad_multi_band_runs_are_refused_in_one_line() {
+        let d = tempfile::tempdir().unwrap();
+        let input = frame(d.path());
+        let run = |extra: &[&str]| {
+            let out = d.path().join("x");
+            let mut args: Vec<String> = vec![
+                "reconstruct".into(),
+                input.display().to_string(),
+                "--out".into(),
+                out.display().to_string(),
+                "--resolution".into(),
+                "16".into(),
+            ];
+            args.extend(extra.iter().map(|s| s.to_string()));
+            let o = std::process::Command::new(env!("CARGO_BIN_EXE_nebula3d"))
+                .args(&args)
+                .output()
+                .unwrap();
+            let e = String::from_utf8_lossy(&o.stderr).trim().to_string();
+            assert_eq!(o.status.code(), Some(2), "{extra:?}: {e}");
+            assert_eq!(e.lines().count(), 1, "{e}");
+            assert!(!out.exists(), "{extra:?} wrote {}", out.display());
+            e
+        };
+        let e = run(&["--bands", "auto", "--teff", "9000", "--optimizer", "powell"]);
+        assert!(e.contains("several bands need --optimizer gradient"), "{e}");
+        let e = run(&["--bands", "B,V", "--teff", "9000"]);
+        assert!(e.contains("2 band(s)") && e.contains("3 plane(s)"), "{e}");
+        let e = run(&["--bands", "B,V,X", "--teff", "9000"]);
+        assert!(e.contains("band 'X'"), "{e}");
+        let e = run(&["--bands", "auto"]);
+        assert!(e.contains("--teff"), "{e}");
+    }
+}

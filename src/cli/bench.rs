@@ -590,6 +590,71 @@ pub fn ideal_frame(path: &std::path::Path, truth: &Volume, noise: f64, seed: u64
     Ok(sigma)
 }
 
+/// A multi-band ideal frame of `truth`: `ideal_frame`'s layout (box in the middle of
+/// a frame twice as wide, sky of 10 sigma, noise `noise` times each band's median lit
+/// pixel), one plane per band of the bundled dust model, named by FILTERn, the star a
+/// blackbody of `teff_k` with luminosity 1 in V. Returns each band's sigma.
+pub fn ideal_bands_frame(
+    path: &std::path::Path,
+    truth: &Volume,
+    bands: &[String],
+    noise: f64,
+    seed: u64,
+    teff_k: f64,
+) -> Result<Vec<f64>> {
+    use crate::io::output::{Card, card, write_fits};
+    let model = crate::model::catalog::DustModel::default_model();
+    let kappa = Dust::default().kappa;
+    let setups = crate::render::spectral::band_setups(&model, bands, "V", kappa, 1.0, teff_k)?;
+    let cam = Camera::new(ViewSpec::Front, truth, None, Some(1))?;
+    let mut rng = synth::Rng::new(seed ^ 0xF00D);
+    let (mut planes, mut sigmas) = (vec![], vec![]);
+    for s in &setups {
+        let stars = [Star::new(DVec3::ZERO, s.luminosity)?];
+        let img = crate::render::cpu::CpuBackend::new()
+            .render(&Scene::new(truth, s.dust, &stars)?, &cam)?;
+        let peak = img.max();
+        let mut lit: Vec<f32> = img
+            .data
+            .iter()
+            .copied()
+            .filter(|&v| v > 1e-6 * peak)
+            .collect();
+        lit.sort_by(f32::total_cmp);
+        let sigma = noise * lit[lit.len() / 2] as f64;
+        let n = img.width;
+        let side = 2 * n;
+        let mut data = vec![0f32; side * side];
+        for y in 0..side {
+            for x in 0..side {
+                let (ix, iy) = (x as i64 - (n / 2) as i64, y as i64 - (n / 2) as i64);
+                let v = if (0..n as i64).contains(&ix) && (0..n as i64).contains(&iy) {
+                    img.data[iy as usize * n + ix as usize] as f64
+                } else {
+                    0.0
+                };
+                data[y * side + x] = (v + 10.0 * sigma + sigma * rng.normal()) as f32;
+            }
+        }
+        planes.push(crate::render::Image {
+            width: side,
+            height: side,
+            data,
+        });
+        sigmas.push(sigma);
+    }
+    let mut header = vec![card("BUNIT", Card::Text("unit".into()), "")];
+    for (k, s) in setups.iter().enumerate() {
+        header.push(card(
+            &format!("FILTER{}", k + 1),
+            Card::Text(s.name.clone()),
+            "",
+        ));
+    }
+    write_fits(path, &planes.iter().collect::<Vec<_>>(), &header)?;
+    Ok(sigmas)
+}
+
 /// Settings for a fit of an ideal frame of side `n` with the true physics.
 pub fn ideal_settings(
     frame: &std::path::Path,
@@ -767,7 +832,12 @@ pub fn depth(sizes: &[usize], kinds: &[String], variants: &[String], rep: &Repor
             for variant in variants {
                 if let Some(bands) = band_variant(variant) {
                     memory::reset_peak();
-                    let r = fit_bands_ideal(&truth, &bands, variant.starts_with("lum-"))?;
+                    let r = fit_bands_ideal(
+                        &truth,
+                        &bands,
+                        variant.starts_with("lum-"),
+                        variant.ends_with("@flat"),
+                    )?;
                     table!(
                         rep,
                         "| {n}³ | {kind} | {variant} | {:.3} | {:.3} | {:.2} | {:.2} | {:.2} | {:.1} | {} |",
@@ -806,8 +876,9 @@ pub fn depth(sizes: &[usize], kinds: &[String], variants: &[String], rep: &Repor
 
 /// The bands of a multi-band `bench depth` variant: `bands-V`, `bands-BVR` (each
 /// letter a band of the dust model), `lum-V`, `lum-BVR` (the same with the star's
-/// luminosity fitted, not given).
+/// luminosity fitted, not given); `@flat` after any: from the flat start.
 fn band_variant(variant: &str) -> Option<Vec<String>> {
+    let variant = variant.strip_suffix("@flat").unwrap_or(variant);
     let letters = variant
         .strip_prefix("bands-")
         .or_else(|| variant.strip_prefix("lum-"))?;
@@ -830,11 +901,17 @@ pub struct BandsRun {
 /// in V, a `BANDS_TEFF_K` blackbody) rendered by the CPU oracle in each band with the
 /// bundled dust model's albedo, g and opacity, noise 1% of each band's median lit
 /// pixel; on the fit's own grid (no prepare, no sky: what the bands add to the fit
-/// alone). Fitted by `fit::bands::fit` with the smooth prior (λ from the data) from
-/// the V band's uniform-depth start, the same for every band set; `fit_luminosity`:
-/// with one free flux scale for all bands (the luminosity from the data; the true
-/// one is 1).
-pub fn fit_bands_ideal(truth: &Volume, bands: &[String], fit_luminosity: bool) -> Result<BandsRun> {
+/// alone). Fitted by `fit::bands::fit` with the smooth prior (λ from the data),
+/// coarse to fine (n/4, n/2, n), from the V band's uniform-depth start at n/4, the
+/// same for every band set (`flat`: from the flat optical depth that fits the
+/// bands best instead); `fit_luminosity`: with one free flux scale for all bands
+/// (the luminosity from the data; the true one is 1).
+pub fn fit_bands_ideal(
+    truth: &Volume,
+    bands: &[String],
+    fit_luminosity: bool,
+    flat: bool,
+) -> Result<BandsRun> {
     use crate::fit::bands::{Band, BandsObjective, FluxScale, band_models};
     use crate::model::catalog::DustModel;
     let n = truth.nx;
@@ -931,11 +1008,50 @@ pub fn fit_bands_ideal(truth: &Volume, bands: &[String], fit_luminosity: bool) -
         };
         objective.validate()?;
         let x0 = match x.take() {
-            None => crate::fit::bands::scaled_start(
+            None if flat => crate::fit::bands::scaled_start(
                 &objective,
                 &vec![1.0; m * m * m],
                 crate::fit::optimize::TAU_MAX,
             ),
+            None => {
+                // V's uniform-depth column fit (Powell's, as `reconstruct` starts),
+                // the same start for every band set.
+                let v = &targets[0];
+                let mut t = vec![0.0; m * m];
+                let mut w = vec![0.0; m * m];
+                for p in 0..n * n {
+                    let q = (p / n / f) * m + (p % n) / f;
+                    t[q] += v.0[p] / (f * f) as f64;
+                    w[q] += v.1[p];
+                }
+                let problem = crate::fit::optimize::Problem {
+                    n: m,
+                    h: hm,
+                    dust: setups[0].dust,
+                    star: Star::new(DVec3::ZERO, 1.0)?,
+                    target: t,
+                    weight: w,
+                };
+                let (line_tol, sweep_tol, preset_sweeps) =
+                    crate::fit::Preset::Balanced.tolerances();
+                let rho_step = 1e-3 / kappa;
+                let mut columns = crate::fit::optimize::Optimizer::new(
+                    problem,
+                    vec![rho_step as f32; m * m * m],
+                    crate::fit::optimize::Order::Shells,
+                    rho_step,
+                    line_tol,
+                )?;
+                for _ in 0..preset_sweeps {
+                    let s = columns.sweep_columns();
+                    if s.err_before <= 0.0
+                        || (s.err_before - s.err_after) / s.err_before < sweep_tol
+                    {
+                        break;
+                    }
+                }
+                columns.rho.iter().map(|&r| r as f64 * kappa * hm).collect()
+            }
             Some((pm, prev)) => {
                 // Densities (optical depth per voxel over the voxel's edge) carry over.
                 let rho: Vec<f32> = prev.iter().map(|&v| (v * pm as f64) as f32).collect();

@@ -19,6 +19,12 @@ pub struct ReconstructCmd {
     pub prep: PrepareArgs,
     #[command(flatten)]
     pub rec: ReconstructArgs,
+    /// Fit several bands at once: the input cube's planes, named B,V,R (one name per
+    /// plane, in order) or `auto` (FILTERn / BANDn, a FILTER list, or an RGB
+    /// photograph's planes as R, V, B). Needs --teff (or --target) and the gradient
+    /// optimizer; e.g. `--bands auto --teff 10000`.
+    #[arg(long)]
+    pub bands: Option<String>,
     /// Start afresh even if DIR holds an unfinished run's checkpoint (it is overwritten).
     #[arg(long)]
     pub force: bool,
@@ -447,8 +453,62 @@ pub fn resume_cmd(a: &ResumeCmd, rep: &Reporter) -> Result<()> {
 /// `nebula3d reconstruct INPUT --out DIR`: a new fit from flags alone.
 pub fn fit_cmd(a: &ReconstructCmd, rep: &Reporter) -> Result<()> {
     let s = settings(&a.input, &a.out, &a.prep, &a.rec, &PipelineFile::default())?;
+    if let Some(b) = &a.bands {
+        return bands_cmd(&s, a, b, rep);
+    }
     let _lock = lock_out(&s.out)?;
     refuse_unfinished(&s.out, a.force)?;
     let o = reconstruct_cmd(&s, None, rep)?;
     finished(&s, &o)
+}
+
+/// `reconstruct --bands`: one density fitted to every band (`fit::bands::reconstruct`),
+/// always with the gradient strategy (Powell's line searches fit one band).
+fn bands_cmd(
+    s: &crate::fit::Settings,
+    a: &ReconstructCmd,
+    bands: &str,
+    rep: &Reporter,
+) -> Result<()> {
+    use crate::fit::strategy::OptimizerKind;
+    if a.rec.optimizer == Some(OptimizerKind::Powell) {
+        return Err(super::invalid(anyhow!(
+            "several bands need --optimizer gradient (Powell's per-voxel line searches fit one band)"
+        )));
+    }
+    let names: Option<Vec<String>> = (!bands.trim().eq_ignore_ascii_case("auto"))
+        .then(|| bands.split(',').map(|b| b.trim().to_string()).collect());
+    // A band set that cannot be fitted is refused before anything is written.
+    crate::fit::bands::check_input(s, names.as_deref()).map_err(super::invalid)?;
+    let _lock = lock_out(&s.out)?;
+    let t0 = Instant::now();
+    let o = crate::fit::bands::reconstruct(s, names.as_deref())?;
+    for note in &o.notes {
+        rep.say(note.clone());
+    }
+    let per_band: Vec<String> = o
+        .terms
+        .bands
+        .iter()
+        .zip(&o.named_by)
+        .map(|(b, by)| {
+            format!(
+                "{} ({by}) chi² per pixel {:.3}",
+                b.name,
+                b.chi2 / b.pixels.max(1) as f64
+            )
+        })
+        .collect();
+    rep.say(format!(
+        "{}-band {}³ reconstruction (gradient optimizer) in {:.1} s: {}; star luminosity {:.4e} in {} ({}); outputs in {}: volume.h5 (with /bands), targets.fits, fronts.fits, report.json",
+        per_band.len(),
+        o.volume_file.volume.nx,
+        t0.elapsed().as_secs_f64(),
+        per_band.join(", "),
+        o.luminosity,
+        crate::model::catalog::DustModel::default_model().reference_band,
+        o.luminosity_route,
+        s.out.display()
+    ));
+    Ok(())
 }

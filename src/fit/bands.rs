@@ -480,3 +480,354 @@ pub fn fit(
         prior_weight: objective.prior_weight,
     }
 }
+
+/// The uniform-depth column fit (Powell's, as `reconstruct` starts) of one band's
+/// problem, `preset`'s sweeps: optical depths in that band's dust.
+pub fn uniform_depth_start(
+    problem: super::optimize::Problem,
+    preset: super::Preset,
+) -> Result<Vec<f64>> {
+    let (n, kh) = (problem.n, problem.dust.kappa * problem.h);
+    let (line_tol, sweep_tol, sweeps) = preset.tolerances();
+    let rho_step = 1e-3 / (problem.dust.kappa * problem.h * n as f64);
+    let mut columns = super::optimize::Optimizer::new(
+        problem,
+        vec![rho_step as f32; n * n * n],
+        super::optimize::Order::Shells,
+        rho_step,
+        line_tol,
+    )?;
+    for _ in 0..sweeps {
+        let s = columns.sweep_columns();
+        if s.err_before <= 0.0 || (s.err_before - s.err_after) / s.err_before < sweep_tol {
+            break;
+        }
+    }
+    Ok(columns.rho.iter().map(|&r| r as f64 * kh).collect())
+}
+
+/// What a multi-band reconstruction gives back.
+#[derive(Debug, Clone)]
+pub struct BandsOutcome {
+    pub volume_file: crate::io::volume::VolumeFile,
+    pub terms: BandsTerms,
+    /// The luminosity in the reference band, and how it was found.
+    pub luminosity: f64,
+    pub luminosity_route: String,
+    /// Where each band's name came from.
+    pub named_by: Vec<String>,
+    pub notes: Vec<String>,
+}
+
+/// The bands of `settings.input` (`ingest::bands`), their names in the dust model,
+/// and the star's temperature: what `reconstruct` refuses before it starts.
+pub fn check_input(
+    settings: &super::Settings,
+    names: Option<&[String]>,
+) -> Result<(Vec<crate::ingest::bands::BandFrame>, Vec<String>, f64)> {
+    let input = &settings.input;
+    let frames = crate::ingest::bands::read_bands(
+        std::slice::from_ref(input),
+        &settings.prepare_options()?.read,
+        names,
+    )?;
+    if frames.len() < 2 {
+        bail!(
+            "{}: one band ({}); several bands need a cube of two or more planes",
+            input.display(),
+            frames[0].band
+        );
+    }
+    let dust_model = DustModel::default_model();
+    let band_names: Vec<String> = frames
+        .iter()
+        .map(|f| dust_model.band(&f.band).map(|b| b.name.clone()))
+        .collect::<Result<_>>()
+        .map_err(|e| anyhow::anyhow!("{}: {e:#}", input.display()))?;
+    let teff = settings.teff.ok_or_else(|| {
+        anyhow::anyhow!(
+            "{}: several bands need the star's temperature for its colour (--teff K, or --target)",
+            input.display()
+        )
+    })?;
+    Ok((frames, band_names, teff))
+}
+
+/// `reconstruct --bands`: the planes of `settings.input` as bands (`names`, or from
+/// the header: `ingest::bands`), each prepared on its own (background, noise) around
+/// the star found in the first band, their masks joined (a pixel masked in one band
+/// is masked in all), then one density fitted to all of them, coarse to fine, with
+/// the gradient strategy. The star's luminosity in the dust model's reference band
+/// is `settings.star_luminosity` where given, else fitted from the bands together.
+/// Writes volume.h5 (with `/bands/<name>`), targets.fits and fronts.fits (one plane
+/// per band), the first band's prepare outputs, and report.json with per-band chi².
+pub fn reconstruct(settings: &super::Settings, names: Option<&[String]>) -> Result<BandsOutcome> {
+    use crate::ingest::PlaneChoice;
+    use crate::io::output::{Card, card, write_fits};
+    use crate::model::volume::Volume;
+    use crate::prepare::{StarLocator, prepare};
+    let input = &settings.input;
+    let opts0 = settings.prepare_options()?;
+    let (frames, band_names, teff) = check_input(settings, names)?;
+    let dust_model = DustModel::default_model();
+    let mut notes = vec![];
+    // Each band prepared on its own, around the first band's star.
+    let mut prepared: Vec<crate::prepare::Prepared> = vec![];
+    for k in 0..frames.len() {
+        let mut o = opts0.clone();
+        o.read.plane = PlaneChoice::Plane(k + 1);
+        if let Some(p0) = prepared.first() {
+            o.star = StarLocator::Pixel(p0.star_frame.0, p0.star_frame.1);
+        }
+        let p = prepare(input, &o).map_err(|e| anyhow::anyhow!("band {}: {e:#}", band_names[k]))?;
+        if k == 0 {
+            notes.push(p.star_note.clone());
+        }
+        prepared.push(p);
+    }
+    let fixed = !(settings.luminosity_default || settings.luminosity_auto);
+    let l_ref = if fixed { settings.star_luminosity } else { 1.0 };
+    let sky = settings.fit_sky == super::settings::Switch::On;
+    let kappa = settings.kappa;
+    let out = &settings.out;
+    std::fs::create_dir_all(out)
+        .map_err(|e| anyhow::anyhow!("{}: cannot create the folder: {e}", out.display()))?;
+    crate::prepare::write_outputs(&prepared[0], out)?;
+    let (_, _, preset_sweeps) = settings.preset.tolerances();
+    let sweeps = settings.sweeps.unwrap_or(2 * preset_sweeps);
+    let mut x: Option<(usize, Vec<f64>)> = None;
+    let mut last: Option<(BandsFit, BandsObjective, DVec3)> = None;
+    for &n in &settings.levels {
+        let h = settings.cube_side / n as f64;
+        let star = super::problem_at(&prepared[0], settings, n)?.star.position;
+        // Targets and weights per band, the masks joined before the fill.
+        let mut tw = vec![];
+        for p in &prepared {
+            let (img, _) = p.at_resolution(n)?;
+            let t: Vec<f64> = img.value.iter().map(|&v| v as f64).collect();
+            let w: Vec<f64> = img.weight().iter().map(|&w| w as f64).collect();
+            tw.push((t, w));
+        }
+        for q in 0..n * n {
+            if tw.iter().any(|(_, w)| w[q] <= 0.0) {
+                tw.iter_mut().for_each(|(_, w)| w[q] = 0.0);
+            }
+        }
+        if settings.masked_weight > 0.0 {
+            for (t, w) in tw.iter_mut() {
+                super::fill_masked(t, w, n, settings.masked_weight);
+            }
+        }
+        let models = band_models(
+            n,
+            h,
+            &dust_model,
+            &band_names,
+            kappa,
+            star,
+            l_ref,
+            teff,
+            settings.fit_illumination,
+        )?;
+        let bands: Vec<Band> = models
+            .into_iter()
+            .zip(tw)
+            .map(|((name, tau_scale, model), (target, weight))| Band {
+                name,
+                tau_scale,
+                model,
+                target,
+                weight,
+            })
+            .collect();
+        let mut objective = BandsObjective {
+            n,
+            bands,
+            sky,
+            flux: if fixed {
+                FluxScale::Fixed
+            } else {
+                FluxScale::Common
+            },
+            prior: settings.prior,
+            prior_weight: settings.prior_weight.unwrap_or(0.0),
+            unseen_weight: super::optimize::TIE_CHI2,
+        };
+        objective.validate()?;
+        let x0 = match x.take() {
+            None => {
+                // The first band's uniform-depth fit, in the reference band's depths.
+                let b = &objective.bands[0];
+                let dust = dust_model.dust_for(&b.name, kappa)?;
+                let l_b = crate::render::spectral::band_setups(
+                    &dust_model,
+                    std::slice::from_ref(&b.name),
+                    &dust_model.reference_band,
+                    kappa,
+                    l_ref,
+                    teff,
+                )?[0]
+                    .luminosity;
+                let problem = super::optimize::Problem {
+                    n,
+                    h,
+                    dust,
+                    star: Star::new(star, l_b)?,
+                    target: b.target.clone(),
+                    weight: b.weight.clone(),
+                };
+                let s = b.tau_scale;
+                uniform_depth_start(problem, settings.preset)?
+                    .into_iter()
+                    .map(|v| v / s)
+                    .collect()
+            }
+            Some((pm, prev)) => {
+                let rho: Vec<f32> = prev.iter().map(|&v| (v * pm as f64) as f32).collect();
+                let grid = Volume::new(n, n, n, h)?.to_grid(star);
+                super::upsample::upsample(
+                    &rho,
+                    pm,
+                    n,
+                    settings.smooth,
+                    grid,
+                    super::SMOOTH_KEEP_RADIUS,
+                )
+                .iter()
+                .map(|&r| r as f64 / n as f64)
+                .collect()
+            }
+        };
+        let r = fit(
+            &mut objective,
+            x0,
+            super::optimize::TAU_MAX,
+            sweeps,
+            settings.prior_weight.is_none(),
+        );
+        notes.push(format!(
+            "{n}³: chi² per pixel {:.3} ({}), {} iterations",
+            r.terms.chi2 / objective.pixels() as f64,
+            r.terms
+                .bands
+                .iter()
+                .map(|b| format!("{} {:.3}", b.name, b.chi2 / b.pixels.max(1) as f64))
+                .collect::<Vec<_>>()
+                .join(", "),
+            r.iterations
+        ));
+        x = Some((n, r.x.clone()));
+        last = Some((r, objective, star));
+    }
+    let (r, objective, star) = last.ok_or_else(|| anyhow::anyhow!("no levels"))?;
+    let n = objective.n;
+    let h = settings.cube_side / n as f64;
+    let kh = kappa * h;
+    let scale = if fixed { 1.0 } else { r.terms.bands[0].scale };
+    let luminosity = l_ref * scale;
+    let route = if fixed {
+        "given".to_string()
+    } else {
+        "fitted from the bands together (one flux scale for all)".to_string()
+    };
+    let volume = Volume::from_density(n, n, n, h, r.x.iter().map(|&v| (v / kh) as f32).collect())?;
+    let image_plane = |v: &[f64]| crate::render::Image {
+        width: n,
+        height: n,
+        data: v.iter().map(|&a| a as f32).collect(),
+    };
+    let header: Vec<_> = band_names
+        .iter()
+        .enumerate()
+        .map(|(k, b)| {
+            card(
+                &format!("BAND{}", k + 1),
+                Card::Text(b.clone()),
+                "plane's band",
+            )
+        })
+        .collect();
+    let targets: Vec<_> = objective
+        .bands
+        .iter()
+        .map(|b| image_plane(&b.target))
+        .collect();
+    write_fits(
+        &out.join("targets.fits"),
+        &targets.iter().collect::<Vec<_>>(),
+        &header,
+    )?;
+    let fronts: Vec<_> = r
+        .terms
+        .bands
+        .iter()
+        .map(|b| image_plane(&b.image.iter().map(|v| v * b.scale).collect::<Vec<_>>()))
+        .collect();
+    write_fits(
+        &out.join("fronts.fits"),
+        &fronts.iter().collect::<Vec<_>>(),
+        &header,
+    )?;
+    let bands_dust: Vec<crate::io::volume::BandDust> = band_names
+        .iter()
+        .map(|b| {
+            Ok(crate::io::volume::BandDust {
+                name: b.clone(),
+                dust: dust_model.dust_for(b, kappa)?,
+            })
+        })
+        .collect::<Result<_>>()?;
+    let vf = crate::io::volume::VolumeFile {
+        volume,
+        length_unit: settings.length_unit.clone(),
+        dust: dust_model.dust_for(&dust_model.reference_band, kappa)?,
+        star_position: star,
+        star_luminosity: luminosity,
+        image_unit: prepared[0].unit.clone(),
+        star_teff: Some(teff),
+        provenance: crate::io::volume::Provenance {
+            program_version: crate::version_string(),
+            input_file: input.display().to_string(),
+            input_checksum: prepared[0].checksum.clone(),
+            optimizer_settings: serde_json::to_string(settings)?,
+            final_error: r.terms.chi2,
+            ..Default::default()
+        },
+        bands: bands_dust,
+        calibration: Default::default(),
+        frame_pixel: None,
+    };
+    vf.write(&out.join("volume.h5"))?;
+    let report = serde_json::json!({
+        "bands": r.terms.bands.iter().zip(&frames).map(|(b, f)| serde_json::json!({
+            "name": b.name,
+            "named_by": f.named_by,
+            "chi2": b.chi2,
+            "pixels": b.pixels,
+            "chi2_per_pixel": b.chi2 / b.pixels.max(1) as f64,
+            "sky": b.sky,
+            "flux_scale": b.scale,
+        })).collect::<Vec<_>>(),
+        "reference_band": dust_model.reference_band,
+        "chi2_per_pixel": r.terms.chi2 / objective.pixels() as f64,
+        "star_luminosity": luminosity,
+        "luminosity_route": route,
+        "star_teff": teff,
+        "prior_weight": r.prior_weight,
+        "optimizer": "gradient",
+    });
+    crate::io::atomic::write_with(&out.join("report.json"), |tmp| {
+        Ok(std::fs::write(
+            tmp,
+            serde_json::to_string_pretty(&report)? + "\n",
+        )?)
+    })?;
+    Ok(BandsOutcome {
+        volume_file: vf,
+        terms: r.terms,
+        luminosity,
+        luminosity_route: route,
+        named_by: frames.into_iter().map(|f| f.named_by).collect(),
+        notes,
+    })
+}
