@@ -271,7 +271,7 @@ mod input {
             text("FILTER3", "R"),
         ];
         write_fits(&p, &refs, &h).unwrap();
-        let b = read_bands(&[p.clone()], &ReadOptions::default(), None).unwrap();
+        let b = read_bands(std::slice::from_ref(&p), &ReadOptions::default(), None).unwrap();
         let names: Vec<&str> = b.iter().map(|b| b.band.as_str()).collect();
         assert_eq!(names, ["B", "V", "R"]);
         for (k, b) in b.iter().enumerate() {
@@ -281,7 +281,7 @@ mod input {
         }
         // --bands overrides; its count must match the planes.
         let n: Vec<String> = ["U", "B", "V"].iter().map(|s| s.to_string()).collect();
-        let b = read_bands(&[p.clone()], &ReadOptions::default(), Some(&n)).unwrap();
+        let b = read_bands(std::slice::from_ref(&p), &ReadOptions::default(), Some(&n)).unwrap();
         assert_eq!(b[2].band, "V");
         let e = read_bands(&[p], &ReadOptions::default(), Some(&n[..2]))
             .unwrap_err()
@@ -375,6 +375,9 @@ mod reconstruct {
         s.teff = Some(10_000.0);
         s.optimizer = OptimizerKind::Gradient;
         let o = nebula3d::fit::bands::reconstruct(&s, None).unwrap();
+        for note in &o.notes {
+            eprintln!("{note}");
+        }
         let names: Vec<&str> = o.terms.bands.iter().map(|b| b.name.as_str()).collect();
         assert_eq!(names, ["B", "V", "R"]);
         assert_eq!(o.named_by, ["FILTER1", "FILTER2", "FILTER3"]);

@@ -573,13 +573,13 @@ pub fn reconstruct(settings: &super::Settings, names: Option<&[String]>) -> Resu
     let mut notes = vec![];
     // Each band prepared on its own, around the first band's star.
     let mut prepared: Vec<crate::prepare::Prepared> = vec![];
-    for k in 0..frames.len() {
+    for (k, name) in band_names.iter().enumerate() {
         let mut o = opts0.clone();
         o.read.plane = PlaneChoice::Plane(k + 1);
         if let Some(p0) = prepared.first() {
             o.star = StarLocator::Pixel(p0.star_frame.0, p0.star_frame.1);
         }
-        let p = prepare(input, &o).map_err(|e| anyhow::anyhow!("band {}: {e:#}", band_names[k]))?;
+        let p = prepare(input, &o).map_err(|e| anyhow::anyhow!("band {}: {e:#}", name))?;
         if k == 0 {
             notes.push(p.star_note.clone());
         }

@@ -9,7 +9,7 @@
 
 use super::{Frame, PlaneChoice, ReadOptions, header_value, read_frame};
 use anyhow::{Result, bail};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// One band's plane and where its name came from.
 #[derive(Debug, Clone)]
@@ -79,11 +79,7 @@ fn split_names(s: &str) -> Vec<String> {
         .collect()
 }
 
-fn read_cube(
-    path: &PathBuf,
-    opts: &ReadOptions,
-    names: Option<&[String]>,
-) -> Result<Vec<BandFrame>> {
+fn read_cube(path: &Path, opts: &ReadOptions, names: Option<&[String]>) -> Result<Vec<BandFrame>> {
     let plane = |k: usize| {
         read_frame(
             path,
@@ -118,10 +114,10 @@ fn read_cube(
         if planes > 1 && listed.len() == planes {
             return Ok((listed[k - 1].clone(), "FILTER".into()));
         }
-        if planes == 1 {
-            if let Some(f) = &filter {
-                return Ok((f.clone(), "FILTER".into()));
-            }
+        if planes == 1
+            && let Some(f) = &filter
+        {
+            return Ok((f.clone(), "FILTER".into()));
         }
         if planes == 3 {
             let rgb = ["R", "V", "B"];
