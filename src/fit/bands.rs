@@ -562,29 +562,16 @@ pub fn check_input(
 /// Writes volume.h5 (with `/bands/<name>`), targets.fits and fronts.fits (one plane
 /// per band), the first band's prepare outputs, and report.json with per-band chi².
 pub fn reconstruct(settings: &super::Settings, names: Option<&[String]>) -> Result<BandsOutcome> {
-    use crate::ingest::PlaneChoice;
     use crate::io::output::{Card, card, write_fits};
     use crate::model::volume::Volume;
-    use crate::prepare::{StarLocator, prepare};
     let input = &settings.input;
     let opts0 = settings.prepare_options()?;
     let (frames, band_names, teff) = check_input(settings, names)?;
     let dust_model = DustModel::default_model();
     let mut notes = vec![];
-    // Each band prepared on its own, around the first band's star.
-    let mut prepared: Vec<crate::prepare::Prepared> = vec![];
-    for (k, name) in band_names.iter().enumerate() {
-        let mut o = opts0.clone();
-        o.read.plane = PlaneChoice::Plane(k + 1);
-        if let Some(p0) = prepared.first() {
-            o.star = StarLocator::Pixel(p0.star_frame.0, p0.star_frame.1);
-        }
-        let p = prepare(input, &o).map_err(|e| anyhow::anyhow!("band {}: {e:#}", name))?;
-        if k == 0 {
-            notes.push(p.star_note.clone());
-        }
-        prepared.push(p);
-    }
+    // Each band prepared on its own around the first band's star, masks joined.
+    let prepared = crate::prepare::bands::prepare_bands(input, &opts0, &band_names)?;
+    notes.push(prepared[0].star_note.clone());
     let fixed = !(settings.luminosity_default || settings.luminosity_auto);
     let l_ref = if fixed { settings.star_luminosity } else { 1.0 };
     let sky = settings.fit_sky == super::settings::Switch::On;
@@ -600,19 +587,7 @@ pub fn reconstruct(settings: &super::Settings, names: Option<&[String]>) -> Resu
     for &n in &settings.levels {
         let h = settings.cube_side / n as f64;
         let star = super::problem_at(&prepared[0], settings, n)?.star.position;
-        // Targets and weights per band, the masks joined before the fill.
-        let mut tw = vec![];
-        for p in &prepared {
-            let (img, _) = p.at_resolution(n)?;
-            let t: Vec<f64> = img.value.iter().map(|&v| v as f64).collect();
-            let w: Vec<f64> = img.weight().iter().map(|&w| w as f64).collect();
-            tw.push((t, w));
-        }
-        for q in 0..n * n {
-            if tw.iter().any(|(_, w)| w[q] <= 0.0) {
-                tw.iter_mut().for_each(|(_, w)| w[q] = 0.0);
-            }
-        }
+        let mut tw = crate::prepare::bands::targets_at(&prepared, n)?;
         if settings.masked_weight > 0.0 {
             for (t, w) in tw.iter_mut() {
                 super::fill_masked(t, w, n, settings.masked_weight);

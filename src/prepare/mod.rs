@@ -10,6 +10,7 @@
 //! flat-topped compact cores. The sky is a constant or, where the frame has a
 //! gradient, a mesh.
 
+pub mod bands;
 mod locate;
 mod masks;
 mod outputs;
