@@ -455,5 +455,7 @@ mod reconstruct {
         assert!(e.contains("band 'X'"), "{e}");
         let e = run(&["--bands", "auto"]);
         assert!(e.contains("--teff"), "{e}");
+        let e = run(&["--bands", "auto", "--teff", "9000", "--max-time", "10"]);
+        assert!(e.contains("--max-time") && e.contains("--bands"), "{e}");
     }
 }

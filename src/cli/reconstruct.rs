@@ -463,7 +463,8 @@ pub fn fit_cmd(a: &ReconstructCmd, rep: &Reporter) -> Result<()> {
 }
 
 /// `reconstruct --bands`: one density fitted to every band (`fit::bands::reconstruct`),
-/// always with the gradient strategy (Powell's line searches fit one band).
+/// always with the gradient strategy (Powell's line searches fit one band). It runs
+/// to the end: no checkpoints, `--max-time` or resume yet.
 fn bands_cmd(
     s: &crate::fit::Settings,
     a: &ReconstructCmd,
@@ -476,11 +477,22 @@ fn bands_cmd(
             "several bands need --optimizer gradient (Powell's per-voxel line searches fit one band)"
         )));
     }
+    if s.max_time.is_some() {
+        return Err(super::invalid(anyhow!(
+            "--max-time is not available with --bands yet (the multi-band fit keeps no checkpoints)"
+        )));
+    }
+    if s.uncertainty != crate::fit::uncertainty::Mode::Off {
+        return Err(super::invalid(anyhow!(
+            "--uncertainty is not available with --bands yet"
+        )));
+    }
     let names: Option<Vec<String>> = (!bands.trim().eq_ignore_ascii_case("auto"))
         .then(|| bands.split(',').map(|b| b.trim().to_string()).collect());
     // A band set that cannot be fitted is refused before anything is written.
     crate::fit::bands::check_input(s, names.as_deref()).map_err(super::invalid)?;
     let _lock = lock_out(&s.out)?;
+    refuse_unfinished(&s.out, a.force)?;
     let t0 = Instant::now();
     let o = crate::fit::bands::reconstruct(s, names.as_deref())?;
     for note in &o.notes {
