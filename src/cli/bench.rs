@@ -829,6 +829,8 @@ pub fn depth(sizes: &[usize], kinds: &[String], variants: &[String], rep: &Repor
             let truth = crate::model::nebulae::kind(kind, n, 7, Dust::default().kappa)?;
             let frame = dir.join(format!("{kind}{n}.fits"));
             ideal_frame(&frame, &truth, 1e-2, 7)?;
+            // Side-view errors of the multi-band variants, to compare with V's.
+            let mut sides: Vec<(String, f64)> = vec![];
             for variant in variants {
                 if let Some(bands) = band_variant(variant) {
                     memory::reset_peak();
@@ -850,6 +852,7 @@ pub fn depth(sizes: &[usize], kinds: &[String], variants: &[String], rep: &Repor
                         peak_mib()
                     );
                     table!(rep, "|   | {kind} | {variant}: {} |", r.note);
+                    sides.push((variant.clone(), r.score.side_error));
                     continue;
                 }
                 let out = dir.join(format!("{kind}{n}-{variant}"));
@@ -867,6 +870,23 @@ pub fn depth(sizes: &[usize], kinds: &[String], variants: &[String], rep: &Repor
                     sc.residual_over_noise,
                     peak_mib()
                 );
+            }
+            // The issue's floor: several bands at least 10% below one band's side view.
+            for (v, side) in &sides {
+                let one = v.replace("BVR", "V");
+                if let Some((_, base)) = sides.iter().find(|(w, _)| *w == one && w != v) {
+                    let change = side / base - 1.0;
+                    table!(
+                        rep,
+                        "|   | {kind} | {v} against {one}: side-view error {:+.0}% ({}) |",
+                        100.0 * change,
+                        if change <= -0.1 {
+                            "at least 10% lower, as issue 22 asks"
+                        } else {
+                            "NOT 10% lower, as issue 22 asks: docs/MODEL.md (Several bands) says why"
+                        }
+                    );
+                }
             }
         }
     }
