@@ -65,7 +65,7 @@ use crate::render::cpu::column_to;
 use crate::render::{
     Backend, BackendChoice, Illumination, Plan, Precision, open_backend, relative_l2,
 };
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use glam::DVec3;
 use rayon::prelude::*;
 use std::time::Instant;
@@ -591,6 +591,71 @@ pub fn ideal_frame(path: &std::path::Path, truth: &Volume, noise: f64, seed: u64
     Ok(sigma)
 }
 
+/// A multi-band ideal frame of `truth`: `ideal_frame`'s layout (box in the middle of
+/// a frame twice as wide, sky of 10 sigma, noise `noise` times each band's median lit
+/// pixel), one plane per band of the bundled dust model, named by FILTERn, the star a
+/// blackbody of `teff_k` with luminosity 1 in V. Returns each band's sigma.
+pub fn ideal_bands_frame(
+    path: &std::path::Path,
+    truth: &Volume,
+    bands: &[String],
+    noise: f64,
+    seed: u64,
+    teff_k: f64,
+) -> Result<Vec<f64>> {
+    use crate::io::output::{Card, card, write_fits};
+    let model = crate::model::catalog::DustModel::default_model();
+    let kappa = Dust::default().kappa;
+    let setups = crate::render::spectral::band_setups(&model, bands, "V", kappa, 1.0, teff_k)?;
+    let cam = Camera::new(ViewSpec::Front, truth, None, Some(1))?;
+    let mut rng = synth::Rng::new(seed ^ 0xF00D);
+    let (mut planes, mut sigmas) = (vec![], vec![]);
+    for s in &setups {
+        let stars = [Star::new(DVec3::ZERO, s.luminosity)?];
+        let img = crate::render::cpu::CpuBackend::new()
+            .render(&Scene::new(truth, s.dust, &stars)?, &cam)?;
+        let peak = img.max();
+        let mut lit: Vec<f32> = img
+            .data
+            .iter()
+            .copied()
+            .filter(|&v| v > 1e-6 * peak)
+            .collect();
+        lit.sort_by(f32::total_cmp);
+        let sigma = noise * lit[lit.len() / 2] as f64;
+        let n = img.width;
+        let side = 2 * n;
+        let mut data = vec![0f32; side * side];
+        for y in 0..side {
+            for x in 0..side {
+                let (ix, iy) = (x as i64 - (n / 2) as i64, y as i64 - (n / 2) as i64);
+                let v = if (0..n as i64).contains(&ix) && (0..n as i64).contains(&iy) {
+                    img.data[iy as usize * n + ix as usize] as f64
+                } else {
+                    0.0
+                };
+                data[y * side + x] = (v + 10.0 * sigma + sigma * rng.normal()) as f32;
+            }
+        }
+        planes.push(crate::render::Image {
+            width: side,
+            height: side,
+            data,
+        });
+        sigmas.push(sigma);
+    }
+    let mut header = vec![card("BUNIT", Card::Text("unit".into()), "")];
+    for (k, s) in setups.iter().enumerate() {
+        header.push(card(
+            &format!("FILTER{}", k + 1),
+            Card::Text(s.name.clone()),
+            "",
+        ));
+    }
+    write_fits(path, &planes.iter().collect::<Vec<_>>(), &header)?;
+    Ok(sigmas)
+}
+
 /// Settings for a fit of an ideal frame of side `n` with the true physics.
 pub fn ideal_settings(
     frame: &std::path::Path,
@@ -766,7 +831,32 @@ pub fn depth(sizes: &[usize], kinds: &[String], variants: &[String], rep: &Repor
             let truth = crate::model::nebulae::kind(kind, n, 7, Dust::default().kappa)?;
             let frame = dir.join(format!("{kind}{n}.fits"));
             ideal_frame(&frame, &truth, 1e-2, 7)?;
+            // Side-view errors of the multi-band variants, to compare with V's.
+            let mut sides: Vec<(String, f64)> = vec![];
             for variant in variants {
+                if let Some(bands) = band_variant(variant) {
+                    memory::reset_peak();
+                    let r = fit_bands_ideal(
+                        &truth,
+                        &bands,
+                        variant.starts_with("lum-"),
+                        variant.ends_with("@flat"),
+                    )?;
+                    table!(
+                        rep,
+                        "| {n}³ | {kind} | {variant} | {:.3} | {:.3} | {:.2} | {:.2} | {:.2} | {:.1} | {} |",
+                        r.score.error_3d,
+                        r.score.side_error,
+                        r.score.mass_ratio,
+                        r.score.peak_ratio,
+                        r.score.residual_over_noise,
+                        r.seconds,
+                        peak_mib()
+                    );
+                    table!(rep, "|   | {kind} | {variant}: {} |", r.note);
+                    sides.push((variant.clone(), r.score.side_error));
+                    continue;
+                }
                 let out = dir.join(format!("{kind}{n}-{variant}"));
                 memory::reset_peak();
                 let (o, ron, secs) =
@@ -783,10 +873,261 @@ pub fn depth(sizes: &[usize], kinds: &[String], variants: &[String], rep: &Repor
                     peak_mib()
                 );
             }
+            // The issue's floor: several bands at least 10% below one band's side view.
+            for (v, side) in &sides {
+                let one = v.replace("BVR", "V");
+                if let Some((_, base)) = sides.iter().find(|(w, _)| *w == one && w != v) {
+                    let change = side / base - 1.0;
+                    table!(
+                        rep,
+                        "|   | {kind} | {v} against {one}: side-view error {:+.0}% ({}) |",
+                        100.0 * change,
+                        if change <= -0.1 {
+                            "at least 10% lower, as issue 22 asks"
+                        } else {
+                            "NOT 10% lower, as issue 22 asks: docs/MODEL.md (Several bands) says why"
+                        }
+                    );
+                }
+            }
         }
     }
     let _ = rep;
     Ok(())
+}
+
+/// The bands of a multi-band `bench depth` variant: `bands-V`, `bands-BVR` (each
+/// letter a band of the dust model), `lum-V`, `lum-BVR` (the same with the star's
+/// luminosity fitted, not given); `@flat` after any: from the flat start.
+fn band_variant(variant: &str) -> Option<Vec<String>> {
+    let variant = variant.strip_suffix("@flat").unwrap_or(variant);
+    let letters = variant
+        .strip_prefix("bands-")
+        .or_else(|| variant.strip_prefix("lum-"))?;
+    Some(letters.chars().map(|c| c.to_string()).collect())
+}
+
+/// The star's temperature in the multi-band benchmark (a B9/A0 star, as many
+/// reflection nebulae have): bluer than the dust's scattering alone makes it.
+pub const BANDS_TEFF_K: f64 = 10_000.0;
+
+/// A multi-band fit's scores.
+pub struct BandsRun {
+    pub score: DepthScore,
+    pub seconds: f64,
+    /// Per band chi² per pixel, the flux scale, the prior's weight.
+    pub note: String,
+}
+
+/// Ideal multi-band targets of `truth` (box side 1, star at the centre, luminosity 1
+/// in V, a `BANDS_TEFF_K` blackbody) rendered by the CPU oracle in each band with the
+/// bundled dust model's albedo, g and opacity, noise 1% of each band's median lit
+/// pixel; on the fit's own grid (no prepare, no sky: what the bands add to the fit
+/// alone). Fitted by `fit::bands::fit` with the smooth prior (λ from the data),
+/// coarse to fine (n/4, n/2, n), from the V band's uniform-depth start at n/4, the
+/// same for every band set (`flat`: from the flat optical depth that fits the
+/// bands best instead); `fit_luminosity`: with one free flux scale for all bands
+/// (the luminosity from the data; the true one is 1).
+pub fn fit_bands_ideal(
+    truth: &Volume,
+    bands: &[String],
+    fit_luminosity: bool,
+    flat: bool,
+) -> Result<BandsRun> {
+    use crate::fit::bands::{Band, BandsObjective, FluxScale, band_models};
+    use crate::model::catalog::DustModel;
+    let n = truth.nx;
+    let h = truth.voxel_size;
+    let kappa = Dust::default().kappa;
+    let model = DustModel::default_model();
+    let illumination = Illumination::default();
+    let t0 = Instant::now();
+    // The targets: every band of the dust model that is asked for, V first for the start.
+    let mut all: Vec<String> = vec!["V".into()];
+    all.extend(
+        bands
+            .iter()
+            .filter(|b| !b.eq_ignore_ascii_case("V"))
+            .cloned(),
+    );
+    let setups = crate::render::spectral::band_setups(&model, &all, "V", kappa, 1.0, BANDS_TEFF_K)?;
+    let cam = Camera::new(ViewSpec::Front, truth, None, Some(1))?;
+    let mut rng = synth::Rng::new(0xBA4D5);
+    let mut targets = vec![];
+    for s in &setups {
+        let stars = [Star::new(DVec3::ZERO, s.luminosity)?];
+        let img = crate::render::cpu::CpuBackend::new()
+            .render(&Scene::new(truth, s.dust, &stars)?, &cam)?;
+        let mut lit: Vec<f64> = img
+            .data
+            .iter()
+            .map(|&v| v as f64)
+            .filter(|&v| v > 1e-6 * img.max() as f64)
+            .collect();
+        lit.sort_by(f64::total_cmp);
+        let sigma = 1e-2 * lit[lit.len() / 2];
+        let target: Vec<f64> = img
+            .data
+            .iter()
+            .map(|&v| v as f64 + sigma * rng.normal())
+            .collect();
+        targets.push((target, vec![1.0 / (sigma * sigma); n * n]));
+    }
+    // Coarse to fine, as `reconstruct` fits: n/4, n/2, n (targets averaged in
+    // blocks, weights summed), each level from the one before upsampled; the first
+    // from the flat optical depth that fits the bands best (`scaled_start`).
+    let sweeps = 2 * crate::fit::Preset::Balanced.tolerances().2;
+    let levels: Vec<usize> = [n / 4, n / 2, n].into_iter().filter(|&m| m >= 4).collect();
+    let mut x: Option<(usize, Vec<f64>)> = None;
+    let mut last = None;
+    for &m in &levels {
+        let f = n / m;
+        let hm = 1.0 / m as f64;
+        let models = band_models(
+            m,
+            hm,
+            &model,
+            &all,
+            kappa,
+            DVec3::ZERO,
+            1.0,
+            BANDS_TEFF_K,
+            illumination,
+        )?;
+        let mut fit_bands = vec![];
+        for ((name, tau_scale, fm), (target, weight)) in models.into_iter().zip(&targets) {
+            if !bands.iter().any(|b| b.eq_ignore_ascii_case(&name)) {
+                continue;
+            }
+            // The mean of f² pixels, with the sum of their weights.
+            let mut t = vec![0.0; m * m];
+            let mut w = vec![0.0; m * m];
+            for p in 0..n * n {
+                let q = (p / n / f) * m + (p % n) / f;
+                t[q] += target[p] / (f * f) as f64;
+                w[q] += weight[p];
+            }
+            fit_bands.push(Band {
+                name,
+                tau_scale,
+                model: fm,
+                target: t,
+                weight: w,
+            });
+        }
+        let mut objective = BandsObjective {
+            n: m,
+            bands: fit_bands,
+            sky: false,
+            flux: if fit_luminosity {
+                FluxScale::Common
+            } else {
+                FluxScale::Fixed
+            },
+            prior: crate::fit::optimize::Prior::Smooth,
+            prior_weight: 0.0,
+            unseen_weight: crate::fit::optimize::TIE_CHI2,
+        };
+        objective.validate()?;
+        let x0 = match x.take() {
+            None if flat => crate::fit::bands::scaled_start(
+                &objective,
+                &vec![1.0; m * m * m],
+                crate::fit::optimize::TAU_MAX,
+            ),
+            None => {
+                // V's uniform-depth column fit (Powell's, as `reconstruct` starts),
+                // the same start for every band set.
+                let v = &targets[0];
+                let mut t = vec![0.0; m * m];
+                let mut w = vec![0.0; m * m];
+                for p in 0..n * n {
+                    let q = (p / n / f) * m + (p % n) / f;
+                    t[q] += v.0[p] / (f * f) as f64;
+                    w[q] += v.1[p];
+                }
+                let problem = crate::fit::optimize::Problem {
+                    n: m,
+                    h: hm,
+                    dust: setups[0].dust,
+                    star: Star::new(DVec3::ZERO, 1.0)?,
+                    target: t,
+                    weight: w,
+                };
+                let (line_tol, sweep_tol, preset_sweeps) =
+                    crate::fit::Preset::Balanced.tolerances();
+                let rho_step = 1e-3 / kappa;
+                let mut columns = crate::fit::optimize::Optimizer::new(
+                    problem,
+                    vec![rho_step as f32; m * m * m],
+                    crate::fit::optimize::Order::Shells,
+                    rho_step,
+                    line_tol,
+                )?;
+                for _ in 0..preset_sweeps {
+                    let s = columns.sweep_columns();
+                    if s.err_before <= 0.0
+                        || (s.err_before - s.err_after) / s.err_before < sweep_tol
+                    {
+                        break;
+                    }
+                }
+                columns.rho.iter().map(|&r| r as f64 * kappa * hm).collect()
+            }
+            Some((pm, prev)) => {
+                // Densities (optical depth per voxel over the voxel's edge) carry over.
+                let rho: Vec<f32> = prev.iter().map(|&v| (v * pm as f64) as f32).collect();
+                let up = crate::fit::upsample::upsample(
+                    &rho,
+                    pm,
+                    m,
+                    0.75,
+                    DVec3::splat(m as f64 / 2.0),
+                    crate::fit::SMOOTH_KEEP_RADIUS,
+                );
+                up.iter().map(|&r| r as f64 * hm).collect()
+            }
+        };
+        let r = crate::fit::bands::fit(
+            &mut objective,
+            x0,
+            crate::fit::optimize::TAU_MAX,
+            sweeps,
+            true,
+        );
+        x = Some((m, r.x.clone()));
+        last = Some((r, objective.pixels() as f64));
+    }
+    let (r, npix) = last.context("no levels")?;
+    let volume = Volume::from_density(
+        n,
+        n,
+        n,
+        h,
+        r.x.iter().map(|&x| (x / (kappa * h)) as f32).collect(),
+    )?;
+    let score = score(truth, &volume, (r.terms.chi2 / npix).sqrt())?;
+    let per_band: Vec<String> = r
+        .terms
+        .bands
+        .iter()
+        .map(|b| format!("chi²/px {} {:.2}", b.name, b.chi2 / b.pixels.max(1) as f64))
+        .collect();
+    let lum = if fit_luminosity {
+        format!(", luminosity fitted {:.3} (true 1)", r.terms.bands[0].scale)
+    } else {
+        String::new()
+    };
+    Ok(BandsRun {
+        score,
+        seconds: t0.elapsed().as_secs_f64(),
+        note: format!(
+            "{}{lum}, {} iterations, λ {:.3e}",
+            per_band.join(", "),
+            r.iterations,
+            r.prior_weight
+        ),
+    })
 }
 
 /// `nebula3d bench presets`: time against front-view and 3D error per preset, on the

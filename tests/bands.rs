@@ -1,0 +1,461 @@
+//! Several bands in one fit (`fit::bands`): one band is the one-band objective to the
+//! bit, the multi-band gradient matches finite differences for every zero-point
+//! option, the zero points are recovered exactly, and bad band sets are refused.
+
+use glam::DVec3;
+use nebula3d::fit::bands::{Band, BandsObjective, FluxScale, band_models};
+use nebula3d::fit::objective::{Nuisance, Objective};
+use nebula3d::fit::optimize::Prior;
+use nebula3d::model::catalog::DustModel;
+use nebula3d::model::synth::Rng;
+use nebula3d::render::Illumination;
+
+const N: usize = 10;
+
+fn bvr() -> Vec<String> {
+    ["B", "V", "R"].iter().map(|s| s.to_string()).collect()
+}
+
+/// B, V and R of the bundled dust model around a 6000 K star near the centre.
+fn models() -> Vec<(String, f64, nebula3d::render::adjoint::FrontModel)> {
+    band_models(
+        N,
+        1.0 / N as f64,
+        &DustModel::default_model(),
+        &bvr(),
+        1.0,
+        DVec3::new(0.02, -0.03, 0.01),
+        1.0,
+        6000.0,
+        Illumination::Exact,
+    )
+    .unwrap()
+}
+
+fn random_bands(rng: &mut Rng) -> Vec<Band> {
+    models()
+        .into_iter()
+        .map(|(name, tau_scale, model)| Band {
+            name,
+            tau_scale,
+            model,
+            target: (0..N * N).map(|_| 1e-3 * rng.uniform()).collect(),
+            weight: (0..N * N).map(|_| 1e6 * (0.5 + rng.uniform())).collect(),
+        })
+        .collect()
+}
+
+#[test]
+fn the_catalog_gives_each_band_its_own_dust_and_star() {
+    let m = models();
+    let s: Vec<f64> = m.iter().map(|(_, s, _)| *s).collect();
+    // Extinction falls with wavelength (A_B/A_V > 1 > A_R/A_V) and V is the reference.
+    assert!(s[0] > 1.0 && s[1] == 1.0 && s[2] < 1.0, "{s:?}");
+    // The same optical depths look different in each band.
+    let x = vec![0.05; N * N * N];
+    let imgs: Vec<Vec<f64>> = m
+        .iter()
+        .map(|(_, s, f)| {
+            f.forward(&x.iter().map(|v| v * s).collect::<Vec<_>>())
+                .image
+        })
+        .collect();
+    assert!(imgs[0] != imgs[1] && imgs[1] != imgs[2]);
+}
+
+#[test]
+fn one_band_is_the_one_band_objective_exactly() {
+    let mut rng = Rng::new(5);
+    let x: Vec<f64> = (0..N * N * N).map(|_| 0.4 * rng.uniform()).collect();
+    let mut bands = random_bands(&mut rng);
+    let v = bands.swap_remove(1);
+    assert_eq!(v.name, "V");
+    for (prior, sky) in [
+        (Prior::Smooth, true),
+        (Prior::Tv, false),
+        (Prior::None, true),
+    ] {
+        let one = Objective {
+            model: v.model.clone(),
+            target: v.target.clone(),
+            weight: v.weight.clone(),
+            prior,
+            prior_weight: 2.5,
+            nuisance: Nuisance {
+                sky,
+                star_psf: None,
+            },
+            unseen_weight: 0.01,
+        };
+        let several = BandsObjective {
+            n: N,
+            bands: vec![v.clone()],
+            sky,
+            flux: FluxScale::Fixed,
+            prior,
+            prior_weight: 2.5,
+            unseen_weight: 0.01,
+        };
+        let (a, ga, ca) = one.evaluate_with_curvature(&x, true);
+        let (b, gb, cb) = several.evaluate_with_curvature(&x, true);
+        assert_eq!(a.chi2.to_bits(), b.chi2.to_bits(), "{prior:?}");
+        assert_eq!(a.value.to_bits(), b.value.to_bits());
+        assert_eq!(a.sky, b.bands[0].sky);
+        assert_eq!(a.image, b.bands[0].image);
+        assert_eq!(ga, gb);
+        assert_eq!(ca, cb);
+    }
+}
+
+#[test]
+fn the_multi_band_gradient_matches_finite_differences() {
+    let mut rng = Rng::new(42);
+    let x: Vec<f64> = (0..N * N * N).map(|_| 0.4 * rng.uniform()).collect();
+    let bands = random_bands(&mut rng);
+    for (flux, sky, prior) in [
+        (FluxScale::Fixed, false, Prior::Smooth),
+        (FluxScale::Fixed, true, Prior::Tv),
+        (FluxScale::Common, true, Prior::Smooth),
+        (FluxScale::PerBand, true, Prior::Mass),
+    ] {
+        let o = BandsObjective {
+            n: N,
+            bands: bands.clone(),
+            sky,
+            flux,
+            prior,
+            prior_weight: 3.0,
+            unseen_weight: 0.01,
+        };
+        o.validate().unwrap();
+        let (_, grad) = o.evaluate(&x);
+        let f = |x: &[f64]| o.evaluate(x).0.value;
+        let scale = grad.iter().fold(0.0f64, |a, g| a.max(g.abs()));
+        let mut worst = 0.0f64;
+        for v in (0..N * N * N).step_by(7) {
+            let central = |h: f64| {
+                let (mut a, mut b) = (x.clone(), x.clone());
+                a[v] += h;
+                b[v] -= h;
+                (f(&a) - f(&b)) / (2.0 * h)
+            };
+            let h = 1e-4;
+            let fd = (4.0 * central(h / 2.0) - central(h)) / 3.0;
+            worst = worst.max((fd - grad[v]).abs() / grad[v].abs().max(1e-3 * scale));
+        }
+        assert!(
+            worst < 1e-6,
+            "{flux:?} sky {sky}: worst relative error {worst:e}"
+        );
+    }
+}
+
+/// Targets made by the bands' own models with known zero points: the solve finds
+/// them exactly at the truth and chi² is 0 there.
+#[test]
+fn zero_points_are_recovered_exactly() {
+    let mut rng = Rng::new(9);
+    let x: Vec<f64> = (0..N * N * N).map(|_| 0.3 * rng.uniform()).collect();
+    let mut bands = random_bands(&mut rng);
+    let scales = [0.7, 1.3, 2.0];
+    let skies = [[1e-4, 2e-5, -3e-5], [0.0, 1e-5, 1e-5], [-2e-4, 0.0, 4e-5]];
+    for (k, b) in bands.iter_mut().enumerate() {
+        let xb: Vec<f64> = x.iter().map(|v| v * b.tau_scale).collect();
+        let img = b.model.forward(&xb).image;
+        b.target = (0..N * N)
+            .map(|p| {
+                let u = ((p % N) as f64 + 0.5) / N as f64 - 0.5;
+                let v = ((p / N) as f64 + 0.5) / N as f64 - 0.5;
+                let [a, bu, bv] = skies[k];
+                scales[k] * img[p] + a + bu * u + bv * v
+            })
+            .collect();
+    }
+    let o = BandsObjective {
+        n: N,
+        bands,
+        sky: true,
+        flux: FluxScale::PerBand,
+        prior: Prior::None,
+        prior_weight: 0.0,
+        unseen_weight: 0.0,
+    };
+    let (t, _) = o.evaluate(&x);
+    for (k, b) in t.bands.iter().enumerate() {
+        assert!(
+            (b.scale - scales[k]).abs() < 1e-9,
+            "{}: {}",
+            b.name,
+            b.scale
+        );
+        let s = b.sky.unwrap();
+        for j in 0..3 {
+            assert!((s[j] - skies[k][j]).abs() < 1e-11, "{}: {s:?}", b.name);
+        }
+    }
+    assert!(t.chi2 < 1e-12, "{}", t.chi2);
+}
+
+#[test]
+fn bad_band_sets_are_refused_in_one_line() {
+    let mut rng = Rng::new(1);
+    let mut bands = random_bands(&mut rng);
+    let mut o = BandsObjective {
+        n: N,
+        bands: bands.clone(),
+        sky: false,
+        flux: FluxScale::Fixed,
+        prior: Prior::None,
+        prior_weight: 0.0,
+        unseen_weight: 0.0,
+    };
+    bands[2].name = "b".into();
+    o.bands = bands.clone();
+    let e = o.validate().unwrap_err().to_string();
+    assert!(e.contains("given twice") && !e.contains('\n'), "{e}");
+    bands[2].name = "R".into();
+    bands[2].target.pop();
+    o.bands = bands;
+    let e = o.validate().unwrap_err().to_string();
+    assert!(e.contains("band R") && !e.contains('\n'), "{e}");
+    o.bands.clear();
+    assert!(o.validate().is_err());
+    // A band the dust model lacks is named with the ones it has.
+    let e = band_models(
+        N,
+        0.1,
+        &DustModel::default_model(),
+        &["V".into(), "Hα".into()],
+        1.0,
+        DVec3::ZERO,
+        1.0,
+        6000.0,
+        Illumination::Exact,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("Hα") && e.contains("it has") && !e.contains('\n'),
+        "{e}"
+    );
+}
+
+mod input {
+    use nebula3d::ingest::ReadOptions;
+    use nebula3d::ingest::bands::read_bands;
+    use nebula3d::io::output::{Card, card, write_fits};
+    use nebula3d::render::Image;
+    use std::path::PathBuf;
+
+    fn plane(w: usize, h: usize, v: f32) -> Image {
+        Image {
+            width: w,
+            height: h,
+            data: (0..w * h).map(|i| v + i as f32).collect(),
+        }
+    }
+
+    fn text(k: &str, v: &str) -> (String, Card, String) {
+        card(k, Card::Text(v.into()), "")
+    }
+
+    #[test]
+    fn cube_planes_are_read_with_their_band_names() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("bvr.fits");
+        let planes = [plane(6, 5, 1.0), plane(6, 5, 100.0), plane(6, 5, 1000.0)];
+        let refs: Vec<&Image> = planes.iter().collect();
+        let h = vec![
+            text("FILTER1", "B"),
+            text("FILTER2", "V"),
+            text("FILTER3", "R"),
+        ];
+        write_fits(&p, &refs, &h).unwrap();
+        let b = read_bands(std::slice::from_ref(&p), &ReadOptions::default(), None).unwrap();
+        let names: Vec<&str> = b.iter().map(|b| b.band.as_str()).collect();
+        assert_eq!(names, ["B", "V", "R"]);
+        for (k, b) in b.iter().enumerate() {
+            assert_eq!((b.frame.width, b.frame.height), (6, 5));
+            assert_eq!(b.frame.data, planes[k].data, "plane {k}");
+            assert_eq!(b.named_by, format!("FILTER{}", k + 1));
+        }
+        // --bands overrides; its count must match the planes.
+        let n: Vec<String> = ["U", "B", "V"].iter().map(|s| s.to_string()).collect();
+        let b = read_bands(std::slice::from_ref(&p), &ReadOptions::default(), Some(&n)).unwrap();
+        assert_eq!(b[2].band, "V");
+        let e = read_bands(&[p], &ReadOptions::default(), Some(&n[..2]))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("2 band(s)") && e.contains("3 plane(s)") && !e.contains('\n'),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn an_rgb_photograph_is_r_v_b() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("rgb.fits");
+        let planes = [plane(4, 4, 1.0), plane(4, 4, 2.0), plane(4, 4, 3.0)];
+        let refs: Vec<&Image> = planes.iter().collect();
+        write_fits(&p, &refs, &vec![]).unwrap();
+        let b = read_bands(&[p], &ReadOptions::default(), None).unwrap();
+        let names: Vec<&str> = b.iter().map(|b| b.band.as_str()).collect();
+        assert_eq!(names, ["R", "V", "B"]);
+        assert_eq!(b[2].frame.data, planes[2].data);
+    }
+
+    #[test]
+    fn several_files_are_named_by_filter_and_bad_sets_refused() {
+        let d = tempfile::tempdir().unwrap();
+        let file = |name: &str, filter: Option<&str>, w: usize| -> PathBuf {
+            let p = d.path().join(name);
+            let h = filter.map(|f| vec![text("FILTER", f)]).unwrap_or_default();
+            write_fits(&p, &[&plane(w, 4, 1.0)], &h).unwrap();
+            p
+        };
+        let (b, v) = (file("b.fits", Some("B"), 4), file("v.fits", Some("V"), 4));
+        let got = read_bands(&[b.clone(), v.clone()], &ReadOptions::default(), None).unwrap();
+        assert_eq!((got[0].band.as_str(), got[1].band.as_str()), ("B", "V"));
+        let one_line = |r: anyhow::Result<Vec<nebula3d::ingest::bands::BandFrame>>, what: &str| {
+            let e = format!("{:#}", r.unwrap_err());
+            assert!(e.contains(what) && !e.contains('\n'), "{e}");
+        };
+        let v2 = file("v2.fits", Some("v"), 4);
+        one_line(
+            read_bands(&[b.clone(), v.clone(), v2], &ReadOptions::default(), None),
+            "given twice",
+        );
+        let wide = file("wide.fits", Some("R"), 5);
+        one_line(
+            read_bands(&[b.clone(), wide], &ReadOptions::default(), None),
+            "one pixel grid",
+        );
+        let bare = file("bare.fits", None, 4);
+        one_line(
+            read_bands(&[b.clone(), bare.clone()], &ReadOptions::default(), None),
+            "no FILTER keyword",
+        );
+        one_line(
+            read_bands(&[b, bare], &ReadOptions::default(), Some(&["B".into()])),
+            "1 band(s) for 2 input files",
+        );
+        one_line(
+            read_bands(&[d.path().join("none.fits")], &ReadOptions::default(), None),
+            "none.fits",
+        );
+    }
+}
+
+mod reconstruct {
+    use nebula3d::cli::bench::{ideal_bands_frame, ideal_settings};
+    use nebula3d::fit::Preset;
+    use nebula3d::fit::strategy::OptimizerKind;
+    use nebula3d::io::volume::VolumeFile;
+    use nebula3d::model::catalog::DustModel;
+
+    const N: usize = 16;
+
+    fn frame(dir: &std::path::Path) -> std::path::PathBuf {
+        let truth = nebula3d::model::nebulae::kind("shell", N, 7, 1.0).unwrap();
+        let p = dir.join("bvr.fits");
+        let bands: Vec<String> = ["B", "V", "R"].iter().map(|s| s.to_string()).collect();
+        ideal_bands_frame(&p, &truth, &bands, 1e-2, 7, 10_000.0).unwrap();
+        p
+    }
+
+    /// A 3-band cube through `reconstruct --bands`: the planes are read by their
+    /// FILTERn, each band fitted and reported, the volume file holds their dust.
+    #[test]
+    fn a_three_band_cube_round_trips_through_reconstruct() {
+        let d = tempfile::tempdir().unwrap();
+        let input = frame(d.path());
+        let out = d.path().join("run");
+        let mut s = ideal_settings(&input, &out, N, Preset::Fast).unwrap();
+        s.teff = Some(10_000.0);
+        s.optimizer = OptimizerKind::Gradient;
+        let o = nebula3d::fit::bands::reconstruct(&s, None).unwrap();
+        for note in &o.notes {
+            eprintln!("{note}");
+        }
+        let names: Vec<&str> = o.terms.bands.iter().map(|b| b.name.as_str()).collect();
+        assert_eq!(names, ["B", "V", "R"]);
+        assert_eq!(o.named_by, ["FILTER1", "FILTER2", "FILTER3"]);
+        for b in &o.terms.bands {
+            let per_pixel = b.chi2 / b.pixels as f64;
+            // The true physics, 1% noise: each band explained to a few sigma.
+            assert!(
+                per_pixel.is_finite() && per_pixel < 10.0,
+                "{}: chi² per pixel {per_pixel}",
+                b.name
+            );
+            assert_eq!(b.pixels, N * N);
+        }
+        let report: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap())
+                .unwrap();
+        assert_eq!(report["bands"].as_array().unwrap().len(), 3);
+        assert_eq!(report["bands"][1]["name"], "V");
+        assert!(report["bands"][2]["chi2_per_pixel"].as_f64().unwrap() > 0.0);
+        let vf = VolumeFile::read(&out.join("volume.h5")).unwrap();
+        let model = DustModel::default_model();
+        assert_eq!(vf.bands.len(), 3);
+        for b in &vf.bands {
+            assert_eq!(
+                b.dust,
+                model.dust_for(&b.name, s.kappa).unwrap(),
+                "{}",
+                b.name
+            );
+        }
+        assert_eq!(vf.star_teff, Some(10_000.0));
+        assert_eq!(vf.volume.nx, N);
+        // The targets keep one plane per band.
+        let t = nebula3d::ingest::bands::read_bands(
+            &[out.join("targets.fits")],
+            &Default::default(),
+            None,
+        )
+        .unwrap();
+        let tn: Vec<&str> = t.iter().map(|b| b.band.as_str()).collect();
+        assert_eq!(tn, ["B", "V", "R"]);
+    }
+
+    /// Refusals on the command line: one line, exit 2, nothing written.
+    #[test]
+    fn bad_multi_band_runs_are_refused_in_one_line() {
+        let d = tempfile::tempdir().unwrap();
+        let input = frame(d.path());
+        let run = |extra: &[&str]| {
+            let out = d.path().join("x");
+            let mut args: Vec<String> = vec![
+                "reconstruct".into(),
+                input.display().to_string(),
+                "--out".into(),
+                out.display().to_string(),
+                "--resolution".into(),
+                "16".into(),
+            ];
+            args.extend(extra.iter().map(|s| s.to_string()));
+            let o = std::process::Command::new(env!("CARGO_BIN_EXE_nebula3d"))
+                .args(&args)
+                .output()
+                .unwrap();
+            let e = String::from_utf8_lossy(&o.stderr).trim().to_string();
+            assert_eq!(o.status.code(), Some(2), "{extra:?}: {e}");
+            assert_eq!(e.lines().count(), 1, "{e}");
+            assert!(!out.exists(), "{extra:?} wrote {}", out.display());
+            e
+        };
+        let e = run(&["--bands", "auto", "--teff", "9000", "--optimizer", "powell"]);
+        assert!(e.contains("several bands need --optimizer gradient"), "{e}");
+        let e = run(&["--bands", "B,V", "--teff", "9000"]);
+        assert!(e.contains("2 band(s)") && e.contains("3 plane(s)"), "{e}");
+        let e = run(&["--bands", "B,V,X", "--teff", "9000"]);
+        assert!(e.contains("band 'X'"), "{e}");
+        let e = run(&["--bands", "auto"]);
+        assert!(e.contains("--teff"), "{e}");
+        let e = run(&["--bands", "auto", "--teff", "9000", "--max-time", "10"]);
+        assert!(e.contains("--max-time") && e.contains("--bands"), "{e}");
+    }
+}
