@@ -1050,7 +1050,7 @@ pub fn fit_bands_ideal(
                     n: m,
                     h: hm,
                     dust: setups[0].dust,
-                    star: Star::new(DVec3::ZERO, 1.0)?,
+                    stars: vec![Star::new(DVec3::ZERO, 1.0)?],
                     target: t,
                     weight: w,
                 };
@@ -1082,7 +1082,7 @@ pub fn fit_bands_ideal(
                     pm,
                     m,
                     0.75,
-                    DVec3::splat(m as f64 / 2.0),
+                    &[DVec3::splat(m as f64 / 2.0)],
                     crate::fit::SMOOTH_KEEP_RADIUS,
                 );
                 up.iter().map(|&r| r as f64 * hm).collect()

@@ -586,7 +586,14 @@ pub fn reconstruct(settings: &super::Settings, names: Option<&[String]>) -> Resu
     let mut last: Option<(BandsFit, BandsObjective, DVec3)> = None;
     for &n in &settings.levels {
         let h = settings.cube_side / n as f64;
-        let star = super::problem_at(&prepared[0], settings, n)?.star.position;
+        let stars = super::problem_at(&prepared[0], settings, n)?.stars;
+        if stars.len() > 1 {
+            return Err(crate::cli::invalid(anyhow::anyhow!(
+                "several stars with several bands are not supported yet: fit the bands with one \
+                 star, or the stars in one band"
+            )));
+        }
+        let star = stars[0].position;
         let mut tw = crate::prepare::bands::targets_at(&prepared, n)?;
         if settings.masked_weight > 0.0 {
             for (t, w) in tw.iter_mut() {
@@ -647,7 +654,7 @@ pub fn reconstruct(settings: &super::Settings, names: Option<&[String]>) -> Resu
                     n,
                     h,
                     dust,
-                    star: Star::new(star, l_b)?,
+                    stars: vec![Star::new(star, l_b)?],
                     target: b.target.clone(),
                     weight: b.weight.clone(),
                 };
@@ -665,7 +672,7 @@ pub fn reconstruct(settings: &super::Settings, names: Option<&[String]>) -> Resu
                     pm,
                     n,
                     settings.smooth,
-                    grid,
+                    &[grid],
                     super::SMOOTH_KEEP_RADIUS,
                 )
                 .iter()
@@ -771,6 +778,7 @@ pub fn reconstruct(settings: &super::Settings, names: Option<&[String]>) -> Resu
         bands: bands_dust,
         calibration: Default::default(),
         frame_pixel: None,
+        stars: vec![],
     };
     vf.write(&out.join("volume.h5"))?;
     let report = serde_json::json!({
