@@ -550,11 +550,27 @@ pub fn reconstruct(sizes: &[usize], rep: &Reporter) -> Result<()> {
 /// noise of `noise` times the median lit pixel; no stars. Returns sigma.
 pub fn ideal_frame(path: &std::path::Path, truth: &Volume, noise: f64, seed: u64) -> Result<f64> {
     use crate::io::output::{Card, card, write_fits};
-    let dust = Dust::default();
     let stars = [Star::new(DVec3::ZERO, 1.0)?];
-    let scene = Scene::new(truth, dust, &stars)?;
+    let scene = Scene::new(truth, Dust::default(), &stars)?;
     let cam = Camera::new(ViewSpec::Front, truth, None, Some(1))?;
     let img = crate::render::cpu::CpuBackend::new().render(&scene, &cam)?;
+    let mut rng = synth::Rng::new(seed ^ 0xF00D);
+    let (frame, sigma) = framed(&img, noise, &mut rng);
+    write_fits(
+        path,
+        &[&frame],
+        &vec![card("BUNIT", Card::Text("unit".into()), "")],
+    )?;
+    Ok(sigma)
+}
+
+/// `img` in the middle of a frame twice as wide, on a sky of 10 sigma, with Gaussian
+/// noise of sigma = `noise` times the median lit pixel; and sigma.
+fn framed(
+    img: &crate::render::Image,
+    noise: f64,
+    rng: &mut synth::Rng,
+) -> (crate::render::Image, f64) {
     let peak = img.max();
     let mut lit: Vec<f32> = img
         .data
@@ -566,12 +582,7 @@ pub fn ideal_frame(path: &std::path::Path, truth: &Volume, noise: f64, seed: u64
     let sigma = noise * lit[lit.len() / 2] as f64;
     let n = img.width;
     let side = 2 * n;
-    let mut rng = synth::Rng::new(seed ^ 0xF00D);
-    let mut frame = crate::render::Image {
-        width: side,
-        height: side,
-        data: vec![0.0; side * side],
-    };
+    let mut data = vec![0f32; side * side];
     for y in 0..side {
         for x in 0..side {
             let (ix, iy) = (x as i64 - (n / 2) as i64, y as i64 - (n / 2) as i64);
@@ -580,15 +591,15 @@ pub fn ideal_frame(path: &std::path::Path, truth: &Volume, noise: f64, seed: u64
             } else {
                 0.0
             };
-            frame.data[y * side + x] = (v + 10.0 * sigma + sigma * rng.normal()) as f32;
+            data[y * side + x] = (v + 10.0 * sigma + sigma * rng.normal()) as f32;
         }
     }
-    write_fits(
-        path,
-        &[&frame],
-        &vec![card("BUNIT", Card::Text("unit".into()), "")],
-    )?;
-    Ok(sigma)
+    let frame = crate::render::Image {
+        width: side,
+        height: side,
+        data,
+    };
+    (frame, sigma)
 }
 
 /// A multi-band ideal frame of `truth`: `ideal_frame`'s layout (box in the middle of
@@ -614,34 +625,8 @@ pub fn ideal_bands_frame(
         let stars = [Star::new(DVec3::ZERO, s.luminosity)?];
         let img = crate::render::cpu::CpuBackend::new()
             .render(&Scene::new(truth, s.dust, &stars)?, &cam)?;
-        let peak = img.max();
-        let mut lit: Vec<f32> = img
-            .data
-            .iter()
-            .copied()
-            .filter(|&v| v > 1e-6 * peak)
-            .collect();
-        lit.sort_by(f32::total_cmp);
-        let sigma = noise * lit[lit.len() / 2] as f64;
-        let n = img.width;
-        let side = 2 * n;
-        let mut data = vec![0f32; side * side];
-        for y in 0..side {
-            for x in 0..side {
-                let (ix, iy) = (x as i64 - (n / 2) as i64, y as i64 - (n / 2) as i64);
-                let v = if (0..n as i64).contains(&ix) && (0..n as i64).contains(&iy) {
-                    img.data[iy as usize * n + ix as usize] as f64
-                } else {
-                    0.0
-                };
-                data[y * side + x] = (v + 10.0 * sigma + sigma * rng.normal()) as f32;
-            }
-        }
-        planes.push(crate::render::Image {
-            width: side,
-            height: side,
-            data,
-        });
+        let (plane, sigma) = framed(&img, noise, &mut rng);
+        planes.push(plane);
         sigmas.push(sigma);
     }
     let mut header = vec![card("BUNIT", Card::Text("unit".into()), "")];
