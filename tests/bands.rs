@@ -350,6 +350,7 @@ mod input {
 mod reconstruct {
     use nebula3d::cli::bench::{ideal_bands_frame, ideal_settings};
     use nebula3d::fit::Preset;
+    use nebula3d::fit::quality::Grade;
     use nebula3d::fit::strategy::OptimizerKind;
     use nebula3d::io::volume::VolumeFile;
     use nebula3d::model::catalog::DustModel;
@@ -397,6 +398,35 @@ mod reconstruct {
         assert_eq!(report["bands"].as_array().unwrap().len(), 3);
         assert_eq!(report["bands"][1]["name"], "V");
         assert!(report["bands"][2]["chi2_per_pixel"].as_f64().unwrap() > 0.0);
+        // The true physics at 1% noise is a result: graded good or fair, each band
+        // and the bands together, and the grade is in report.json.
+        let q = &o.quality;
+        eprintln!("{}", q.summary());
+        assert_ne!(q.grade, Grade::Poor, "{}", q.summary());
+        assert_eq!(q.bands.len(), 3);
+        let (mut sum, mut m) = (0.0, 0);
+        for (b, t) in q.bands.iter().zip(&o.terms.bands) {
+            assert_eq!(b.name, t.name);
+            assert_ne!(b.quality.grade, Grade::Poor, "{}", q.summary());
+            assert!(b.quality.grade <= q.grade, "{}", q.summary());
+            // No pixel is masked here: the band's grade is on its own chi².
+            assert_eq!(b.pixels, N * N);
+            let rel = (b.quality.chi2_per_pixel * b.pixels as f64 - t.chi2).abs() / t.chi2;
+            assert!(
+                rel < 1e-5,
+                "{}: {} vs {}",
+                b.name,
+                b.quality.chi2_per_pixel,
+                t.chi2
+            );
+            sum += t.chi2;
+            m += b.pixels;
+        }
+        assert!((q.chi2_per_pixel - sum / m as f64).abs() < 1e-5 * q.chi2_per_pixel);
+        let grade = report["quality"]["grade"].as_str().unwrap();
+        assert_eq!(grade, q.grade.name());
+        assert_eq!(report["quality"]["bands"][1]["name"], "V");
+        assert!(report["quality"]["bands"][1]["grade"].is_string());
         let vf = VolumeFile::read(&out.join("volume.h5")).unwrap();
         let model = DustModel::default_model();
         assert_eq!(vf.bands.len(), 3);
@@ -457,5 +487,67 @@ mod reconstruct {
         assert!(e.contains("--teff"), "{e}");
         let e = run(&["--bands", "auto", "--teff", "9000", "--max-time", "10"]);
         assert!(e.contains("--max-time") && e.contains("--bands"), "{e}");
+    }
+
+    /// The synthetic cube's own flags on the command line (`ideal_settings`).
+    fn flags(input: &std::path::Path, out: &std::path::Path) -> Vec<String> {
+        let c = (N as f64 + 0.5).to_string();
+        [
+            "reconstruct",
+            &input.display().to_string(),
+            "--out",
+            &out.display().to_string(),
+            "--resolution",
+            &N.to_string(),
+            "--crop",
+            &N.to_string(),
+            "--star-pixel",
+            &format!("{c},{c}"),
+            "--mask-stars",
+            "off",
+            "--cube-side",
+            "1",
+            "--preset",
+            "fast",
+            "--backend",
+            "cpu",
+            "--bands",
+            "auto",
+            "--teff",
+            "10000",
+            "--quiet",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect()
+    }
+
+    /// A star 1000 times too faint: no dust can make that much light. The band fit
+    /// ends with exit status 3 and one line saying so (`poor`, the cause), its
+    /// outputs written for inspection with the grade in report.json.
+    #[test]
+    fn a_target_no_dust_can_reach_exits_3_in_one_line() {
+        let d = tempfile::tempdir().unwrap();
+        let input = frame(d.path());
+        let out = d.path().join("faint");
+        let mut args = flags(&input, &out);
+        args.extend(["--star-luminosity".to_string(), "1e-3".to_string()]);
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_nebula3d"))
+            .args(&args)
+            .output()
+            .unwrap();
+        let e = String::from_utf8_lossy(&o.stderr).trim().to_string();
+        eprintln!("{e}");
+        assert_eq!(o.status.code(), Some(3), "{e}");
+        assert_eq!(e.lines().count(), 1, "{e}");
+        assert!(e.contains("poor fit, not a result"), "{e}");
+        assert!(e.contains("fit quality poor"), "{e}");
+        assert!(e.contains("luminosity"), "{e}");
+        let report: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap())
+                .unwrap();
+        assert_eq!(report["quality"]["grade"], "poor");
+        assert!(report["quality"]["chi2_per_pixel"].as_f64().unwrap() > 10.0);
+        assert!(out.join("volume.h5").exists());
     }
 }

@@ -523,5 +523,39 @@ fn bands_cmd(
         o.luminosity_route,
         s.out.display()
     ));
+    rep.json(serde_json::json!({
+        "command": "reconstruct",
+        "complete": true,
+        "n": o.volume_file.volume.nx,
+        "chi2_per_pixel": o.quality.chi2_per_pixel,
+        "star_luminosity": o.luminosity,
+        "luminosity_route": o.luminosity_route,
+        "quality": o.quality,
+        "out": s.out,
+    }));
+    rep.say(o.quality.summary());
+    // As the one-band run (`check_explains_something`): a poor fit is not a result.
+    let v = &o.volume_file.volume;
+    if !o.quality.relative_rms.is_finite() || v.density.iter().any(|d| !d.is_finite()) {
+        return Err(anyhow::Error::new(super::Coded {
+            code: super::EXIT_POOR_FIT,
+            error: anyhow!(
+                "{}: the fit is meaningless: its densities or its image are not finite \
+                 numbers; check --kappa, --cube-side and --star-luminosity",
+                s.out.display()
+            ),
+        }));
+    }
+    if o.quality.grade == crate::fit::quality::Grade::Poor {
+        return Err(anyhow::Error::new(super::Coded {
+            code: super::EXIT_POOR_FIT,
+            error: anyhow!(
+                "{}: poor fit, not a result: {} (relative rms {:.3}, where 1 is an empty volume); the outputs are written for inspection (report.json, fronts.fits)",
+                s.out.display(),
+                o.quality.summary(),
+                o.quality.relative_rms
+            ),
+        }));
+    }
     Ok(())
 }

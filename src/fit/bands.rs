@@ -66,6 +66,8 @@ pub struct BandTerms {
     pub scale: f64,
     /// The dust's front view in this band (before scale and sky).
     pub image: Vec<f64>,
+    /// The model the band's target is compared with: `scale · image + sky`.
+    pub model: Vec<f64>,
 }
 
 /// The objective's parts at one point.
@@ -231,6 +233,7 @@ impl BandsObjective {
                 sky,
                 scale,
                 image: fwd.image.clone(),
+                model: models[k].clone(),
             });
         }
         if let Some(c) = curv.as_mut() {
@@ -517,6 +520,8 @@ pub struct BandsOutcome {
     /// Where each band's name came from.
     pub named_by: Vec<String>,
     pub notes: Vec<String>,
+    /// The bands' grade (`fit::quality::assess_bands`); `poor` is not a result.
+    pub quality: super::quality::BandsQuality,
 }
 
 /// The bands of `settings.input` (`ingest::bands`), their names in the dust model,
@@ -781,6 +786,7 @@ pub fn reconstruct(settings: &super::Settings, names: Option<&[String]>) -> Resu
         stars: vec![],
     };
     vf.write(&out.join("volume.h5"))?;
+    let quality = grade(&r, &objective, &prepared, &vf, star)?;
     let report = serde_json::json!({
         "bands": r.terms.bands.iter().zip(&frames).map(|(b, f)| serde_json::json!({
             "name": b.name,
@@ -798,6 +804,7 @@ pub fn reconstruct(settings: &super::Settings, names: Option<&[String]>) -> Resu
         "star_teff": teff,
         "prior_weight": r.prior_weight,
         "optimizer": "gradient",
+        "quality": quality,
     });
     crate::io::atomic::write_with(&out.join("report.json"), |tmp| {
         Ok(std::fs::write(
@@ -812,5 +819,82 @@ pub fn reconstruct(settings: &super::Settings, names: Option<&[String]>) -> Resu
         luminosity_route: route,
         named_by: frames.into_iter().map(|f| f.named_by).collect(),
         notes,
+        quality,
     })
+}
+
+/// Grades the last level's fit: each band as a one-band fit would be
+/// (`fit::quality::assess` on the band's target, weights and model, the joined mask,
+/// the volume's column depths in that band's opacity), then the bands together.
+fn grade(
+    r: &BandsFit,
+    objective: &BandsObjective,
+    prepared: &[crate::prepare::Prepared],
+    vf: &crate::io::volume::VolumeFile,
+    star: DVec3,
+) -> Result<super::quality::BandsQuality> {
+    use super::quality::{BandQuality, assess, assess_bands};
+    let n = objective.n;
+    let h = vf.volume.voxel_size;
+    let mut masked = vec![false; n * n];
+    for p in prepared {
+        for (m, q) in masked.iter_mut().zip(super::report::masked_pixels(p, n)?) {
+            *m |= q;
+        }
+    }
+    let tau_ref = super::report::optical_depths(&vf.volume, vf.dust.kappa).0;
+    let empty = vf.volume.max_density() == 0.0;
+    let at_ceiling =
+        r.x.iter()
+            .filter(|&&x| x >= super::optimize::TAU_MAX)
+            .count() as u64;
+    let star_px = (
+        star.x / h + n as f64 / 2.0 - 0.5,
+        star.y / h + n as f64 / 2.0 - 0.5,
+    );
+    let power = |b: &Band| -> f64 { b.weight.iter().zip(&b.target).map(|(w, t)| w * t * t).sum() };
+    let rms = |chi2: f64, power: f64| {
+        if power > 0.0 {
+            (chi2 / power).sqrt()
+        } else {
+            0.0
+        }
+    };
+    let mut bands = vec![];
+    for ((b, t), p) in objective.bands.iter().zip(&r.terms.bands).zip(prepared) {
+        // Only n, target and weight of the problem are read.
+        let problem = super::optimize::Problem {
+            n,
+            h,
+            dust: vf.dust,
+            stars: vec![Star::new(star, 1.0)?],
+            target: b.target.clone(),
+            weight: b.weight.clone(),
+        };
+        let front = crate::render::Image {
+            width: n,
+            height: n,
+            data: t.model.iter().map(|&v| v as f32).collect(),
+        };
+        let quality = assess(
+            &problem,
+            &front,
+            &masked,
+            super::report::masked_share(p),
+            rms(t.chi2, power(b)),
+            empty,
+            star_px,
+            tau_ref * b.tau_scale,
+            at_ceiling,
+        );
+        bands.push(BandQuality {
+            name: b.name.clone(),
+            pixels: (0..n * n)
+                .filter(|&i| !masked[i] && b.weight[i] > 0.0)
+                .count(),
+            quality,
+        });
+    }
+    let total: f64 = objective.bands.iter().map(power).sum();
+    Ok(assess_bands(bands, rms(r.terms.chi2, total)))
 }

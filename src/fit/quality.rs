@@ -30,7 +30,8 @@ pub const NEAR_STAR_PX: f64 = 3.0;
 /// Share of the pixels masked above which a cause of a poor fit is named as the mask.
 pub const MASKED_SHARE_NOTED: f64 = 0.8;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+/// Ordered from best to worst.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Grade {
     /// Residuals at the noise (chi² per pixel ≤ GOOD_CHI2).
@@ -128,18 +129,7 @@ pub fn assess(
     };
     let mean_residual = if m > 0 { mean / m as f64 } else { 0.0 };
     let worst_share = if sum > 0.0 { top_sum / sum } else { 0.0 };
-    let grade = if m == 0
-        || !chi2.is_finite()
-        || chi2 > POOR_CHI2
-        || relative_rms >= EXPLAINS_NOTHING_RMS
-        || empty_volume
-    {
-        Grade::Poor
-    } else if chi2 > GOOD_CHI2 {
-        Grade::Fair
-    } else {
-        Grade::Good
-    };
+    let grade = grade_of(m, chi2, relative_rms, empty_volume);
     let mut q = Quality {
         grade,
         chi2_per_pixel: chi2,
@@ -158,6 +148,137 @@ pub fn assess(
         q.cause = likely_cause(&q);
     }
     q
+}
+
+/// The grade of chi² per pixel `chi2` over `m` measured pixels.
+fn grade_of(m: usize, chi2: f64, relative_rms: f64, empty_volume: bool) -> Grade {
+    if m == 0
+        || !chi2.is_finite()
+        || chi2 > POOR_CHI2
+        || relative_rms >= EXPLAINS_NOTHING_RMS
+        || empty_volume
+    {
+        Grade::Poor
+    } else if chi2 > GOOD_CHI2 {
+        Grade::Fair
+    } else {
+        Grade::Good
+    }
+}
+
+/// One band's grade in a multi-band fit.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BandQuality {
+    pub name: String,
+    /// Measured pixels of the band (the bands share their masks).
+    pub pixels: usize,
+    #[serde(flatten)]
+    pub quality: Quality,
+}
+
+/// How well a multi-band fit explains its bands: the bands together on their
+/// combined chi² per pixel, and each band as a one-band fit (`assess`). The fit's
+/// grade is the worst of these: a band far off its target tells a wrong colour, and
+/// the colour is what the bands add about depth.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BandsQuality {
+    pub grade: Grade,
+    /// Σ over bands of Σ w (model − target)², per measured pixel of all bands.
+    pub chi2_per_pixel: f64,
+    pub residual_over_noise: f64,
+    pub relative_rms: f64,
+    /// The largest band's share of the crop without a measurement.
+    pub masked_share: f64,
+    pub bands: Vec<BandQuality>,
+    /// Why the fit is not good (the worst bands' causes; empty when it is good).
+    pub cause: String,
+}
+
+/// Grades a multi-band fit from its bands' grades (`assess` of each) and the bands'
+/// combined relative rms, `sqrt(Σ chi² / Σ w t²)` over all bands.
+pub fn assess_bands(bands: Vec<BandQuality>, relative_rms: f64) -> BandsQuality {
+    let m: usize = bands.iter().map(|b| b.pixels).sum();
+    let sum: f64 = bands
+        .iter()
+        .map(|b| b.quality.chi2_per_pixel * b.pixels as f64)
+        .sum();
+    let chi2 = if m > 0 { sum / m as f64 } else { f64::NAN };
+    let empty = bands.iter().any(|b| b.quality.empty_volume);
+    let together = grade_of(m, chi2, relative_rms, empty);
+    let grade = bands
+        .iter()
+        .map(|b| b.quality.grade)
+        .chain([together])
+        .max()
+        .unwrap_or(Grade::Poor);
+    // The worst bands' causes, each once, with the bands it names.
+    let mut worst: Vec<(Vec<&str>, &str)> = vec![];
+    for b in bands
+        .iter()
+        .filter(|b| b.quality.grade == grade && !b.quality.cause.is_empty())
+    {
+        match worst.iter_mut().find(|(_, c)| *c == b.quality.cause) {
+            Some((names, _)) => names.push(&b.name),
+            None => worst.push((vec![&b.name], &b.quality.cause)),
+        }
+    }
+    let worst: Vec<String> = worst
+        .iter()
+        .map(|(names, c)| {
+            let s = if names.len() > 1 { "s" } else { "" };
+            format!("band{s} {}: {c}", names.join(", "))
+        })
+        .collect();
+    let cause = if grade == Grade::Good {
+        String::new()
+    } else if worst.is_empty() {
+        // The bands together are worse than each alone (cannot happen with these
+        // limits, as the combined chi² is the bands' mean; kept honest regardless).
+        format!("the bands together: chi² per pixel {chi2:.3}, relative rms {relative_rms:.3}")
+    } else {
+        worst.join("; ")
+    };
+    BandsQuality {
+        grade,
+        chi2_per_pixel: chi2,
+        residual_over_noise: chi2.sqrt(),
+        relative_rms,
+        masked_share: bands
+            .iter()
+            .map(|b| b.quality.masked_share)
+            .fold(0.0, f64::max),
+        bands,
+        cause,
+    }
+}
+
+impl BandsQuality {
+    /// One line for the terminal, like `Quality::summary`, with each band's grade.
+    pub fn summary(&self) -> String {
+        format!(
+            "fit quality {}: chi² per pixel {:.3} (residual/noise {:.2}) over {} bands ({}), {:.1}% of pixels masked{}",
+            self.grade.name(),
+            self.chi2_per_pixel,
+            self.residual_over_noise,
+            self.bands.len(),
+            self.bands
+                .iter()
+                .map(|b| format!(
+                    "{} {} {:.3}",
+                    b.name,
+                    b.quality.grade.name(),
+                    b.quality.chi2_per_pixel
+                ))
+                .collect::<Vec<_>>()
+                .join(", "),
+            100.0 * self.masked_share,
+            if self.cause.is_empty() {
+                String::new()
+            } else {
+                format!("; likely cause: {}", self.cause)
+            }
+        )
+    }
 }
 
 /// The likeliest reason a fit misses its target, from the pattern of its residuals.
