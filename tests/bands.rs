@@ -487,6 +487,22 @@ mod reconstruct {
         assert!(e.contains("--teff"), "{e}");
         let e = run(&["--bands", "auto", "--teff", "9000", "--max-time", "10"]);
         assert!(e.contains("--max-time") && e.contains("--bands"), "{e}");
+        // Several stars with several bands: refused before anything is written.
+        let e = run(&[
+            "--bands",
+            "auto",
+            "--teff",
+            "9000",
+            "--star-pixel",
+            "16.5,16.5",
+            "--star-pixel",
+            "20,20",
+            "--star-luminosity",
+            "1",
+            "--star-luminosity",
+            "0.3",
+        ]);
+        assert!(e.contains("several stars with several bands"), "{e}");
     }
 
     /// The synthetic cube's own flags on the command line (`ideal_settings`).

@@ -524,6 +524,10 @@ pub struct BandsOutcome {
     pub quality: super::quality::BandsQuality,
 }
 
+/// The refusal of several illuminating stars (the band models hold one star).
+const SEVERAL_STARS: &str = "several stars with several bands are not supported yet: fit the bands with one \
+                             star, or the stars in one band";
+
 /// The bands of `settings.input` (`ingest::bands`), their names in the dust model,
 /// and the star's temperature: what `reconstruct` refuses before it starts.
 pub fn check_input(
@@ -531,11 +535,13 @@ pub fn check_input(
     names: Option<&[String]>,
 ) -> Result<(Vec<crate::ingest::bands::BandFrame>, Vec<String>, f64)> {
     let input = &settings.input;
-    let frames = crate::ingest::bands::read_bands(
-        std::slice::from_ref(input),
-        &settings.prepare_options()?.read,
-        names,
-    )?;
+    let opts = settings.prepare_options()?;
+    // Further stars given by the user are refused before anything is read or written
+    // (a catalog's further stars are refused once prepare has placed them).
+    if !opts.other_stars.is_empty() {
+        bail!(SEVERAL_STARS);
+    }
+    let frames = crate::ingest::bands::read_bands(std::slice::from_ref(input), &opts.read, names)?;
     if frames.len() < 2 {
         bail!(
             "{}: one band ({}); several bands need a cube of two or more planes",
@@ -593,10 +599,7 @@ pub fn reconstruct(settings: &super::Settings, names: Option<&[String]>) -> Resu
         let h = settings.cube_side / n as f64;
         let stars = super::problem_at(&prepared[0], settings, n)?.stars;
         if stars.len() > 1 {
-            return Err(crate::cli::invalid(anyhow::anyhow!(
-                "several stars with several bands are not supported yet: fit the bands with one \
-                 star, or the stars in one band"
-            )));
+            return Err(crate::cli::invalid(anyhow::anyhow!(SEVERAL_STARS)));
         }
         let star = stars[0].position;
         let mut tw = crate::prepare::bands::targets_at(&prepared, n)?;
