@@ -507,10 +507,14 @@ mod reconstruct {
 
     /// The synthetic cube's own flags on the command line (`ideal_settings`).
     fn flags(input: &std::path::Path, out: &std::path::Path) -> Vec<String> {
+        flags_of(&[input.to_path_buf()], out)
+    }
+
+    fn flags_of(inputs: &[std::path::PathBuf], out: &std::path::Path) -> Vec<String> {
         let c = (N as f64 + 0.5).to_string();
-        [
-            "reconstruct",
-            &input.display().to_string(),
+        let mut args = vec!["reconstruct".to_string()];
+        args.extend(inputs.iter().map(|p| p.display().to_string()));
+        let rest: Vec<String> = [
             "--out",
             &out.display().to_string(),
             "--resolution",
@@ -535,7 +539,147 @@ mod reconstruct {
         ]
         .iter()
         .map(|s| s.to_string())
-        .collect()
+        .collect();
+        args.extend(rest);
+        args
+    }
+
+    fn nebula3d(args: &[String]) -> (Option<i32>, String) {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_nebula3d"))
+            .args(args)
+            .output()
+            .unwrap();
+        let e = String::from_utf8_lossy(&o.stderr).trim().to_string();
+        (o.status.code(), e)
+    }
+
+    /// The cube's planes as one file per band: `name`'s FILTER is `filter` (none
+    /// where `None`), `crop` trims its width by that many columns.
+    fn band_file(
+        dir: &std::path::Path,
+        cube: &std::path::Path,
+        k: usize,
+        name: &str,
+        filter: Option<&str>,
+        crop: usize,
+    ) -> std::path::PathBuf {
+        use nebula3d::io::output::{Card, card, write_fits};
+        let b =
+            nebula3d::ingest::bands::read_bands(&[cube.to_path_buf()], &Default::default(), None)
+                .unwrap();
+        let f = &b[k].frame;
+        let w = f.width - crop;
+        let img = nebula3d::render::Image {
+            width: w,
+            height: f.height,
+            data: (0..w * f.height)
+                .map(|i| f.data[(i / w) * f.width + i % w])
+                .collect(),
+        };
+        let mut h = vec![card("BUNIT", Card::Text("unit".into()), "")];
+        if let Some(filter) = filter {
+            h.push(card("FILTER", Card::Text(filter.into()), ""));
+        }
+        let p = dir.join(name);
+        write_fits(&p, &[&img], &h).unwrap();
+        p
+    }
+
+    /// Three files, one band each, named by their FILTER: the same fit as the cube
+    /// they were cut from, number for number; bad sets refused in one line, exit 2,
+    /// nothing written.
+    #[test]
+    fn one_file_per_band_is_the_cube_and_bad_sets_are_refused() {
+        let d = tempfile::tempdir().unwrap();
+        let cube = frame(d.path());
+        let files: Vec<_> = ["B", "V", "R"]
+            .iter()
+            .enumerate()
+            .map(|(k, b)| band_file(d.path(), &cube, k, &format!("{b}.fits"), Some(b), 0))
+            .collect();
+        let report = |out: &std::path::Path| -> serde_json::Value {
+            serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap())
+                .unwrap()
+        };
+        let (code, e) = nebula3d(&flags(&cube, &d.path().join("cube")));
+        assert_eq!(code, Some(0), "{e}");
+        let (code, e) = nebula3d(&flags_of(&files, &d.path().join("files")));
+        assert_eq!(code, Some(0), "{e}");
+        let (a, b) = (
+            report(&d.path().join("cube")),
+            report(&d.path().join("files")),
+        );
+        for k in 0..3 {
+            assert_eq!(a["bands"][k]["name"], b["bands"][k]["name"]);
+            let by = b["bands"][k]["named_by"].as_str().unwrap();
+            assert!(by.starts_with("FILTER of"), "{by}");
+            let (x, y) = (
+                a["bands"][k]["chi2_per_pixel"].as_f64().unwrap(),
+                b["bands"][k]["chi2_per_pixel"].as_f64().unwrap(),
+            );
+            assert_eq!(x, y, "{}", a["bands"][k]["name"]);
+        }
+        assert_eq!(a["quality"]["grade"], b["quality"]["grade"]);
+        let vf = nebula3d::io::volume::VolumeFile::read(&d.path().join("files/volume.h5")).unwrap();
+        assert!(
+            vf.provenance.input_file.contains("B.fits, "),
+            "{}",
+            vf.provenance.input_file
+        );
+        assert_eq!(vf.provenance.input_checksum.split(", ").count(), 3);
+
+        let refused = |inputs: &[std::path::PathBuf], extra: &[&str], what: &str| {
+            let out = d.path().join("refused");
+            let mut args = flags_of(inputs, &out);
+            // The flags' `--bands auto` gives way to `extra`'s.
+            let i = args.iter().position(|a| a == "--bands").unwrap();
+            args.drain(i..i + 2);
+            args.extend(extra.iter().map(|s| s.to_string()));
+            let (code, e) = nebula3d(&args);
+            eprintln!("{e}");
+            assert_eq!(code, Some(2), "{what}: {e}");
+            assert_eq!(e.lines().count(), 1, "{e}");
+            assert!(e.contains(what), "{e}");
+            assert!(!out.exists(), "{what}: wrote {}", out.display());
+        };
+        let narrow = band_file(d.path(), &cube, 2, "narrow.fits", Some("R"), 1);
+        let bare = band_file(d.path(), &cube, 2, "bare.fits", None, 0);
+        let twice = band_file(d.path(), &cube, 1, "v2.fits", Some("v"), 0);
+        let (b, v) = (files[0].clone(), files[1].clone());
+        refused(
+            &[b.clone(), v.clone(), narrow],
+            &["--bands", "auto"],
+            "one pixel grid",
+        );
+        refused(
+            &[b.clone(), v.clone(), bare],
+            &["--bands", "auto"],
+            "no FILTER keyword",
+        );
+        refused(
+            &[b.clone(), v.clone(), twice],
+            &["--bands", "auto"],
+            "given twice",
+        );
+        refused(
+            &[b.clone(), v.clone()],
+            &["--bands", "B"],
+            "1 band(s) for 2 input files",
+        );
+        refused(&[b, v], &[], "several files are several bands");
+        // In another order each file keeps its band (the first locates the star and
+        // starts the fit).
+        let order = [files[2].clone(), files[0].clone(), files[1].clone()];
+        let (code, e) = nebula3d(&flags_of(&order, &d.path().join("rbv")));
+        assert_eq!(code, Some(0), "{e}");
+        let r = report(&d.path().join("rbv"));
+        let names: Vec<&str> = r["bands"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|b| b["name"].as_str().unwrap())
+            .collect();
+        assert_eq!(names, ["R", "B", "V"]);
     }
 
     /// A star 1000 times too faint: no dust can make that much light. The band fit

@@ -372,7 +372,7 @@ fn run_options(argv: &[String]) -> Outcome {
     }
     let checked = match &cli.command {
         Command::Reconstruct(a) => {
-            nebula3d::cli::args::settings(&a.input, &a.out, &a.prep, &a.rec, &Default::default())
+            nebula3d::cli::args::settings(&a.input[0], &a.out, &a.prep, &a.rec, &Default::default())
                 .map(drop)
         }
         Command::Prepare(a) => a.prep.options().map(drop).map_err(nebula3d::cli::invalid),

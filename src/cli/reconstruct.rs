@@ -10,8 +10,11 @@ use std::time::Instant;
 
 #[derive(Args, Debug)]
 pub struct ReconstructCmd {
-    /// Input frame (FITS or picture).
-    pub input: PathBuf,
+    /// Input frame (FITS or picture). With --bands: a cube of the bands, or one file
+    /// per band, e.g. `reconstruct b.fits v.fits r.fits --bands auto --teff 10000
+    /// --out DIR` (each file's band from its FILTER keyword, or --bands B,V,R in order).
+    #[arg(required = true, num_args = 1..)]
+    pub input: Vec<PathBuf>,
     /// Output folder: volume.h5, front.fits, target.fits, mask.png, report.html, report.png, log.jsonl, checkpoint.h5.
     #[arg(long, short)]
     pub out: PathBuf,
@@ -19,10 +22,10 @@ pub struct ReconstructCmd {
     pub prep: PrepareArgs,
     #[command(flatten)]
     pub rec: ReconstructArgs,
-    /// Fit several bands at once: the input cube's planes, named B,V,R (one name per
-    /// plane, in order) or `auto` (FILTERn / BANDn, a FILTER list, or an RGB
-    /// photograph's planes as R, V, B). Needs --teff (or --target) and the gradient
-    /// optimizer; e.g. `--bands auto --teff 10000`.
+    /// Fit several bands at once: the input cube's planes or the input files, named
+    /// B,V,R (one name per plane or file, in order) or `auto` (FILTERn / BANDn, a
+    /// FILTER list, an RGB photograph's planes as R, V, B; each file's FILTER). Needs
+    /// --teff (or --target) and the gradient optimizer; e.g. `--bands auto --teff 10000`.
     #[arg(long)]
     pub bands: Option<String>,
     /// Start afresh even if DIR holds an unfinished run's checkpoint (it is overwritten).
@@ -453,7 +456,20 @@ pub fn resume_cmd(a: &ResumeCmd, rep: &Reporter) -> Result<()> {
 
 /// `nebula3d reconstruct INPUT --out DIR`: a new fit from flags alone.
 pub fn fit_cmd(a: &ReconstructCmd, rep: &Reporter) -> Result<()> {
-    let s = settings(&a.input, &a.out, &a.prep, &a.rec, &PipelineFile::default())?;
+    let s = settings(
+        &a.input[0],
+        &a.out,
+        &a.prep,
+        &a.rec,
+        &PipelineFile::default(),
+    )?;
+    if a.input.len() > 1 && a.bands.is_none() {
+        return Err(super::invalid(anyhow!(
+            "{} input files: several files are several bands; add --bands auto (each file's \
+             band from its FILTER) or --bands B,V,R (in the files' order)",
+            a.input.len()
+        )));
+    }
     if let Some(b) = &a.bands {
         return bands_cmd(&s, a, b, rep);
     }
@@ -491,11 +507,11 @@ fn bands_cmd(
     let names: Option<Vec<String>> = (!bands.trim().eq_ignore_ascii_case("auto"))
         .then(|| bands.split(',').map(|b| b.trim().to_string()).collect());
     // A band set that cannot be fitted is refused before anything is written.
-    crate::fit::bands::check_input(s, names.as_deref()).map_err(super::invalid)?;
+    crate::fit::bands::check_input(s, &a.input, names.as_deref()).map_err(super::invalid)?;
     let _lock = lock_out(&s.out)?;
     refuse_unfinished(&s.out, a.force)?;
     let t0 = Instant::now();
-    let o = crate::fit::bands::reconstruct(s, names.as_deref())?;
+    let o = crate::fit::bands::reconstruct_files(s, &a.input, names.as_deref())?;
     for note in &o.notes {
         rep.say(note.clone());
     }

@@ -528,23 +528,27 @@ pub struct BandsOutcome {
 const SEVERAL_STARS: &str = "several stars with several bands are not supported yet: fit the bands with one \
                              star, or the stars in one band";
 
-/// The bands of `settings.input` (`ingest::bands`), their names in the dust model,
-/// and the star's temperature: what `reconstruct` refuses before it starts.
+/// The bands of `inputs` (`ingest::bands`: one cube, or one file per band), their
+/// names in the dust model, and the star's temperature: what `reconstruct` refuses
+/// before it starts.
 pub fn check_input(
     settings: &super::Settings,
+    inputs: &[std::path::PathBuf],
     names: Option<&[String]>,
 ) -> Result<(Vec<crate::ingest::bands::BandFrame>, Vec<String>, f64)> {
-    let input = &settings.input;
+    let input = inputs
+        .first()
+        .ok_or_else(|| anyhow::anyhow!("no input file"))?;
     let opts = settings.prepare_options()?;
     // Further stars given by the user are refused before anything is read or written
     // (a catalog's further stars are refused once prepare has placed them).
     if !opts.other_stars.is_empty() {
         bail!(SEVERAL_STARS);
     }
-    let frames = crate::ingest::bands::read_bands(std::slice::from_ref(input), &opts.read, names)?;
+    let frames = crate::ingest::bands::read_bands(inputs, &opts.read, names)?;
     if frames.len() < 2 {
         bail!(
-            "{}: one band ({}); several bands need a cube of two or more planes",
+            "{}: one band ({}); several bands need a cube of two or more planes, or two or more files",
             input.display(),
             frames[0].band
         );
@@ -552,9 +556,13 @@ pub fn check_input(
     let dust_model = DustModel::default_model();
     let band_names: Vec<String> = frames
         .iter()
-        .map(|f| dust_model.band(&f.band).map(|b| b.name.clone()))
-        .collect::<Result<_>>()
-        .map_err(|e| anyhow::anyhow!("{}: {e:#}", input.display()))?;
+        .map(|f| {
+            dust_model
+                .band(&f.band)
+                .map(|b| b.name.clone())
+                .map_err(|e| anyhow::anyhow!("{}: {e:#}", f.frame.path.display()))
+        })
+        .collect::<Result<_>>()?;
     let teff = settings.teff.ok_or_else(|| {
         anyhow::anyhow!(
             "{}: several bands need the star's temperature for its colour (--teff K, or --target)",
@@ -573,15 +581,24 @@ pub fn check_input(
 /// Writes volume.h5 (with `/bands/<name>`), targets.fits and fronts.fits (one plane
 /// per band), the first band's prepare outputs, and report.json with per-band chi².
 pub fn reconstruct(settings: &super::Settings, names: Option<&[String]>) -> Result<BandsOutcome> {
+    reconstruct_files(settings, std::slice::from_ref(&settings.input), names)
+}
+
+/// `reconstruct` of the bands in `inputs`: one cube, or one file per band (named by
+/// their `FILTER` or `names`; `settings.input` is the first).
+pub fn reconstruct_files(
+    settings: &super::Settings,
+    inputs: &[std::path::PathBuf],
+    names: Option<&[String]>,
+) -> Result<BandsOutcome> {
     use crate::io::output::{Card, card, write_fits};
     use crate::model::volume::Volume;
-    let input = &settings.input;
     let opts0 = settings.prepare_options()?;
-    let (frames, band_names, teff) = check_input(settings, names)?;
+    let (frames, band_names, teff) = check_input(settings, inputs, names)?;
     let dust_model = DustModel::default_model();
     let mut notes = vec![];
     // Each band prepared on its own around the first band's star, masks joined.
-    let prepared = crate::prepare::bands::prepare_bands(input, &opts0, &band_names)?;
+    let prepared = crate::prepare::bands::prepare_bands(inputs, &opts0, &band_names)?;
     notes.push(prepared[0].star_note.clone());
     let fixed = !(settings.luminosity_default || settings.luminosity_auto);
     let l_ref = if fixed { settings.star_luminosity } else { 1.0 };
@@ -777,8 +794,21 @@ pub fn reconstruct(settings: &super::Settings, names: Option<&[String]>) -> Resu
         star_teff: Some(teff),
         provenance: crate::io::volume::Provenance {
             program_version: crate::version_string(),
-            input_file: input.display().to_string(),
-            input_checksum: prepared[0].checksum.clone(),
+            // Several files: each one's path and checksum, in band order.
+            input_file: inputs
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", "),
+            input_checksum: if inputs.len() > 1 {
+                prepared
+                    .iter()
+                    .map(|p| p.checksum.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            } else {
+                prepared[0].checksum.clone()
+            },
             optimizer_settings: serde_json::to_string(settings)?,
             final_error: r.terms.chi2,
             ..Default::default()

@@ -7,18 +7,27 @@
 use super::{PrepareOptions, Prepared, StarLocator, prepare};
 use crate::ingest::PlaneChoice;
 use anyhow::{Result, anyhow};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
-/// Band `k` (0-based) of `names` is plane `k + 1` of `input`.
+/// Band `k` (0-based) of `names` is plane `k + 1` of the one input cube, or the
+/// `k`-th of several input files (one band each, as `ingest::bands::read_bands`).
 pub fn prepare_bands(
-    input: &Path,
+    inputs: &[PathBuf],
     opts: &PrepareOptions,
     names: &[String],
 ) -> Result<Vec<Prepared>> {
     let mut out: Vec<Prepared> = vec![];
     for (k, name) in names.iter().enumerate() {
         let mut o = opts.clone();
-        o.read.plane = PlaneChoice::Plane(k + 1);
+        let input: &Path = match inputs {
+            [cube] => {
+                o.read.plane = PlaneChoice::Plane(k + 1);
+                cube
+            }
+            files => files
+                .get(k)
+                .ok_or_else(|| anyhow!("band {name}: no input file for it"))?,
+        };
         if let Some(p0) = out.first() {
             o.star = StarLocator::Pixel(p0.star_frame.0, p0.star_frame.1);
         }
