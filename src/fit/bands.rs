@@ -541,7 +541,7 @@ pub fn check_input(
         .ok_or_else(|| anyhow::anyhow!("no input file"))?;
     let opts = settings.prepare_options()?;
     // Further stars given by the user are refused before anything is read or written
-    // (a catalog's further stars are refused once prepare has placed them).
+    // (a catalog's further stars once prepare has placed them, in `reconstruct_files`).
     if !opts.other_stars.is_empty() {
         bail!(SEVERAL_STARS);
     }
@@ -600,6 +600,11 @@ pub fn reconstruct_files(
     // Each band prepared on its own around the first band's star, masks joined.
     let prepared = crate::prepare::bands::prepare_bands(inputs, &opts0, &band_names)?;
     notes.push(prepared[0].star_note.clone());
+    // A catalog's further stars are known once prepare has placed them: refused
+    // before anything is written.
+    if super::stars_of(&prepared[0], settings)?.len() > 1 {
+        return Err(crate::cli::invalid(anyhow::anyhow!(SEVERAL_STARS)));
+    }
     let fixed = !(settings.luminosity_default || settings.luminosity_auto);
     let l_ref = if fixed { settings.star_luminosity } else { 1.0 };
     let sky = settings.fit_sky == super::settings::Switch::On;
@@ -614,11 +619,7 @@ pub fn reconstruct_files(
     let mut last: Option<(BandsFit, BandsObjective, DVec3)> = None;
     for &n in &settings.levels {
         let h = settings.cube_side / n as f64;
-        let stars = super::problem_at(&prepared[0], settings, n)?.stars;
-        if stars.len() > 1 {
-            return Err(crate::cli::invalid(anyhow::anyhow!(SEVERAL_STARS)));
-        }
-        let star = stars[0].position;
+        let star = super::problem_at(&prepared[0], settings, n)?.stars[0].position;
         let mut tw = crate::prepare::bands::targets_at(&prepared, n)?;
         if settings.masked_weight > 0.0 {
             for (t, w) in tw.iter_mut() {

@@ -461,6 +461,51 @@ mod tests {
         assert!(q.cause.contains("star position"), "{}", q.cause);
     }
 
+    /// The bands together are the pixel-weighted mean of the bands' chi²; the worst
+    /// band's grade is the fit's, its cause named once for the bands that share it.
+    #[test]
+    fn a_band_fit_takes_its_worst_bands_grade() {
+        let n = 4;
+        let t = vec![1.0; n * n];
+        let p = problem(n, t, 0.1);
+        let masked = vec![false; n * n];
+        let band = |name: &str, off: f32| {
+            let q = assess(
+                &p,
+                &image(n, vec![1.0 + off; n * n]),
+                &masked,
+                0.0,
+                0.1,
+                false,
+                (0.0, 0.0),
+                0.1,
+                0,
+            );
+            BandQuality {
+                name: name.into(),
+                pixels: n * n,
+                quality: q,
+            }
+        };
+        // Residuals of 1, 2 and 0.5 sigma: chi² 1, 4, 0.25.
+        let q = assess_bands(vec![band("B", 0.1), band("V", 0.2), band("R", 0.05)], 0.1);
+        assert!(
+            (q.chi2_per_pixel - 5.25 / 3.0).abs() < 1e-5,
+            "{}",
+            q.chi2_per_pixel
+        );
+        // Good together (1.75), fair in V: fair.
+        assert_eq!(q.grade, Grade::Fair);
+        assert!(q.cause.starts_with("band V: "), "{}", q.cause);
+        assert!(q.summary().contains("V fair 4.000"), "{}", q.summary());
+        // Two bands 5 sigma off: poor, their shared cause once.
+        let q = assess_bands(vec![band("B", 0.5), band("V", 0.5), band("R", 0.0)], 0.5);
+        assert_eq!(q.grade, Grade::Poor);
+        assert!(q.cause.starts_with("bands B, V: "), "{}", q.cause);
+        assert_eq!(q.cause.matches("likely").count(), 0, "{}", q.cause);
+        assert_eq!(q.cause.split("; ").count(), 1, "{}", q.cause);
+    }
+
     #[test]
     fn an_empty_volume_or_all_masked_target_is_poor() {
         let n = 4;
