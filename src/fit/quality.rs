@@ -211,32 +211,42 @@ pub fn assess_bands(bands: Vec<BandQuality>, relative_rms: f64) -> BandsQuality 
         .chain([together])
         .max()
         .unwrap_or(Grade::Poor);
-    // The worst bands' causes, each once, with the bands it names.
-    let mut worst: Vec<(Vec<&str>, &str)> = vec![];
-    for b in bands
+    // The cause of the band furthest off (with the bands that share it word for
+    // word), and which other bands have that grade: one short line, not a cause per
+    // band that differ in a number.
+    let of_grade: Vec<&BandQuality> = bands
         .iter()
         .filter(|b| b.quality.grade == grade && !b.quality.cause.is_empty())
-    {
-        match worst.iter_mut().find(|(_, c)| *c == b.quality.cause) {
-            Some((names, _)) => names.push(&b.name),
-            None => worst.push((vec![&b.name], &b.quality.cause)),
-        }
-    }
-    let worst: Vec<String> = worst
-        .iter()
-        .map(|(names, c)| {
-            let s = if names.len() > 1 { "s" } else { "" };
-            format!("band{s} {}: {c}", names.join(", "))
-        })
         .collect();
-    let cause = if grade == Grade::Good {
-        String::new()
-    } else if worst.is_empty() {
-        // The bands together are worse than each alone (cannot happen with these
-        // limits, as the combined chi² is the bands' mean; kept honest regardless).
-        format!("the bands together: chi² per pixel {chi2:.3}, relative rms {relative_rms:.3}")
-    } else {
-        worst.join("; ")
+    let cause = match of_grade.iter().max_by(|a, b| {
+        a.quality
+            .chi2_per_pixel
+            .total_cmp(&b.quality.chi2_per_pixel)
+    }) {
+        _ if grade == Grade::Good => String::new(),
+        // The bands together worse than each alone (cannot happen with these limits,
+        // as the combined chi² is the bands' mean; kept honest regardless).
+        None => {
+            format!("the bands together: chi² per pixel {chi2:.3}, relative rms {relative_rms:.3}")
+        }
+        Some(w) => {
+            let (same, other): (Vec<&str>, Vec<&str>) = {
+                let (a, b): (Vec<&&BandQuality>, Vec<&&BandQuality>) = of_grade
+                    .iter()
+                    .partition(|b| b.quality.cause == w.quality.cause);
+                (
+                    a.iter().map(|b| b.name.as_str()).collect(),
+                    b.iter().map(|b| b.name.as_str()).collect(),
+                )
+            };
+            let s = if same.len() > 1 { "s" } else { "" };
+            let also = if other.is_empty() {
+                String::new()
+            } else {
+                format!(" (also {}: {})", grade.name(), other.join(", "))
+            };
+            format!("band{s} {}: {}{also}", same.join(", "), w.quality.cause)
+        }
     };
     BandsQuality {
         grade,
@@ -504,6 +514,17 @@ mod tests {
         assert!(q.cause.starts_with("bands B, V: "), "{}", q.cause);
         assert_eq!(q.cause.matches("likely").count(), 0, "{}", q.cause);
         assert_eq!(q.cause.split("; ").count(), 1, "{}", q.cause);
+        // Poor in all three for different reasons: the worst band's, the others named.
+        let mut r = band("R", -0.8);
+        r.quality.cause = "another cause".into();
+        let q = assess_bands(vec![band("B", 0.5), band("V", 0.6), r], 0.5);
+        assert_eq!(q.grade, Grade::Poor);
+        assert!(
+            q.cause.starts_with("band R: another cause (also poor: "),
+            "{}",
+            q.cause
+        );
+        assert!(q.cause.ends_with("B, V)"), "{}", q.cause);
     }
 
     #[test]
