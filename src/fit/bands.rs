@@ -66,6 +66,8 @@ pub struct BandTerms {
     pub scale: f64,
     /// The dust's front view in this band (before scale and sky).
     pub image: Vec<f64>,
+    /// The model the band's target is compared with: `scale · image + sky`.
+    pub model: Vec<f64>,
 }
 
 /// The objective's parts at one point.
@@ -231,6 +233,7 @@ impl BandsObjective {
                 sky,
                 scale,
                 image: fwd.image.clone(),
+                model: models[k].clone(),
             });
         }
         if let Some(c) = curv.as_mut() {
@@ -517,23 +520,35 @@ pub struct BandsOutcome {
     /// Where each band's name came from.
     pub named_by: Vec<String>,
     pub notes: Vec<String>,
+    /// The bands' grade (`fit::quality::assess_bands`); `poor` is not a result.
+    pub quality: super::quality::BandsQuality,
 }
 
-/// The bands of `settings.input` (`ingest::bands`), their names in the dust model,
-/// and the star's temperature: what `reconstruct` refuses before it starts.
+/// The refusal of several illuminating stars (the band models hold one star).
+const SEVERAL_STARS: &str = "several stars with several bands are not supported yet: fit the bands with one \
+                             star, or the stars in one band";
+
+/// The bands of `inputs` (`ingest::bands`: one cube, or one file per band), their
+/// names in the dust model, and the star's temperature: what `reconstruct` refuses
+/// before it starts.
 pub fn check_input(
     settings: &super::Settings,
+    inputs: &[std::path::PathBuf],
     names: Option<&[String]>,
 ) -> Result<(Vec<crate::ingest::bands::BandFrame>, Vec<String>, f64)> {
-    let input = &settings.input;
-    let frames = crate::ingest::bands::read_bands(
-        std::slice::from_ref(input),
-        &settings.prepare_options()?.read,
-        names,
-    )?;
+    let input = inputs
+        .first()
+        .ok_or_else(|| anyhow::anyhow!("no input file"))?;
+    let opts = settings.prepare_options()?;
+    // Further stars given by the user are refused before anything is read or written
+    // (a catalog's further stars once prepare has placed them, in `reconstruct_files`).
+    if !opts.other_stars.is_empty() {
+        bail!(SEVERAL_STARS);
+    }
+    let frames = crate::ingest::bands::read_bands(inputs, &opts.read, names)?;
     if frames.len() < 2 {
         bail!(
-            "{}: one band ({}); several bands need a cube of two or more planes",
+            "{}: one band ({}); several bands need a cube of two or more planes, or two or more files",
             input.display(),
             frames[0].band
         );
@@ -541,9 +556,13 @@ pub fn check_input(
     let dust_model = DustModel::default_model();
     let band_names: Vec<String> = frames
         .iter()
-        .map(|f| dust_model.band(&f.band).map(|b| b.name.clone()))
-        .collect::<Result<_>>()
-        .map_err(|e| anyhow::anyhow!("{}: {e:#}", input.display()))?;
+        .map(|f| {
+            dust_model
+                .band(&f.band)
+                .map(|b| b.name.clone())
+                .map_err(|e| anyhow::anyhow!("{}: {e:#}", f.frame.path.display()))
+        })
+        .collect::<Result<_>>()?;
     let teff = settings.teff.ok_or_else(|| {
         anyhow::anyhow!(
             "{}: several bands need the star's temperature for its colour (--teff K, or --target)",
@@ -562,16 +581,30 @@ pub fn check_input(
 /// Writes volume.h5 (with `/bands/<name>`), targets.fits and fronts.fits (one plane
 /// per band), the first band's prepare outputs, and report.json with per-band chi².
 pub fn reconstruct(settings: &super::Settings, names: Option<&[String]>) -> Result<BandsOutcome> {
+    reconstruct_files(settings, std::slice::from_ref(&settings.input), names)
+}
+
+/// `reconstruct` of the bands in `inputs`: one cube, or one file per band (named by
+/// their `FILTER` or `names`; `settings.input` is the first).
+pub fn reconstruct_files(
+    settings: &super::Settings,
+    inputs: &[std::path::PathBuf],
+    names: Option<&[String]>,
+) -> Result<BandsOutcome> {
     use crate::io::output::{Card, card, write_fits};
     use crate::model::volume::Volume;
-    let input = &settings.input;
     let opts0 = settings.prepare_options()?;
-    let (frames, band_names, teff) = check_input(settings, names)?;
+    let (frames, band_names, teff) = check_input(settings, inputs, names)?;
     let dust_model = DustModel::default_model();
     let mut notes = vec![];
     // Each band prepared on its own around the first band's star, masks joined.
-    let prepared = crate::prepare::bands::prepare_bands(input, &opts0, &band_names)?;
+    let prepared = crate::prepare::bands::prepare_bands(inputs, &opts0, &band_names)?;
     notes.push(prepared[0].star_note.clone());
+    // A catalog's further stars are known once prepare has placed them: refused
+    // before anything is written.
+    if super::stars_of(&prepared[0], settings)?.len() > 1 {
+        return Err(crate::cli::invalid(anyhow::anyhow!(SEVERAL_STARS)));
+    }
     let fixed = !(settings.luminosity_default || settings.luminosity_auto);
     let l_ref = if fixed { settings.star_luminosity } else { 1.0 };
     let sky = settings.fit_sky == super::settings::Switch::On;
@@ -586,14 +619,7 @@ pub fn reconstruct(settings: &super::Settings, names: Option<&[String]>) -> Resu
     let mut last: Option<(BandsFit, BandsObjective, DVec3)> = None;
     for &n in &settings.levels {
         let h = settings.cube_side / n as f64;
-        let stars = super::problem_at(&prepared[0], settings, n)?.stars;
-        if stars.len() > 1 {
-            return Err(crate::cli::invalid(anyhow::anyhow!(
-                "several stars with several bands are not supported yet: fit the bands with one \
-                 star, or the stars in one band"
-            )));
-        }
-        let star = stars[0].position;
+        let star = super::problem_at(&prepared[0], settings, n)?.stars[0].position;
         let mut tw = crate::prepare::bands::targets_at(&prepared, n)?;
         if settings.masked_weight > 0.0 {
             for (t, w) in tw.iter_mut() {
@@ -769,8 +795,21 @@ pub fn reconstruct(settings: &super::Settings, names: Option<&[String]>) -> Resu
         star_teff: Some(teff),
         provenance: crate::io::volume::Provenance {
             program_version: crate::version_string(),
-            input_file: input.display().to_string(),
-            input_checksum: prepared[0].checksum.clone(),
+            // Several files: each one's path and checksum, in band order.
+            input_file: inputs
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", "),
+            input_checksum: if inputs.len() > 1 {
+                prepared
+                    .iter()
+                    .map(|p| p.checksum.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            } else {
+                prepared[0].checksum.clone()
+            },
             optimizer_settings: serde_json::to_string(settings)?,
             final_error: r.terms.chi2,
             ..Default::default()
@@ -781,6 +820,7 @@ pub fn reconstruct(settings: &super::Settings, names: Option<&[String]>) -> Resu
         stars: vec![],
     };
     vf.write(&out.join("volume.h5"))?;
+    let quality = grade(&r, &objective, &prepared, &vf, star)?;
     let report = serde_json::json!({
         "bands": r.terms.bands.iter().zip(&frames).map(|(b, f)| serde_json::json!({
             "name": b.name,
@@ -798,6 +838,7 @@ pub fn reconstruct(settings: &super::Settings, names: Option<&[String]>) -> Resu
         "star_teff": teff,
         "prior_weight": r.prior_weight,
         "optimizer": "gradient",
+        "quality": quality,
     });
     crate::io::atomic::write_with(&out.join("report.json"), |tmp| {
         Ok(std::fs::write(
@@ -812,5 +853,82 @@ pub fn reconstruct(settings: &super::Settings, names: Option<&[String]>) -> Resu
         luminosity_route: route,
         named_by: frames.into_iter().map(|f| f.named_by).collect(),
         notes,
+        quality,
     })
+}
+
+/// Grades the last level's fit: each band as a one-band fit would be
+/// (`fit::quality::assess` on the band's target, weights and model, the joined mask,
+/// the volume's column depths in that band's opacity), then the bands together.
+fn grade(
+    r: &BandsFit,
+    objective: &BandsObjective,
+    prepared: &[crate::prepare::Prepared],
+    vf: &crate::io::volume::VolumeFile,
+    star: DVec3,
+) -> Result<super::quality::BandsQuality> {
+    use super::quality::{BandQuality, assess, assess_bands};
+    let n = objective.n;
+    let h = vf.volume.voxel_size;
+    let mut masked = vec![false; n * n];
+    for p in prepared {
+        for (m, q) in masked.iter_mut().zip(super::report::masked_pixels(p, n)?) {
+            *m |= q;
+        }
+    }
+    let tau_ref = super::report::optical_depths(&vf.volume, vf.dust.kappa).0;
+    let empty = vf.volume.max_density() == 0.0;
+    let at_ceiling =
+        r.x.iter()
+            .filter(|&&x| x >= super::optimize::TAU_MAX)
+            .count() as u64;
+    let star_px = (
+        star.x / h + n as f64 / 2.0 - 0.5,
+        star.y / h + n as f64 / 2.0 - 0.5,
+    );
+    let power = |b: &Band| -> f64 { b.weight.iter().zip(&b.target).map(|(w, t)| w * t * t).sum() };
+    let rms = |chi2: f64, power: f64| {
+        if power > 0.0 {
+            (chi2 / power).sqrt()
+        } else {
+            0.0
+        }
+    };
+    let mut bands = vec![];
+    for ((b, t), p) in objective.bands.iter().zip(&r.terms.bands).zip(prepared) {
+        // Only n, target and weight of the problem are read.
+        let problem = super::optimize::Problem {
+            n,
+            h,
+            dust: vf.dust,
+            stars: vec![Star::new(star, 1.0)?],
+            target: b.target.clone(),
+            weight: b.weight.clone(),
+        };
+        let front = crate::render::Image {
+            width: n,
+            height: n,
+            data: t.model.iter().map(|&v| v as f32).collect(),
+        };
+        let quality = assess(
+            &problem,
+            &front,
+            &masked,
+            super::report::masked_share(p),
+            rms(t.chi2, power(b)),
+            empty,
+            star_px,
+            tau_ref * b.tau_scale,
+            at_ceiling,
+        );
+        bands.push(BandQuality {
+            name: b.name.clone(),
+            pixels: (0..n * n)
+                .filter(|&i| !masked[i] && b.weight[i] > 0.0)
+                .count(),
+            quality,
+        });
+    }
+    let total: f64 = objective.bands.iter().map(power).sum();
+    Ok(assess_bands(bands, rms(r.terms.chi2, total)))
 }

@@ -30,7 +30,8 @@ pub const NEAR_STAR_PX: f64 = 3.0;
 /// Share of the pixels masked above which a cause of a poor fit is named as the mask.
 pub const MASKED_SHARE_NOTED: f64 = 0.8;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+/// Ordered from best to worst.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Grade {
     /// Residuals at the noise (chi² per pixel ≤ GOOD_CHI2).
@@ -128,18 +129,7 @@ pub fn assess(
     };
     let mean_residual = if m > 0 { mean / m as f64 } else { 0.0 };
     let worst_share = if sum > 0.0 { top_sum / sum } else { 0.0 };
-    let grade = if m == 0
-        || !chi2.is_finite()
-        || chi2 > POOR_CHI2
-        || relative_rms >= EXPLAINS_NOTHING_RMS
-        || empty_volume
-    {
-        Grade::Poor
-    } else if chi2 > GOOD_CHI2 {
-        Grade::Fair
-    } else {
-        Grade::Good
-    };
+    let grade = grade_of(m, chi2, relative_rms, empty_volume);
     let mut q = Quality {
         grade,
         chi2_per_pixel: chi2,
@@ -158,6 +148,147 @@ pub fn assess(
         q.cause = likely_cause(&q);
     }
     q
+}
+
+/// The grade of chi² per pixel `chi2` over `m` measured pixels.
+fn grade_of(m: usize, chi2: f64, relative_rms: f64, empty_volume: bool) -> Grade {
+    if m == 0
+        || !chi2.is_finite()
+        || chi2 > POOR_CHI2
+        || relative_rms >= EXPLAINS_NOTHING_RMS
+        || empty_volume
+    {
+        Grade::Poor
+    } else if chi2 > GOOD_CHI2 {
+        Grade::Fair
+    } else {
+        Grade::Good
+    }
+}
+
+/// One band's grade in a multi-band fit.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BandQuality {
+    pub name: String,
+    /// Measured pixels of the band (the bands share their masks).
+    pub pixels: usize,
+    #[serde(flatten)]
+    pub quality: Quality,
+}
+
+/// How well a multi-band fit explains its bands: the bands together on their
+/// combined chi² per pixel, and each band as a one-band fit (`assess`). The fit's
+/// grade is the worst of these: a band far off its target tells a wrong colour, and
+/// the colour is what the bands add about depth.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BandsQuality {
+    pub grade: Grade,
+    /// Σ over bands of Σ w (model − target)², per measured pixel of all bands.
+    pub chi2_per_pixel: f64,
+    pub residual_over_noise: f64,
+    pub relative_rms: f64,
+    /// The largest band's share of the crop without a measurement.
+    pub masked_share: f64,
+    pub bands: Vec<BandQuality>,
+    /// Why the fit is not good (the worst bands' causes; empty when it is good).
+    pub cause: String,
+}
+
+/// Grades a multi-band fit from its bands' grades (`assess` of each) and the bands'
+/// combined relative rms, `sqrt(Σ chi² / Σ w t²)` over all bands.
+pub fn assess_bands(bands: Vec<BandQuality>, relative_rms: f64) -> BandsQuality {
+    let m: usize = bands.iter().map(|b| b.pixels).sum();
+    let sum: f64 = bands
+        .iter()
+        .map(|b| b.quality.chi2_per_pixel * b.pixels as f64)
+        .sum();
+    let chi2 = if m > 0 { sum / m as f64 } else { f64::NAN };
+    let empty = bands.iter().any(|b| b.quality.empty_volume);
+    let together = grade_of(m, chi2, relative_rms, empty);
+    let grade = bands
+        .iter()
+        .map(|b| b.quality.grade)
+        .chain([together])
+        .max()
+        .unwrap_or(Grade::Poor);
+    // The cause of the band furthest off (with the bands that share it word for
+    // word), and which other bands have that grade: one short line, not a cause per
+    // band that differ in a number.
+    let of_grade: Vec<&BandQuality> = bands
+        .iter()
+        .filter(|b| b.quality.grade == grade && !b.quality.cause.is_empty())
+        .collect();
+    let cause = match of_grade.iter().max_by(|a, b| {
+        a.quality
+            .chi2_per_pixel
+            .total_cmp(&b.quality.chi2_per_pixel)
+    }) {
+        _ if grade == Grade::Good => String::new(),
+        // The bands together worse than each alone (cannot happen with these limits,
+        // as the combined chi² is the bands' mean; kept honest regardless).
+        None => {
+            format!("the bands together: chi² per pixel {chi2:.3}, relative rms {relative_rms:.3}")
+        }
+        Some(w) => {
+            let (same, other): (Vec<&str>, Vec<&str>) = {
+                let (a, b): (Vec<&&BandQuality>, Vec<&&BandQuality>) = of_grade
+                    .iter()
+                    .partition(|b| b.quality.cause == w.quality.cause);
+                (
+                    a.iter().map(|b| b.name.as_str()).collect(),
+                    b.iter().map(|b| b.name.as_str()).collect(),
+                )
+            };
+            let s = if same.len() > 1 { "s" } else { "" };
+            let also = if other.is_empty() {
+                String::new()
+            } else {
+                format!(" (also {}: {})", grade.name(), other.join(", "))
+            };
+            format!("band{s} {}: {}{also}", same.join(", "), w.quality.cause)
+        }
+    };
+    BandsQuality {
+        grade,
+        chi2_per_pixel: chi2,
+        residual_over_noise: chi2.sqrt(),
+        relative_rms,
+        masked_share: bands
+            .iter()
+            .map(|b| b.quality.masked_share)
+            .fold(0.0, f64::max),
+        bands,
+        cause,
+    }
+}
+
+impl BandsQuality {
+    /// One line for the terminal, like `Quality::summary`, with each band's grade.
+    pub fn summary(&self) -> String {
+        format!(
+            "fit quality {}: chi² per pixel {:.3} (residual/noise {:.2}) over {} bands ({}), {:.1}% of pixels masked{}",
+            self.grade.name(),
+            self.chi2_per_pixel,
+            self.residual_over_noise,
+            self.bands.len(),
+            self.bands
+                .iter()
+                .map(|b| format!(
+                    "{} {} {:.3}",
+                    b.name,
+                    b.quality.grade.name(),
+                    b.quality.chi2_per_pixel
+                ))
+                .collect::<Vec<_>>()
+                .join(", "),
+            100.0 * self.masked_share,
+            if self.cause.is_empty() {
+                String::new()
+            } else {
+                format!("; likely cause: {}", self.cause)
+            }
+        )
+    }
 }
 
 /// The likeliest reason a fit misses its target, from the pattern of its residuals.
@@ -338,6 +469,62 @@ mod tests {
         assert_eq!(q.worst_share, 1.0);
         assert_eq!(q.worst_offset, (1.0, 1.0));
         assert!(q.cause.contains("star position"), "{}", q.cause);
+    }
+
+    /// The bands together are the pixel-weighted mean of the bands' chi²; the worst
+    /// band's grade is the fit's, its cause named once for the bands that share it.
+    #[test]
+    fn a_band_fit_takes_its_worst_bands_grade() {
+        let n = 4;
+        let t = vec![1.0; n * n];
+        let p = problem(n, t, 0.1);
+        let masked = vec![false; n * n];
+        let band = |name: &str, off: f32| {
+            let q = assess(
+                &p,
+                &image(n, vec![1.0 + off; n * n]),
+                &masked,
+                0.0,
+                0.1,
+                false,
+                (0.0, 0.0),
+                0.1,
+                0,
+            );
+            BandQuality {
+                name: name.into(),
+                pixels: n * n,
+                quality: q,
+            }
+        };
+        // Residuals of 1, 2 and 0.5 sigma: chi² 1, 4, 0.25.
+        let q = assess_bands(vec![band("B", 0.1), band("V", 0.2), band("R", 0.05)], 0.1);
+        assert!(
+            (q.chi2_per_pixel - 5.25 / 3.0).abs() < 1e-5,
+            "{}",
+            q.chi2_per_pixel
+        );
+        // Good together (1.75), fair in V: fair.
+        assert_eq!(q.grade, Grade::Fair);
+        assert!(q.cause.starts_with("band V: "), "{}", q.cause);
+        assert!(q.summary().contains("V fair 4.000"), "{}", q.summary());
+        // Two bands 5 sigma off: poor, their shared cause once.
+        let q = assess_bands(vec![band("B", 0.5), band("V", 0.5), band("R", 0.0)], 0.5);
+        assert_eq!(q.grade, Grade::Poor);
+        assert!(q.cause.starts_with("bands B, V: "), "{}", q.cause);
+        assert_eq!(q.cause.matches("likely").count(), 0, "{}", q.cause);
+        assert_eq!(q.cause.split("; ").count(), 1, "{}", q.cause);
+        // Poor in all three for different reasons: the worst band's, the others named.
+        let mut r = band("R", -0.8);
+        r.quality.cause = "another cause".into();
+        let q = assess_bands(vec![band("B", 0.5), band("V", 0.6), r], 0.5);
+        assert_eq!(q.grade, Grade::Poor);
+        assert!(
+            q.cause.starts_with("band R: another cause (also poor: "),
+            "{}",
+            q.cause
+        );
+        assert!(q.cause.ends_with("B, V)"), "{}", q.cause);
     }
 
     #[test]
