@@ -18,7 +18,7 @@
 //! (tests/bands.rs pins it).
 
 use super::lbfgs::{Memory, Point, projected_gradient_norm};
-use super::objective::{prior_curvature, prior_terms, solve_amplitudes};
+use super::objective::{prior_terms, regular_terms, solve_amplitudes};
 use super::optimize::Prior;
 use crate::model::catalog::DustModel;
 use crate::model::scene::Star;
@@ -236,16 +236,15 @@ impl BandsObjective {
                 model: models[k].clone(),
             });
         }
-        if let Some(c) = curv.as_mut() {
-            prior_curvature(self.prior, self.prior_weight, n, x, c);
-        }
-        let prior_sum = prior_terms(self.prior, self.prior_weight, n, x, Some(&mut grad));
-        let mut prior = self.prior_weight * prior_sum;
-        if self.unseen_weight > 0.0 {
-            let mu = self.unseen_weight;
-            prior += mu * x.iter().sum::<f64>();
-            grad.par_iter_mut().for_each(|g| *g += mu);
-        }
+        let (prior_sum, prior) = regular_terms(
+            self.prior,
+            self.prior_weight,
+            self.unseen_weight,
+            n,
+            x,
+            &mut grad,
+            curv.as_deref_mut(),
+        );
         (
             BandsTerms {
                 chi2,

@@ -89,16 +89,15 @@ impl Objective {
             &dimage,
             curvature.then_some(&self.weight[..]),
         );
-        if let Some(c) = curv.as_mut() {
-            self.prior_curvature(x, c);
-        }
-        let prior_sum = self.prior_value_and_gradient(x, Some(&mut grad));
-        let mut prior = self.prior_weight * prior_sum;
-        if self.unseen_weight > 0.0 {
-            let mu = self.unseen_weight;
-            prior += mu * x.iter().sum::<f64>();
-            grad.par_iter_mut().for_each(|g| *g += mu);
-        }
+        let (prior_sum, prior) = regular_terms(
+            self.prior,
+            self.prior_weight,
+            self.unseen_weight,
+            self.n(),
+            x,
+            &mut grad,
+            curv.as_deref_mut(),
+        );
         (
             Terms {
                 chi2,
@@ -112,11 +111,6 @@ impl Objective {
             grad,
             curv,
         )
-    }
-
-    /// Adds the prior's Hessian diagonal (λ times) to `c`.
-    fn prior_curvature(&self, x: &[f64], c: &mut [f64]) {
-        prior_curvature(self.prior, self.prior_weight, self.n(), x, c)
     }
 
     /// The nuisance columns in a fixed order: sky offset, u, v, then the star.
@@ -185,6 +179,31 @@ impl Objective {
     pub fn prior_value_and_gradient(&self, x: &[f64], grad: Option<&mut Vec<f64>>) -> f64 {
         prior_terms(self.prior, self.prior_weight, self.n(), x, grad)
     }
+}
+
+/// What the objective adds to chi² beside the data: λ R(x) and the rule against unseen
+/// dust μ Σ x. Adds their gradient to `grad` and λ R's Gauss-Newton curvature to
+/// `curv`; returns (R(x) per unit of λ, λ R(x) + μ Σ x). Shared by the one-band and
+/// the several-band objectives.
+pub(crate) fn regular_terms(
+    prior: Prior,
+    lambda: f64,
+    mu: f64,
+    n: usize,
+    x: &[f64],
+    grad: &mut Vec<f64>,
+    curv: Option<&mut [f64]>,
+) -> (f64, f64) {
+    if let Some(c) = curv {
+        prior_curvature(prior, lambda, n, x, c);
+    }
+    let prior_sum = prior_terms(prior, lambda, n, x, Some(grad));
+    let mut total = lambda * prior_sum;
+    if mu > 0.0 {
+        total += mu * x.iter().sum::<f64>();
+        grad.par_iter_mut().for_each(|g| *g += mu);
+    }
+    (prior_sum, total)
 }
 
 /// λ R(x)'s parts for prior `prior` on an `n³` cube: returns R(x) per unit of λ and
