@@ -585,6 +585,88 @@ mod reconstruct {
         p
     }
 
+    /// A band whose calibration is off (R's file at twice its counts, as a zero point
+    /// 0.75 mag off would give): one flux scale for all bands cannot fit it, a scale per
+    /// band (`--band-flux per-band`) can and finds the factor; `given` without a
+    /// luminosity is refused.
+    #[test]
+    fn a_zero_point_per_band_absorbs_a_band_off_calibration() {
+        let d = tempfile::tempdir().unwrap();
+        let cube = frame(d.path());
+        let mut files: Vec<_> = ["B", "V", "R"]
+            .iter()
+            .enumerate()
+            .map(|(k, b)| band_file(d.path(), &cube, k, &format!("{b}.fits"), Some(b), 0))
+            .collect();
+        {
+            use nebula3d::io::output::{Card, card, write_fits};
+            let b = nebula3d::ingest::bands::read_bands(
+                std::slice::from_ref(&cube),
+                &Default::default(),
+                None,
+            )
+            .unwrap();
+            let f = &b[2].frame;
+            let img = nebula3d::render::Image {
+                width: f.width,
+                height: f.height,
+                data: f.data.iter().map(|v| 2.0 * v).collect(),
+            };
+            let p = d.path().join("R2.fits");
+            let h = vec![
+                card("BUNIT", Card::Text("unit".into()), ""),
+                card("FILTER", Card::Text("R".into()), ""),
+            ];
+            write_fits(&p, &[&img], &h).unwrap();
+            files[2] = p;
+        }
+        let run = |flux: &str| -> serde_json::Value {
+            let out = d.path().join(flux);
+            let mut args = flags_of(&files, &out);
+            args.extend(["--band-flux".to_string(), flux.to_string()]);
+            let (code, e) = nebula3d(&args);
+            assert!(matches!(code, Some(0) | Some(3)), "{flux}: {code:?} {e}");
+            serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap())
+                .unwrap()
+        };
+        let chi =
+            |r: &serde_json::Value, k: usize| r["bands"][k]["chi2_per_pixel"].as_f64().unwrap();
+        let shared = run("shared");
+        let per_band = run("per-band");
+        eprintln!(
+            "R chi² per pixel: shared {:.3}, per-band {:.3}",
+            chi(&shared, 2),
+            chi(&per_band, 2)
+        );
+        assert!(
+            chi(&per_band, 2) < 10.0,
+            "per-band R: {}",
+            chi(&per_band, 2)
+        );
+        assert!(chi(&shared, 2) > 3.0 * chi(&per_band, 2));
+        let scale = |k: usize| per_band["bands"][k]["flux_scale"].as_f64().unwrap();
+        // The factor trades a little with the density (2.13 measured): within 10%.
+        let ratio = scale(2) / scale(1);
+        assert!((ratio / 2.0 - 1.0).abs() < 0.1, "R/V flux scale {ratio}");
+        assert!(
+            per_band["luminosity_route"]
+                .as_str()
+                .unwrap()
+                .contains("zero point per band"),
+            "{}",
+            per_band["luminosity_route"]
+        );
+        // `given` needs a luminosity to be given.
+        let mut args = flags_of(&files, &d.path().join("g"));
+        args.extend(["--band-flux".to_string(), "given".to_string()]);
+        let (code, e) = nebula3d(&args);
+        assert_eq!(code, Some(2), "{e}");
+        assert!(
+            e.contains("--star-luminosity") && e.lines().count() == 1,
+            "{e}"
+        );
+    }
+
     /// Three files, one band each, named by their FILTER: the same fit as the cube
     /// they were cut from, number for number; bad sets refused in one line, exit 2,
     /// nothing written.

@@ -28,6 +28,14 @@ pub struct ReconstructCmd {
     /// --teff (or --target) and the gradient optimizer; e.g. `--bands auto --teff 10000`.
     #[arg(long)]
     pub bands: Option<String>,
+    /// With --bands: how the bands' brightness is scaled. `given`: by the star's
+    /// luminosity (--star-luminosity) and blackbody, calibrated bands; `shared`: one
+    /// factor for all bands, so the colours fit the luminosity; `per-band`: a factor
+    /// (zero point) per band, for bands of unknown or inconsistent calibration, such as
+    /// a processed colour photograph. Default: `given` with --star-luminosity L, else
+    /// `shared`.
+    #[arg(long, value_enum, requires = "bands")]
+    pub band_flux: Option<BandFlux>,
     /// Start afresh even if DIR holds an unfinished run's checkpoint (it is overwritten).
     #[arg(long)]
     pub force: bool,
@@ -479,6 +487,14 @@ pub fn fit_cmd(a: &ReconstructCmd, rep: &Reporter) -> Result<()> {
     finished(&s, &o)
 }
 
+/// `--band-flux`: how a multi-band fit scales each band's brightness.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum BandFlux {
+    Given,
+    Shared,
+    PerBand,
+}
+
 /// `reconstruct --bands`: one density fitted to every band (`fit::bands::reconstruct`),
 /// always with the gradient strategy (Powell's line searches fit one band). It runs
 /// to the end: no checkpoints, `--max-time` or resume yet.
@@ -511,7 +527,12 @@ fn bands_cmd(
     let _lock = lock_out(&s.out)?;
     refuse_unfinished(&s.out, a.force)?;
     let t0 = Instant::now();
-    let o = crate::fit::bands::reconstruct_files(s, &a.input, names.as_deref())?;
+    let flux = a.band_flux.map(|f| match f {
+        BandFlux::Given => crate::fit::bands::FluxScale::Fixed,
+        BandFlux::Shared => crate::fit::bands::FluxScale::Common,
+        BandFlux::PerBand => crate::fit::bands::FluxScale::PerBand,
+    });
+    let o = crate::fit::bands::reconstruct_files(s, &a.input, names.as_deref(), flux)?;
     for note in &o.notes {
         rep.say(note.clone());
     }

@@ -580,15 +580,17 @@ pub fn check_input(
 /// Writes volume.h5 (with `/bands/<name>`), targets.fits and fronts.fits (one plane
 /// per band), the first band's prepare outputs, and report.json with per-band chi².
 pub fn reconstruct(settings: &super::Settings, names: Option<&[String]>) -> Result<BandsOutcome> {
-    reconstruct_files(settings, std::slice::from_ref(&settings.input), names)
+    reconstruct_files(settings, std::slice::from_ref(&settings.input), names, None)
 }
 
 /// `reconstruct` of the bands in `inputs`: one cube, or one file per band (named by
-/// their `FILTER` or `names`; `settings.input` is the first).
+/// their `FILTER` or `names`; `settings.input` is the first). `flux`: how the bands'
+/// brightness is scaled; None: fixed by a given luminosity, else one scale for all.
 pub fn reconstruct_files(
     settings: &super::Settings,
     inputs: &[std::path::PathBuf],
     names: Option<&[String]>,
+    flux: Option<FluxScale>,
 ) -> Result<BandsOutcome> {
     use crate::io::output::{Card, card, write_fits};
     use crate::model::volume::Volume;
@@ -604,8 +606,19 @@ pub fn reconstruct_files(
     if super::stars_of(&prepared[0], settings)?.len() > 1 {
         return Err(crate::cli::invalid(anyhow::anyhow!(SEVERAL_STARS)));
     }
-    let fixed = !(settings.luminosity_default || settings.luminosity_auto);
-    let l_ref = if fixed { settings.star_luminosity } else { 1.0 };
+    let given = !(settings.luminosity_default || settings.luminosity_auto);
+    let flux = match flux {
+        Some(FluxScale::Fixed) if !given => {
+            return Err(crate::cli::invalid(anyhow::anyhow!(
+                "--band-flux given needs the star's luminosity: give --star-luminosity L"
+            )));
+        }
+        Some(f) => f,
+        None if given => FluxScale::Fixed,
+        None => FluxScale::Common,
+    };
+    let fixed = flux == FluxScale::Fixed;
+    let l_ref = if given { settings.star_luminosity } else { 1.0 };
     let sky = settings.fit_sky == super::settings::Switch::On;
     let kappa = settings.kappa;
     let out = &settings.out;
@@ -651,11 +664,7 @@ pub fn reconstruct_files(
             n,
             bands,
             sky,
-            flux: if fixed {
-                FluxScale::Fixed
-            } else {
-                FluxScale::Common
-            },
+            flux,
             prior: settings.prior,
             prior_weight: settings.prior_weight.unwrap_or(0.0),
             unseen_weight: super::optimize::TIE_CHI2,
@@ -730,12 +739,24 @@ pub fn reconstruct_files(
     let n = objective.n;
     let h = settings.cube_side / n as f64;
     let kh = kappa * h;
-    let scale = if fixed { 1.0 } else { r.terms.bands[0].scale };
+    // With a scale per band, the luminosity is the reference band's (else the
+    // first band's) scale: each band's zero point is its own.
+    let at = r
+        .terms
+        .bands
+        .iter()
+        .position(|b| b.name == dust_model.reference_band)
+        .unwrap_or(0);
+    let scale = if fixed { 1.0 } else { r.terms.bands[at].scale };
     let luminosity = l_ref * scale;
-    let route = if fixed {
-        "given".to_string()
-    } else {
-        "fitted from the bands together (one flux scale for all)".to_string()
+    let route = match flux {
+        FluxScale::Fixed => "given".to_string(),
+        FluxScale::Common => "fitted from the bands together (one flux scale for all)".to_string(),
+        FluxScale::PerBand => format!(
+            "{} band {}'s own flux scale (a zero point per band: colour does not set it)",
+            if given { "given, times" } else { "from" },
+            r.terms.bands[at].name
+        ),
     };
     let volume = Volume::from_density(n, n, n, h, r.x.iter().map(|&v| (v / kh) as f32).collect())?;
     let image_plane = |v: &[f64]| crate::render::Image {
