@@ -626,6 +626,12 @@ mod reconstruct {
             args.extend(["--band-flux".to_string(), flux.to_string()]);
             let (code, e) = nebula3d(&args);
             assert!(matches!(code, Some(0) | Some(3)), "{flux}: {code:?} {e}");
+            // The bands' brightness was fitted: a poor grade never blames the
+            // luminosity the user did not give.
+            assert!(
+                !e.contains(nebula3d::fit::quality::LOW_LUMINOSITY),
+                "{flux}: {e}"
+            );
             serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap())
                 .unwrap()
         };

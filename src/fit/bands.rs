@@ -930,7 +930,7 @@ fn grade(
             height: n,
             data: t.model.iter().map(|&v| v as f32).collect(),
         };
-        let quality = assess(
+        let mut quality = assess(
             &problem,
             &front,
             &masked,
@@ -941,6 +941,22 @@ fn grade(
             tau_ref * b.tau_scale,
             at_ceiling,
         );
+        // Where the bands' flux scales were fitted, a luminosity too low is not it.
+        if objective.flux != FluxScale::Fixed {
+            let other = if objective.flux == FluxScale::PerBand {
+                "a band processed non-linearly"
+            } else {
+                "a band calibrated or processed otherwise (--band-flux per-band)"
+            };
+            quality.cause = quality.cause.replace(
+                super::quality::LOW_LUMINOSITY,
+                &format!(
+                    "the bands disagree with one density lit by this star (its brightness \
+                     was fitted to them): {other}, or dust whose colours are not the dust \
+                     table's"
+                ),
+            );
+        }
         bands.push(BandQuality {
             name: b.name.clone(),
             pixels: (0..n * n)

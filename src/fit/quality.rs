@@ -81,6 +81,10 @@ pub struct Quality {
     pub cause: String,
 }
 
+/// The cause that blames the star's luminosity (a fit that chose the luminosity
+/// itself says something else in its place: `fit::bands`).
+pub const LOW_LUMINOSITY: &str = "the star's luminosity is likely too low (--star-luminosity)";
+
 /// Grades a finished fit: `front` is the final front view of the volume, `masked`
 /// the pixels of the target that carry no measurement (their filled-in values and
 /// weights are guesses, so they count in neither chi² nor the verdict), `star_px`
@@ -307,8 +311,7 @@ fn likely_cause(q: &Quality) -> String {
         )
     } else if q.mean_residual < -0.5 * q.residual_over_noise || q.column_tau_median > OPAQUE_TAU {
         format!(
-            "the model stays fainter than the target{}: the star's luminosity is likely too \
-             low (--star-luminosity), or the albedo",
+            "the model stays fainter than the target{}: {LOW_LUMINOSITY}, or the albedo",
             if q.column_tau_median > OPAQUE_TAU {
                 format!(
                     " though half its columns are opaque (median optical depth {:.1})",
@@ -321,8 +324,7 @@ fn likely_cause(q: &Quality) -> String {
     } else if q.at_ceiling > 0 && dx.hypot(dy) < NEAR_STAR_PX {
         format!(
             "the misfit sits by the star, where {} voxels reached the optical-depth \
-             ceiling: the dust cannot make that much light, so the star's luminosity is \
-             likely too low (--star-luminosity)",
+             ceiling: the dust cannot make that much light, so {LOW_LUMINOSITY}",
             q.at_ceiling
         )
     } else if q.worst_share > 0.8 {
