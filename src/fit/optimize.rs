@@ -461,7 +461,11 @@ impl Optimizer {
         let new = self.free.solve(unit, &lums, full, &self.problem.weight);
         if let Some(full) = &self.target_full {
             self.problem.target = self.free.dust_target(full, &new);
-            self.rebuild();
+            // set_luminosities rebuilds the state when a luminosity changed; only
+            // when none did is the new target's rebuild left to do here.
+            if new == lums {
+                self.rebuild();
+            }
         }
         self.set_luminosities(&new)
     }
