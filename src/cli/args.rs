@@ -578,9 +578,14 @@ fn settings_checked(
             d => d,
         },
         band: rec.band,
-        optimizer: rec
-            .optimizer
-            .unwrap_or(crate::fit::settings::DEFAULT_OPTIMIZER),
+        // The random field is fitted in its whitened coordinates by the gradient fit.
+        optimizer: rec.optimizer.unwrap_or(
+            if rec.prior == Some(crate::fit::optimize::Prior::Field) {
+                crate::fit::strategy::OptimizerKind::Gradient
+            } else {
+                crate::fit::settings::DEFAULT_OPTIMIZER
+            },
+        ),
         fit_illumination: rec.fit_illumination.unwrap_or_default(),
         fit_sky: rec.fit_sky.unwrap_or(crate::fit::settings::Switch::Off),
         fit_star_flux: rec
@@ -591,6 +596,24 @@ fn settings_checked(
             .ok(),
     };
     s.dust()?;
+    if s.prior == crate::fit::optimize::Prior::Field {
+        if s.optimizer != crate::fit::strategy::OptimizerKind::Gradient {
+            bail!(
+                "--prior field is fitted by the gradient strategy in the field's own \
+                 coordinates; Powell's per-voxel line searches cannot take it (use \
+                 --optimizer gradient, or leave --optimizer out)"
+            );
+        }
+        if s.prior_weight.is_some() {
+            bail!(
+                "--prior-weight with --prior field: the field's weight is set by the noise \
+                 and the field's own variance, not by a λ"
+            );
+        }
+        if s.uncertainty != crate::fit::uncertainty::Mode::Off {
+            bail!("--uncertainty with --prior field is not available yet (issue 28)");
+        }
+    }
     // The density of optical depth 1 across the box is 1/(kappa x side): it must stay
     // well inside float32 at every resolution.
     let tau_scale = s.kappa * s.cube_side;

@@ -284,7 +284,13 @@ impl Checkpoint {
             if !(elapsed.is_finite() && elapsed >= 0.0) {
                 bail!("'elapsed' is {elapsed}, not a time");
             }
-            let gradient = read_gradient(&f, voxels)?;
+            // A random-field fit keeps (ξ, envelope) of its padded grid, of any sign.
+            let gradient = if settings.prior == crate::fit::optimize::Prior::Field {
+                let np = crate::fit::field::padded(n);
+                read_gradient(&f, np * np * np + crate::fit::field::ENVELOPE, false)?
+            } else {
+                read_gradient(&f, voxels, true)?
+            };
             let c = Self {
                 gradient,
                 input_checksum: read_attr_str(root, "input_checksum")?,
@@ -319,20 +325,32 @@ fn write_gradient(f: &hdf5::File, g: &crate::fit::gradient::GradientState) -> Re
     let grp = f.create_group("gradient")?;
     let nn = g.x.len();
     let n = (nn as f64).cbrt().round() as usize;
-    grp.new_dataset_builder()
-        .with_data(&ndarray::Array3::from_shape_vec((n, n, n), g.x.clone())?)
-        .create("x")?;
+    // Optical depths are shaped like the density; a random field's (ξ, envelope) is flat.
+    let cube = n * n * n == nn;
+    if cube {
+        grp.new_dataset_builder()
+            .with_data(&ndarray::Array3::from_shape_vec((n, n, n), g.x.clone())?)
+            .create("x")?;
+    } else {
+        grp.new_dataset_builder().with_data(&g.x[..]).create("x")?;
+    }
     for (name, pairs) in [("s", &g.memory.s), ("y", &g.memory.y)] {
         if pairs.is_empty() {
             continue;
         }
         let flat: Vec<f32> = pairs.iter().flatten().copied().collect();
-        grp.new_dataset_builder()
-            .with_data(&ndarray::Array4::from_shape_vec(
-                (pairs.len(), n, n, n),
-                flat,
-            )?)
-            .create(name)?;
+        if cube {
+            grp.new_dataset_builder()
+                .with_data(&ndarray::Array4::from_shape_vec(
+                    (pairs.len(), n, n, n),
+                    flat,
+                )?)
+                .create(name)?;
+        } else {
+            grp.new_dataset_builder()
+                .with_data(&ndarray::Array2::from_shape_vec((pairs.len(), nn), flat)?)
+                .create(name)?;
+        }
     }
     grp.new_attr::<u64>()
         .create("iterations")?
@@ -343,6 +361,7 @@ fn write_gradient(f: &hdf5::File, g: &crate::fit::gradient::GradientState) -> Re
 fn read_gradient(
     f: &hdf5::File,
     voxels: usize,
+    nonnegative: bool,
 ) -> Result<Option<crate::fit::gradient::GradientState>> {
     let Ok(grp) = f.group("gradient") else {
         return Ok(None);
@@ -357,7 +376,10 @@ fn read_gradient(
             x.len()
         );
     }
-    if let Some(i) = x.iter().position(|v| !(v.is_finite() && *v >= 0.0)) {
+    if let Some(i) = x
+        .iter()
+        .position(|v| !(v.is_finite() && (*v >= 0.0 || !nonnegative)))
+    {
         bail!(
             "optical depth {} at voxel {i} of 'gradient/x' is not a finite number >= 0; the checkpoint is damaged",
             x[i]

@@ -86,9 +86,14 @@ fn dot32s(a: &[f32], b: &[f32], free: &[bool]) -> f64 {
 
 /// The largest |projected gradient| component: 0 at a bound-constrained stationary point.
 pub fn projected_gradient_norm(p: &Point, upper: f64) -> f64 {
+    projected_gradient_norm_within(p, 0.0, upper)
+}
+
+/// `projected_gradient_norm` for the box `lower <= x <= upper` (infinite bounds: none).
+pub fn projected_gradient_norm_within(p: &Point, lower: f64, upper: f64) -> f64 {
     p.x.iter()
         .zip(&p.g)
-        .map(|(&x, &g)| ((x - g).clamp(0.0, upper) - x).abs())
+        .map(|(&x, &g)| ((x - g).clamp(lower, upper) - x).abs())
         .fold(0.0, f64::max)
 }
 
@@ -162,12 +167,25 @@ impl Memory {
         first_step: f64,
         eval: &mut dyn FnMut(&[f64]) -> Evaluated,
     ) -> Step {
+        self.step_within(p, 0.0, upper, first_step, eval)
+    }
+
+    /// `step` in the box `lower <= x <= upper` (infinite bounds: unconstrained, as for
+    /// the random-field prior's whitened coordinates).
+    pub fn step_within(
+        &mut self,
+        p: &mut Point,
+        lower: f64,
+        upper: f64,
+        first_step: f64,
+        eval: &mut dyn FnMut(&[f64]) -> Evaluated,
+    ) -> Step {
         let mut evaluations = 0;
         for attempt in 0..2 {
             let free: Vec<bool> =
                 p.x.iter()
                     .zip(&p.g)
-                    .map(|(&x, &g)| !((x <= 0.0 && g > 0.0) || (x >= upper && g < 0.0)))
+                    .map(|(&x, &g)| !((x <= lower && g > 0.0) || (x >= upper && g < 0.0)))
                     .collect();
             let mut d = if self.s.is_empty() {
                 // The preconditioned steepest descent, no change above `first_step`.
@@ -204,7 +222,7 @@ impl Memory {
                 let x_new: Vec<f64> =
                     p.x.iter()
                         .zip(&d)
-                        .map(|(x, d)| (x + alpha * d).clamp(0.0, upper))
+                        .map(|(x, d)| (x + alpha * d).clamp(lower, upper))
                         .collect();
                 let moved: f64 = x_new
                     .iter()

@@ -4,6 +4,7 @@
 
 pub mod bands;
 pub mod checkpoint;
+pub mod field;
 pub mod figure;
 pub mod gradient;
 pub mod interrupt;
@@ -431,6 +432,8 @@ pub fn run(
     // None: set from the state at the first per-voxel sweep (see PRIOR_START_SHARE).
     let mut lambda: Option<f64> = match (settings.prior, settings.prior_weight) {
         (Prior::None, _) => Some(0.0),
+        // The field's balance is the noise's and its own variance: λ stays 1.
+        (Prior::Field, _) => Some(1.0),
         (_, Some(w)) => Some(w),
         (_, None) => resume
             .as_ref()
@@ -466,10 +469,12 @@ pub fn run(
         Some(c) => (c.level, c.sweep, Some(c.density.clone())),
         None => (0, 0, None),
     };
-    // A gradient fit resumed mid-level continues from its own state.
+    // A gradient fit resumed mid-level continues from its own state; a random-field
+    // fit's state also carries a finished level's ξ on to the next.
+    let field = settings.prior == Prior::Field;
     let mut resume_state = resume
         .as_ref()
-        .filter(|c| !c.level_done)
+        .filter(|c| !c.level_done || field)
         .and_then(|c| c.gradient.clone());
     let ckpt_path = out.join("checkpoint.h5");
     // Checkpoints are taken between sweeps only (position 0), see `Checkpoint`.
@@ -489,7 +494,7 @@ pub fn run(
             log: log.to_vec(),
             elapsed: elapsed0 + t_start.elapsed().as_secs_f64(),
             finished: level_done && level + 1 == settings.levels.len(),
-            gradient: if level_done { None } else { gradient },
+            gradient: if level_done && !field { None } else { gradient },
         }
         .write(&ckpt_path)
     };
@@ -574,6 +579,15 @@ pub fn run(
                 p.set_rules(rules);
                 Box::new(p)
             }
+            OptimizerKind::Gradient if field => Box::new(field::Field::new(
+                problem,
+                &rho,
+                last_n,
+                settings.fit_illumination,
+                nuisance_at(&prepared, settings, n)?,
+                rules,
+                resume_state.take(),
+            )?),
             OptimizerKind::Gradient => {
                 let nuisance = nuisance_at(&prepared, settings, n)?;
                 Box::new(Gradient::new(
@@ -604,7 +618,8 @@ pub fn run(
         let mut boundary = opt.density();
         // With λ set from the data and not yet settled, a level may run up to twice
         // the preset's sweeps (not past an explicit --sweeps).
-        let adaptive = settings.prior != Prior::None && settings.prior_weight.is_none();
+        let adaptive = !matches!(settings.prior, Prior::None | Prior::Field)
+            && settings.prior_weight.is_none();
         let sweep_cap = if adaptive && settings.sweeps.is_none() {
             2 * max_sweeps
         } else {
@@ -725,7 +740,16 @@ pub fn run(
             if check > check_bound { format!(" (above the {check_bound:.0e} its precision allows)") } else { String::new() }
         ));
         let dens = opt.density();
-        checkpoint(level, sweep, true, &dens, None, &log)?;
+        // A random field passes its ξ on (the next level starts a fresh memory).
+        let carry = opt
+            .gradient_state()
+            .filter(|_| field)
+            .map(|g| GradientState {
+                x: g.x,
+                memory: Default::default(),
+            });
+        checkpoint(level, sweep, true, &dens, carry.clone(), &log)?;
+        resume_state = carry;
         last_ckpt = Instant::now();
         // After the last level only the outputs remain: write them rather than stop.
         if let Some(signal) = interrupt::requested()
@@ -763,6 +787,15 @@ pub fn run(
                     rho_step,
                     line_tol,
                 )?)),
+                OptimizerKind::Gradient if field => Box::new(field::Field::new(
+                    problem,
+                    &d,
+                    last_n,
+                    settings.fit_illumination,
+                    nuisance_at(&prepared, settings, n)?,
+                    rules,
+                    resume_state.take(),
+                )?),
                 OptimizerKind::Gradient => Box::new(Gradient::new(
                     problem,
                     &d,

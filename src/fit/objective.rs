@@ -217,7 +217,8 @@ pub fn prior_terms(
     grad: Option<&mut Vec<f64>>,
 ) -> f64 {
     match prior {
-        Prior::None => 0.0,
+        // The field's ½|ξ|² lives in its own coordinates (`fit::field`).
+        Prior::None | Prior::Field => 0.0,
         Prior::Mass => {
             if let Some(g) = grad {
                 g.par_iter_mut().for_each(|v| *v += lambda);

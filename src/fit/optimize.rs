@@ -49,9 +49,12 @@ pub enum Prior {
     Tv,
     /// λ Σ tau: the least dust.
     Mass,
+    /// The log-density a random field about a radial envelope (`fit::field`): the
+    /// gradient fit in whitened coordinates; Powell has no part in it.
+    Field,
 }
 
-crate::keywords!(Prior { None => "none", Smooth => "smooth", Tv => "tv", Mass => "mass" });
+crate::keywords!(Prior { None => "none", Smooth => "smooth", Tv => "tv", Mass => "mass", Field => "field" });
 
 /// The optical depth across one voxel beyond which it is opaque to the precision of
 /// the fit: exp(-14) = 8e-7, below float32's resolution of a rendered pixel (the
@@ -1181,6 +1184,8 @@ impl Optimizer {
                 Prior::Smooth => 1,
                 Prior::Tv => 2,
                 Prior::Mass => 3,
+                // Refused with Powell at the settings; no term in the line searches.
+                Prior::Field => 0,
             },
             self.rules.prior_weight
         );

@@ -1,0 +1,845 @@
+//! The random-field prior (`--prior field`): the log optical depth is a smooth radial
+//! envelope about the stars plus a Gaussian random field with an isotropic power
+//! spectrum, written in standard (whitened) coordinates ξ, after NIFTy's correlated
+//! field (Arras et al. 2022) behind the Milky Way's 3D dust maps (Leike & Enßlin 2020):
+//!
+//! `u = m(r) + A ξ`,  `x = T (1 - exp(-e^u / T))`,  `E = ½ chi² + ½ |ξ|² + ½ Σ (c_j / w_j)²`
+//!
+//! with `x = kappa rho h` each voxel's optical depth, `m(r) = c0 + c1 r + c2 r²` in the
+//! distance `r` from the nearest star (cube sides), `A` the convolution whose spectrum
+//! is `σ √(q(k)/Q)` (`q(k) = (1 + (k ℓ)²)^(-α/2)`, normalised so the field's pointwise
+//! standard deviation at the run's final resolution is σ), applied by FFT on a grid
+//! padded by half the box (so opposite faces do not correlate), and `T` the optical
+//! depth ceiling, reached smoothly so no voxel runs away and every gradient stays exact.
+//! `½ chi²` is the Gaussian likelihood's negative log, `½|ξ|²` the prior's: the balance
+//! between data and prior is the noise's and the field's own variance, with no weight
+//! to search for. The fit is L-BFGS on (ξ, c) with the exact adjoint (`render::adjoint`
+//! for ∂chi²/∂x, then the chain rule through the ceiling, exp and the FFT); levels pass
+//! ξ on in Fourier space, where a coarse level's modes are the fine level's lowest.
+//!
+//! Hyperparameters are fixed (σ, α, ℓ below): measured, not fitted (docs/MODEL.md).
+
+use super::gradient::GradientState;
+use super::lbfgs::{Memory, Point, projected_gradient_norm_within};
+use super::objective::{Nuisance, Objective, Terms};
+use super::optimize::{Prior, Problem, Rules, SweepStats};
+use super::strategy::{NuisanceFit, Strategy};
+use crate::model::volume::Volume;
+use crate::render::Illumination;
+use crate::render::adjoint::FrontModel;
+use anyhow::{Result, bail};
+use rayon::prelude::*;
+use rustfft::num_complex::Complex64;
+use rustfft::{Fft, FftPlanner};
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Pointwise standard deviation of the log optical depth about the envelope at the
+/// run's final resolution: a factor e^1.5 = 4.5 per standard deviation, the contrast
+/// of the clumpy and turbulent nebulae measured (docs/MODEL.md).
+pub const SIGMA: f64 = 1.5;
+
+/// Slope α of the 3D power spectrum, `P(k) ∝ k^-α` above the outer scale: Kolmogorov's
+/// 11/3, the slope of interstellar density fluctuations on these scales.
+pub const SLOPE: f64 = 11.0 / 3.0;
+
+/// Outer scale ℓ in cube sides: below `k = 1/ℓ` the spectrum is flat.
+pub const OUTER: f64 = 0.5;
+
+/// Prior standard deviations of the envelope's coefficients (c0 in ln optical depth,
+/// c1 per cube side, c2 per cube side²): wide enough to be uninformative for any
+/// nebula in the box, finite so the objective has a minimum without data.
+pub const ENVELOPE_WIDTH: [f64; 3] = [10.0, 30.0, 60.0];
+
+/// L-BFGS iterations per sweep (the driver's unit of work, logging and checkpoints).
+pub const ITERATIONS_PER_SWEEP: usize = 20;
+
+/// Parameters beyond ξ: the envelope's three coefficients.
+pub const ENVELOPE: usize = 3;
+
+fn env(name: &str, default: f64) -> f64 {
+    std::env::var(name)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+fn sigma() -> f64 {
+    env("NF_SIGMA", SIGMA)
+}
+fn slope() -> f64 {
+    env("NF_SLOPE", SLOPE)
+}
+fn outer() -> f64 {
+    env("NF_OUTER", OUTER)
+}
+fn pad() -> f64 {
+    env("NF_PAD", 0.5)
+}
+
+/// The padded grid's side for a box of side `n`: `n + 2 ⌈n/4⌉` (1.5 n for the usual
+/// even levels), so every level's padded box has the same physical side and a coarse
+/// level's Fourier modes are the fine level's.
+pub fn padded(n: usize) -> usize {
+    n + 2 * ((n as f64 * pad() / 2.0).ceil() as usize)
+}
+
+/// The signed frequency of index `i` on a grid of `np`.
+fn freq(i: usize, np: usize) -> i64 {
+    if i <= np / 2 {
+        i as i64
+    } else {
+        i as i64 - np as i64
+    }
+}
+
+/// `q(k)` for the integer frequency vector (in cycles per padded box) on a level of
+/// side `n` padded to `np`.
+fn shape(k2: f64, n: usize, np: usize) -> f64 {
+    // cycles per cube side = cycles per padded box / (np / n)
+    let k = k2.sqrt() * n as f64 / np as f64;
+    (1.0 + (k * outer()).powi(2)).powf(-slope() / 2.0)
+}
+
+/// Σ of `q` over the nonzero modes of the padded grid of a level of side `n`.
+fn shape_sum(n: usize) -> f64 {
+    let np = padded(n);
+    (0..np)
+        .into_par_iter()
+        .map(|a| {
+            let ka = freq(a, np) as f64;
+            let mut s = 0.0;
+            for b in 0..np {
+                let kb = freq(b, np) as f64;
+                for c in 0..np {
+                    let kc = freq(c, np) as f64;
+                    let k2 = ka * ka + kb * kb + kc * kc;
+                    if k2 > 0.0 {
+                        s += shape(k2, n, np);
+                    }
+                }
+            }
+            s
+        })
+        .sum()
+}
+
+/// The field's convolution `A` on one level's padded grid (real, symmetric: A = Aᵀ).
+pub struct Spectrum {
+    pub n: usize,
+    pub np: usize,
+    /// Per mode: the factor applied between an unnormalised forward and inverse FFT.
+    factor: Vec<f64>,
+    fwd: Arc<dyn Fft<f64>>,
+    inv: Arc<dyn Fft<f64>>,
+}
+
+impl Spectrum {
+    /// Level `n` of a run whose final level is `final_n` (σ is the final level's).
+    pub fn new(n: usize, final_n: usize) -> Self {
+        let np = padded(n);
+        let q_sum = shape_sum(final_n);
+        let big_n = (np * np * np) as f64;
+        let mut factor = vec![0.0; np * np * np];
+        factor
+            .par_chunks_mut(np * np)
+            .enumerate()
+            .for_each(|(a, plane)| {
+                let ka = freq(a, np) as f64;
+                for b in 0..np {
+                    let kb = freq(b, np) as f64;
+                    for c in 0..np {
+                        let kc = freq(c, np) as f64;
+                        let k2 = ka * ka + kb * kb + kc * kc;
+                        // The zero mode is the envelope's c0.
+                        if k2 > 0.0 {
+                            plane[b * np + c] =
+                                sigma() * (shape(k2, n, np) / q_sum).sqrt() / big_n.sqrt();
+                        }
+                    }
+                }
+            });
+        let mut planner = FftPlanner::new();
+        Self {
+            n,
+            np,
+            factor,
+            fwd: planner.plan_fft_forward(np),
+            inv: planner.plan_fft_inverse(np),
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.np * self.np * self.np
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.np == 0
+    }
+
+    /// `A v` on the padded grid.
+    pub fn apply(&self, v: &[f64]) -> Vec<f64> {
+        let mut c: Vec<Complex64> = v.par_iter().map(|&r| Complex64::new(r, 0.0)).collect();
+        fft3(&mut c, self.np, self.fwd.as_ref());
+        c.par_iter_mut()
+            .zip(&self.factor)
+            .for_each(|(c, f)| *c *= f);
+        fft3(&mut c, self.np, self.inv.as_ref());
+        c.into_par_iter().map(|c| c.re).collect()
+    }
+
+    /// The padded grid's index of box voxel `(x, y, z)` (the box is the grid's corner).
+    fn embed(&self, v: usize) -> usize {
+        let (n, np) = (self.n, self.np);
+        let (x, y, z) = (v % n, (v / n) % n, v / (n * n));
+        (z * np + y) * np + x
+    }
+
+    /// The field in the box from its padded grid.
+    pub fn crop(&self, padded: &[f64]) -> Vec<f64> {
+        (0..self.n * self.n * self.n)
+            .into_par_iter()
+            .map(|v| padded[self.embed(v)])
+            .collect()
+    }
+
+    /// The padded grid holding `boxed` in the box and 0 elsewhere (`crop`'s adjoint).
+    pub fn extend(&self, boxed: &[f64]) -> Vec<f64> {
+        let mut out = vec![0.0; self.len()];
+        for (v, &b) in boxed.iter().enumerate() {
+            out[self.embed(v)] = b;
+        }
+        out
+    }
+
+    /// ξ of this level from ξ of a coarser (or finer) level: each mode both grids hold
+    /// keeps its unitary coefficient (with the phase of the voxel centres' shift), the
+    /// others are 0 (the prior's mean), so the field is its band-limited interpolation.
+    /// Nyquist modes of either grid are dropped (they have no Hermitian partner).
+    pub fn transfer_from(&self, xi: &[f64], from_np: usize) -> Vec<f64> {
+        let npc = from_np;
+        let mut planner = FftPlanner::new();
+        let mut c: Vec<Complex64> = xi.iter().map(|&r| Complex64::new(r, 0.0)).collect();
+        fft3(&mut c, npc, planner.plan_fft_forward(npc).as_ref());
+        let npf = self.np;
+        let mut f = vec![Complex64::new(0.0, 0.0); npf * npf * npf];
+        let limit = (npc.min(npf) / 2) as i64;
+        // Shift of the voxel centres, per unit frequency: π (1/npf - 1/npc).
+        let shift = std::f64::consts::PI * (1.0 / npf as f64 - 1.0 / npc as f64);
+        let index = |k: i64, np: usize| (k.rem_euclid(np as i64)) as usize;
+        let scale = 1.0 / ((npc * npc * npc) as f64 * (npf * npf * npf) as f64).sqrt();
+        for kz in -limit + 1..limit {
+            for ky in -limit + 1..limit {
+                for kx in -limit + 1..limit {
+                    let src = (index(kz, npc) * npc + index(ky, npc)) * npc + index(kx, npc);
+                    let dst = (index(kz, npf) * npf + index(ky, npf)) * npf + index(kx, npf);
+                    let phase = Complex64::from_polar(1.0, shift * (kx + ky + kz) as f64);
+                    f[dst] = c[src] * phase * scale;
+                }
+            }
+        }
+        fft3(&mut f, npf, planner.plan_fft_inverse(npf).as_ref());
+        f.into_iter().map(|c| c.re).collect()
+    }
+}
+
+/// The unnormalised 3D FFT of a cube of side `np` (z, y, x order), in place: rows along
+/// x, then each plane transposed for y, then the cube transposed for z.
+fn fft3(data: &mut [Complex64], np: usize, fft: &dyn Fft<f64>) {
+    let plane = np * np;
+    data.par_chunks_mut(plane).for_each(|p| fft.process(p));
+    data.par_chunks_mut(plane).for_each(|p| {
+        let mut t = vec![Complex64::new(0.0, 0.0); plane];
+        transpose::transpose(p, &mut t, np, np);
+        fft.process(&mut t);
+        transpose::transpose(&t, p, np, np);
+    });
+    let mut t = vec![Complex64::new(0.0, 0.0); data.len()];
+    // (z, [y x]) -> ([y x], z): every z-line contiguous.
+    transpose::transpose(data, &mut t, plane, np);
+    t.par_chunks_mut(plane).for_each(|p| fft.process(p));
+    transpose::transpose(&t, data, np, plane);
+}
+
+/// `T (1 - exp(-e^u / T))` and its derivative: e^u below the ceiling, T above it.
+fn ceiling(u: f64, t: f64) -> (f64, f64) {
+    let e = u.min(700.0).exp();
+    let a = e / t;
+    if a > 700.0 {
+        (t, 0.0)
+    } else {
+        (-t * (-a).exp_m1(), e * (-a).exp())
+    }
+}
+
+/// The distance of each voxel centre from the nearest star, in cube sides.
+fn distances(problem: &Problem) -> Vec<f64> {
+    let n = problem.n;
+    let grid = Volume::new(n, n, n, problem.h).expect("a level's grid is valid");
+    let stars: Vec<_> = problem
+        .stars
+        .iter()
+        .map(|s| grid.to_grid(s.position))
+        .collect();
+    (0..n * n * n)
+        .into_par_iter()
+        .map(|v| {
+            let c = glam::DVec3::new(
+                (v % n) as f64 + 0.5,
+                ((v / n) % n) as f64 + 0.5,
+                (v / (n * n)) as f64 + 0.5,
+            );
+            stars
+                .iter()
+                .map(|s| (c - *s).length())
+                .fold(f64::INFINITY, f64::min)
+                / n as f64
+        })
+        .collect()
+}
+
+/// The envelope `c0 + c1 r + c2 r²` that fits `ln x` best (least squares over voxels),
+/// the start where no ξ is known.
+fn envelope_of(x: &[f64], r: &[f64]) -> [f64; 3] {
+    let top = x.iter().fold(0.0f64, |a, &b| a.max(b));
+    let floor = (1e-6 * top).max(1e-12);
+    let mut ata = [[0.0f64; 3]; 3];
+    let mut atb = [0.0f64; 3];
+    for (&xv, &rv) in x.iter().zip(r) {
+        let row = [1.0, rv, rv * rv];
+        let u = xv.max(floor).ln();
+        for i in 0..3 {
+            atb[i] += row[i] * u;
+            for j in 0..3 {
+                ata[i][j] += row[i] * row[j];
+            }
+        }
+    }
+    // A tiny ridge keeps a degenerate box (one voxel, one distance) solvable.
+    for (i, row) in ata.iter_mut().enumerate() {
+        row[i] += 1e-9 * (1.0 + row[i]);
+    }
+    solve3(ata, atb).unwrap_or([floor.ln(), 0.0, 0.0])
+}
+
+fn solve3(mut a: [[f64; 3]; 3], mut b: [f64; 3]) -> Option<[f64; 3]> {
+    for col in 0..3 {
+        let p = (col..3).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
+        a.swap(col, p);
+        b.swap(col, p);
+        if a[col][col].abs() < 1e-300 {
+            return None;
+        }
+        for row in col + 1..3 {
+            let f = a[row][col] / a[col][col];
+            for k in col..3 {
+                a[row][k] -= f * a[col][k];
+            }
+            b[row] -= f * b[col];
+        }
+    }
+    let mut x = [0.0; 3];
+    for i in (0..3).rev() {
+        let s: f64 = (i + 1..3).map(|k| a[i][k] * x[k]).sum();
+        x[i] = (b[i] - s) / a[i][i];
+    }
+    x.iter().all(|v| v.is_finite()).then_some(x)
+}
+
+/// One evaluation: the value `E`, its gradient and diagonal curvature in θ = (ξ, c),
+/// the data term's parts and the optical depths.
+struct Evaluation {
+    value: f64,
+    grad: Vec<f64>,
+    diag: Vec<f64>,
+    terms: Terms,
+    x: Vec<f64>,
+}
+
+pub struct Field {
+    pub problem: Problem,
+    objective: Objective,
+    spectrum: Spectrum,
+    r: Vec<f64>,
+    point: Point,
+    terms: Terms,
+    x: Vec<f64>,
+    memory: Memory,
+    kh: f64,
+    upper: f64,
+}
+
+impl Field {
+    /// A level's fit of side `problem.n` in a run whose last level is `final_n`: from
+    /// `state` (this level's, or a coarser level's ξ passed on), else from the densities
+    /// `rho` (ξ = 0 and the envelope that fits them).
+    pub fn new(
+        problem: Problem,
+        rho: &[f32],
+        final_n: usize,
+        illumination: Illumination,
+        nuisance: Nuisance,
+        rules: Rules,
+        state: Option<GradientState>,
+    ) -> Result<Self> {
+        let n = problem.n;
+        let kh = problem.dust.kappa * problem.h;
+        let model = FrontModel::new(n, problem.h, problem.dust, &problem.stars, illumination)?;
+        let objective = Objective {
+            model,
+            target: problem.target.clone(),
+            weight: problem.weight.clone(),
+            prior: Prior::None,
+            prior_weight: 0.0,
+            nuisance,
+            unseen_weight: 0.0,
+        };
+        let spectrum = Spectrum::new(n, final_n);
+        let r = distances(&problem);
+        let len = spectrum.len();
+        let (theta, memory) = match state {
+            Some(s) if s.x.len() == len + ENVELOPE => (s.x, s.memory),
+            Some(s) => {
+                let Some(npc) = state_side(s.x.len()) else {
+                    bail!(
+                        "internal: a random-field state of {} values fits no level",
+                        s.x.len()
+                    );
+                };
+                let mut theta = spectrum.transfer_from(&s.x[..npc * npc * npc], npc);
+                theta.extend_from_slice(&s.x[npc * npc * npc..]);
+                (theta, Memory::default())
+            }
+            None => {
+                let x0: Vec<f64> = rho
+                    .iter()
+                    .map(|&r| (r as f64 * kh).clamp(0.0, rules.tau_max))
+                    .collect();
+                let mut theta = vec![0.0; len];
+                theta.extend_from_slice(&envelope_of(&x0, &r));
+                (theta, Memory::default())
+            }
+        };
+        let mut f = Self {
+            problem,
+            objective,
+            spectrum,
+            r,
+            point: Point {
+                x: vec![],
+                f: 0.0,
+                g: vec![],
+                diag: vec![],
+            },
+            terms: Terms {
+                chi2: 0.0,
+                prior_sum: 0.0,
+                prior: 0.0,
+                value: 0.0,
+                sky: None,
+                star_flux: None,
+                image: vec![],
+            },
+            x: vec![],
+            memory,
+            kh,
+            upper: rules.tau_max,
+        };
+        f.point.x = theta;
+        f.reevaluate();
+        Ok(f)
+    }
+
+    fn reevaluate(&mut self) {
+        let e = self.evaluate(&self.point.x);
+        self.point.f = e.value;
+        self.point.g = e.grad;
+        self.point.diag = e.diag;
+        self.terms = e.terms;
+        self.x = e.x;
+    }
+
+    /// The optical depths of θ and each one's derivative in u.
+    fn depths(&self, theta: &[f64]) -> (Vec<f64>, Vec<f64>) {
+        let len = self.spectrum.len();
+        let c = &theta[len..];
+        let s = self.spectrum.crop(&self.spectrum.apply(&theta[..len]));
+        s.par_iter()
+            .zip(&self.r)
+            .map(|(s, r)| ceiling(c[0] + c[1] * r + c[2] * r * r + s, self.upper))
+            .unzip()
+    }
+
+    fn evaluate(&self, theta: &[f64]) -> Evaluation {
+        let len = self.spectrum.len();
+        let (x, dx) = self.depths(theta);
+        let (mut terms, gx, curv) = self.objective.evaluate_with_curvature(&x, true);
+        let curv = curv.unwrap_or_else(|| vec![0.0; x.len()]);
+        let xi = &theta[..len];
+        let c = &theta[len..];
+        let xi2: f64 = xi.par_iter().map(|v| v * v).sum();
+        let env: f64 = c
+            .iter()
+            .zip(ENVELOPE_WIDTH)
+            .map(|(c, w)| (c / w).powi(2))
+            .sum();
+        terms.prior_sum = 0.5 * xi2;
+        terms.prior = 0.5 * (xi2 + env);
+        terms.value = terms.chi2 + 2.0 * terms.prior;
+        let value = 0.5 * terms.chi2 + terms.prior;
+        // ∂E/∂u and the data term's curvature in u (Gauss–Newton on each voxel's column).
+        let gu: Vec<f64> = gx.iter().zip(&dx).map(|(g, d)| 0.5 * g * d).collect();
+        let hu: Vec<f64> = curv.iter().zip(&dx).map(|(h, d)| 0.5 * h * d * d).collect();
+        let mut grad = self.spectrum.apply(&self.spectrum.extend(&gu));
+        grad.par_iter_mut().zip(xi).for_each(|(g, x)| *g += x);
+        let mean_h = hu.iter().sum::<f64>() / len as f64;
+        let mut diag = vec![1.0 + sigma() * sigma() * mean_h; len];
+        for j in 0..ENVELOPE {
+            let (mut g, mut h) = (0.0, 0.0);
+            for ((gu, hu), r) in gu.iter().zip(&hu).zip(&self.r) {
+                let p = r.powi(j as i32);
+                g += gu * p;
+                h += hu * p * p;
+            }
+            let w2 = ENVELOPE_WIDTH[j] * ENVELOPE_WIDTH[j];
+            grad.push(g + c[j] / w2);
+            diag.push(h + 1.0 / w2);
+        }
+        Evaluation {
+            value,
+            grad,
+            diag,
+            terms,
+            x,
+        }
+    }
+
+    /// The envelope's coefficients (c0, c1, c2).
+    pub fn envelope(&self) -> [f64; 3] {
+        let len = self.spectrum.len();
+        [
+            self.point.x[len],
+            self.point.x[len + 1],
+            self.point.x[len + 2],
+        ]
+    }
+}
+
+/// The padded side whose state has `len` values, if any.
+fn state_side(len: usize) -> Option<usize> {
+    let cube = len.checked_sub(ENVELOPE)?;
+    let np = (cube as f64).cbrt().round() as usize;
+    (np * np * np == cube).then_some(np)
+}
+
+/// Whether `len` values are a random-field state of a level of side `n`.
+pub fn is_state_of(len: usize, n: usize) -> bool {
+    let np = padded(n);
+    len == np * np * np + ENVELOPE
+}
+
+impl Strategy for Field {
+    fn n(&self) -> usize {
+        self.problem.n
+    }
+
+    fn problem(&self) -> &Problem {
+        &self.problem
+    }
+
+    fn stage(&self) -> &'static str {
+        "field"
+    }
+
+    fn sweep(
+        &mut self,
+        deadline: Option<Instant>,
+        _device: Option<&mut crate::render::opencl::OpenClBackend>,
+    ) -> Result<SweepStats> {
+        let t0 = Instant::now();
+        let start = deadline.map(|_| {
+            (
+                self.point.clone(),
+                self.memory.clone(),
+                self.terms.clone(),
+                self.x.clone(),
+            )
+        });
+        let err_before = self.terms.chi2;
+        let mut evaluations = 0;
+        let mut last: Option<(Terms, Vec<f64>)> = None;
+        let this = &*self;
+        let mut eval = |theta: &[f64]| {
+            let e = this.evaluate(theta);
+            last = Some((e.terms, e.x));
+            (e.value, e.grad, e.diag)
+        };
+        let mut point = self.point.clone();
+        let mut memory = self.memory.clone();
+        let mut stopped = false;
+        for _ in 0..ITERATIONS_PER_SWEEP {
+            if let Some(dl) = deadline
+                && Instant::now() >= dl
+            {
+                stopped = true;
+                break;
+            }
+            let step =
+                memory.step_within(&mut point, f64::NEG_INFINITY, f64::INFINITY, 1.0, &mut eval);
+            evaluations += step.evaluations;
+            if !step.moved
+                || projected_gradient_norm_within(&point, f64::NEG_INFINITY, f64::INFINITY) == 0.0
+            {
+                break;
+            }
+        }
+        if stopped {
+            // Back to the sweep boundary: a checkpoint holds only whole sweeps.
+            if let Some(s) = start {
+                (self.point, self.memory, self.terms, self.x) = s;
+            }
+            return Ok(SweepStats {
+                err_before,
+                err_after: self.terms.chi2,
+                drift: 0.0,
+                evaluations,
+                seconds: t0.elapsed().as_secs_f64(),
+                complete: false,
+                kept_lower: None,
+                at_ceiling: 0,
+            });
+        }
+        let accepted = point.f;
+        self.point = point;
+        self.memory = memory;
+        // The accepted point was the last one evaluated when the step moved.
+        match last {
+            Some((t, x)) if 0.5 * t.chi2 + t.prior == accepted => {
+                self.terms = t;
+                self.x = x;
+            }
+            _ => self.reevaluate(),
+        }
+        let ceiling = 0.999 * self.upper;
+        Ok(SweepStats {
+            err_before,
+            err_after: self.terms.chi2,
+            drift: 0.0,
+            evaluations,
+            seconds: t0.elapsed().as_secs_f64(),
+            complete: true,
+            kept_lower: None,
+            at_ceiling: self.x.iter().filter(|&&x| x >= ceiling).count() as u64,
+        })
+    }
+
+    fn err(&self) -> f64 {
+        self.terms.chi2
+    }
+
+    fn image(&self) -> Vec<f64> {
+        self.terms.image.clone()
+    }
+
+    fn density(&self) -> Vec<f32> {
+        self.x.iter().map(|&x| (x / self.kh) as f32).collect()
+    }
+
+    /// ½|ξ|² whatever `prior` is asked for: this strategy's prior is the field's.
+    fn prior_sum(&self, _prior: Prior) -> f64 {
+        self.terms.prior_sum
+    }
+
+    fn set_rules(&mut self, rules: Rules) {
+        if rules.tau_max != self.upper {
+            self.upper = rules.tau_max;
+            self.memory.reset();
+            self.reevaluate();
+        }
+    }
+
+    fn set_free_luminosities(&mut self, free: super::luminosity::Free, _now: bool) -> Result<()> {
+        if !free.is_empty() {
+            bail!("--prior field does not fit star luminosities yet: give each star's luminosity");
+        }
+        Ok(())
+    }
+
+    fn volume(&self) -> Volume {
+        let n = self.n();
+        Volume::from_density(n, n, n, self.problem.h, self.density()).expect("densities stay valid")
+    }
+
+    fn check_against(&self, backend: &mut dyn crate::render::Backend) -> Result<f64> {
+        let before = backend.illumination();
+        backend.set_illumination(self.objective.model.illumination);
+        let r = super::strategy::check_image(self, backend);
+        backend.set_illumination(before);
+        r
+    }
+
+    fn gradient_state(&self) -> Option<GradientState> {
+        Some(GradientState {
+            x: self.point.x.clone(),
+            memory: self.memory.clone(),
+        })
+    }
+
+    fn nuisance(&self) -> Option<NuisanceFit> {
+        (self.terms.sky.is_some() || self.terms.star_flux.is_some()).then_some(NuisanceFit {
+            sky: self.terms.sky,
+            star_flux: self.terms.star_flux,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A plain O(N²) DFT-free check: `A` is symmetric, and its pointwise variance on
+    /// white noise is σ² at the final level (the normalisation).
+    #[test]
+    fn the_convolution_is_symmetric_and_normalised() {
+        let s = Spectrum::new(8, 8);
+        let len = s.len();
+        let mut rng = 12345u64;
+        let mut draw = || {
+            // Box–Muller on SplitMix64.
+            let mut u = || {
+                rng = rng.wrapping_add(0x9E37_79B9_7F4A_7C15);
+                let mut z = rng;
+                z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+                z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+                ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+            };
+            let (a, b) = (u().max(1e-300), u());
+            (-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos()
+        };
+        let a: Vec<f64> = (0..len).map(|_| draw()).collect();
+        let b: Vec<f64> = (0..len).map(|_| draw()).collect();
+        let (aa, ab) = (s.apply(&a), s.apply(&b));
+        let lhs: f64 = ab.iter().zip(&a).map(|(x, y)| x * y).sum();
+        let rhs: f64 = aa.iter().zip(&b).map(|(x, y)| x * y).sum();
+        assert!(
+            (lhs - rhs).abs() < 1e-10 * lhs.abs().max(1.0),
+            "{lhs} vs {rhs}"
+        );
+        // Variance: (1/N) Σ_k factor² N = σ² exactly; the sample's within 10%.
+        let mut var = 0.0;
+        let draws = 40;
+        for _ in 0..draws {
+            let w: Vec<f64> = (0..len).map(|_| draw()).collect();
+            var += s.apply(&w).iter().map(|v| v * v).sum::<f64>() / len as f64;
+        }
+        var /= draws as f64;
+        assert!((var / (SIGMA * SIGMA) - 1.0).abs() < 0.1, "variance {var}");
+    }
+
+    /// Passing ξ to a finer level keeps the field: the fine field sampled at the coarse
+    /// voxel centres' neighbours agrees with the coarse one for a smooth draw.
+    #[test]
+    fn transfer_keeps_a_smooth_field() {
+        let (coarse, fine) = (Spectrum::new(8, 16), Spectrum::new(16, 16));
+        let len = coarse.len();
+        // One low mode: a smooth field.
+        let xi: Vec<f64> = (0..len)
+            .map(|i| {
+                let x = (i % coarse.np) as f64 + 0.5;
+                (std::f64::consts::TAU * x / coarse.np as f64).cos()
+            })
+            .collect();
+        let fc = coarse.crop(&coarse.apply(&xi));
+        let xf = fine.transfer_from(&xi, coarse.np);
+        let ff = fine.crop(&fine.apply(&xf));
+        // Fine voxels 2i and 2i+1 straddle coarse voxel i: their mean is close to it.
+        let (n, m) = (8, 16);
+        let mut worst: f64 = 0.0;
+        let scale = fc.iter().fold(0.0f64, |a, b| a.max(b.abs()));
+        for z in 0..n {
+            for y in 0..n {
+                for x in 0..n {
+                    let c = fc[(z * n + y) * n + x];
+                    let mut s = 0.0;
+                    for d in 0..8 {
+                        let (dx, dy, dz) = (d & 1, (d >> 1) & 1, d >> 2);
+                        s += ff[((2 * z + dz) * m + 2 * y + dy) * m + 2 * x + dx];
+                    }
+                    worst = worst.max((s / 8.0 - c).abs());
+                }
+            }
+        }
+        assert!(
+            scale > 0.0 && worst < 0.05 * scale,
+            "worst {worst} of {scale}"
+        );
+    }
+
+    #[test]
+    fn ceiling_is_smooth_and_bounded() {
+        for &u in &[-50.0, -1.0, 0.0, 1.0, 2.6, 5.0, 50.0, 1e6] {
+            let (x, d) = ceiling(u, 14.0);
+            assert!(
+                (0.0..=14.0).contains(&x) && d >= 0.0 && d.is_finite(),
+                "{u}: {x} {d}"
+            );
+            if u < 700.0 {
+                let h = 1e-6;
+                let fd = (ceiling(u + h, 14.0).0 - ceiling(u - h, 14.0).0) / (2.0 * h);
+                assert!((fd - d).abs() <= 1e-5 * (1.0 + d), "{u}: {fd} vs {d}");
+            }
+        }
+        assert!((ceiling(-5.0, 14.0).0 / (-5.0f64).exp() - 1.0).abs() < 1e-3);
+    }
+
+    /// ∂E/∂θ (through the ceiling, exp, the FFT and the adjoint renderer) against
+    /// central finite differences, on ξ components and the envelope's coefficients.
+    #[test]
+    fn the_gradient_matches_finite_differences() {
+        use crate::model::dust::Dust;
+        use crate::model::scene::Star;
+        let n = 6;
+        let dust = Dust::new(0.6, 0.6, 1.0).unwrap();
+        let star = Star::new(glam::DVec3::new(0.03, -0.02, 0.01), 1.0).unwrap();
+        let mut rng = crate::model::synth::Rng::new(7);
+        let problem = Problem {
+            n,
+            h: 1.0 / n as f64,
+            dust,
+            stars: vec![star],
+            target: (0..n * n).map(|_| 0.02 * rng.uniform()).collect(),
+            weight: (0..n * n).map(|_| 1e4 * (0.5 + rng.uniform())).collect(),
+        };
+        let rho = vec![0.3f32; n * n * n];
+        let mut f = Field::new(
+            problem,
+            &rho,
+            n,
+            Illumination::Exact,
+            Nuisance::default(),
+            Rules::default(),
+            None,
+        )
+        .unwrap();
+        let len = f.spectrum.len();
+        let mut theta: Vec<f64> = (0..len).map(|_| rng.uniform() - 0.5).collect();
+        theta.extend([-1.0, 0.5, -2.0]);
+        // Some voxels near the ceiling, where its curve bends.
+        theta[len] = 2.0;
+        f.upper = 14.0;
+        let e = f.evaluate(&theta);
+        let scale = e.grad.iter().fold(0.0f64, |a, g| a.max(g.abs()));
+        let mut worst = 0.0f64;
+        for k in (0..len).step_by(37).chain(len..len + ENVELOPE) {
+            let h = 1e-5;
+            let (mut a, mut b) = (theta.clone(), theta.clone());
+            a[k] += h;
+            b[k] -= h;
+            let fd = (f.evaluate(&a).value - f.evaluate(&b).value) / (2.0 * h);
+            worst = worst.max((fd - e.grad[k]).abs());
+        }
+        assert!(
+            scale > 0.0 && worst < 1e-6 * scale.max(1.0),
+            "worst {worst}, scale {scale}"
+        );
+    }
+}
