@@ -349,3 +349,50 @@ fn gradient_fit_resumes_bit_for_bit() {
         "gradient fit after {resumes} --max-time resumes differs from the uninterrupted one"
     );
 }
+
+/// The random-field fit through a chain of `--max-time` resumes: its checkpoints hold
+/// (ξ, envelope) and the L-BFGS memory mid-level and a finished level's ξ for the
+/// next, and the resumed volume is the uninterrupted one, bit for bit.
+#[test]
+fn field_fit_resumes_bit_for_bit() {
+    let root = tempfile::tempdir().unwrap();
+    let with = |out: &Path, extra: &[&str]| -> Vec<String> {
+        let mut e = vec!["--prior", "field"];
+        e.extend_from_slice(extra);
+        fit_args(EXAMPLE, out, &e)
+            .into_iter()
+            .map(|a| if a == "accurate" { "fast".into() } else { a })
+            .collect()
+    };
+    let reference = root.path().join("reference");
+    let o = run_in(Path::new("."), &with(&reference, &[]));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let want = density(&reference.join("volume.h5"));
+    let out = root.path().join("chain");
+    let o = run_in(Path::new("."), &with(&out, &["--max-time", "0.3"]));
+    assert!(
+        stopped_or_done(&o),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let mut mid_level = 0;
+    let resumes = resume_chain(Path::new("."), &out, "0.3", 80, |c| {
+        let n = c.settings.levels[c.level];
+        if let Some(g) = &c.gradient {
+            assert!(nebula3d::fit::field::is_state_of(g.x.len(), n));
+            if c.level_done {
+                assert!(g.memory.s.is_empty());
+            } else {
+                mid_level += 1;
+            }
+        }
+    });
+    assert!(
+        mid_level >= 1,
+        "no checkpoint stopped a field level mid-way ({resumes} resumes)"
+    );
+    assert!(
+        same(&density(&out.join("volume.h5")), &want),
+        "field fit after {resumes} --max-time resumes differs from the uninterrupted one"
+    );
+}

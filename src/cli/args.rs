@@ -516,6 +516,7 @@ fn settings_checked(
         prepare: prep.options()?,
         resolution,
         levels: level_sizes_from(resolution, rec.levels, preset.coarsest())?,
+        field: Default::default(),
         star_luminosity: match rec.star_luminosity.first() {
             Some(Luminosity::Value(l)) => positive(Some(*l), 1.0, "--star-luminosity")?,
             _ => 1.0,

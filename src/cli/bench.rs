@@ -41,6 +41,10 @@ pub struct BenchArgs {
         value_delimiter = ','
     )]
     pub variants: Vec<String>,
+    /// bench depth: nebulae per kind (seeds 7, 8, ...); with more than one, each
+    /// (kind, fit) also gets a line of medians over the seeds.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=1000))]
+    pub seeds: u64,
 }
 
 use super::Reporter;
@@ -679,6 +683,7 @@ fn synthetic_settings(
         levels: crate::fit::level_sizes_from(n, None, preset.coarsest())?,
         star_luminosity: 1.0,
         star_luminosities: vec![],
+        field: Default::default(),
         albedo: dust.albedo,
         g: dust.g(),
         kappa: dust.kappa,
@@ -784,6 +789,10 @@ pub fn fit_ideal(
         s.prior = variant.parse().map_err(parse_err)?;
         s.init = crate::fit::Init::Flat;
     }
+    // The random field is fitted by the gradient strategy in its own coordinates.
+    if s.prior == crate::fit::optimize::Prior::Field {
+        s.optimizer = crate::fit::strategy::OptimizerKind::Gradient;
+    }
     let _ = std::fs::remove_dir_all(out);
     let t0 = Instant::now();
     let o = crate::fit::run(&s, None, &mut crate::fit::Silent)?;
@@ -795,7 +804,13 @@ pub fn fit_ideal(
 /// `nebula3d bench depth`: known nebulae of several kinds, ideal frames with noise
 /// (1% of the median pixel), fitted with the true physics by each prior and by
 /// the uniform-depth fit; scores against the truth.
-pub fn depth(sizes: &[usize], kinds: &[String], variants: &[String], rep: &Reporter) -> Result<()> {
+pub fn depth(
+    sizes: &[usize],
+    kinds: &[String],
+    variants: &[String],
+    seeds: u64,
+    rep: &Reporter,
+) -> Result<()> {
     let tmp = tempfile::tempdir()?;
     // NEBULA3D_BENCH_KEEP=DIR keeps the frames and runs for a look.
     let dir = std::env::var("NEBULA3D_BENCH_KEEP")
@@ -813,65 +828,99 @@ pub fn depth(sizes: &[usize], kinds: &[String], variants: &[String], rep: &Repor
     table!(rep, "|---|---|---|---|---|---|---|---|---|---|");
     for &n in sizes {
         for kind in kinds {
-            let truth = crate::model::nebulae::kind(kind, n, 7, Dust::default().kappa)?;
-            let frame = dir.join(format!("{kind}{n}.fits"));
-            ideal_frame(&frame, &truth, 1e-2, 7)?;
-            // Side-view errors of the multi-band variants, to compare with V's.
-            let mut sides: Vec<(String, f64)> = vec![];
-            for variant in variants {
-                if let Some(bands) = band_variant(variant) {
+            // (variant, [3D, side, mass, peak]) per seed, for the medians.
+            let mut scores: Vec<(String, [f64; 4])> = vec![];
+            for seed in 7..7 + seeds {
+                let truth = crate::model::nebulae::kind(kind, n, seed, Dust::default().kappa)?;
+                let frame = dir.join(format!("{kind}{n}-{seed}.fits"));
+                ideal_frame(&frame, &truth, 1e-2, seed)?;
+                // Side-view errors of the multi-band variants, to compare with V's.
+                let mut sides: Vec<(String, f64)> = vec![];
+                for variant in variants {
+                    if let Some(bands) = band_variant(variant) {
+                        memory::reset_peak();
+                        let r = fit_bands_ideal(
+                            &truth,
+                            &bands,
+                            variant.starts_with("lum-"),
+                            variant.ends_with("@flat"),
+                        )?;
+                        table!(
+                            rep,
+                            "| {n}³ | {kind} | {variant} | {:.3} | {:.3} | {:.2} | {:.2} | {:.2} | {:.1} | {} |",
+                            r.score.error_3d,
+                            r.score.side_error,
+                            r.score.mass_ratio,
+                            r.score.peak_ratio,
+                            r.score.residual_over_noise,
+                            r.seconds,
+                            peak_mib()
+                        );
+                        table!(rep, "|   | {kind} | {variant}: {} |", r.note);
+                        sides.push((variant.clone(), r.score.side_error));
+                        continue;
+                    }
+                    let out = dir.join(format!("{kind}{n}-{seed}-{variant}"));
                     memory::reset_peak();
-                    let r = fit_bands_ideal(
-                        &truth,
-                        &bands,
-                        variant.starts_with("lum-"),
-                        variant.ends_with("@flat"),
-                    )?;
+                    let (o, ron, secs) =
+                        fit_ideal(&frame, &out, n, variant, crate::fit::Preset::Balanced)?;
+                    let sc = score(&truth, &o.volume_file.volume, ron)?;
+                    scores.push((
+                        variant.clone(),
+                        [sc.error_3d, sc.side_error, sc.mass_ratio, sc.peak_ratio],
+                    ));
                     table!(
                         rep,
-                        "| {n}³ | {kind} | {variant} | {:.3} | {:.3} | {:.2} | {:.2} | {:.2} | {:.1} | {} |",
-                        r.score.error_3d,
-                        r.score.side_error,
-                        r.score.mass_ratio,
-                        r.score.peak_ratio,
-                        r.score.residual_over_noise,
-                        r.seconds,
+                        "| {n}³ | {kind} seed {seed} | {variant} | {:.3} | {:.3} | {:.2} | {:.2} | {:.2} | {secs:.1} | {} |",
+                        sc.error_3d,
+                        sc.side_error,
+                        sc.mass_ratio,
+                        sc.peak_ratio,
+                        sc.residual_over_noise,
                         peak_mib()
                     );
-                    table!(rep, "|   | {kind} | {variant}: {} |", r.note);
-                    sides.push((variant.clone(), r.score.side_error));
-                    continue;
                 }
-                let out = dir.join(format!("{kind}{n}-{variant}"));
-                memory::reset_peak();
-                let (o, ron, secs) =
-                    fit_ideal(&frame, &out, n, variant, crate::fit::Preset::Balanced)?;
-                let sc = score(&truth, &o.volume_file.volume, ron)?;
-                table!(
-                    rep,
-                    "| {n}³ | {kind} | {variant} | {:.3} | {:.3} | {:.2} | {:.2} | {:.2} | {secs:.1} | {} |",
-                    sc.error_3d,
-                    sc.side_error,
-                    sc.mass_ratio,
-                    sc.peak_ratio,
-                    sc.residual_over_noise,
-                    peak_mib()
-                );
+                // The issue's floor: several bands at least 10% below one band's side view.
+                for (v, side) in &sides {
+                    let one = v.replace("BVR", "V");
+                    if let Some((_, base)) = sides.iter().find(|(w, _)| *w == one && w != v) {
+                        let change = side / base - 1.0;
+                        table!(
+                            rep,
+                            "|   | {kind} | {v} against {one}: side-view error {:+.0}% ({}) |",
+                            100.0 * change,
+                            if change <= -0.1 {
+                                "at least 10% lower, as issue 22 asks"
+                            } else {
+                                "NOT 10% lower, as issue 22 asks: docs/MODEL.md (Several bands) says why"
+                            }
+                        );
+                    }
+                }
             }
-            // The issue's floor: several bands at least 10% below one band's side view.
-            for (v, side) in &sides {
-                let one = v.replace("BVR", "V");
-                if let Some((_, base)) = sides.iter().find(|(w, _)| *w == one && w != v) {
-                    let change = side / base - 1.0;
+            if seeds > 1 {
+                for variant in variants {
+                    let of: Vec<&[f64; 4]> = scores
+                        .iter()
+                        .filter(|(v, _)| v == variant)
+                        .map(|(_, s)| s)
+                        .collect();
+                    if of.is_empty() {
+                        continue;
+                    }
+                    let med = |k: usize| {
+                        let mut v: Vec<f64> = of.iter().map(|s| s[k]).collect();
+                        v.sort_by(f64::total_cmp);
+                        v[v.len() / 2]
+                    };
                     table!(
                         rep,
-                        "|   | {kind} | {v} against {one}: side-view error {:+.0}% ({}) |",
-                        100.0 * change,
-                        if change <= -0.1 {
-                            "at least 10% lower, as issue 22 asks"
-                        } else {
-                            "NOT 10% lower, as issue 22 asks: docs/MODEL.md (Several bands) says why"
-                        }
+                        "| {n}³ | {kind}, median of {} | {variant} | {:.3} | {:.3} | {:.2} | {:.2} | | | |",
+                        of.len(),
+                        med(0),
+                        med(1),
+                        med(2),
+                        med(3)
                     );
                 }
             }

@@ -303,7 +303,7 @@ fn bench_cmd(a: &BenchArgs, rep: &Reporter) -> Result<()> {
             rep,
         ),
         "reconstruct" => bench::reconstruct(&a.sizes, rep),
-        "depth" => bench::depth(&a.sizes, &a.kinds, &a.variants, rep),
+        "depth" => bench::depth(&a.sizes, &a.kinds, &a.variants, a.seeds, rep),
         "presets" => bench::presets(&a.sizes, rep),
         other => Err(invalid(anyhow!(
             "unknown benchmark '{other}'; available: render, illumination, adjoint, reconstruct, depth, presets"

@@ -35,16 +35,19 @@ use std::sync::Arc;
 use std::time::Instant;
 
 /// Pointwise standard deviation of the log optical depth about the envelope at the
-/// run's final resolution: a factor e^1.5 = 4.5 per standard deviation, the contrast
-/// of the clumpy and turbulent nebulae measured (docs/MODEL.md).
-pub const SIGMA: f64 = 1.5;
+/// run's final resolution: a factor e = 2.7 per standard deviation. Measured against
+/// 0.7, 1.5 and 2.5 on frames of another generator (docs/BENCHMARKS.md): larger
+/// values let the fit put dust at depths the image cannot tell apart.
+pub const SIGMA: f64 = 1.0;
 
 /// Slope α of the 3D power spectrum, `P(k) ∝ k^-α` above the outer scale: Kolmogorov's
 /// 11/3, the slope of interstellar density fluctuations on these scales.
 pub const SLOPE: f64 = 11.0 / 3.0;
 
-/// Outer scale ℓ in cube sides: below `k = 1/ℓ` the spectrum is flat.
-pub const OUTER: f64 = 0.5;
+/// Outer scale ℓ in cube sides: below `k = 1/ℓ` the spectrum is flat, so with 2 the
+/// box's own scales follow the power law (0.5, which flattens the box's largest
+/// modes, made whiter fields with runaway voxels: docs/BENCHMARKS.md).
+pub const OUTER: f64 = 2.0;
 
 /// Prior standard deviations of the envelope's coefficients (c0 in ln optical depth,
 /// c1 per cube side, c2 per cube side²): wide enough to be uninformative for any
@@ -57,30 +60,56 @@ pub const ITERATIONS_PER_SWEEP: usize = 20;
 /// Parameters beyond ξ: the envelope's three coefficients.
 pub const ENVELOPE: usize = 3;
 
-fn env(name: &str, default: f64) -> f64 {
-    std::env::var(name)
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(default)
+/// The field's hyperparameters (`Settings::field`; the constants above by default).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Hyper {
+    /// Pointwise standard deviation of ln x about the envelope at the final level.
+    pub sigma: f64,
+    /// Slope α of the 3D power spectrum.
+    pub slope: f64,
+    /// Outer scale ℓ, cube sides.
+    pub outer: f64,
 }
-fn sigma() -> f64 {
-    env("NF_SIGMA", SIGMA)
+
+impl Default for Hyper {
+    fn default() -> Self {
+        Self {
+            sigma: SIGMA,
+            slope: SLOPE,
+            outer: OUTER,
+        }
+    }
 }
-fn slope() -> f64 {
-    env("NF_SLOPE", SLOPE)
-}
-fn outer() -> f64 {
-    env("NF_OUTER", OUTER)
-}
-fn pad() -> f64 {
-    env("NF_PAD", 0.5)
+
+impl Hyper {
+    /// Refuses values no field can have, naming the parameter.
+    pub fn check(&self) -> Result<()> {
+        if !(self.sigma.is_finite() && self.sigma > 0.0 && self.sigma <= 10.0) {
+            bail!(
+                "field sigma {} must be in (0, 10] (ln optical depth)",
+                self.sigma
+            );
+        }
+        // Steeper than k^-3 keeps the pointwise variance finite as the grid refines.
+        if !(self.slope.is_finite() && (3.0..=8.0).contains(&self.slope)) {
+            bail!("field slope {} must be in [3, 8]", self.slope);
+        }
+        if !(self.outer.is_finite() && self.outer > 0.0 && self.outer <= 100.0) {
+            bail!(
+                "field outer scale {} must be in (0, 100] cube sides",
+                self.outer
+            );
+        }
+        Ok(())
+    }
 }
 
 /// The padded grid's side for a box of side `n`: `n + 2 ⌈n/4⌉` (1.5 n for the usual
 /// even levels), so every level's padded box has the same physical side and a coarse
 /// level's Fourier modes are the fine level's.
 pub fn padded(n: usize) -> usize {
-    n + 2 * ((n as f64 * pad() / 2.0).ceil() as usize)
+    n + 2 * n.div_ceil(4)
 }
 
 /// The signed frequency of index `i` on a grid of `np`.
@@ -94,14 +123,14 @@ fn freq(i: usize, np: usize) -> i64 {
 
 /// `q(k)` for the integer frequency vector (in cycles per padded box) on a level of
 /// side `n` padded to `np`.
-fn shape(k2: f64, n: usize, np: usize) -> f64 {
+fn shape(k2: f64, n: usize, np: usize, hyper: &Hyper) -> f64 {
     // cycles per cube side = cycles per padded box / (np / n)
     let k = k2.sqrt() * n as f64 / np as f64;
-    (1.0 + (k * outer()).powi(2)).powf(-slope() / 2.0)
+    (1.0 + (k * hyper.outer).powi(2)).powf(-hyper.slope / 2.0)
 }
 
 /// Σ of `q` over the nonzero modes of the padded grid of a level of side `n`.
-fn shape_sum(n: usize) -> f64 {
+fn shape_sum(n: usize, hyper: &Hyper) -> f64 {
     let np = padded(n);
     (0..np)
         .into_par_iter()
@@ -114,7 +143,7 @@ fn shape_sum(n: usize) -> f64 {
                     let kc = freq(c, np) as f64;
                     let k2 = ka * ka + kb * kb + kc * kc;
                     if k2 > 0.0 {
-                        s += shape(k2, n, np);
+                        s += shape(k2, n, np, hyper);
                     }
                 }
             }
@@ -127,6 +156,7 @@ fn shape_sum(n: usize) -> f64 {
 pub struct Spectrum {
     pub n: usize,
     pub np: usize,
+    pub sigma: f64,
     /// Per mode: the factor applied between an unnormalised forward and inverse FFT.
     factor: Vec<f64>,
     fwd: Arc<dyn Fft<f64>>,
@@ -135,9 +165,9 @@ pub struct Spectrum {
 
 impl Spectrum {
     /// Level `n` of a run whose final level is `final_n` (σ is the final level's).
-    pub fn new(n: usize, final_n: usize) -> Self {
+    pub fn new(n: usize, final_n: usize, hyper: &Hyper) -> Self {
         let np = padded(n);
-        let q_sum = shape_sum(final_n);
+        let q_sum = shape_sum(final_n, hyper);
         let big_n = (np * np * np) as f64;
         let mut factor = vec![0.0; np * np * np];
         factor
@@ -152,8 +182,9 @@ impl Spectrum {
                         let k2 = ka * ka + kb * kb + kc * kc;
                         // The zero mode is the envelope's c0.
                         if k2 > 0.0 {
-                            plane[b * np + c] =
-                                sigma() * (shape(k2, n, np) / q_sum).sqrt() / big_n.sqrt();
+                            plane[b * np + c] = hyper.sigma
+                                * (shape(k2, n, np, hyper) / q_sum).sqrt()
+                                / big_n.sqrt();
                         }
                     }
                 }
@@ -162,6 +193,7 @@ impl Spectrum {
         Self {
             n,
             np,
+            sigma: hyper.sigma,
             factor,
             fwd: planner.plan_fft_forward(np),
             inv: planner.plan_fft_inverse(np),
@@ -178,11 +210,13 @@ impl Spectrum {
 
     /// `A v` on the padded grid.
     pub fn apply(&self, v: &[f64]) -> Vec<f64> {
+        self.convolve(v, &self.factor)
+    }
+
+    fn convolve(&self, v: &[f64], factor: &[f64]) -> Vec<f64> {
         let mut c: Vec<Complex64> = v.par_iter().map(|&r| Complex64::new(r, 0.0)).collect();
         fft3(&mut c, self.np, self.fwd.as_ref());
-        c.par_iter_mut()
-            .zip(&self.factor)
-            .for_each(|(c, f)| *c *= f);
+        c.par_iter_mut().zip(factor).for_each(|(c, f)| *c *= f);
         fft3(&mut c, self.np, self.inv.as_ref());
         c.into_par_iter().map(|c| c.re).collect()
     }
@@ -376,6 +410,7 @@ impl Field {
         problem: Problem,
         rho: &[f32],
         final_n: usize,
+        hyper: Hyper,
         illumination: Illumination,
         nuisance: Nuisance,
         rules: Rules,
@@ -393,7 +428,8 @@ impl Field {
             nuisance,
             unseen_weight: 0.0,
         };
-        let spectrum = Spectrum::new(n, final_n);
+        hyper.check()?;
+        let spectrum = Spectrum::new(n, final_n, &hyper);
         let r = distances(&problem);
         let len = spectrum.len();
         let (theta, memory) = match state {
@@ -491,8 +527,13 @@ impl Field {
         let hu: Vec<f64> = curv.iter().zip(&dx).map(|(h, d)| 0.5 * h * d * d).collect();
         let mut grad = self.spectrum.apply(&self.spectrum.extend(&gu));
         grad.par_iter_mut().zip(xi).for_each(|(g, x)| *g += x);
+        // The prior's 1 plus the data's Gauss–Newton curvature spread evenly over ξ
+        // (σ² × its mean): the exact Jacobi diagonal through A (`Spectrum::curvature`)
+        // converged more slowly on the bundled example (chi² per pixel 13.1 against
+        // 8.4 after the same sweeps), as it lets ξ far from the star take long steps.
         let mean_h = hu.iter().sum::<f64>() / len as f64;
-        let mut diag = vec![1.0 + sigma() * sigma() * mean_h; len];
+        let sigma2 = self.spectrum.sigma * self.spectrum.sigma;
+        let mut diag = vec![1.0 + sigma2 * mean_h; len];
         for j in 0..ENVELOPE {
             let (mut g, mut h) = (0.0, 0.0);
             for ((gu, hu), r) in gu.iter().zip(&hu).zip(&self.r) {
@@ -700,7 +741,7 @@ mod tests {
     /// white noise is σ² at the final level (the normalisation).
     #[test]
     fn the_convolution_is_symmetric_and_normalised() {
-        let s = Spectrum::new(8, 8);
+        let s = Spectrum::new(8, 8, &Hyper::default());
         let len = s.len();
         let mut rng = 12345u64;
         let mut draw = || {
@@ -739,7 +780,8 @@ mod tests {
     /// voxel centres' neighbours agrees with the coarse one for a smooth draw.
     #[test]
     fn transfer_keeps_a_smooth_field() {
-        let (coarse, fine) = (Spectrum::new(8, 16), Spectrum::new(16, 16));
+        let h = Hyper::default();
+        let (coarse, fine) = (Spectrum::new(8, 16, &h), Spectrum::new(16, 16, &h));
         let len = coarse.len();
         // One low mode: a smooth field.
         let xi: Vec<f64> = (0..len)
@@ -814,6 +856,7 @@ mod tests {
             problem,
             &rho,
             n,
+            Hyper::default(),
             Illumination::Exact,
             Nuisance::default(),
             Rules::default(),

@@ -472,6 +472,9 @@ pub fn run(
     // A gradient fit resumed mid-level continues from its own state; a random-field
     // fit's state also carries a finished level's ξ on to the next.
     let field = settings.prior == Prior::Field;
+    if field && settings.optimizer != OptimizerKind::Gradient {
+        bail!("--prior field is fitted by the gradient strategy only (--optimizer gradient)");
+    }
     let mut resume_state = resume
         .as_ref()
         .filter(|c| !c.level_done || field)
@@ -583,6 +586,7 @@ pub fn run(
                 problem,
                 &rho,
                 last_n,
+                settings.field,
                 settings.fit_illumination,
                 nuisance_at(&prepared, settings, n)?,
                 rules,
@@ -620,7 +624,8 @@ pub fn run(
         // the preset's sweeps (not past an explicit --sweeps).
         let adaptive = !matches!(settings.prior, Prior::None | Prior::Field)
             && settings.prior_weight.is_none();
-        let sweep_cap = if adaptive && settings.sweeps.is_none() {
+        // A random field's L-BFGS may run up to twice as long while it still gains.
+        let sweep_cap = if (adaptive || field) && settings.sweeps.is_none() {
             2 * max_sweeps
         } else {
             max_sweeps
@@ -682,10 +687,14 @@ pub fn run(
             }
             // With λ still moving, a small change of Err does not end the level; λ at
             // a bound cannot move further.
-            let settled = !adaptive
-                || (0.8..=1.25).contains(&line.chi2_per_pixel)
-                || rules.prior_weight <= PRIOR_WEIGHT_BOUNDS.0
-                || rules.prior_weight >= PRIOR_WEIGHT_BOUNDS.1;
+            let settled = if field {
+                change.abs() < sweep_tol
+            } else {
+                !adaptive
+                    || (0.8..=1.25).contains(&line.chi2_per_pixel)
+                    || rules.prior_weight <= PRIOR_WEIGHT_BOUNDS.0
+                    || rules.prior_weight >= PRIOR_WEIGHT_BOUNDS.1
+            };
             settled_now = settled;
             let done = (settled && (change.abs() < sweep_tol || sweep >= max_sweeps))
                 || sweep >= sweep_cap;
@@ -791,6 +800,7 @@ pub fn run(
                     problem,
                     &d,
                     last_n,
+                    settings.field,
                     settings.fit_illumination,
                     nuisance_at(&prepared, settings, n)?,
                     rules,

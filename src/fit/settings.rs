@@ -178,6 +178,9 @@ pub struct Settings {
     /// set; star 0's `Given` means `star_luminosity` as found. Empty: one star.
     #[serde(default)]
     pub star_luminosities: Vec<crate::fit::luminosity::StarLuminosity>,
+    /// The random-field prior's hyperparameters (`--prior field`).
+    #[serde(default)]
+    pub field: crate::fit::field::Hyper,
 }
 
 /// The strategy the command line uses when `--optimizer` is not given.
