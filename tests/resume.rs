@@ -147,7 +147,7 @@ fn signals_and_max_time_leave_checkpoints_that_resume_to_the_uninterrupted_volum
         "{}",
         String::from_utf8_lossy(&o.stderr)
     );
-    let resumes = resume_chain(&elsewhere, &out, "1", 60, |_| {});
+    let resumes = resume_chain(&elsewhere, &out, "1", 60, false, |_| {});
     assert!(
         resumes >= 1,
         "the budget was too large to test anything ({resumes} resumes)"
@@ -164,12 +164,14 @@ fn signals_and_max_time_leave_checkpoints_that_resume_to_the_uninterrupted_volum
 /// A --max-time run ends done (0) or stopped and resumable (75), never otherwise.
 /// Runs `resume OUT --max-time BUDGET` from `cwd` until the checkpoint is finished
 /// (at most `limit` times), showing `look` every unfinished checkpoint; returns the
-/// number of resumes.
+/// number of resumes. With `graded`, a run that ends graded poor (3, its outputs
+/// written) counts as done too.
 fn resume_chain(
     cwd: &Path,
     out: &Path,
     budget: &str,
     limit: usize,
+    graded: bool,
     mut look: impl FnMut(&nebula3d::fit::Checkpoint),
 ) -> usize {
     let mut resumes = 0;
@@ -192,7 +194,7 @@ fn resume_chain(
             ],
         );
         assert!(
-            stopped_or_done(&r),
+            stopped_or_done(&r) || (graded && r.status.code() == Some(3)),
             "{}",
             String::from_utf8_lossy(&r.stderr)
         );
@@ -333,7 +335,7 @@ fn gradient_fit_resumes_bit_for_bit() {
         String::from_utf8_lossy(&o.stderr)
     );
     let mut mid_level = 0;
-    let resumes = resume_chain(Path::new("."), &out, "0.3", 80, |c| {
+    let resumes = resume_chain(Path::new("."), &out, "0.3", 80, false, |c| {
         if let Some(g) = &c.gradient {
             mid_level += 1;
             let n = c.settings.levels[c.level];
@@ -365,18 +367,17 @@ fn field_fit_resumes_bit_for_bit() {
             .collect()
     };
     let reference = root.path().join("reference");
+    // The photograph with its stars unmasked grades poor under this prior (exit 3,
+    // outputs written): the test is about resuming, not the grade.
+    let graded = |o: &Output| matches!(o.status.code(), Some(0 | 3 | 75));
     let o = run_in(Path::new("."), &with(&reference, &[]));
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(graded(&o), "{}", String::from_utf8_lossy(&o.stderr));
     let want = density(&reference.join("volume.h5"));
     let out = root.path().join("chain");
     let o = run_in(Path::new("."), &with(&out, &["--max-time", "0.3"]));
-    assert!(
-        stopped_or_done(&o),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    assert!(graded(&o), "{}", String::from_utf8_lossy(&o.stderr));
     let mut mid_level = 0;
-    let resumes = resume_chain(Path::new("."), &out, "0.3", 80, |c| {
+    let resumes = resume_chain(Path::new("."), &out, "0.3", 80, true, |c| {
         let n = c.settings.levels[c.level];
         if let Some(g) = &c.gradient {
             assert!(nebula3d::fit::field::is_state_of(g.x.len(), n));

@@ -630,7 +630,9 @@ pub fn run(
         } else {
             max_sweeps
         };
-        let mut settled_now = !adaptive;
+        // A level goes on after every checkpoint it wrote (one is written only when
+        // the level is not done), so a resumed level starts unsettled.
+        let mut settled_now = !adaptive && !field;
         while sweep < max_sweeps || (!settled_now && sweep < sweep_cap) {
             let dl = if swept { deadline } else { None };
             swept = true;
