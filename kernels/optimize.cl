@@ -101,27 +101,10 @@ inline void accept(const OptState *s, int v, float rho_new) {
     column(s, pv);
 }
 
-/* The prior's change when v goes to x (Optimizer::prior_delta). PRIOR: 0 none,
- * 1 smooth, 2 tv, 3 mass; PRIOR_W its weight; RHO_MAX the ceiling; TIE the chi² within
- * which the lower density wins. */
-inline real prior_delta(const OptState *s, int v, real x) {
-    if (PRIOR == 0 || (real)PRIOR_W == 0) return 0;
-    const real kh = (real)KH, x0 = (real)s->rho[v];
-    if (PRIOR == 3) return (real)PRIOR_W * kh * (x - x0);
-    const int px = v % NX, py = (v / NX) % NY, pz = v / NXY;
-    const int nb[6] = {px > 0 ? v - 1 : -1, px + 1 < NX ? v + 1 : -1,
-                       py > 0 ? v - NX : -1, py + 1 < NY ? v + NX : -1,
-                       pz > 0 ? v - NXY : -1, pz + 1 < NZ ? v + NXY : -1};
-    real sum = 0;
-    for (int i = 0; i < 6; ++i) {
-        if (nb[i] < 0) continue;
-        const real r = (real)s->rho[nb[i]];
-        sum += PRIOR == 1 ? kh * kh * (x - x0) * (x + x0 - 2 * r) : kh * (fabs(x - r) - fabs(x0 - r));
-    }
-    return (real)PRIOR_W * sum;
-}
+/* RHO_MAX the ceiling; TIE the chi² within which the lower density wins; the prior's
+ * change prior_delta is in prior.cl. */
 
-#define F(x) (evals++, delta_err(s, v, (float)(x), behind) + prior_delta(s, v, (real)(float)(x)))
+#define F(x) (evals++, delta_err(s, v, (float)(x), behind) + prior_delta(s->rho, v, (real)(float)(x)))
 #define CONSIDER(x, fx) if ((fx) < best_f) { best_x = (x); best_f = (fx); }
 
 /* Bracketing, then Brent's method (Numerical Recipes) on [0, RHO_MAX], then the rule

@@ -185,6 +185,25 @@ fn every_run_writes_a_self_contained_report_with_its_numbers() {
         html.contains(&uri[..200]),
         "the page's figure is not report.png"
     );
+    // The volume's plausibility (issue 25): report.json's sheet and runaway numbers
+    // are those of the volume written, the page states them and draws the mass per
+    // depth plane, and this plausible fit at the noise is neither.
+    let p = x.quality.plausibility;
+    let again =
+        nebula3d::fit::quality::Plausibility::of(&vf.volume, vf.dust.kappa * vf.volume.voxel_size);
+    assert_eq!(p, again);
+    assert!(p.sheet_ratio > 1.0 && !p.sheet() && !p.runaway(), "{p:?}");
+    assert!(html.contains(&format!("sheet ratio {:.2}", p.sheet_ratio)));
+    assert!(html.contains(&format!("runaway ratio {:.2}", p.runaway_ratio)));
+    assert!(html.contains("id=\"depth\" src=\"data:image/png;base64,"));
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    for k in ["sheet_ratio", "runaway_ratio"] {
+        assert!(
+            json["quality"]["plausibility"][k].is_number(),
+            "{k}: {json}"
+        );
+    }
 }
 
 fn csv(dir: &Path) -> Vec<Vec<String>> {

@@ -940,6 +940,7 @@ fn grade(
             star_px,
             tau_ref * b.tau_scale,
             at_ceiling,
+            &vf.volume,
         );
         // Where the bands' flux scales were fitted, a luminosity too low is not it.
         if objective.flux != FluxScale::Fixed {

@@ -70,9 +70,22 @@ pub struct LinePanel {
     pub reference: Option<(f64, String)>,
 }
 
+/// Bars on a linear y axis from 0, one per x = 0, 1, 2, ... (e.g. the mass per depth
+/// plane), with one bar marked and an optional horizontal reference.
+pub struct BarPanel {
+    pub title: String,
+    pub x_label: String,
+    pub y_label: String,
+    pub bars: Vec<f64>,
+    /// The bar drawn in red (e.g. the densest plane).
+    pub marked: Option<usize>,
+    pub reference: Option<(f64, String)>,
+}
+
 pub enum Panel {
     Image(ImagePanel),
     Line(LinePanel),
+    Bars(BarPanel),
 }
 
 const FONT: &str = "sans-serif";
@@ -146,6 +159,7 @@ pub fn draw(
             match panel {
                 Panel::Image(p) => blits.extend(image_panel(area, p)?),
                 Panel::Line(p) => line_panel(area, p)?,
+                Panel::Bars(p) => bar_panel(area, p)?,
             }
         }
         root.present().map_err(err)?;
@@ -367,6 +381,62 @@ fn line_panel(area: &Area, p: &LinePanel) -> Result<()> {
     Ok(())
 }
 
+fn bar_panel(area: &Area, p: &BarPanel) -> Result<()> {
+    let len = p.bars.len().max(1) as f64;
+    let top = p
+        .bars
+        .iter()
+        .copied()
+        .chain(p.reference.iter().map(|r| r.0))
+        .filter(|v| v.is_finite())
+        .fold(0.0f64, f64::max);
+    let top = if top > 0.0 { 1.1 * top } else { 1.0 };
+    let mut chart = ChartBuilder::on(area)
+        .caption(&p.title, (FONT, 15))
+        .margin(8)
+        .x_label_area_size(34)
+        .y_label_area_size(64)
+        .build_cartesian_2d(-0.5..len - 0.5, 0.0..top)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc(&p.x_label)
+        .y_desc(&p.y_label)
+        .label_style((FONT, 11))
+        .axis_desc_style((FONT, 12))
+        .light_line_style(WHITE.mix(0.0))
+        .draw()
+        .map_err(err)?;
+    let blue = RGBColor(33, 102, 172);
+    let red = RGBColor(178, 24, 43);
+    chart
+        .draw_series(p.bars.iter().enumerate().map(|(k, &v)| {
+            let c = if p.marked == Some(k) { red } else { blue };
+            let x = k as f64;
+            Rectangle::new([(x - 0.4, 0.0), (x + 0.4, v.max(0.0))], c.filled())
+        }))
+        .map_err(err)?;
+    if let Some((v, label)) = &p.reference {
+        chart
+            .draw_series(LineSeries::new(
+                [(-0.5, *v), (len - 0.5, *v)],
+                BLACK.mix(0.6).stroke_width(1),
+            ))
+            .map_err(err)?
+            .label(label.clone())
+            .legend(|(x, y)| PathElement::new([(x, y), (x + 18, y)], BLACK.mix(0.6)));
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .label_font((FONT, 11))
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK.mix(0.4))
+            .draw()
+            .map_err(err)?;
+    }
+    Ok(())
+}
+
 /// Standard base64 (RFC 4648, with padding), for data: URIs.
 pub fn base64(bytes: &[u8]) -> String {
     const A: &[u8; 64] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
@@ -415,6 +485,38 @@ mod tests {
         ] {
             assert_eq!(base64(i.as_bytes()), o);
         }
+    }
+
+    /// The marked bar is red and as tall as its value says: the bar of value 2 is
+    /// twice the height of the bars of value 1 (linear axis from 0).
+    #[test]
+    fn a_bar_panel_draws_its_bars_to_scale() {
+        let panel = Panel::Bars(BarPanel {
+            title: "mass per plane".into(),
+            x_label: "z".into(),
+            y_label: "mass".into(),
+            bars: vec![1.0, 1.0, 2.0, 1.0],
+            marked: Some(2),
+            reference: None,
+        });
+        let img = draw("bars", &[panel], 1, (400, 300)).unwrap();
+        let is = |p: &image::Rgb<u8>, c: [u8; 3]| p.0 == c;
+        let height = |c: [u8; 3]| {
+            (0..img.width())
+                .map(|x| {
+                    (0..img.height())
+                        .filter(|&y| is(img.get_pixel(x, y), c))
+                        .count()
+                })
+                .max()
+                .unwrap()
+        };
+        let (red, blue) = (height([178, 24, 43]), height([33, 102, 172]));
+        assert!(red > 50, "{red}");
+        assert!(
+            (red as f64 / blue as f64 - 2.0).abs() < 0.05,
+            "{red} {blue}"
+        );
     }
 
     #[test]

@@ -12,6 +12,7 @@ pub mod linesearch;
 pub mod luminosity;
 pub mod objective;
 pub mod optimize;
+pub mod prior;
 pub mod quality;
 pub mod report;
 pub mod settings;
@@ -1028,6 +1029,7 @@ fn finish(
         ),
         report::optical_depths(&vf.volume, vf.dust.kappa).0,
         log.last().map(|l| l.at_ceiling).unwrap_or(0),
+        &vf.volume,
     );
     // The luminosity that would fit these densities best (the image is linear in L).
     let (mut ti, mut ii) = (0.0, 0.0);

@@ -14,10 +14,7 @@ use super::optimize::Prior;
 use crate::render::adjoint::{Forward, FrontModel};
 use rayon::prelude::*;
 
-/// Smoothing of the total-variation prior for a gradient method:
-/// `|d| ≈ sqrt(d² + ε²) - ε`, in optical depth per voxel. 1e-3 is far below any
-/// contrast the image shows and keeps the curvature finite where neighbours agree.
-pub const TV_EPSILON: f64 = 1e-3;
+pub use super::prior::TV_EPSILON;
 
 /// Which nuisance terms are fitted with the density.
 #[derive(Debug, Clone, Default)]
@@ -207,8 +204,7 @@ pub(crate) fn regular_terms(
 }
 
 /// λ R(x)'s parts for prior `prior` on an `n³` cube: returns R(x) per unit of λ and
-/// adds λ ∂R/∂x to `grad` when given. Smooth and tv sum over the six-neighbour pairs,
-/// each once (as the Powell fit's prior does).
+/// adds λ ∂R/∂x to `grad` when given (`fit::prior::value_and_gradient`).
 pub fn prior_terms(
     prior: Prior,
     lambda: f64,
@@ -216,112 +212,12 @@ pub fn prior_terms(
     x: &[f64],
     grad: Option<&mut Vec<f64>>,
 ) -> f64 {
-    match prior {
-        Prior::None => 0.0,
-        Prior::Mass => {
-            if let Some(g) = grad {
-                g.par_iter_mut().for_each(|v| *v += lambda);
-            }
-            x.iter().sum()
-        }
-        Prior::Smooth | Prior::Tv => {
-            let tv = prior == Prior::Tv;
-            // (value, derivative) of one pair's term in d = x_a - x_b.
-            let pair = |d: f64| {
-                if tv {
-                    let s = (d * d + TV_EPSILON * TV_EPSILON).sqrt();
-                    (s - TV_EPSILON, d / s)
-                } else {
-                    (d * d, 2.0 * d)
-                }
-            };
-            let nxy = n * n;
-            // Per voxel: the pairs to its +x, +y, +z neighbours (value), and the
-            // derivative of every pair it belongs to (gathered, so it is parallel
-            // and deterministic).
-            let per_voxel: Vec<(f64, f64)> = (0..n * nxy)
-                .into_par_iter()
-                .map(|v| {
-                    let (px, py, pz) = (v % n, (v / n) % n, v / nxy);
-                    let (mut val, mut der) = (0.0, 0.0);
-                    let mut with = |u: usize, forward: bool| {
-                        let (p, dp) = pair(x[v] - x[u]);
-                        if forward {
-                            val += p;
-                        }
-                        der += dp;
-                    };
-                    if px + 1 < n {
-                        with(v + 1, true)
-                    }
-                    if py + 1 < n {
-                        with(v + n, true)
-                    }
-                    if pz + 1 < n {
-                        with(v + nxy, true)
-                    }
-                    if px > 0 {
-                        with(v - 1, false)
-                    }
-                    if py > 0 {
-                        with(v - n, false)
-                    }
-                    if pz > 0 {
-                        with(v - nxy, false)
-                    }
-                    (val, der)
-                })
-                .collect();
-            if let Some(g) = grad {
-                g.par_iter_mut()
-                    .zip(per_voxel.par_iter())
-                    .for_each(|(g, (_, d))| *g += lambda * d);
-            }
-            per_voxel.iter().map(|(v, _)| v).sum()
-        }
-    }
+    super::prior::value_and_gradient(prior, lambda, n, x, grad)
 }
 
-/// Adds the prior's Hessian diagonal (λ times): smooth 2 per neighbour, tv its
-/// smoothed curvature ε²/(d²+ε²)^{3/2} per neighbour, mass none.
+/// Adds the prior's Hessian diagonal (λ times): `fit::prior::add_curvature`.
 pub fn prior_curvature(prior: Prior, lambda: f64, n: usize, x: &[f64], c: &mut [f64]) {
-    if lambda == 0.0 || matches!(prior, Prior::None | Prior::Mass) {
-        return;
-    }
-    let tv = prior == Prior::Tv;
-    let nxy = n * n;
-    c.par_iter_mut().enumerate().for_each(|(v, c)| {
-        let (px, py, pz) = (v % n, (v / n) % n, v / nxy);
-        let mut acc = 0.0;
-        let mut with = |u: usize| {
-            acc += if tv {
-                let d = x[v] - x[u];
-                let e2 = TV_EPSILON * TV_EPSILON;
-                e2 / (d * d + e2).powf(1.5)
-            } else {
-                2.0
-            };
-        };
-        if px + 1 < n {
-            with(v + 1)
-        }
-        if py + 1 < n {
-            with(v + n)
-        }
-        if pz + 1 < n {
-            with(v + nxy)
-        }
-        if px > 0 {
-            with(v - 1)
-        }
-        if py > 0 {
-            with(v - n)
-        }
-        if pz > 0 {
-            with(v - nxy)
-        }
-        *c += lambda * acc;
-    });
+    super::prior::add_curvature(prior, lambda, n, x, c)
 }
 
 /// Weighted least squares `min_a Σ w (r - Σ a_j c_j)²` for a handful of columns

@@ -788,90 +788,28 @@ impl Optimizer {
     }
 
     /// The prior's change when voxel v goes from its density to `x` (chi² units):
-    /// it reads v's six neighbours only, so it stays as local as the footprint.
+    /// `fit::prior::local_change`, which reads v's six neighbours only.
     fn prior_delta(&self, v: usize, x: f64) -> f64 {
-        let lambda = self.rules.prior_weight;
-        if lambda == 0.0 || self.rules.prior == Prior::None {
-            return 0.0;
-        }
-        let kh = self.geo.kh;
-        let x0 = self.rho[v] as f64;
-        if self.rules.prior == Prior::Mass {
-            return lambda * kh * (x - x0);
-        }
-        let n = self.n();
-        let (px, py, pz) = (v % n, (v / n) % n, v / (n * n));
-        let mut sum = 0.0;
-        let mut add = |u: usize, wgt: f64| {
-            let r = self.rho[u] as f64;
-            sum += wgt
-                * match self.rules.prior {
-                    // (x - r)² - (x0 - r)²
-                    Prior::Smooth => kh * kh * (x - x0) * (x + x0 - 2.0 * r),
-                    _ => kh * ((x - r).abs() - (x0 - r).abs()),
-                };
-        };
-        let nxy = n * n;
-        if px > 0 {
-            add(v - 1, 1.0)
-        }
-        if px + 1 < n {
-            add(v + 1, 1.0)
-        }
-        if py > 0 {
-            add(v - n, 1.0)
-        }
-        if py + 1 < n {
-            add(v + n, 1.0)
-        }
-        if pz > 0 {
-            add(v - nxy, 1.0)
-        }
-        if pz + 1 < n {
-            add(v + nxy, 1.0)
-        }
-        lambda * sum
+        super::prior::local_change(
+            self.rules.prior,
+            self.rules.prior_weight,
+            self.geo.kh,
+            self.n(),
+            v,
+            self.rho[v] as f64,
+            x,
+            |u| self.rho[u] as f64,
+        )
     }
 
     /// The prior's sum over the volume for the current densities, per unit of λ
-    /// (optical depth units, each neighbour pair once).
+    /// (optical depth units, each neighbour pair once; `fit::prior::sum`).
     pub fn prior_sum(&self, prior: Prior) -> f64 {
-        let n = self.n();
-        let kh = self.geo.kh;
-        let tau = |u: usize| kh * self.rho[u] as f64;
-        if prior == Prior::Mass {
-            return (0..n * n * n).map(tau).sum();
-        }
-        let pair = |a: usize, b: usize| {
-            let d = tau(a) - tau(b);
-            match prior {
-                Prior::Smooth => d * d,
-                Prior::Tv => d.abs(),
-                _ => 0.0,
-            }
-        };
-        let mut sum = 0.0;
-        for z in 0..n {
-            for y in 0..n {
-                for x in 0..n {
-                    let v = (z * n + y) * n + x;
-                    if x + 1 < n {
-                        sum += pair(v, v + 1);
-                    }
-                    if y + 1 < n {
-                        sum += pair(v, v + n);
-                    }
-                    if z + 1 < n {
-                        sum += pair(v, v + n * n);
-                    }
-                }
-            }
-        }
-        sum
+        super::prior::sum(prior, self.n(), self.geo.kh, &self.rho)
     }
 
     fn prior_reads_neighbours(&self) -> bool {
-        matches!(self.rules.prior, Prior::Smooth | Prior::Tv) && self.rules.prior_weight > 0.0
+        super::prior::reads_neighbours(self.rules.prior) && self.rules.prior_weight > 0.0
     }
 
     /// Sets the rules; the runs of independent voxels depend on whether the prior
@@ -1165,25 +1103,7 @@ impl Optimizer {
         }
         let t0 = Instant::now();
         let err_before = self.err;
-        let n = self.n();
-        let vol = Volume::new(n, n, n, self.problem.h)?;
-        let stars = [self.problem.star()];
-        let scene = Scene::new(&vol, self.problem.dust, &stars)?;
-        let cam = Camera::new(ViewSpec::Front, &vol, None, Some(1))?;
-        // The rules as constants: a kernel is built once per level and rule set.
-        let options = format!(
-            "{} -DRHO_MAX={:e} -DTIE={:e} -DPRIOR={} -DPRIOR_W={:e}",
-            Plan::new(&scene, &cam, cl.is_double()).spec.build_options(),
-            self.rho_max(),
-            self.rules.tie,
-            match self.rules.prior {
-                Prior::None => 0,
-                Prior::Smooth => 1,
-                Prior::Tv => 2,
-                Prior::Mass => 3,
-            },
-            self.rules.prior_weight
-        );
+        let options = self.opencl_options(cl.is_double())?;
         let job = crate::render::opencl::OptimizeJob {
             options: &options,
             rho: &self.rho,
@@ -1208,6 +1128,25 @@ impl Optimizer {
         self.rho = r.rho;
         self.image = r.image;
         Ok(self.finish_sweep(t0, err_before, r.evaluations, r.complete, None))
+    }
+
+    /// The build options of the device line search (`kernels/optimize.cl`,
+    /// `kernels/prior.cl`): the scene's, and the rules as constants, so a kernel is
+    /// built once per level and rule set.
+    pub fn opencl_options(&self, double: bool) -> Result<String> {
+        let n = self.n();
+        let vol = Volume::new(n, n, n, self.problem.h)?;
+        let stars = [self.problem.star()];
+        let scene = Scene::new(&vol, self.problem.dust, &stars)?;
+        let cam = Camera::new(ViewSpec::Front, &vol, None, Some(1))?;
+        Ok(format!(
+            "{} -DRHO_MAX={:e} -DTIE={:e} -DPRIOR={} -DPRIOR_W={:e}",
+            Plan::new(&scene, &cam, double).spec.build_options(),
+            self.rho_max(),
+            self.rules.tie,
+            super::prior::opencl_code(self.rules.prior),
+            self.rules.prior_weight
+        ))
     }
 
     /// The densities as a volume of this level.

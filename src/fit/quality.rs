@@ -3,6 +3,7 @@
 //! `poor` in a batch), never a quiet "done". The limits are in docs/MODEL.md.
 
 use crate::fit::optimize::Problem;
+use crate::model::volume::Volume;
 use crate::render::Image;
 use serde::{Deserialize, Serialize};
 
@@ -29,6 +30,171 @@ pub const NEAR_STAR_PX: f64 = 3.0;
 
 /// Share of the pixels masked above which a cause of a poor fit is named as the mask.
 pub const MASKED_SHARE_NOTED: f64 = 0.8;
+
+/// Sheet ratio (`Plausibility::sheet_ratio`) at or above which the volume holds a
+/// sheet: its densest depth plane holds this many times the median of the planes 2-4
+/// away. Measured (docs/MODEL.md, "Fit quality"): the truths of the outside frames
+/// (../shared/frames, 32³ and 64³) 1.04-1.48; the project's generator's five kinds at
+/// 32³ and 64³ 1.0-2.5 (the dense core at 32³ 2.48), at 16³, where a core or a
+/// turbulent clump is one or two voxels deep, up to 7.6; the fits: the bundled
+/// example 9.9, Powell on the two-star frame 2.3. Issue 25's floor for a plausible fit
+/// of the bundled example is 1.5; 3 flags the sheet and no truth resolved by the grid.
+pub const SHEET_RATIO: f64 = 3.0;
+
+/// Runaway ratio (`Plausibility::runaway_ratio`) at or above which an optically thick
+/// densest voxel (`RUNAWAY_TAU`) is a runaway: its optical depth this many times the
+/// median of the voxels 2-4 away from it along its line of sight. Measured: the
+/// outside truths 1.1-3.7, the generator's at 32³ and 64³ up to 7.2 (a thin shell seen
+/// at its pole: capped, as its line of sight holds nothing else, but it is thin), the
+/// gradient fit of the two-star frame 17.9 (optical depth 3.7, 24x the true densest).
+pub const RUNAWAY_RATIO: f64 = 10.0;
+
+/// Optical depth across the densest voxel from which it can be a runaway: an opaque
+/// voxel takes all the light that reaches it and hides what lies behind, the fit's
+/// cheapest way to make light next to a star. Thinner spikes along a line of sight
+/// move no light the image could miss (they are the sheet's business).
+pub const RUNAWAY_TAU: f64 = 1.0;
+
+/// Planes (voxels along a line of sight) from the densest whose median is its
+/// reference: the nearest (1 away) are skipped, so a layer two voxels thick (a smooth
+/// surface on a coarse grid) is not called a sheet, and 4 keeps the comparison local.
+pub const NEIGHBOUR_PLANES: std::ops::RangeInclusive<usize> = 2..=4;
+
+/// The largest ratio reported: the reference planes are empty (or nearly).
+pub const RATIO_CAP: f64 = 1e3;
+
+/// Whether the fitted volume looks like a nebula: a fit can reproduce the image with
+/// dust no nebula has (a sheet at one depth, all of a column's dust in one voxel), as
+/// the image alone cannot tell depth. Written with the quality (report.json).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Plausibility {
+    /// The densest depth plane's mass (Σ ρ over the plane) over the median mass of the
+    /// planes 2-4 away from it on either side (those inside the box); 0 for an empty
+    /// volume, 1 where no plane is that far, at most `RATIO_CAP`.
+    pub sheet_ratio: f64,
+    /// That plane's z index (0 farthest from the front-view observer).
+    pub sheet_plane: usize,
+    /// The densest voxel's optical depth over the median optical depth of the voxels
+    /// 2-4 away from it along its line of sight (its column, either side); 0 for an
+    /// empty volume, 1 where no voxel is that far, at most `RATIO_CAP`.
+    pub runaway_ratio: f64,
+    /// The densest voxel's optical depth κ ρ h and its place (x, y, z).
+    pub runaway_tau: f64,
+    pub runaway_voxel: [usize; 3],
+}
+
+/// Median of a few values (the mean of the middle two for an even count); None if empty.
+fn median(mut v: Vec<f64>) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let m = v.len() / 2;
+    Some(if v.len() % 2 == 1 {
+        v[m]
+    } else {
+        0.5 * (v[m - 1] + v[m])
+    })
+}
+
+/// `peak` over the median of the values `at(k)` for k at `NEIGHBOUR_PLANES` from
+/// `centre` in `0..len`, as `Plausibility` defines its ratios.
+fn ratio_to_neighbours(peak: f64, centre: usize, len: usize, at: impl Fn(usize) -> f64) -> f64 {
+    if peak <= 0.0 {
+        return 0.0;
+    }
+    let near: Vec<f64> = NEIGHBOUR_PLANES
+        .flat_map(|d| [centre.checked_sub(d), Some(centre + d).filter(|&k| k < len)])
+        .flatten()
+        .map(at)
+        .collect();
+    match median(near) {
+        None => 1.0,
+        Some(m) if m * RATIO_CAP <= peak => RATIO_CAP,
+        Some(m) => peak / m,
+    }
+}
+
+/// The mass per depth plane, Σ ρ over each plane z (density units × voxels), z = 0
+/// first (farthest from the front-view observer).
+pub fn plane_mass(v: &Volume) -> Vec<f64> {
+    let nxy = v.nx * v.ny;
+    (0..v.nz)
+        .map(|z| {
+            v.density[z * nxy..(z + 1) * nxy]
+                .iter()
+                .map(|&d| d as f64)
+                .sum()
+        })
+        .collect()
+}
+
+impl Plausibility {
+    /// The volume's sheet and runaway numbers; `kh` = κ h (optical depth per unit
+    /// density across a voxel).
+    pub fn of(v: &Volume, kh: f64) -> Self {
+        let mass = plane_mass(v);
+        let (sheet_plane, top) = mass
+            .iter()
+            .copied()
+            .enumerate()
+            .fold((0, 0.0), |a, (z, m)| if m > a.1 { (z, m) } else { a });
+        let sheet_ratio = ratio_to_neighbours(top, sheet_plane, v.nz, |z| mass[z]);
+        let (peak_i, peak) = v
+            .density
+            .iter()
+            .enumerate()
+            .fold((0, 0f32), |a, (i, &d)| if d > a.1 { (i, d) } else { a });
+        let nxy = v.nx * v.ny;
+        let (px, z) = (peak_i % nxy, peak_i / nxy);
+        let runaway_ratio =
+            ratio_to_neighbours(peak as f64, z, v.nz, |k| v.density[k * nxy + px] as f64);
+        Self {
+            sheet_ratio,
+            sheet_plane,
+            runaway_ratio,
+            runaway_tau: peak as f64 * kh,
+            runaway_voxel: [px % v.nx, px / v.nx, z],
+        }
+    }
+
+    pub fn sheet(&self) -> bool {
+        self.sheet_ratio >= SHEET_RATIO
+    }
+
+    pub fn runaway(&self) -> bool {
+        self.runaway_ratio >= RUNAWAY_RATIO && self.runaway_tau >= RUNAWAY_TAU
+    }
+
+    /// What makes the volume implausible, in words (None when nothing does).
+    pub fn verdict(&self) -> Option<String> {
+        let mut what = vec![];
+        if self.sheet() {
+            what.push(format!(
+                "a sheet: its densest depth plane (z = {}) holds {:.1}x the median of the \
+                 planes 2-4 away (a sheet from {SHEET_RATIO}x)",
+                self.sheet_plane, self.sheet_ratio
+            ));
+        }
+        if self.runaway() {
+            let [x, y, z] = self.runaway_voxel;
+            what.push(format!(
+                "a runaway voxel: the densest ({x}, {y}, {z}), optical depth {:.3}, is \
+                 {:.1}x the median of its line of sight 2-4 voxels away (a runaway from \
+                 {RUNAWAY_RATIO}x at optical depth {RUNAWAY_TAU})",
+                self.runaway_tau, self.runaway_ratio
+            ));
+        }
+        (!what.is_empty()).then(|| {
+            format!(
+                "the volume is not a plausible nebula, it holds {}: one image does not fix \
+                 the depth, and this depth is the prior's (a larger --prior-weight, or \
+                 read the side and top views with care)",
+                what.join(" and ")
+            )
+        })
+    }
+}
 
 /// Ordered from best to worst.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
@@ -79,6 +245,9 @@ pub struct Quality {
     pub at_ceiling: u64,
     /// Why the fit is not good (empty when it is).
     pub cause: String,
+    /// Sheet and runaway numbers of the fitted volume (reports from before have zeros).
+    #[serde(default)]
+    pub plausibility: Plausibility,
 }
 
 /// The cause that blames the star's luminosity (a fit that chose the luminosity
@@ -91,7 +260,8 @@ pub const LOW_LUMINOSITY: &str = "the star's luminosity is likely too low (--sta
 /// the star's pixel on the level (x, y, row 0 at the bottom), `column_tau_median`
 /// the volume's median column optical depth (opaque everywhere: a star too faint),
 /// `masked_share` the share of the crop masked at the frame's resolution,
-/// `at_ceiling` the voxels at the optical-depth ceiling.
+/// `at_ceiling` the voxels at the optical-depth ceiling, `volume` the fitted densities
+/// (a sheet or a runaway voxel caps a fit at the noise at `fair`: `Plausibility`).
 #[allow(clippy::too_many_arguments)]
 pub fn assess(
     p: &Problem,
@@ -103,6 +273,7 @@ pub fn assess(
     star_px: (f64, f64),
     column_tau_median: f64,
     at_ceiling: u64,
+    volume: &Volume,
 ) -> Quality {
     let n = p.n;
     let mut chi = vec![];
@@ -133,7 +304,15 @@ pub fn assess(
     };
     let mean_residual = if m > 0 { mean / m as f64 } else { 0.0 };
     let worst_share = if sum > 0.0 { top_sum / sum } else { 0.0 };
-    let grade = grade_of(m, chi2, relative_rms, empty_volume);
+    let plausibility = Plausibility::of(volume, p.dust.kappa * p.h);
+    let verdict = plausibility.verdict();
+    let image_grade = grade_of(m, chi2, relative_rms, empty_volume);
+    // An implausible volume is at best fair; poor keeps its meaning (the image).
+    let grade = if verdict.is_some() {
+        image_grade.max(Grade::Fair)
+    } else {
+        image_grade
+    };
     let mut q = Quality {
         grade,
         chi2_per_pixel: chi2,
@@ -147,10 +326,16 @@ pub fn assess(
         column_tau_median,
         at_ceiling,
         cause: String::new(),
+        plausibility,
     };
-    if grade != Grade::Good {
-        q.cause = likely_cause(&q);
-    }
+    // A poor fit's volume is no result either way: its cause stays the image's (the
+    // dust a misfit piles up is its symptom, not a second cause).
+    q.cause = match (image_grade, verdict) {
+        (Grade::Good, None) => String::new(),
+        (Grade::Good, Some(v)) => v,
+        (Grade::Fair, Some(v)) => format!("{}; and {v}", likely_cause(&q)),
+        (_, _) => likely_cause(&q),
+    };
     q
 }
 
@@ -196,10 +381,14 @@ pub struct BandsQuality {
     pub bands: Vec<BandQuality>,
     /// Why the fit is not good (the worst bands' causes; empty when it is good).
     pub cause: String,
+    /// The volume's sheet and runaway numbers (the bands share one volume).
+    #[serde(default)]
+    pub plausibility: Plausibility,
 }
 
-/// Grades a multi-band fit from its bands' grades (`assess` of each) and the bands'
-/// combined relative rms, `sqrt(Σ chi² / Σ w t²)` over all bands.
+/// Grades a multi-band fit from its bands' grades (`assess` of each, which caps an
+/// implausible volume at `fair`) and the bands' combined relative rms,
+/// `sqrt(Σ chi² / Σ w t²)` over all bands.
 pub fn assess_bands(bands: Vec<BandQuality>, relative_rms: f64) -> BandsQuality {
     let m: usize = bands.iter().map(|b| b.pixels).sum();
     let sum: f64 = bands
@@ -208,7 +397,14 @@ pub fn assess_bands(bands: Vec<BandQuality>, relative_rms: f64) -> BandsQuality 
         .sum();
     let chi2 = if m > 0 { sum / m as f64 } else { f64::NAN };
     let empty = bands.iter().any(|b| b.quality.empty_volume);
-    let together = grade_of(m, chi2, relative_rms, empty);
+    let plausibility = bands
+        .first()
+        .map(|b| b.quality.plausibility)
+        .unwrap_or_default();
+    let mut together = grade_of(m, chi2, relative_rms, empty);
+    if plausibility.verdict().is_some() {
+        together = together.max(Grade::Fair);
+    }
     let grade = bands
         .iter()
         .map(|b| b.quality.grade)
@@ -263,6 +459,7 @@ pub fn assess_bands(bands: Vec<BandQuality>, relative_rms: f64) -> BandsQuality 
             .fold(0.0, f64::max),
         bands,
         cause,
+        plausibility,
     }
 }
 
@@ -375,6 +572,30 @@ mod tests {
         }
     }
 
+    /// A cube of side 1 whose density at voxel (x, y, z) is `f`.
+    fn volume(n: usize, f: impl Fn(usize, usize, usize) -> f64) -> Volume {
+        let mut v = Volume::new(n, n, n, 1.0 / n as f64).unwrap();
+        for z in 0..n {
+            for y in 0..n {
+                for x in 0..n {
+                    let i = v.index(x, y, z);
+                    v.density[i] = f(x, y, z) as f32;
+                }
+            }
+        }
+        v
+    }
+
+    /// A plausible nebula: a haze and a broad cloud (sigma a third of the box).
+    fn smooth(n: usize) -> Volume {
+        let c = (n as f64 - 1.0) / 2.0;
+        let s2 = 2.0 * (n as f64 / 3.0).powi(2);
+        volume(n, |x, y, z| {
+            let d2 = (x as f64 - c).powi(2) + (y as f64 - c).powi(2) + (z as f64 - c).powi(2);
+            0.2 + (-d2 / s2).exp()
+        })
+    }
+
     fn image(n: usize, data: Vec<f32>) -> Image {
         Image {
             width: n,
@@ -405,6 +626,7 @@ mod tests {
             (4.0, 4.0),
             0.1,
             0,
+            &smooth(n),
         );
         assert!(
             (q.chi2_per_pixel - 1.0).abs() < 1e-6,
@@ -425,6 +647,7 @@ mod tests {
             (4.0, 4.0),
             0.1,
             0,
+            &smooth(n),
         );
         assert_eq!(q.grade, Grade::Poor);
         assert!(q.chi2_per_pixel > POOR_CHI2);
@@ -451,6 +674,7 @@ mod tests {
             (0.0, 0.0),
             0.1,
             0,
+            &smooth(n),
         );
         assert_eq!(q.chi2_per_pixel, 0.0);
         assert_eq!(q.grade, Grade::Good);
@@ -466,6 +690,7 @@ mod tests {
             (0.0, 0.0),
             0.1,
             0,
+            &smooth(n),
         );
         assert_eq!(q.grade, Grade::Poor);
         assert_eq!(q.worst_share, 1.0);
@@ -492,6 +717,7 @@ mod tests {
                 (0.0, 0.0),
                 0.1,
                 0,
+                &smooth(n),
             );
             BandQuality {
                 name: name.into(),
@@ -543,6 +769,7 @@ mod tests {
             (0.0, 0.0),
             0.0,
             0,
+            &smooth(n),
         );
         assert_eq!(q.grade, Grade::Poor);
         let q = assess(
@@ -555,8 +782,197 @@ mod tests {
             (0.0, 0.0),
             0.0,
             0,
+            &smooth(n),
         );
         assert_eq!(q.grade, Grade::Poor);
         assert!(q.cause.contains("masked"), "{}", q.cause);
+    }
+
+    /// A fit at the noise whose volume holds a sheet or a runaway voxel is `fair`, the
+    /// cause says which, and the numbers follow their definitions exactly; a smooth
+    /// nebula and a resolved core stay `good`.
+    #[test]
+    fn a_sheet_or_a_runaway_voxel_caps_a_fit_at_the_noise_at_fair() {
+        let n = 16;
+        let t: Vec<f64> = (0..n * n).map(|i| 1.0 + (i % 3) as f64).collect();
+        let p = problem(n, t.clone(), 0.1);
+        let kh = p.dust.kappa * p.h;
+        let masked = vec![false; n * n];
+        let at_noise: Vec<f32> = t
+            .iter()
+            .enumerate()
+            .map(|(i, v)| (v + if i % 2 == 0 { 0.1 } else { -0.1 }) as f32)
+            .collect();
+        let grade = |v: &Volume| {
+            assess(
+                &p,
+                &image(n, at_noise.clone()),
+                &masked,
+                0.0,
+                0.05,
+                false,
+                (8.0, 8.0),
+                0.1,
+                0,
+                v,
+            )
+        };
+        // Haze 0.1 and the plane z = 9 at 0.5 more: 0.6 / 0.1 in every column, so the
+        // plane's mass and its voxels are 6x their neighbours 2-4 away: a sheet, not
+        // a runaway.
+        let sheet = volume(n, |_, _, z| 0.1 + if z == 9 { 0.5 } else { 0.0 });
+        let q = grade(&sheet);
+        let pl = q.plausibility;
+        assert!((pl.sheet_ratio - 6.0).abs() < 1e-5, "{pl:?}");
+        assert_eq!(pl.sheet_plane, 9);
+        assert!((pl.runaway_ratio - 6.0).abs() < 1e-5, "{pl:?}");
+        assert!((pl.runaway_tau - 0.6 * kh).abs() < 1e-7, "{pl:?}");
+        assert_eq!(pl.runaway_voxel[2], 9);
+        assert_eq!(q.grade, Grade::Fair);
+        assert!(
+            q.cause.contains("a sheet") && q.cause.contains("z = 9"),
+            "{}",
+            q.cause
+        );
+        assert!(!q.cause.contains("runaway"), "{}", q.cause);
+        assert!(q.summary().contains("fit quality fair"), "{}", q.summary());
+        // One voxel of density 30 in the haze: 300x its line of sight, while its plane
+        // holds (255 · 0.1 + 30) / 25.6 = 2.17x the others: a runaway, not a sheet.
+        let runaway = volume(n, |x, y, z| if (x, y, z) == (5, 6, 7) { 30.0 } else { 0.1 });
+        let q = grade(&runaway);
+        let pl = q.plausibility;
+        assert!((pl.runaway_ratio - 300.0).abs() < 1e-3, "{pl:?}");
+        assert_eq!(pl.runaway_voxel, [5, 6, 7]);
+        assert!((pl.sheet_ratio - 55.5 / 25.6).abs() < 1e-5, "{pl:?}");
+        assert_eq!(q.grade, Grade::Fair);
+        assert!(
+            q.cause.contains("runaway voxel: the densest (5, 6, 7)"),
+            "{}",
+            q.cause
+        );
+        assert!(!q.cause.contains("sheet"), "{}", q.cause);
+        // The same spike optically thin (optical depth 0.5): 80x, but no runaway.
+        let thin = volume(n, |x, y, z| if (x, y, z) == (5, 6, 7) { 8.0 } else { 0.1 });
+        let q = grade(&thin);
+        assert!((q.plausibility.runaway_ratio - 80.0).abs() < 1e-3);
+        assert!(!q.plausibility.runaway() && !q.plausibility.sheet());
+        assert_eq!(q.grade, Grade::Good, "{}", q.cause);
+        // Empty neighbours: the ratio is capped, not infinite (report.json holds it).
+        let alone = volume(n, |x, y, z| if (x, y, z) == (5, 6, 7) { 1.0 } else { 0.0 });
+        let pl = Plausibility::of(&alone, kh);
+        assert_eq!((pl.sheet_ratio, pl.runaway_ratio), (RATIO_CAP, RATIO_CAP));
+        assert!(
+            serde_json::to_string(&pl)
+                .unwrap()
+                .contains("\"sheet_ratio\":1000.0")
+        );
+        // A smooth nebula and a core resolved by the grid (sigma 2.5 voxels, on a
+        // haze): good, no cause.
+        for (what, v) in [
+            ("smooth", smooth(n)),
+            (
+                "core",
+                volume(n, |x, y, z| {
+                    let d2 = (x as f64 - 6.0).powi(2)
+                        + (y as f64 - 9.0).powi(2)
+                        + (z as f64 - 8.0).powi(2);
+                    0.05 + 5.0 * (-d2 / (2.0 * 2.5 * 2.5)).exp()
+                }),
+            ),
+        ] {
+            let q = grade(&v);
+            let pl = q.plausibility;
+            assert!(
+                pl.sheet_ratio > 1.0 && pl.sheet_ratio < SHEET_RATIO,
+                "{what} {pl:?}"
+            );
+            assert!(
+                pl.runaway_ratio > 1.0 && pl.runaway_ratio < RUNAWAY_RATIO,
+                "{what} {pl:?}"
+            );
+            assert_eq!(q.grade, Grade::Good, "{what} {pl:?}");
+            assert!(q.cause.is_empty(), "{what}: {}", q.cause);
+        }
+        // A fit far off the noise stays poor, its cause the image's; an empty volume
+        // has ratios 0.
+        let q = assess(
+            &p,
+            &image(n, t.iter().map(|v| (0.5 * v) as f32).collect()),
+            &masked,
+            0.0,
+            0.5,
+            false,
+            (8.0, 8.0),
+            0.1,
+            0,
+            &sheet,
+        );
+        assert_eq!(q.grade, Grade::Poor);
+        assert!(q.cause.contains("luminosity"), "{}", q.cause);
+        assert!(!q.cause.contains("plausible"), "{}", q.cause);
+        assert!(q.plausibility.sheet(), "{:?}", q.plausibility);
+        // A fair fit (chi² 4) with the sheet: fair, both causes.
+        let q = assess(
+            &p,
+            &image(n, t.iter().map(|v| (v + 0.2) as f32).collect()),
+            &masked,
+            0.0,
+            0.1,
+            false,
+            (8.0, 8.0),
+            0.1,
+            0,
+            &sheet,
+        );
+        assert_eq!(q.grade, Grade::Fair);
+        assert!(
+            q.cause
+                .contains("; and the volume is not a plausible nebula"),
+            "{}",
+            q.cause
+        );
+        let pl = Plausibility::of(&volume(n, |_, _, _| 0.0), kh);
+        assert_eq!((pl.sheet_ratio, pl.runaway_ratio), (0.0, 0.0));
+    }
+
+    /// The band fit's grade is capped too: the bands share one volume, and its numbers
+    /// are the fit's.
+    #[test]
+    fn a_band_fit_with_a_sheet_is_fair() {
+        let n = 8;
+        let t = vec![1.0; n * n];
+        let p = problem(n, t, 0.1);
+        let masked = vec![false; n * n];
+        let sheet = volume(n, |_, _, z| 0.1 + if z == 3 { 1.0 } else { 0.0 });
+        let band = |name: &str, v: &Volume| BandQuality {
+            name: name.into(),
+            pixels: n * n,
+            quality: assess(
+                &p,
+                &image(n, vec![1.05; n * n]),
+                &masked,
+                0.0,
+                0.05,
+                false,
+                (4.0, 4.0),
+                0.1,
+                0,
+                v,
+            ),
+        };
+        let good = assess_bands(vec![band("B", &smooth(n)), band("V", &smooth(n))], 0.05);
+        assert_eq!(good.grade, Grade::Good, "{}", good.cause);
+        let q = assess_bands(vec![band("B", &sheet), band("V", &sheet)], 0.05);
+        assert_eq!(q.grade, Grade::Fair);
+        assert!(
+            (q.plausibility.sheet_ratio - 11.0).abs() < 1e-5,
+            "{:?}",
+            q.plausibility
+        );
+        assert!(
+            q.cause.starts_with("bands B, V: the volume is not"),
+            "{}",
+            q.cause
+        );
     }
 }

@@ -499,7 +499,8 @@ pub fn write_all(
     let thumb = thumbnail(problem, &front, masked, stretch);
     atomic::write_png(&out.join(THUMB_PNG), &image::DynamicImage::ImageRgb8(thumb))
         .with_context(|| format!("{}: cannot write", out.join(THUMB_PNG).display()))?;
-    let html = html(settings, &numbers, &fig, &o.log)?;
+    let depth_fig = depth_figure(v, vf.dust.kappa, &q.plausibility, lu)?;
+    let html = html(settings, &numbers, &fig, &depth_fig, &o.log)?;
     let path = out.join(REPORT_HTML);
     atomic::write_bytes(&path, html.as_bytes())
         .with_context(|| format!("{}: cannot write", path.display()))?;
@@ -507,6 +508,47 @@ pub fn write_all(
     atomic::write_bytes(&path, serde_json::to_string_pretty(&numbers)?.as_bytes())
         .with_context(|| format!("{}: cannot write", path.display()))?;
     Ok(numbers)
+}
+
+/// The mass per depth plane (κ Σ ρ h³ over each plane z, in length unit²), the
+/// densest plane in red and the median of the planes 2-4 away from it as a line: a
+/// sheet stands out as one bar (`quality::Plausibility`).
+pub fn depth_figure(
+    v: &crate::model::volume::Volume,
+    kappa: f64,
+    p: &crate::fit::quality::Plausibility,
+    lu: &str,
+) -> Result<image::RgbImage> {
+    let k = kappa * v.voxel_size.powi(3);
+    let bars: Vec<f64> = crate::fit::quality::plane_mass(v)
+        .iter()
+        .map(|m| m * k)
+        .collect();
+    let top = bars.get(p.sheet_plane).copied().unwrap_or(0.0);
+    let reference =
+        (p.sheet_ratio > 0.0 && p.sheet_ratio < crate::fit::quality::RATIO_CAP).then(|| {
+            (
+                top / p.sheet_ratio,
+                format!(
+                    "median of the planes 2-4 from z = {} (densest: {:.2}x)",
+                    p.sheet_plane, p.sheet_ratio
+                ),
+            )
+        });
+    let panel = Panel::Bars(figure::BarPanel {
+        title: "mass per depth plane".into(),
+        x_label: "plane z (0: farthest from the front-view observer)".into(),
+        y_label: format!("κ·M of the plane ({lu}²)"),
+        bars,
+        marked: Some(p.sheet_plane),
+        reference,
+    });
+    figure::draw(
+        "where along the line of sight the dust lies",
+        &[panel],
+        1,
+        (640, 300),
+    )
 }
 
 /// Target and fit side by side, 96 px each, for a batch's index.
@@ -553,7 +595,13 @@ th{background:#f2f2f2}img{max-width:100%;height:auto}\
 .verdict{padding:8px 12px;border:1px solid #bbb;display:inline-block}\
 pre{background:#f6f6f6;padding:8px;overflow-x:auto;font-size:0.85em}";
 
-fn html(s: &Settings, x: &Numbers, fig: &image::RgbImage, log: &[LogLine]) -> Result<String> {
+fn html(
+    s: &Settings,
+    x: &Numbers,
+    fig: &image::RgbImage,
+    depth_fig: &image::RgbImage,
+    log: &[LogLine],
+) -> Result<String> {
     let q = &x.quality;
     let grade = q.grade.name();
     let mut levels = String::new();
@@ -603,6 +651,22 @@ fn html(s: &Settings, x: &Numbers, fig: &image::RgbImage, log: &[LogLine]) -> Re
         ),
         row("densest voxel optical depth", format!("{:.3}", x.voxel_tau_max)),
         row(
+            "volume plausibility",
+            {
+                let p = &q.plausibility;
+                let [vx, vy, vz] = p.runaway_voxel;
+                format!(
+                    "sheet ratio {:.2} (the densest depth plane, z = {}, over the median of the planes 2–4 away; a sheet from {}); runaway ratio {:.2} (the densest voxel, ({vx}, {vy}, {vz}), optical depth {:.3}, over the median of its line of sight 2–4 voxels away; a runaway from {})",
+                    p.sheet_ratio,
+                    p.sheet_plane,
+                    crate::fit::quality::SHEET_RATIO,
+                    p.runaway_ratio,
+                    p.runaway_tau,
+                    crate::fit::quality::RUNAWAY_RATIO
+                )
+            },
+        ),
+        row(
             "uncertainty",
             match &x.uncertainty {
                 None => "off (--uncertainty fast|full gives per-voxel 68% intervals)".into(),
@@ -651,6 +715,9 @@ fn html(s: &Settings, x: &Numbers, fig: &image::RgbImage, log: &[LogLine]) -> Re
 <h2>Main figure</h2>
 <figure><img id="main" src="{fig}" alt="input frame with masks, prepared target, fitted front view, residual over noise, column optical depth, side and top views, convergence" width="{fw}" height="{fh}">
 <figcaption>Top: the input frame with its masks, the prepared target, the fit's front view in the same stretch, and the residual over the noise (blue: model too faint, red: too bright). Bottom: column optical depth, side and top views of the fitted volume (each in its own stretch), and chi² and the prior's weight per sweep. Also in <code>report.png</code>.</figcaption></figure>
+<h2>Depth</h2>
+<figure><img id="depth" src="{depth}" alt="mass per depth plane" width="{dw}" height="{dh}">
+<figcaption>The dust's mass per depth plane (κ·M of each plane z). One image does not fix the depth: a single tall bar is a sheet at one depth, a fit's artefact rather than a nebula (a fit at the noise with a sheet or a runaway voxel is graded at best fair).</figcaption></figure>
 <h2>Numbers</h2>
 <table>{rows}</table>
 <h2>Levels</h2>
@@ -668,6 +735,9 @@ fn html(s: &Settings, x: &Numbers, fig: &image::RgbImage, log: &[LogLine]) -> Re
         fig = figure::png_data_uri(fig)?,
         fw = fig.width(),
         fh = fig.height(),
+        depth = figure::png_data_uri(depth_fig)?,
+        dw = depth_fig.width(),
+        dh = depth_fig.height(),
         settings = escape(&serde_json::to_string_pretty(s)?),
     ))
 }

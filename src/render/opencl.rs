@@ -20,10 +20,11 @@ use std::ptr;
 /// The kernel sources, in the order they are concatenated; a program holds the
 /// common definitions and one stage's kernels, so a render does not compile the
 /// optimizer and the other way round.
-pub const KERNEL_SOURCES: [(&str, &str); 5] = [
+pub const KERNEL_SOURCES: [(&str, &str); 6] = [
     ("common.cl", include_str!("../../kernels/common.cl")),
     ("illuminate.cl", include_str!("../../kernels/illuminate.cl")),
     ("project.cl", include_str!("../../kernels/project.cl")),
+    ("prior.cl", include_str!("../../kernels/prior.cl")),
     ("optimize.cl", include_str!("../../kernels/optimize.cl")),
     ("adjoint.cl", include_str!("../../kernels/adjoint.cl")),
 ];
@@ -38,7 +39,7 @@ const SWEEP_LOCAL: [usize; 2] = [32, 2];
 /// The files of the program that holds kernel `name`.
 fn program_files(name: &str) -> &'static [&'static str] {
     match name {
-        "optimize_run" => &["common.cl", "optimize.cl"],
+        "optimize_run" | "prior_probe" => &["common.cl", "prior.cl", "optimize.cl"],
         _ => &["common.cl", "illuminate.cl", "project.cl"],
     }
 }
@@ -448,6 +449,47 @@ impl OpenClBackend {
     }
 
     /// Runs one optimizer sweep on the device: a launch per run of independent voxels.
+    /// `prior_delta` of `kernels/prior.cl` for each (voxel, density) of `at`, on the
+    /// densities `rho`, built with `options` (as `Optimizer::sweep_opencl` builds the
+    /// line search): the device's prior, for tests against `fit::prior::local_change`.
+    pub fn prior_probe(
+        &mut self,
+        options: &str,
+        rho: &[f32],
+        at: &[(u32, f64)],
+    ) -> Result<Vec<f64>> {
+        let kernel = self.kernel(options, "prior_probe")?;
+        let rho = self.upload(rho, CL_MEM_READ_ONLY)?;
+        let voxels: Vec<u32> = at.iter().map(|a| a.0).collect();
+        let voxels = self.upload(&voxels, CL_MEM_READ_ONLY)?;
+        let len = at.len() as i32;
+        macro_rules! go {
+            ($t:ty) => {{
+                let xs: Vec<$t> = at.iter().map(|a| a.1 as $t).collect();
+                let xs = self.upload(&xs, CL_MEM_READ_ONLY)?;
+                let out = self.upload(&vec![0 as $t; at.len()], CL_MEM_READ_WRITE)?;
+                unsafe {
+                    ExecuteKernel::new(&kernel)
+                        .set_arg(&rho)
+                        .set_arg(&voxels)
+                        .set_arg(&xs)
+                        .set_arg(&out)
+                        .set_arg(&len)
+                        .set_global_work_size(at.len().max(1))
+                        .enqueue_nd_range(&self.queue)?;
+                }
+                self.queue.finish()?;
+                let mut host = vec![0 as $t; at.len()];
+                unsafe {
+                    self.queue
+                        .enqueue_read_buffer(&out, CL_BLOCKING, 0, &mut host, &[])?
+                };
+                host.into_iter().map(|v| v as f64).collect::<Vec<f64>>()
+            }};
+        }
+        Ok(if self.double { go!(f64) } else { go!(f32) })
+    }
+
     pub fn optimize_sweep(&mut self, job: &OptimizeJob) -> Result<OptimizeResult> {
         let kernel = self.kernel(job.options, "optimize_run")?;
         let nn = job.rho.len();
