@@ -228,3 +228,73 @@ fn the_choice_parses_resolves_and_says_what_it_picked() {
     assert!(fast.spec.build_options().contains("-DFAST_ILLUMINATION=1"));
     assert!(nebula3d::render::memory_estimate(&fast, true) > 4 * 512);
 }
+
+/// `auto` takes fast only where its error stays below `AUTO_FAST_TOLERANCE` (issue 25):
+/// the dense core at 64³, whose fast view is several 1e-3 off, gets exact; the same
+/// smooth cloud at a fiftieth of its optical depth gets fast, and is within the
+/// tolerance; the estimate is near the measured error; both backends choose alike.
+#[test]
+fn auto_takes_fast_only_where_its_error_stays_below_the_tolerance() {
+    use nebula3d::render::auto::{self, AUTO_FAST_TOLERANCE};
+    let n = 64;
+    let cases = illumination_cases(n).unwrap();
+    let pick = |name: &str| cases.iter().find(|c| c.name == name).unwrap();
+    let mut cpu = CpuBackend::new();
+    let core = pick("dense core, tau 50");
+    let synth = pick("synth (mean tau 1)");
+    let mut thin = synth.volume.clone();
+    thin.density.iter_mut().for_each(|d| *d *= 0.02);
+    let mut gpu = opencl(Precision::F32);
+    for (what, vol, stars, want) in [
+        ("dense core", &core.volume, &core.stars, Illumination::Exact),
+        (
+            "smooth cloud, tau 1",
+            &synth.volume,
+            &synth.stars,
+            Illumination::Exact,
+        ),
+        (
+            "smooth cloud, tau 0.02",
+            &thin,
+            &synth.stars,
+            Illumination::Fast,
+        ),
+    ] {
+        let scene = Scene::new(vol, Dust::default(), stars).unwrap();
+        let cam = Camera::new(ViewSpec::Front, vol, None, None).unwrap();
+        let c = auto::choose(&scene, &cam);
+        let exact = render(&mut cpu, Illumination::Exact, &scene, ViewSpec::Front);
+        let fast = render(&mut cpu, Illumination::Fast, &scene, ViewSpec::Front);
+        let e = relative_l2(&fast, &exact);
+        eprintln!(
+            "{what}: fast vs exact {e:.2e}, estimate {:.2e} ({}), auto → {}",
+            c.estimate, c.how, c.illumination
+        );
+        assert_eq!(c.illumination, want, "{what}: {c:?}, measured {e:e}");
+        if want == Illumination::Exact {
+            assert!(e > AUTO_FAST_TOLERANCE, "{what}: {e}");
+            // Sampled lines of sight: within a factor 2 of the full renders.
+            assert!(
+                c.estimate > 0.5 * e && c.estimate < 2.0 * e,
+                "{what}: {c:?} {e}"
+            );
+        } else {
+            assert!(e < AUTO_FAST_TOLERANCE, "{what}: {e}");
+        }
+        // The renderer does what auto chose, on both backends.
+        let a = render(&mut cpu, Illumination::Auto, &scene, ViewSpec::Front);
+        assert_eq!(
+            a,
+            if want == Illumination::Fast {
+                fast.clone()
+            } else {
+                exact.clone()
+            }
+        );
+        if let Some(g) = gpu.as_mut() {
+            let b = render(g, Illumination::Auto, &scene, ViewSpec::Front);
+            let d = relative_l2(&b, &a);
+            assert!(d < 1e-4, "{what}: OpenCL auto vs CPU auto {d:e}");
+        }
+    }
+}

@@ -210,7 +210,7 @@ pub fn render(
                         .collect::<Result<_>>()?;
                     let cpu_ms = (cpu_seconds() - cpu0) * 1e3 / runs as f64;
                     let peak = peak_mib();
-                    let resolved = ill.resolve(n, n, n);
+                    let resolved = ill.choose(&scene, &cam);
                     if resolved == Illumination::Exact && exact_image.is_none() {
                         exact_image = Some(first.clone());
                     }

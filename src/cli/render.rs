@@ -187,9 +187,10 @@ pub fn render(a: &RenderArgs, rep: &Reporter) -> Result<()> {
     }
     backend.set_illumination(a.illumination);
     let v = &vf.volume;
+    let first = Camera::new(views[0], &vf.volume, a.size, a.oversample)?;
     rep.say(format!(
         "illumination: {}",
-        a.illumination.describe(v.nx, v.ny, v.nz)
+        a.illumination.describe_for(&scene, &first)
     ));
     if a.turntable.is_some() {
         std::fs::create_dir_all(&a.out[0])
@@ -332,7 +333,7 @@ pub fn render(a: &RenderArgs, rep: &Reporter) -> Result<()> {
         "width": image.width,
         "height": image.height,
         "backend": backend.describe(),
-        "illumination": backend.illumination().resolve(v.nx, v.ny, v.nz).to_string(),
+        "illumination": backend.illumination().choose(&scene, &camera).to_string(),
         "peak_memory_bytes": crate::model::memory::peak_bytes(),
         "seconds": seconds,
         "peak": image.max(),

@@ -60,6 +60,9 @@ impl Gradient {
     ) -> Result<Self> {
         let n = problem.n;
         let kh = problem.dust.kappa * problem.h;
+        // `auto` decides on the level's starting densities (issue 25).
+        let illumination =
+            illumination.choose_front(n, problem.h, problem.dust, &problem.stars, rho)?;
         let model = FrontModel::new(n, problem.h, problem.dust, &problem.stars, illumination)?;
         let objective = Objective {
             model,

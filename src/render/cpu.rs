@@ -808,7 +808,8 @@ impl Backend for CpuBackend {
     }
 
     fn render(&mut self, scene: &Scene, camera: &Camera) -> Result<Image> {
-        let plan = Plan::new(scene, camera, true).with_illumination(self.illumination());
+        let plan = Plan::new(scene, camera, true)
+            .with_illumination(self.illumination().choose(scene, camera));
         let density = &scene.volume.density;
         let src = source(&plan, density, camera.toward_observer);
         finish_image(&plan, project(&plan, density, &src))

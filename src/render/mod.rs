@@ -9,6 +9,7 @@
 pub mod spectral;
 
 pub mod adjoint;
+pub mod auto;
 pub mod cases;
 pub mod cpu;
 pub mod grid;
@@ -59,7 +60,9 @@ pub struct Spec {
 ///   voxel's centre. Voxels within `FAST_EXACT_RADIUS` of the star, on the three
 ///   planes of voxels through the star and on the faces of the box that a star
 ///   outside sees first are traversed exactly (see `kernels/illuminate.cl`).
-/// - `Auto`: `Fast` from `AUTO_FAST_VOXELS` voxels up, else `Exact`.
+/// - `Auto`: `Fast` where its error on the scene stays below `auto::AUTO_FAST_TOLERANCE`
+///   of the view (from `AUTO_FAST_VOXELS` voxels up, measured on the scene:
+///   `auto::choose`), else `Exact`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Illumination {
@@ -69,7 +72,8 @@ pub enum Illumination {
     Auto,
 }
 
-/// Voxel count from which `auto` illumination picks `fast` (64³).
+/// Voxel count from which `auto` illumination considers `fast` (64³); below it the
+/// exact traversal is cheap.
 pub const AUTO_FAST_VOXELS: usize = 64 * 64 * 64;
 
 /// Chebyshev radius (voxels, counted from the star's voxel) within which `fast`
@@ -89,7 +93,9 @@ pub const FAST_EXACT_FRACTION: u32 = 8;
 pub const FAST_STEP: u32 = 4;
 
 impl Illumination {
-    /// `Exact` or `Fast` for a grid of this size (`Auto` decides by voxel count).
+    /// `Exact` or `Fast` where no scene is at hand: `Auto` is `Exact` below 64³ voxels
+    /// and `Fast` from there, as before issue 25. The renderers and the fit decide on
+    /// the scene instead (`choose`); this is for labels and estimates only.
     pub fn resolve(self, nx: usize, ny: usize, nz: usize) -> Self {
         match self {
             Self::Auto if nx * ny * nz >= AUTO_FAST_VOXELS => Self::Fast,
@@ -98,8 +104,63 @@ impl Illumination {
         }
     }
 
-    /// One line saying what this choice does on a grid of this size, e.g.
-    /// "auto → fast (short characteristics; 128x128x128 ≥ 64³ voxels)".
+    /// `Exact` or `Fast` for rendering `scene` through `camera`: `Auto` takes fast only
+    /// where its error stays below `auto::AUTO_FAST_TOLERANCE` (`auto::choose`).
+    pub fn choose(self, scene: &Scene, camera: &Camera) -> Self {
+        match self {
+            Self::Auto => auto::choose(scene, camera).illumination,
+            other => other,
+        }
+    }
+
+    /// `choose` for the front view of densities `density` (`n³`, voxel edge `h`), as
+    /// a fit's forward model sees them at the start of a level.
+    pub fn choose_front(
+        self,
+        n: usize,
+        h: f64,
+        dust: crate::model::dust::Dust,
+        stars: &[crate::model::scene::Star],
+        density: &[f32],
+    ) -> Result<Self> {
+        if self != Self::Auto {
+            return Ok(self);
+        }
+        let vol = crate::model::volume::Volume::from_density(n, n, n, h, density.to_vec())?;
+        let scene = Scene::new(&vol, dust, stars)?;
+        let cam = Camera::new(crate::model::scene::ViewSpec::Front, &vol, None, Some(1))?;
+        Ok(self.choose(&scene, &cam))
+    }
+
+    /// One line saying what this choice does on this scene, e.g. "auto → exact
+    /// (ray traversal …): fast would be 3.4e-3 off (estimated on sampled lines of
+    /// sight), above 1e-3".
+    pub fn describe_for(self, scene: &Scene, camera: &Camera) -> String {
+        let what = |m: Self| match m {
+            Self::Exact => "exact (ray traversal from the star to every voxel)",
+            _ => "fast (short characteristics swept from the star)",
+        };
+        match self {
+            Self::Auto => {
+                let c = auto::choose(scene, camera);
+                let (cmp, e) = if c.illumination == Self::Fast {
+                    ("within", c.estimate)
+                } else {
+                    ("above", c.estimate)
+                };
+                format!(
+                    "auto → {}: fast {cmp} {:e} of the view (error {e:.1e}; {})",
+                    what(c.illumination),
+                    auto::AUTO_FAST_TOLERANCE,
+                    c.how
+                )
+            }
+            m => what(m).to_string(),
+        }
+    }
+
+    /// One line saying what this choice does on a grid of this size without a scene
+    /// (`resolve`), e.g. "auto → fast (short characteristics; 128x128x128 ≥ 64³ voxels)".
     pub fn describe(self, nx: usize, ny: usize, nz: usize) -> String {
         let what = |m: Self| match m {
             Self::Exact => "exact (ray traversal from the star to every voxel)",

@@ -600,7 +600,8 @@ impl Backend for OpenClBackend {
     }
 
     fn render(&mut self, scene: &Scene, camera: &Camera) -> Result<Image> {
-        let plan = Plan::new(scene, camera, self.double).with_illumination(self.illumination);
+        let plan = Plan::new(scene, camera, self.double)
+            .with_illumination(self.illumination.choose(scene, camera));
         let (_, unit) = self
             .run(&plan, &scene.volume.density, true)
             .with_context(|| format!("rendering on {}", self.info.name))?;
