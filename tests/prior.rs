@@ -60,9 +60,7 @@ fn the_device_prior_is_the_rust_prior() {
                 for (&(v, x), d) in at.iter().zip(&device) {
                     let v = v as usize;
                     let rust =
-                        prior::local_change(prior, weight, kh, n, v, opt.rho[v] as f64, x, |u| {
-                            opt.rho[u] as f64
-                        });
+                        prior::local_change(prior, weight, kh, n, v, x, |u| opt.rho[u] as f64);
                     // The size of the terms summed: λ (kh x)² over six neighbours.
                     let scale = weight * (1.0 + 6.0 * kh * kh * x * x + 6.0 * kh * x);
                     let e = (d - rust).abs() / scale.max(1e-300);

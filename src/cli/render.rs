@@ -76,7 +76,8 @@ pub struct RenderArgs {
     pub seed: u64,
     /// tau_star from the star: exact (ray traversal, O(n⁴)), fast (short
     /// characteristics, O(n³), within 1% of exact on the bench volumes) or auto
-    /// (fast from 64³ voxels up; the run says which).
+    /// (fast only where its error on this scene stays below 1e-3 of the view; the run
+    /// says which).
     #[arg(long, default_value = "auto", value_parser = clap::value_parser!(crate::render::Illumination))]
     pub illumination: crate::render::Illumination,
     #[command(flatten)]

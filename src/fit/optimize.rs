@@ -796,7 +796,6 @@ impl Optimizer {
             self.geo.kh,
             self.n(),
             v,
-            self.rho[v] as f64,
             x,
             |u| self.rho[u] as f64,
         )

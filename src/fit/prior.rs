@@ -176,22 +176,23 @@ pub fn sum(prior: Prior, n: usize, scale: f64, u: &[f32]) -> f64 {
     }
 }
 
-/// λ times the change of `sum` when voxel `v` goes from density `x0` to `x`, the other
-/// densities `u(w)` (tv exact): it reads v's six neighbours only, so it stays as local
-/// as Powell's footprints. `kernels/prior.cl`'s `prior_delta` is this, line for line.
+/// λ times the change of `sum` when voxel `v` goes from its density `u(v)` to `x`,
+/// the densities being `u` (tv exact): it reads v's six neighbours only, so it stays
+/// as local as Powell's footprints. `kernels/prior.cl`'s `prior_delta` is this, line
+/// for line.
 pub fn local_change(
     prior: Prior,
     lambda: f64,
     scale: f64,
     n: usize,
     v: usize,
-    x0: f64,
     x: f64,
     u: impl Fn(usize) -> f64,
 ) -> f64 {
     if lambda == 0.0 {
         return 0.0;
     }
+    let x0 = u(v);
     let kh = scale;
     match prior {
         Prior::None => 0.0,
@@ -328,8 +329,7 @@ mod tests {
                 let mut w = u.clone();
                 w[v] = x;
                 let diff = sum(prior, n, kh, &w) - before;
-                let local =
-                    local_change(prior, 2.5, kh, n, v, u[v] as f64, x as f64, |k| u[k] as f64);
+                let local = local_change(prior, 2.5, kh, n, v, x as f64, |k| u[k] as f64);
                 assert!(
                     (local / 2.5 - diff).abs() < 1e-12 * (1.0 + before.abs()),
                     "{prior} v {v}: {local} vs {diff}"
@@ -337,13 +337,10 @@ mod tests {
             }
         }
         assert_eq!(
-            local_change(Prior::Smooth, 0.0, kh, n, 3, 0.0, 1.0, |_| 1.0),
+            local_change(Prior::Smooth, 0.0, kh, n, 3, 1.0, |_| 1.0),
             0.0
         );
-        assert_eq!(
-            local_change(Prior::None, 1.0, kh, n, 3, 0.0, 1.0, |_| 1.0),
-            0.0
-        );
+        assert_eq!(local_change(Prior::None, 1.0, kh, n, 3, 1.0, |_| 1.0), 0.0);
     }
 
     /// Powell's sum (densities, exact tv, scanline order) and the objective's value

@@ -164,7 +164,8 @@ pub struct Settings {
     /// The strategy that fits the density.
     #[serde(default)]
     pub optimizer: OptimizerKind,
-    /// Illumination inside the gradient fit (`Auto`: fast from 64³ voxels up).
+    /// Illumination inside the gradient fit (`Auto`: fast only where its error on the
+    /// level's starting densities stays below 1e-3, `render::auto`).
     #[serde(default)]
     pub fit_illumination: Illumination,
     /// Fit a residual sky plane with the density (gradient fit).
