@@ -76,7 +76,8 @@ pub struct RenderArgs {
     pub seed: u64,
     /// tau_star from the star: exact (ray traversal, O(n⁴)), fast (short
     /// characteristics, O(n³), within 1% of exact on the bench volumes) or auto
-    /// (fast from 64³ voxels up; the run says which).
+    /// (fast only where its error on this scene stays below 1e-3 of the view; the run
+    /// says which).
     #[arg(long, default_value = "auto", value_parser = clap::value_parser!(crate::render::Illumination))]
     pub illumination: crate::render::Illumination,
     #[command(flatten)]
@@ -187,9 +188,10 @@ pub fn render(a: &RenderArgs, rep: &Reporter) -> Result<()> {
     }
     backend.set_illumination(a.illumination);
     let v = &vf.volume;
+    let first = Camera::new(views[0], &vf.volume, a.size, a.oversample)?;
     rep.say(format!(
         "illumination: {}",
-        a.illumination.describe(v.nx, v.ny, v.nz)
+        a.illumination.describe_for(&scene, &first)
     ));
     if a.turntable.is_some() {
         std::fs::create_dir_all(&a.out[0])
@@ -332,7 +334,7 @@ pub fn render(a: &RenderArgs, rep: &Reporter) -> Result<()> {
         "width": image.width,
         "height": image.height,
         "backend": backend.describe(),
-        "illumination": backend.illumination().resolve(v.nx, v.ny, v.nz).to_string(),
+        "illumination": backend.illumination().choose(&scene, &camera).to_string(),
         "peak_memory_bytes": crate::model::memory::peak_bytes(),
         "seconds": seconds,
         "peak": image.max(),
