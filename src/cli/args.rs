@@ -681,6 +681,11 @@ pub struct PrepareArgs {
     /// (left in the target for a fit that models it).
     #[arg(long, value_parser = clap::value_parser!(crate::prepare::CentralMode))]
     pub central_star: Option<crate::prepare::CentralMode>,
+    /// Noise model of the weights: auto (default: picture for a processed picture, else
+    /// sky), sky (the sky's sigma) or picture (the sky's sigma plus a fraction of the
+    /// signal, measured on the nebula).
+    #[arg(long, value_parser = clap::value_parser!(crate::prepare::NoiseModel))]
+    pub noise: Option<crate::prepare::NoiseModel>,
 }
 
 impl PrepareArgs {
@@ -708,6 +713,7 @@ impl PrepareArgs {
             detect_sigma: self.detect_sigma.or(base.detect_sigma),
             background: self.background.or(base.background),
             central_star: self.central_star.or(base.central_star),
+            noise: self.noise.or(base.noise),
         }
     }
 }
@@ -889,6 +895,7 @@ impl PrepareArgs {
                 .central_star
                 .unwrap_or(PrepareOptions::default().central_star),
             other_stars,
+            noise: self.noise.unwrap_or(crate::prepare::NoiseModel::Auto),
         })
     }
 }

@@ -24,7 +24,13 @@ pub fn prepare_cmd(a: &PrepareCmd, rep: &Reporter) -> Result<()> {
     let t0 = Instant::now();
     // A reconstruct may be writing target.fits and mask.png here: one run at a time.
     let _lock = super::reconstruct::lock_out(&a.out)?;
-    let p = crate::prepare::prepare(&a.input, &opts)?;
+    let bar = super::progress_bar(rep, crate::prepare::STAGES.len() as u64, "prepare");
+    let p = crate::prepare::prepare_with(&a.input, &opts, &mut |stage| {
+        bar.set_message(format!("prepare: {stage}"));
+        bar.inc(1);
+    });
+    bar.finish_and_clear();
+    let p = p?;
     let kept = check_weights(&a.input, &p)?;
     crate::prepare::write_outputs(&p, &a.out)?;
     let (tx, ty) = p.star_target();
@@ -37,6 +43,7 @@ pub fn prepare_cmd(a: &PrepareCmd, rep: &Reporter) -> Result<()> {
     ));
     rep.say(&p.star_note);
     rep.say(&p.psf_note);
+    rep.say(p.noise.note());
     rep.say(format!(
         "sky ({}) {:.6e} +- {:.3e} {} per pixel subtracted; star models subtracted: {} foreground, {} saturated, {} central (their uncertain cores masked)",
         p.background,

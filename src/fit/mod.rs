@@ -320,6 +320,7 @@ pub fn run(
     }
     let prepared = prepare(&settings.input, &settings.prepare_options()?)?;
     progress.note(&prepared.star_note);
+    progress.note(&prepared.noise.note());
     let with_distance = luminosity::with_distance(settings, &prepared)?;
     let settings = &with_distance;
     let last_n = *settings.levels.last().context("no levels")?;

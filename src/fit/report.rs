@@ -70,6 +70,9 @@ pub struct Numbers {
     /// The ensemble's numbers, with `--uncertainty fast|full`.
     #[serde(default)]
     pub uncertainty: Option<UncertaintyNumbers>,
+    /// The noise model of the target's weights (reports from before it have none).
+    #[serde(default)]
+    pub noise: Option<crate::prepare::NoiseNumbers>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -308,6 +311,7 @@ pub fn write_all(
         length_unit: lu.clone(),
         seconds: o.log.last().map(|l| l.elapsed).unwrap_or(0.0),
         sweeps: o.log.len(),
+        noise: Some(prepared.noise.clone()),
         uncertainty: ens.map(|e| {
             let cols = column_tau(v, vf.dust.kappa);
             let lit = percentile(cols.clone(), 0.5) * 0.1;

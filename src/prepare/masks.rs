@@ -89,7 +89,9 @@ pub(super) fn star_masks(sc: &MaskScene, entries: &[Entry], mask: &mut [u8]) -> 
                 r = r.max(e.r_core + fwhm);
             }
         }
-        if glare && sc.central != CentralMode::Keep {
+        // A central star that was modelled (or clipped) is masked over its FWHM at
+        // least; where none was found there is nothing to mask.
+        if glare && sc.central != CentralMode::Keep && (e.model.is_some() || e.part.is_some()) {
             r = r.max(fwhm);
         }
         r *= sc.scale;

@@ -13,6 +13,7 @@
 pub mod bands;
 mod locate;
 mod masks;
+pub mod noise;
 mod outputs;
 pub mod psf;
 mod sky;
@@ -20,6 +21,7 @@ mod stars;
 pub mod stats;
 mod subtract;
 
+pub use noise::{NoiseModel, NoiseNumbers};
 pub use outputs::{checksum, provenance_cards, write_mask_png, write_outputs};
 use psf::moffat_fwhm;
 pub use psf::{Psf, moffat_alpha, moffat_radius};
@@ -74,6 +76,13 @@ pub struct PrepareOptions {
     /// in the box from their positions in the frame; the crop stays on `star`.
     #[serde(default)]
     pub other_stars: Vec<StarLocator>,
+    /// The noise model of the weights (settings from before the choice: auto).
+    #[serde(default = "noise_before_choice")]
+    pub noise: NoiseModel,
+}
+
+fn noise_before_choice() -> NoiseModel {
+    NoiseModel::Auto
 }
 
 fn central_before_choice() -> CentralMode {
@@ -133,6 +142,7 @@ impl Default for PrepareOptions {
             background: Background::Auto,
             central_star: CentralMode::Mask,
             other_stars: vec![],
+            noise: NoiseModel::Auto,
         }
     }
 }
@@ -263,6 +273,8 @@ pub struct Prepared {
     pub sky: f64,
     pub sky_sigma: f64,
     pub gain: Option<f64>,
+    /// The noise model of the weights and its parameters.
+    pub noise: NoiseNumbers,
     pub psf_fwhm: f64,
     /// Moffat beta of the PSF.
     pub psf_beta: f64,
@@ -420,7 +432,63 @@ fn other_star_counts(
 /// star and crop, star models, the glare policy, masks, the target. Nothing is
 /// written here; see `write_outputs`.
 pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
+    prepare_with(input, opts, &mut |_| {})
+}
+
+/// Stages as `prepare_with` reports them (for a progress bar), in order.
+pub const STAGES: [&str; 7] = [
+    "reading",
+    "sky",
+    "PSF",
+    "detecting sources",
+    "modelling stars",
+    "measuring the PSF on the models",
+    "masks and target",
+];
+
+/// Times each stage on standard error when `NEBULA3D_PREPARE_TIMES` is set (for
+/// profiling), and tells `stage` (a progress bar) which stage runs.
+struct Stages<'a> {
+    stage: &'a mut dyn FnMut(&str),
+    t: std::time::Instant,
+    name: &'static str,
+    print: bool,
+}
+
+impl<'a> Stages<'a> {
+    fn new(stage: &'a mut dyn FnMut(&str)) -> Self {
+        let print = std::env::var_os("NEBULA3D_PREPARE_TIMES").is_some();
+        stage(STAGES[0]);
+        Self {
+            stage,
+            t: std::time::Instant::now(),
+            name: STAGES[0],
+            print,
+        }
+    }
+
+    fn next(&mut self, name: &'static str) {
+        if self.print {
+            eprintln!(
+                "prepare: {} took {:.3} s",
+                self.name,
+                self.t.elapsed().as_secs_f64()
+            );
+        }
+        (self.stage)(name);
+        self.t = std::time::Instant::now();
+        self.name = name;
+    }
+}
+
+/// `prepare`, telling `stage` the name of each stage (`STAGES`) as it starts.
+pub fn prepare_with(
+    input: &Path,
+    opts: &PrepareOptions,
+    stage: &mut dyn FnMut(&str),
+) -> Result<Prepared> {
     check_options(opts)?;
+    let mut stages = Stages::new(stage);
     let frame = read_frame(input, &opts.read)?;
     let ctx = |msg: String| anyhow!("{}: {msg}", input.display());
     require_signal(&frame).map_err(ctx)?;
@@ -428,14 +496,30 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
     let (w, h) = (frame.width, frame.height);
     let gain = frame.key_f64("GAIN").filter(|g| g.is_finite() && *g > 0.0);
     let unit = frame.key("BUNIT").unwrap_or_else(|| "adu".into());
+    let picture = match opts.noise {
+        NoiseModel::Sky => None,
+        NoiseModel::Picture => Some("--noise picture".to_string()),
+        NoiseModel::Auto => noise::picture_reason(&frame, gain),
+    };
 
+    stages.next(STAGES[1]);
     let sat = saturation(&frame);
     let (sky, data, sky_sigma) = background(&frame, &sat, opts.background).map_err(ctx)?;
     // Detection and star fits see blank pixels filled from their neighbours (a blank
     // on a star's peak would hide the star); fits leave them out, the target masks them.
     let blank: Vec<bool> = data.iter().map(|v| !v.is_finite()).collect();
     let filled = stats::fill_blanks(&data, w, h);
-    let (psf, psf_note) = measure_psf(&data, &filled, w, h, &sat, sky_sigma, opts.psf_fwhm);
+    stages.next(STAGES[2]);
+    let (psf, psf_note) = measure_psf(
+        &data,
+        &filled,
+        w,
+        h,
+        &sat,
+        sky_sigma,
+        opts.psf_fwhm,
+        picture.is_some(),
+    );
     let detect = |psf: &Psf, img: &[f32]| {
         let r_hp = ((3.0 * psf.fwhm).ceil() as usize).max(8);
         let hp = stars::high_pass(img, w, h, r_hp, sky_sigma);
@@ -447,9 +531,12 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
             psf.fwhm,
             opts.detect_sigma,
             &sky.free,
-            psf.stars == 0,
+            // The texture test where no measured profile tells stars from texture,
+            // and on processed pictures, whose stars' widths vary with the stretch.
+            psf.stars == 0 || picture.is_some(),
         )
     };
+    stages.next(STAGES[3]);
     let cands = detect(&psf, &filled);
 
     let (star_frame, star_note) = locate::locate(
@@ -503,9 +590,25 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
         sat_skip: &sat_skip,
         star: star0,
         sky_level: sky.level,
+        picture: picture.is_some(),
+    };
+    stages.next(STAGES[4]);
+    // A fallback PSF's first models only serve its measurement on them: quick ones
+    // (the stars are modelled in full once the profile is settled).
+    let first_depth = if psf.stars == 0 {
+        subtract::Depth::Quick
+    } else {
+        subtract::Depth::Full
     };
     let mut modelled = if opts.mask_stars {
-        subtract::model_stars(&scene, &filled, &sat, cands.clone(), |i| detect(&psf, i))
+        subtract::model_stars(
+            &scene,
+            &filled,
+            &sat,
+            cands.clone(),
+            |i| detect(&psf, i),
+            first_depth,
+        )
     } else {
         subtract::Modelled {
             entries: vec![],
@@ -520,6 +623,7 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
     let mut psf = psf;
     let mut psf_note = psf_note;
     if opts.mask_stars && psf.stars == 0 {
+        stages.next(STAGES[5]);
         let bad = stats::dilate(&sat.pixels, w, h, 3.0);
         let mut trial = psf;
         for _ in 0..REMEASURE_TRIES {
@@ -527,7 +631,16 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
                 psf: &trial,
                 ..scene
             };
-            match subtract::remeasure_psf(&sc, &modelled, &bad, opts.psf_fwhm) {
+            let got = subtract::remeasure_psf(&sc, &modelled, &bad, opts.psf_fwhm);
+            if stages.print {
+                eprintln!(
+                    "prepare: PSF trial FWHM {:.2} beta {:.2} on {} models: {got:?}",
+                    trial.fwhm,
+                    trial.beta,
+                    modelled.entries.len()
+                );
+            }
+            match got {
                 Ok(p2) => {
                     psf_note = format!(
                         "PSF FWHM {:.2} px, Moffat beta {:.2}, measured on {} stars with their neighbours' models subtracted (too few isolated stars on the frame as read)",
@@ -536,8 +649,14 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
                     psf = p2;
                     let sc = subtract::Scene { psf: &psf, ..scene };
                     let cands = detect(&psf, &filled);
-                    modelled =
-                        subtract::model_stars(&sc, &filled, &sat, cands, |i| detect(&psf, i));
+                    modelled = subtract::model_stars(
+                        &sc,
+                        &filled,
+                        &sat,
+                        cands,
+                        |i| detect(&psf, i),
+                        subtract::Depth::Full,
+                    );
                     break;
                 }
                 Err(Some((fwhm, beta))) => {
@@ -551,18 +670,32 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
                         ..scene
                     };
                     let cands = detect(&trial, &filled);
-                    modelled =
-                        subtract::model_stars(&sc, &filled, &sat, cands, |i| detect(&trial, i));
+                    // A trial's models only serve the next measurement: quick ones.
+                    modelled = subtract::model_stars(
+                        &sc,
+                        &filled,
+                        &sat,
+                        cands,
+                        |i| detect(&trial, i),
+                        subtract::Depth::Quick,
+                    );
                 }
                 Err(None) => break,
             }
         }
-        if psf.stars == 0 && trial != psf {
-            // Not a measurement: the first models with the stated fallback stand.
-            let cands = detect(&psf, &filled);
-            modelled = subtract::model_stars(&scene, &filled, &sat, cands, |i| detect(&psf, i));
+        if psf.stars == 0 {
+            // Not a measurement: the stars are modelled with the stated fallback.
+            modelled = subtract::model_stars(
+                &scene,
+                &filled,
+                &sat,
+                cands.clone(),
+                |i| detect(&psf, i),
+                subtract::Depth::Full,
+            );
         }
     }
+    stages.next(STAGES[6]);
     // The sky again, on the frame without the star models: faint stars' wings and
     // blends no longer raise its boxes (nor its noise).
     let (sky, data, sky_sigma) = if opts.mask_stars {
@@ -622,7 +755,7 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
         user_mask(mpath, w, h, &mut mask)?;
     }
 
-    let fine = crop_target(
+    let mut fine = crop_target(
         &modelled.work,
         &data,
         &mask,
@@ -631,6 +764,32 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
         sky_sigma,
         gain,
     );
+    let noise = match &picture {
+        Some(why) => {
+            let ok: Vec<bool> = fine.variance.iter().map(|v| v.is_finite()).collect();
+            let (f, k) = noise::picture_fraction(&fine.value, &ok, side, resolution, sky_sigma);
+            noise::add_fraction(&mut fine, resolution, f);
+            NoiseNumbers {
+                model: "picture".into(),
+                why: why.clone(),
+                sky_sigma,
+                fraction: f,
+                pixels: k,
+                resolution,
+            }
+        }
+        None => NoiseNumbers {
+            model: "sky".into(),
+            why: match opts.noise {
+                NoiseModel::Sky => "--noise sky".into(),
+                _ => "a calibrated frame".into(),
+            },
+            sky_sigma,
+            fraction: 0.0,
+            pixels: 0,
+            resolution,
+        },
+    };
     if fine.variance.iter().all(|v| !v.is_finite()) {
         bail!(
             "{}: every pixel of the crop is masked; loosen the masks (--mask-radius-scale, --mask-stars off)",
@@ -638,6 +797,7 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
         );
     }
     let target = fine.resample(resolution)?;
+    stages.next("done");
     let glare_entry = glare.map(|k| modelled.entries[k]);
     let star_flux = glare_entry.and_then(|e| e.model.map(|m| m.flux));
     let star_saturated = glare_entry.is_some_and(|e| e.part.is_some());
@@ -666,6 +826,7 @@ pub fn prepare(input: &Path, opts: &PrepareOptions) -> Result<Prepared> {
         sky: sky.level,
         sky_sigma,
         gain,
+        noise,
         psf_fwhm: psf.fwhm,
         psf_beta: psf.beta,
         psf_stars: psf.stars,
@@ -771,7 +932,9 @@ fn background(
     Ok((sky, data, sigma))
 }
 
-/// The PSF measured on isolated, unsaturated stars, and what it rests on for the user.
+/// The PSF measured on isolated, unsaturated stars, and what it rests on for the user
+/// (on a processed picture, stars whose fit leaves up to 10% of their peak).
+#[allow(clippy::too_many_arguments)]
 fn measure_psf(
     data: &[f32],
     filled: &[f32],
@@ -780,13 +943,15 @@ fn measure_psf(
     sat: &stars::Saturation,
     sky_sigma: f64,
     given: Option<f64>,
+    picture: bool,
 ) -> (Psf, String) {
     let hp0 = stars::high_pass(filled, w, h, 8, sky_sigma);
     let pre = gaussian(&hp0, w, h, 1.0);
     let prelim = stars::find_peaks(&hp0, &pre, w, h, 10.0 * stats::mad_sigma(&pre).max(1e-30));
     let bad = stats::dilate(&sat.pixels, w, h, 3.0);
     let start = psf::half_max_fwhm(&hp0, w, h, &prelim, &bad);
-    let psf = psf::measure(data, w, h, &prelim, &bad, sky_sigma, start, given);
+    let tol = if picture { 0.1 } else { 0.03 };
+    let psf = psf::measure(data, w, h, &prelim, &bad, sky_sigma, start, given, tol);
     let note = match (psf.stars, given) {
         (0, Some(f)) => format!(
             "PSF FWHM {f:.2} px as given, beta {:.2} (default: fewer than {} isolated, unsaturated, well-fitted stars for a measurement)",

@@ -34,6 +34,63 @@ pub fn moffat_radius(peak: f64, floor: f64, alpha: f64, beta: f64) -> f64 {
     alpha * ((peak / floor).powf(1.0 / beta) - 1.0).max(0.0).sqrt()
 }
 
+/// Steps per unit of t = r²/alpha² and the reach of `MoffatTable` (beyond it the
+/// profile is computed).
+const TABLE_STEPS: f64 = 512.0;
+const TABLE_REACH: f64 = 64.0;
+
+/// The Moffat profile (1 + t)^-beta of one beta, tabulated in t = r²/alpha² and
+/// read by linear interpolation (relative error below 5e-6): star fits and models
+/// evaluate it millions of times, always with the PSF's beta.
+#[derive(Debug, Clone)]
+pub struct MoffatTable {
+    beta: f64,
+    tab: std::rc::Rc<[f32]>,
+}
+
+thread_local! {
+    static TABLES: std::cell::RefCell<Vec<MoffatTable>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+impl MoffatTable {
+    /// The table of this beta (made once per thread).
+    pub fn of(beta: f64) -> Self {
+        TABLES.with(|t| {
+            let mut t = t.borrow_mut();
+            if let Some(m) = t.iter().find(|m| m.beta.to_bits() == beta.to_bits()) {
+                return m.clone();
+            }
+            let n = (TABLE_REACH * TABLE_STEPS) as usize + 2;
+            let tab: Vec<f32> = (0..n)
+                .map(|i| (1.0 + i as f64 / TABLE_STEPS).powf(-beta) as f32)
+                .collect();
+            let m = Self {
+                beta,
+                tab: tab.into(),
+            };
+            if t.len() >= 8 {
+                t.remove(0);
+            }
+            t.push(m.clone());
+            m
+        })
+    }
+
+    /// (1 + t)^-beta.
+    #[inline]
+    pub fn at(&self, t: f64) -> f64 {
+        let x = t * TABLE_STEPS;
+        if x < (self.tab.len() - 2) as f64 {
+            let i = x as usize;
+            let f = x - i as f64;
+            let (a, b) = (self.tab[i] as f64, self.tab[i + 1] as f64);
+            a + (b - a) * f
+        } else {
+            (1.0 + t).powf(-self.beta)
+        }
+    }
+}
+
 /// The measured (or stated default) PSF.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Psf {
@@ -111,19 +168,36 @@ pub struct Fit {
     pub n: usize,
 }
 
-fn eval(p: &[f64; NP], cx: f64, cy: f64, x: f64, y: f64, jac: Option<&mut [f64; NP]>) -> f64 {
+#[allow(clippy::too_many_arguments)]
+fn eval(
+    p: &[f64; NP],
+    cx: f64,
+    cy: f64,
+    x: f64,
+    y: f64,
+    jac: Option<&mut [f64; NP]>,
+    tab: Option<&MoffatTable>,
+) -> f64 {
     let (dx, dy) = (x - p[X], y - p[Y]);
     let a2 = p[ALPHA] * p[ALPHA];
     let r2 = dx * dx + dy * dy;
     let u = 1.0 + r2 / a2;
-    let ub = u.powf(-p[BETA]);
+    let ub = match tab {
+        Some(t) => t.at(r2 / a2),
+        None => u.powf(-p[BETA]),
+    };
     if let Some(j) = jac {
         let q = p[A] * p[BETA] * ub / u * 2.0 / a2;
         j[A] = ub;
         j[X] = q * dx;
         j[Y] = q * dy;
         j[ALPHA] = q * r2 / p[ALPHA];
-        j[BETA] = -p[A] * ub * u.ln();
+        // The logarithm only where beta is fitted (NaN marks it unused).
+        j[BETA] = if j[BETA].is_nan() {
+            f64::NAN
+        } else {
+            -p[A] * ub * u.ln()
+        };
         j[5] = 1.0;
         j[6] = x - cx;
         j[7] = y - cy;
@@ -151,9 +225,13 @@ pub fn fit_moffat(
     if s.px.len() < k + 3 {
         return None;
     }
+    // With beta fixed (and within bounds) the profile comes from its table.
+    let tab = (!free[BETA] && (bounds.2..=bounds.3).contains(&init[BETA]))
+        .then(|| MoffatTable::of(init[BETA]));
+    let tab = tab.as_ref();
     let chi = |p: &[f64; NP]| -> f64 {
         s.px.iter()
-            .map(|&(x, y, v)| (v - eval(p, s.cx, s.cy, x, y, None)).powi(2))
+            .map(|&(x, y, v)| (v - eval(p, s.cx, s.cy, x, y, None, tab)).powi(2))
             .sum()
     };
     let clamp = |p: &mut [f64; NP]| {
@@ -174,8 +252,11 @@ pub fn fit_moffat(
         let mut jtj = vec![0.0; k * k];
         let mut jtr = vec![0.0; k];
         let mut j = [0.0; NP];
+        if !free[BETA] {
+            j[BETA] = f64::NAN;
+        }
         for &(x, y, v) in &s.px {
-            let r = v - eval(p, s.cx, s.cy, x, y, Some(&mut j));
+            let r = v - eval(p, s.cx, s.cy, x, y, Some(&mut j), tab);
             for (a, &ia) in idx.iter().enumerate() {
                 jtr[a] += j[ia] * r;
                 for (b, &ib) in idx.iter().enumerate().skip(a) {
@@ -214,7 +295,8 @@ pub fn fit_moffat(
                 p = t;
                 c = ct;
                 lambda = (lambda / 3.0).max(1e-9);
-                improved = gain > 1e-9;
+                // Converged when chi² falls by less than 1e-7 of itself.
+                improved = gain > 1e-7;
                 break;
             }
             lambda *= 4.0;
@@ -341,6 +423,7 @@ fn fit_stars(
     given_fwhm: Option<f64>,
     snr: f64,
     rel: f64,
+    tol: f64,
 ) -> Vec<Fit> {
     let r_iso = 5.0 * f0;
     let r_fit = (4.0 * f0).clamp(5.0, 30.0);
@@ -358,7 +441,8 @@ fn fit_stars(
     let isolated = |p: &(usize, usize, f64, f64)| {
         peaks.iter().all(|q| {
             (q.0 == p.0 && q.1 == p.1)
-                || ((q.0 as f64 - p.0 as f64).hypot(q.1 as f64 - p.1 as f64) > r_iso)
+                || ((q.0 as f64 - p.0 as f64).powi(2) + (q.1 as f64 - p.1 as f64).powi(2)
+                    > r_iso * r_iso)
                 || q.3 < rel * p.3
         })
     };
@@ -408,7 +492,7 @@ fn fit_stars(
         let Some(f) = fit_moffat(&s, init, free, sigma, (0.2, 60.0, 1.05, 15.0), 2.0) else {
             continue;
         };
-        if accept(&f, snr, sigma) {
+        if accept(&f, snr, sigma, tol) {
             fits.push(f);
         }
     }
@@ -416,16 +500,16 @@ fn fit_stars(
 }
 
 /// Plausible profiles only, and a fit that describes the star: its residual rms
-/// within the noise or a few per cent of the peak (a knot on structured nebulosity,
-/// or a processed star, is neither).
-fn accept(f: &Fit, snr: f64, sigma: f64) -> bool {
+/// within the noise or `tol` of the peak (a few per cent; a knot on structured
+/// nebulosity is neither; a processed picture's stars are allowed 10%).
+fn accept(f: &Fit, snr: f64, sigma: f64, tol: f64) -> bool {
     let fw = moffat_fwhm(f.p[ALPHA], f.p[BETA]);
     let rms = f.chi2.max(0.0).sqrt() * sigma;
     f.p[A] > 0.8 * snr * sigma
         && (1.0..30.0).contains(&fw)
         && (1.5..=10.0).contains(&f.p[BETA])
         && f.err[BETA] < 0.5 * f.p[BETA]
-        && (f.chi2 < 4.0 || rms < 0.03 * f.p[A])
+        && (f.chi2 < 4.0 || rms < tol * f.p[A])
 }
 
 /// The PSF from stars already modelled, each on its stamp of the frame with every
@@ -439,6 +523,7 @@ pub fn measure_on_stamps(
     sigma: f64,
     f0: f64,
     given_fwhm: Option<f64>,
+    tol: f64,
 ) -> Result<Psf, Option<(f64, f64)>> {
     let mut rough = (vec![], vec![]);
     for snr in [25.0, 10.0] {
@@ -477,7 +562,7 @@ pub fn measure_on_stamps(
                     rough.0.push(fw);
                     rough.1.push(f.p[BETA]);
                 }
-                if accept(&f, snr, sigma) {
+                if accept(&f, snr, sigma, tol) {
                     fits.push(f);
                     used.push(s);
                 }
@@ -514,7 +599,7 @@ fn summarize(fits: &[Fit], stamps: &[&Stamp], sigma: f64, given_fwhm: Option<f64
             let (mut s2, mut n) = (0.0, 0);
             for &(x, y, v) in &s.px {
                 if (x - g.p[X]).hypot(y - g.p[Y]) <= core {
-                    s2 += (v - eval(&g.p, s.cx, s.cy, x, y, None)).powi(2);
+                    s2 += (v - eval(&g.p, s.cx, s.cy, x, y, None, None)).powi(2);
                     n += 1;
                 }
             }
@@ -552,6 +637,7 @@ pub fn measure(
     sigma: f64,
     start_fwhm: Option<f64>,
     given_fwhm: Option<f64>,
+    tol: f64,
 ) -> Psf {
     let mut f0 = given_fwhm.or(start_fwhm).unwrap_or(DEFAULT_FWHM);
     // Strict choice first (25 sigma, no neighbour above 1% within 5 FWHM), then a
@@ -561,7 +647,7 @@ pub fn measure(
     for _ in 0..2 {
         fits.clear();
         for (snr, rel) in [(25.0, 0.01), (10.0, 0.1), (10.0, 0.3)] {
-            let f = fit_stars(data, w, h, peaks, bad, sigma, f0, given_fwhm, snr, rel);
+            let f = fit_stars(data, w, h, peaks, bad, sigma, f0, given_fwhm, snr, rel, tol);
             if f.len() > fits.len() {
                 fits = f;
             }

@@ -302,11 +302,12 @@ impl StarModel {
             ((self.y + r).ceil().max(0.0) as usize).min(h - 1),
         );
         let a2 = self.alpha * self.alpha;
+        let tab = super::psf::MoffatTable::of(self.beta);
         for y in y0..=y1 {
             for x in x0..=x1 {
                 let d2 = (x as f64 - self.x).powi(2) + (y as f64 - self.y).powi(2);
                 if d2 <= r * r {
-                    img[y * w + x] += sign * (self.amp * (1.0 + d2 / a2).powf(-self.beta)) as f32;
+                    img[y * w + x] += sign * (self.amp * tab.at(d2 / a2)) as f32;
                 }
             }
         }

@@ -23,9 +23,7 @@ pub fn clipped_stats(values: &mut Vec<f32>) -> Option<(f64, f64, f64)> {
         let n = kept.len() as f64;
         let mean = kept.iter().map(|&v| v as f64).sum::<f64>() / n;
         let var = kept.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n.max(2.0);
-        let mid = kept.len() / 2;
-        let (_, m, _) = kept.select_nth_unstable_by(mid, f32::total_cmp);
-        let median = *m as f64;
+        let median = binned_median(&mut kept);
         let std = var.sqrt();
         let (nlo, nhi) = ((median - 3.0 * std) as f32, (median + 3.0 * std) as f32);
         stats = (mean, median, std);
@@ -36,6 +34,98 @@ pub fn clipped_stats(values: &mut Vec<f32>) -> Option<(f64, f64, f64)> {
         hi = nhi;
     }
     Some(stats)
+}
+
+/// The median of `v` (reordered), read between quantisation levels: where the
+/// middle value is shared by several (integer or BSCALE-stepped data), the median
+/// is interpolated inside that level's bin, q wide (the step to the nearest other
+/// level), from the shares below and within it on a Gaussian's probit scale (linear
+/// where the bin is at an end). Without ties it is the plain middle value; with
+/// ties it no longer sticks to the level, whose step may be the noise or more
+/// (SExtractor's mode, 2.5 median - 1.5 mean, would then lock on it).
+pub fn binned_median(v: &mut [f32]) -> f64 {
+    let n = v.len();
+    if n == 0 {
+        return f64::NAN;
+    }
+    let mid = n / 2;
+    let m = *v.select_nth_unstable_by(mid, f32::total_cmp).1;
+    let (mut lo, mut eq) = (0usize, 0usize);
+    let (mut below, mut above) = (f32::NEG_INFINITY, f32::INFINITY);
+    for &x in v.iter() {
+        if x < m {
+            lo += 1;
+            below = below.max(x);
+        } else if x == m {
+            eq += 1;
+        } else {
+            above = above.min(x);
+        }
+    }
+    if eq < 2 {
+        return m as f64;
+    }
+    let q = (m as f64 - below as f64).min(above as f64 - m as f64);
+    if !(q.is_finite() && q > 0.0) {
+        return m as f64;
+    }
+    let (f_lo, f_hi) = (lo as f64 / n as f64, (lo + eq) as f64 / n as f64);
+    let t = if f_lo > 0.0 && f_hi < 1.0 {
+        let (a, b) = (normal_quantile(f_lo), normal_quantile(f_hi));
+        -a / (b - a)
+    } else {
+        (0.5 - f_lo) / (f_hi - f_lo)
+    };
+    m as f64 - 0.5 * q + q * t.clamp(0.0, 1.0)
+}
+
+/// The standard normal quantile (Acklam's rational approximation, relative error
+/// below 1.2e-9), for p in (0, 1).
+pub fn normal_quantile(p: f64) -> f64 {
+    const A: [f64; 6] = [
+        -3.969683028665376e1,
+        2.209460984245205e2,
+        -2.759285104469687e2,
+        1.383577518672690e2,
+        -3.066479806614716e1,
+        2.506628277459239,
+    ];
+    const B: [f64; 5] = [
+        -5.447609879822406e1,
+        1.615858368580409e2,
+        -1.556989798598866e2,
+        6.680131188771972e1,
+        -1.328068155288572e1,
+    ];
+    const C: [f64; 6] = [
+        -7.784894002430293e-3,
+        -3.223964580411365e-1,
+        -2.400758277161838,
+        -2.549732539343734,
+        4.374664141464968,
+        2.938163982698783,
+    ];
+    const D: [f64; 4] = [
+        7.784695709041462e-3,
+        3.224671290700398e-1,
+        2.445134137142996,
+        3.754408661907416,
+    ];
+    let p = p.clamp(1e-300, 1.0 - 1e-16);
+    let tail = |q: f64| {
+        (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5])
+            / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
+    };
+    if p < 0.02425 {
+        tail((-2.0 * p.ln()).sqrt())
+    } else if p > 1.0 - 0.02425 {
+        -tail((-2.0 * (1.0 - p).ln()).sqrt())
+    } else {
+        let q = p - 0.5;
+        let r = q * q;
+        (((((A[0] * r + A[1]) * r + A[2]) * r + A[3]) * r + A[4]) * r + A[5]) * q
+            / (((((B[0] * r + B[1]) * r + B[2]) * r + B[3]) * r + B[4]) * r + 1.0)
+    }
 }
 
 /// SExtractor's estimate of the mode of a clipped distribution.
@@ -462,6 +552,35 @@ mod tests {
         );
         assert!((std / 2.0 - 1.0).abs() < 0.05, "{std}");
         assert!(clipped_stats(&mut vec![f32::NAN]).is_none());
+    }
+
+    #[test]
+    fn the_median_of_quantised_values_does_not_stick_to_a_level() {
+        assert!((normal_quantile(0.975) - 1.959964).abs() < 1e-5);
+        assert!((normal_quantile(0.01) + 2.326348).abs() < 1e-5);
+        // Gaussian noise of sigma 1 around 0.3, rounded to steps of 0.5, 1 and 3.
+        let mut s = 777u64;
+        let mut u = || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (s >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let g: Vec<f64> = (0..40000)
+            .map(|_| (-2.0 * u().max(1e-300).ln()).sqrt() * (6.283185307 * u()).cos())
+            .collect();
+        for q in [0.5, 1.0, 3.0] {
+            for mu in [0.0, 0.3, 0.5, 1.1] {
+                let mut v: Vec<f32> = g
+                    .iter()
+                    .map(|x| ((x + mu) / q).round() as f32 * q as f32)
+                    .collect();
+                let m = binned_median(&mut v);
+                assert!((m - mu).abs() < 0.1, "step {q}, level {mu}: median {m}");
+            }
+        }
+        let mut plain = vec![3.0f32, 1.0, 2.0];
+        assert_eq!(binned_median(&mut plain), 2.0);
     }
 
     #[test]

@@ -21,6 +21,7 @@ pub(super) struct Entry {
 }
 
 /// What the stage leaves: the frame without the star models, and the models.
+#[derive(Clone)]
 pub(super) struct Modelled {
     pub entries: Vec<Entry>,
     /// Sky-subtracted frame minus every model (blanks filled).
@@ -42,6 +43,8 @@ pub(super) struct Scene<'a> {
     /// The central star, 0-based.
     pub star: (f64, f64),
     pub sky_level: f64,
+    /// A processed picture (its stars' profiles are stretched).
+    pub picture: bool,
 }
 
 /// Passes of detection on the residual after the first (stars hidden in blends).
@@ -59,6 +62,14 @@ impl Modelled {
 /// Candidates: (x, y, filtered value, peak), brightest first.
 pub(super) type Candidates = Vec<(usize, usize, f64, f64)>;
 
+/// How thoroughly `model_stars` works: the full modelling, or a quick one (no search
+/// of the residual, one refit) for a provisional profile's trial.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Depth {
+    Full,
+    Quick,
+}
+
 /// Models and subtracts every star: `cands` found on the frame first, then what
 /// `detect` finds on the residual.
 pub(super) fn model_stars(
@@ -67,7 +78,12 @@ pub(super) fn model_stars(
     sat: &Saturation,
     cands: Candidates,
     detect: impl Fn(&[f32]) -> Candidates,
+    depth: Depth,
 ) -> Modelled {
+    let (passes, refits) = match depth {
+        Depth::Full => (REDETECT_PASSES, REFITS),
+        Depth::Quick => (0, 1),
+    };
     let (w, h) = (sc.w, sc.h);
     let psf = sc.psf;
     let floor = 0.01 * sc.sigma;
@@ -81,7 +97,7 @@ pub(super) fn model_stars(
     let glare_done = st.entries.iter().any(|e| e.kind == MASK_GLARE);
     let central_tol = (0.5 * psf.fwhm).max(1.5);
     let mut first = Some(cands);
-    for pass in 0..=REDETECT_PASSES {
+    for pass in 0..=passes {
         let cands = first.take().unwrap_or_else(|| detect(&st.work));
         let before = st.entries.len();
         for (x, y, _, _) in cands {
@@ -91,8 +107,8 @@ pub(super) fn model_stars(
             // A second peak of a star already modelled.
             let taken = st.entries.iter().any(|e| {
                 e.model.is_some_and(|m| {
-                    (m.x - x as f64).hypot(m.y - y as f64)
-                        < (0.6 * psf.fwhm).max(e.r_core + 0.5 * psf.fwhm)
+                    let r = (0.6 * psf.fwhm).max(e.r_core + 0.5 * psf.fwhm);
+                    (m.x - x as f64).powi(2) + (m.y - y as f64).powi(2) < r * r
                 })
             });
             if taken {
@@ -104,6 +120,11 @@ pub(super) fn model_stars(
             let central = !glare_done
                 && !st.entries.iter().any(|e| e.kind == MASK_GLARE)
                 && (m.x - s0x).hypot(m.y - s0y) <= central_tol;
+            // At the star's place the nebula itself peaks: not a star there unless
+            // its light falls as a star's does.
+            if central && !starlike_wings(sc, &st.work, &m) {
+                continue;
+            }
             st.apply(&m, 1.0, floor, w, h);
             st.entries.push(Entry {
                 model: Some(m),
@@ -120,8 +141,11 @@ pub(super) fn model_stars(
         }
         let new = st.entries.len() > before;
         if new || pass == 0 {
-            for _ in 0..REFITS {
-                refit_all(sc, &mut st);
+            // After the first pass only the new stars and their neighbours (whose
+            // stamps or light they reach) are refitted: the rest did not change.
+            let only = (pass > 0).then(|| near_new(sc, &st, before));
+            for _ in 0..refits {
+                refit_all(sc, &mut st, only.as_deref());
             }
         }
         if !new && pass > 0 {
@@ -213,11 +237,79 @@ fn point_source(sc: &Scene, work: &[f32], x: usize, y: usize) -> Option<(StarMod
     (m.amp > 0.0).then_some((m, stars::fits_psf(&sf, psf)))
 }
 
-/// Each star refitted on the frame with every other model subtracted.
-fn refit_all(sc: &Scene, st: &mut Modelled) {
+/// Whether a source's light falls with distance as a star's does: a Moffat with
+/// every parameter free (on a plane, out to 3 FWHM, at least 6 px) has a beta of at
+/// least 1.6 (stars' PSFs: 2-5). The peak of a nebula at its illuminating star falls as 1/r or
+/// slower (a fitted beta near 0.5-1.2) and is not a star. Not judged on a processed
+/// picture (its stretch flattens a star's wings) nor where the fit fails.
+fn starlike_wings(sc: &Scene, work: &[f32], m: &StarModel) -> bool {
+    if sc.picture {
+        return true;
+    }
+    let r = (3.0 * sc.psf.fwhm).max(6.0);
+    let s = super::psf::stamp(work, sc.w, sc.h, m.x, m.y, r, Some(sc.skip));
+    let mut free = [true; super::psf::NP];
+    for f in free.iter_mut().skip(8) {
+        *f = false;
+    }
+    let init = [
+        m.amp, m.x, m.y, m.alpha, m.beta, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+    ];
+    match super::psf::fit_moffat(&s, init, free, sc.sigma, (0.2, 60.0, 0.3, 15.0), 2.0) {
+        Some(f) => f.p[super::psf::BETA] >= 1.6,
+        None => true,
+    }
+}
+
+/// Which entries lie within reach of those from `first` on: the new ones and every
+/// model within 8 FWHM (plus saturated cores) of one.
+fn near_new(sc: &Scene, st: &Modelled, first: usize) -> Vec<bool> {
+    let new: Vec<(f64, f64)> = st.entries[first..]
+        .iter()
+        .filter_map(|e| e.model.map(|m| (m.x, m.y)))
+        .collect();
+    let r_core = st.entries.iter().map(|e| e.r_core).fold(0.0, f64::max);
+    let reach = 8.0 * sc.psf.fwhm + r_core;
+    // A grid of cells `reach` wide: only the cells around a model are searched.
+    let cell = reach.max(1.0);
+    let (gx, gy) = (
+        (sc.w as f64 / cell).ceil() as usize + 1,
+        (sc.h as f64 / cell).ceil() as usize + 1,
+    );
+    let at = |v: f64, g: usize| ((v / cell).floor().max(0.0) as usize).min(g - 1);
+    let mut grid = vec![false; gx * gy];
+    for &(x, y) in &new {
+        grid[at(y, gy) * gx + at(x, gx)] = true;
+    }
+    st.entries
+        .iter()
+        .enumerate()
+        .map(|(k, e)| {
+            if k >= first {
+                return true;
+            }
+            let Some(m) = e.model else { return false };
+            let (cx, cy) = (at(m.x, gx), at(m.y, gy));
+            let near_cell = (cy.saturating_sub(1)..=(cy + 1).min(gy - 1)).any(|yy| {
+                (cx.saturating_sub(1)..=(cx + 1).min(gx - 1)).any(|xx| grid[yy * gx + xx])
+            });
+            near_cell
+                && new
+                    .iter()
+                    .any(|&(x, y)| (x - m.x).powi(2) + (y - m.y).powi(2) <= reach * reach)
+        })
+        .collect()
+}
+
+/// Each star (those `only` marks, or all) refitted on the frame with every other
+/// model subtracted.
+fn refit_all(sc: &Scene, st: &mut Modelled, only: Option<&[bool]>) {
     let (w, h) = (sc.w, sc.h);
     let floor = 0.01 * sc.sigma;
     for k in 0..st.entries.len() {
+        if only.is_some_and(|o| !o[k]) {
+            continue;
+        }
         let e = st.entries[k];
         let Some(old) = e.model else { continue };
         st.apply(&old, -1.0, floor, w, h);
@@ -241,7 +333,9 @@ fn central_at_position(sc: &Scene, st: &mut Modelled) {
         s0x.round().clamp(0.0, (w - 1) as f64) as usize,
         s0y.round().clamp(0.0, (h - 1) as f64) as usize,
     );
-    let model = point_source(sc, &st.work, ix, iy).map(|(m, _)| m);
+    let model = point_source(sc, &st.work, ix, iy)
+        .map(|(m, _)| m)
+        .filter(|m| starlike_wings(sc, &st.work, m));
     if let Some(m) = &model {
         st.apply(m, 1.0, 0.01 * sc.sigma, w, h);
     }
@@ -296,5 +390,6 @@ pub(super) fn remeasure_psf(
             (!touches_bad && s.px.len() as f64 > 0.9 * full).then_some((s, m.amp))
         })
         .collect();
-    super::psf::measure_on_stamps(&stamps, sc.sigma, f0, given_fwhm)
+    let tol = if sc.picture { 0.1 } else { 0.03 };
+    super::psf::measure_on_stamps(&stamps, sc.sigma, f0, given_fwhm, tol)
 }

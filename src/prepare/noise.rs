@@ -1,0 +1,261 @@
+//! The noise model of the target's weights. A calibrated frame's errors are its sky's
+//! pixel-to-pixel sigma (plus photon noise where the gain is known). A processed
+//! picture (a photo format, a colour cube, 8-bit data, a clipped black point, an
+//! 8-bit range stored as floats) does not obey its sky's sigma where the nebula is
+//! bright: its stretch, sharpening and compression make errors that grow with the
+//! signal. There the variance of a target pixel is the sky's plus a fractional
+//! floor, `sigma_sky² / b² + (f I)²` at the fit's resolution (`b` frame pixels per
+//! target pixel), `f` measured from the scatter of the nebula's own target pixels
+//! about the mean of their eight neighbours (a smooth version at that resolution).
+
+use super::stats::median_f64;
+use crate::ingest::Frame;
+use serde::{Deserialize, Serialize};
+
+/// Which noise model the weights follow.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NoiseModel {
+    /// The picture model for processed pictures (see `picture_reason`), else the sky's.
+    Auto,
+    /// The sky's pixel-to-pixel sigma (and photon noise with a GAIN).
+    Sky,
+    /// The sky's sigma plus a fractional floor measured on the nebula.
+    Picture,
+}
+
+crate::keywords!(NoiseModel {
+    Auto => "auto",
+    Sky => "sky",
+    Picture => "picture",
+});
+
+/// The noise model a run used, for the user and report.json.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NoiseNumbers {
+    /// "sky" or "picture".
+    pub model: String,
+    /// Why that model.
+    pub why: String,
+    /// The sky's sigma per frame pixel (frame units).
+    pub sky_sigma: f64,
+    /// The fractional floor f (0 for the sky model).
+    pub fraction: f64,
+    /// Target pixels f was measured on, and their side (the fit's resolution).
+    pub pixels: usize,
+    pub resolution: usize,
+}
+
+impl NoiseNumbers {
+    /// One sentence for the run's log.
+    pub fn note(&self) -> String {
+        if self.model == "picture" {
+            format!(
+                "noise model: picture ({}): sigma² = sky {:.4e}² / b² + ({:.4} x signal)² at {}x{} (the fraction from the scatter of {} nebula pixels about their neighbours)",
+                self.why,
+                self.sky_sigma,
+                self.fraction,
+                self.resolution,
+                self.resolution,
+                self.pixels
+            )
+        } else {
+            format!(
+                "noise model: sky ({}): sigma {:.4e} per pixel",
+                self.why, self.sky_sigma
+            )
+        }
+    }
+}
+
+/// Why the frame is a processed picture, if it is one: a photo format, a colour cube,
+/// 8-bit data, a clipped black point (0.1% or more of the pixels at exactly the
+/// minimum), or values confined to an 8-bit range (0..255, reaching 250) without a
+/// GAIN.
+pub fn picture_reason(frame: &Frame, gain: Option<f64>) -> Option<String> {
+    let o = &frame.origin;
+    if o.contains("picture") {
+        return Some("a photo format".into());
+    }
+    if o.contains("R, G, B") {
+        return Some("a colour cube read as luminance".into());
+    }
+    if gain.is_some() {
+        return None;
+    }
+    if o.contains("BITPIX 8") {
+        return Some("8-bit integer data without GAIN".into());
+    }
+    let (mut lo, mut hi, mut n) = (f32::INFINITY, f32::NEG_INFINITY, 0usize);
+    for &v in frame.data.iter().filter(|v| v.is_finite()) {
+        lo = lo.min(v);
+        hi = hi.max(v);
+        n += 1;
+    }
+    if n == 0 {
+        return None;
+    }
+    let at_min = frame.data.iter().filter(|&&v| v == lo).count();
+    if at_min as f64 >= 1e-3 * n as f64 && at_min >= 20 {
+        return Some(format!(
+            "clipped values: {:.1}% of the pixels at the minimum {lo}",
+            100.0 * at_min as f64 / n as f64
+        ));
+    }
+    if lo >= 0.0 && hi <= 255.0 && hi >= 250.0 {
+        return Some(format!(
+            "values in an 8-bit range (0..255, up to {hi}) without GAIN"
+        ));
+    }
+    None
+}
+
+/// The fractional floor f of a picture's errors: the crop (`value`, `ok` where
+/// unmasked, side `side`) averaged to `n × n`; each target pixel's difference from
+/// the mean of its valid neighbours (at least six of eight) is its error times
+/// sqrt(1 + 1/k); f is the robust scatter of those errors over the signal, the
+/// sky's part (`sky` per frame pixel, over b = side/n) removed, among pixels of at
+/// least 10 sky sigmas. Returns (f, pixels used); f is 0 with fewer than 20.
+pub fn picture_fraction(
+    value: &[f32],
+    ok: &[bool],
+    side: usize,
+    n: usize,
+    sky: f64,
+) -> (f64, usize) {
+    let n = n.clamp(1, side);
+    let f = side as f64 / n as f64;
+    let (mut sum, mut cnt) = (vec![0f64; n * n], vec![0f64; n * n]);
+    for y in 0..side {
+        let cy = ((y as f64 / f) as usize).min(n - 1);
+        for x in 0..side {
+            let i = y * side + x;
+            if ok[i] && value[i].is_finite() {
+                let cx = ((x as f64 / f) as usize).min(n - 1);
+                sum[cy * n + cx] += value[i] as f64;
+                cnt[cy * n + cx] += 1.0;
+            }
+        }
+    }
+    // A target pixel counts where most of its frame pixels are unmasked.
+    let full = f * f;
+    let c: Vec<f64> = (0..n * n)
+        .map(|k| {
+            if cnt[k] >= 0.5 * full {
+                sum[k] / cnt[k]
+            } else {
+                f64::NAN
+            }
+        })
+        .collect();
+    let sb = sky / f;
+    let (mut rel, mut sky_rel) = (vec![], vec![]);
+    for y in 1..n.saturating_sub(1) {
+        for x in 1..n - 1 {
+            let v = c[y * n + x];
+            if !v.is_finite() {
+                continue;
+            }
+            let (mut s, mut k) = (0.0, 0usize);
+            for dy in -1isize..=1 {
+                for dx in -1isize..=1 {
+                    if (dx, dy) == (0, 0) {
+                        continue;
+                    }
+                    let u = c[(y as isize + dy) as usize * n + (x as isize + dx) as usize];
+                    if u.is_finite() {
+                        s += u;
+                        k += 1;
+                    }
+                }
+            }
+            if k < 6 {
+                continue;
+            }
+            let smooth = s / k as f64;
+            if smooth < 10.0 * sb {
+                continue;
+            }
+            let e = (v - smooth) / (1.0 + 1.0 / k as f64).sqrt();
+            rel.push(e.abs() / smooth);
+            sky_rel.push(sb / smooth);
+        }
+    }
+    if rel.len() < 20 {
+        return (0.0, rel.len());
+    }
+    let m = 1.4826 * median_f64(&mut rel);
+    let s = median_f64(&mut sky_rel);
+    ((m * m - s * s).max(0.0).sqrt().clamp(0.0, 1.0), rel.len())
+}
+
+/// Adds the fractional floor to the fine crop's variances: (b f c)² per fine pixel,
+/// c the mean of the unmasked fine pixels of its target pixel at `n × n` (positive
+/// part), so that a target pixel's variance becomes sigma² / b² + (f c)².
+pub fn add_fraction(fine: &mut super::WeightedImage, n: usize, f: f64) {
+    if f <= 0.0 {
+        return;
+    }
+    let side = fine.side;
+    let n = n.clamp(1, side);
+    let b = side as f64 / n as f64;
+    let (mut sum, mut cnt) = (vec![0f64; n * n], vec![0f64; n * n]);
+    let bin = |x: usize, y: usize| {
+        let cx = ((x as f64 / b) as usize).min(n - 1);
+        let cy = ((y as f64 / b) as usize).min(n - 1);
+        cy * n + cx
+    };
+    for y in 0..side {
+        for x in 0..side {
+            let i = y * side + x;
+            if fine.variance[i].is_finite() {
+                sum[bin(x, y)] += fine.value[i] as f64;
+                cnt[bin(x, y)] += 1.0;
+            }
+        }
+    }
+    for y in 0..side {
+        for x in 0..side {
+            let i = y * side + x;
+            let k = bin(x, y);
+            if fine.variance[i].is_finite() && cnt[k] > 0.0 {
+                let c = (sum[k] / cnt[k]).max(0.0);
+                fine.variance[i] += ((b * f * c).powi(2)) as f32;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_fraction_of_a_picture_is_measured_back() {
+        // A smooth ramp of signal with errors of 8% of it, and a faint sky noise.
+        let (side, n) = (128, 64);
+        let mut s = 4242u64;
+        let mut g = || {
+            let mut u = || {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                (s >> 11) as f64 / (1u64 << 53) as f64
+            };
+            (-2.0 * u().max(1e-300).ln()).sqrt() * (6.283185307 * u()).cos()
+        };
+        // Errors at the target's resolution: one per 2x2 block.
+        let err: Vec<f64> = (0..n * n).map(|_| g()).collect();
+        let value: Vec<f32> = (0..side * side)
+            .map(|i| {
+                let (x, y) = (i % side, i / side);
+                let signal = 100.0 + 2.0 * x as f64 + y as f64;
+                (signal * (1.0 + 0.08 * err[(y / 2) * n + x / 2]) + 0.01 * g()) as f32
+            })
+            .collect();
+        let ok = vec![true; side * side];
+        let (f, k) = picture_fraction(&value, &ok, side, n, 0.01);
+        assert!(k > 3000, "{k} pixels");
+        assert!((f - 0.08).abs() < 0.01, "fraction {f}");
+    }
+}
