@@ -399,6 +399,10 @@ impl Prepared {
     }
 }
 
+/// Candidates from which a fallback PSF is first measured on quick models (fewer
+/// are modelled in full at once, as before quick models existed).
+const QUICK_FIRST: usize = 1000;
+
 /// Measurements of a fallback PSF on the modelled stars (each with a provisional
 /// profile from the one before).
 const REMEASURE_TRIES: usize = 3;
@@ -595,7 +599,7 @@ pub fn prepare_with(
     stages.next(STAGES[4]);
     // A fallback PSF's first models only serve its measurement on them: quick ones
     // (the stars are modelled in full once the profile is settled).
-    let first_depth = if psf.stars == 0 {
+    let first_depth = if psf.stars == 0 && cands.len() >= QUICK_FIRST {
         subtract::Depth::Quick
     } else {
         subtract::Depth::Full
@@ -625,74 +629,86 @@ pub fn prepare_with(
     if opts.mask_stars && psf.stars == 0 {
         stages.next(STAGES[5]);
         let bad = stats::dilate(&sat.pixels, w, h, 3.0);
-        let mut trial = psf;
-        for _ in 0..REMEASURE_TRIES {
-            let sc = subtract::Scene {
-                psf: &trial,
-                ..scene
+        // Quick models first (a crowded photograph's thousands of sources take
+        // seconds to model in full); where they do not settle the profile, the full
+        // models of every trial, as the measurement needs on a hard frame.
+        let depths = match first_depth {
+            subtract::Depth::Quick => &[subtract::Depth::Quick, subtract::Depth::Full][..],
+            subtract::Depth::Full => &[subtract::Depth::Full][..],
+        };
+        'depths: for &depth in depths {
+            let fallback = if depth == first_depth {
+                modelled.clone()
+            } else {
+                subtract::model_stars(
+                    &scene,
+                    &filled,
+                    &sat,
+                    cands.clone(),
+                    |i| detect(&psf, i),
+                    depth,
+                )
             };
-            let got = subtract::remeasure_psf(&sc, &modelled, &bad, opts.psf_fwhm);
-            if stages.print {
-                eprintln!(
-                    "prepare: PSF trial FWHM {:.2} beta {:.2} on {} models: {got:?}",
-                    trial.fwhm,
-                    trial.beta,
-                    modelled.entries.len()
-                );
-            }
-            match got {
-                Ok(p2) => {
-                    psf_note = format!(
-                        "PSF FWHM {:.2} px, Moffat beta {:.2}, measured on {} stars with their neighbours' models subtracted (too few isolated stars on the frame as read)",
-                        p2.fwhm, p2.beta, p2.stars
-                    );
-                    psf = p2;
-                    let sc = subtract::Scene { psf: &psf, ..scene };
-                    let cands = detect(&psf, &filled);
-                    modelled = subtract::model_stars(
-                        &sc,
-                        &filled,
-                        &sat,
-                        cands,
-                        |i| detect(&psf, i),
-                        subtract::Depth::Full,
-                    );
-                    break;
-                }
-                Err(Some((fwhm, beta))) => {
-                    trial = Psf {
-                        fwhm: opts.psf_fwhm.unwrap_or(fwhm),
-                        beta,
-                        ..psf
-                    };
-                    let sc = subtract::Scene {
-                        psf: &trial,
-                        ..scene
-                    };
-                    let cands = detect(&trial, &filled);
-                    // A trial's models only serve the next measurement: quick ones.
-                    modelled = subtract::model_stars(
-                        &sc,
-                        &filled,
-                        &sat,
-                        cands,
-                        |i| detect(&trial, i),
-                        subtract::Depth::Quick,
+            modelled = fallback.clone();
+            let mut trial = psf;
+            for _ in 0..REMEASURE_TRIES {
+                let sc = subtract::Scene {
+                    psf: &trial,
+                    ..scene
+                };
+                let got = subtract::remeasure_psf(&sc, &modelled, &bad, opts.psf_fwhm);
+                if stages.print {
+                    eprintln!(
+                        "prepare: PSF trial ({depth:?}) FWHM {:.2} beta {:.2} on {} models: {got:?}",
+                        trial.fwhm,
+                        trial.beta,
+                        modelled.entries.len()
                     );
                 }
-                Err(None) => break,
+                match got {
+                    Ok(p2) => {
+                        psf_note = format!(
+                            "PSF FWHM {:.2} px, Moffat beta {:.2}, measured on {} stars with their neighbours' models subtracted (too few isolated stars on the frame as read)",
+                            p2.fwhm, p2.beta, p2.stars
+                        );
+                        psf = p2;
+                        let sc = subtract::Scene { psf: &psf, ..scene };
+                        let cands = detect(&psf, &filled);
+                        modelled = subtract::model_stars(
+                            &sc,
+                            &filled,
+                            &sat,
+                            cands,
+                            |i| detect(&psf, i),
+                            subtract::Depth::Full,
+                        );
+                        break 'depths;
+                    }
+                    Err(Some((fwhm, beta))) => {
+                        trial = Psf {
+                            fwhm: opts.psf_fwhm.unwrap_or(fwhm),
+                            beta,
+                            ..psf
+                        };
+                        let sc = subtract::Scene {
+                            psf: &trial,
+                            ..scene
+                        };
+                        let cands = detect(&trial, &filled);
+                        modelled = subtract::model_stars(
+                            &sc,
+                            &filled,
+                            &sat,
+                            cands,
+                            |i| detect(&trial, i),
+                            depth,
+                        );
+                    }
+                    Err(None) => break,
+                }
             }
-        }
-        if psf.stars == 0 {
-            // Not a measurement: the stars are modelled with the stated fallback.
-            modelled = subtract::model_stars(
-                &scene,
-                &filled,
-                &sat,
-                cands.clone(),
-                |i| detect(&psf, i),
-                subtract::Depth::Full,
-            );
+            // Not a measurement: the models with the stated fallback stand.
+            modelled = fallback;
         }
     }
     stages.next(STAGES[6]);

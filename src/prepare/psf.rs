@@ -295,8 +295,9 @@ pub fn fit_moffat(
                 p = t;
                 c = ct;
                 lambda = (lambda / 3.0).max(1e-9);
-                // Converged when chi² falls by less than 1e-7 of itself.
-                improved = gain > 1e-7;
+                // Converged when chi² falls by less than 1e-7 of itself (1e-9 where
+                // beta is free: a profile's measurement creeps along alpha and beta).
+                improved = gain > if free[BETA] { 1e-9 } else { 1e-7 };
                 break;
             }
             lambda *= 4.0;
@@ -309,11 +310,9 @@ pub fn fit_moffat(
     let chi2 = c / dof / (sigma * sigma).max(1e-300);
     let (jtj, _) = normal(&p);
     let mut err = [0.0; NP];
+    let diag = super::stats::inverse_diagonal(jtj, k)?;
     for (a, &ia) in idx.iter().enumerate() {
-        let mut e = vec![0.0; k];
-        e[a] = 1.0;
-        let col = solve_linear(jtj.clone(), e)?;
-        err[ia] = (col[a].max(0.0) * c / dof).sqrt();
+        err[ia] = (diag[a].max(0.0) * c / dof).sqrt();
     }
     p.iter().all(|v| v.is_finite()).then_some(Fit {
         p,

@@ -290,6 +290,40 @@ impl StarModel {
         }
     }
 
+    /// Adds `sign` × the model to `img` and `-sign` × it to `other` (one evaluation
+    /// per pixel), out to where it falls below `floor`.
+    pub fn add_to_both(
+        &self,
+        img: &mut [f32],
+        other: &mut [f32],
+        w: usize,
+        h: usize,
+        sign: f32,
+        floor: f64,
+    ) {
+        let r = moffat_radius(self.amp.abs(), floor, self.alpha, self.beta).min(600.0) + 1.0;
+        let (x0, x1) = (
+            (self.x - r).floor().max(0.0) as usize,
+            ((self.x + r).ceil().max(0.0) as usize).min(w - 1),
+        );
+        let (y0, y1) = (
+            (self.y - r).floor().max(0.0) as usize,
+            ((self.y + r).ceil().max(0.0) as usize).min(h - 1),
+        );
+        let a2 = self.alpha * self.alpha;
+        let tab = super::psf::MoffatTable::of(self.beta);
+        for y in y0..=y1 {
+            for x in x0..=x1 {
+                let d2 = (x as f64 - self.x).powi(2) + (y as f64 - self.y).powi(2);
+                if d2 <= r * r {
+                    let v = (self.amp * tab.at(d2 / a2)) as f32;
+                    img[y * w + x] += sign * v;
+                    other[y * w + x] -= sign * v;
+                }
+            }
+        }
+    }
+
     /// Adds `sign` × the model to `img` out to where it falls below `floor`.
     pub fn add_to(&self, img: &mut [f32], w: usize, h: usize, sign: f32, floor: f64) {
         let r = moffat_radius(self.amp.abs(), floor, self.alpha, self.beta).min(600.0) + 1.0;

@@ -23,8 +23,8 @@ pub fn clipped_stats(values: &mut Vec<f32>) -> Option<(f64, f64, f64)> {
         let n = kept.len() as f64;
         let mean = kept.iter().map(|&v| v as f64).sum::<f64>() / n;
         let var = kept.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n.max(2.0);
-        let median = binned_median(&mut kept);
         let std = var.sqrt();
+        let median = binned_median(&mut kept, 0.02 * std);
         let (nlo, nhi) = ((median - 3.0 * std) as f32, (median + 3.0 * std) as f32);
         stats = (mean, median, std);
         if nlo == lo && nhi == hi {
@@ -42,8 +42,9 @@ pub fn clipped_stats(values: &mut Vec<f32>) -> Option<(f64, f64, f64)> {
 /// level), from the shares below and within it on a Gaussian's probit scale (linear
 /// where the bin is at an end). Without ties it is the plain middle value; with
 /// ties it no longer sticks to the level, whose step may be the noise or more
-/// (SExtractor's mode, 2.5 median - 1.5 mean, would then lock on it).
-pub fn binned_median(v: &mut [f32]) -> f64 {
+/// (SExtractor's mode, 2.5 median - 1.5 mean, would then lock on it). Steps below
+/// `min_step` are left alone.
+pub fn binned_median(v: &mut [f32], min_step: f64) -> f64 {
     let n = v.len();
     if n == 0 {
         return f64::NAN;
@@ -66,7 +67,8 @@ pub fn binned_median(v: &mut [f32]) -> f64 {
         return m as f64;
     }
     let q = (m as f64 - below as f64).min(above as f64 - m as f64);
-    if !(q.is_finite() && q > 0.0) {
+    // Steps far below the spread (float data's rounding) change nothing worth it.
+    if !(q.is_finite() && q > 0.0 && q >= min_step) {
         return m as f64;
     }
     let (f_lo, f_hi) = (lo as f64 / n as f64, (lo + eq) as f64 / n as f64);
@@ -432,6 +434,52 @@ pub fn solve_linear(mut a: Vec<f64>, mut b: Vec<f64>) -> Option<Vec<f64>> {
     x.iter().all(|v| v.is_finite()).then_some(x)
 }
 
+/// The diagonal of the inverse of `a` (n × n, row-major), by one Gauss–Jordan
+/// elimination with partial pivoting; None when the matrix is singular (the test of
+/// `solve_linear`).
+pub fn inverse_diagonal(mut a: Vec<f64>, n: usize) -> Option<Vec<f64>> {
+    debug_assert_eq!(a.len(), n * n);
+    let scale = a.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    if !(scale > 0.0 && scale.is_finite()) {
+        return None;
+    }
+    let mut inv = vec![0.0; n * n];
+    for i in 0..n {
+        inv[i * n + i] = 1.0;
+    }
+    for c in 0..n {
+        let p = (c..n).max_by(|&i, &j| a[i * n + c].abs().total_cmp(&a[j * n + c].abs()))?;
+        if a[p * n + c].abs() <= 1e-14 * scale {
+            return None;
+        }
+        if p != c {
+            for k in 0..n {
+                a.swap(p * n + k, c * n + k);
+                inv.swap(p * n + k, c * n + k);
+            }
+        }
+        let d = a[c * n + c];
+        for k in 0..n {
+            a[c * n + k] /= d;
+            inv[c * n + k] /= d;
+        }
+        for r in 0..n {
+            if r == c {
+                continue;
+            }
+            let f = a[r * n + c];
+            if f != 0.0 {
+                for k in 0..n {
+                    a[r * n + k] -= f * a[c * n + k];
+                    inv[r * n + k] -= f * inv[c * n + k];
+                }
+            }
+        }
+    }
+    let d: Vec<f64> = (0..n).map(|i| inv[i * n + i]).collect();
+    d.iter().all(|v| v.is_finite()).then_some(d)
+}
+
 /// Blank (non-finite) pixels with at least three finite neighbours get the mean of
 /// those neighbours (two passes), so a blank on a star's peak neither hides the star
 /// from detection nor leaves a hole in its fit's start; wider blank areas stay blank.
@@ -575,12 +623,12 @@ mod tests {
                     .iter()
                     .map(|x| ((x + mu) / q).round() as f32 * q as f32)
                     .collect();
-                let m = binned_median(&mut v);
+                let m = binned_median(&mut v, 0.0);
                 assert!((m - mu).abs() < 0.1, "step {q}, level {mu}: median {m}");
             }
         }
         let mut plain = vec![3.0f32, 1.0, 2.0];
-        assert_eq!(binned_median(&mut plain), 2.0);
+        assert_eq!(binned_median(&mut plain, 0.0), 2.0);
     }
 
     #[test]
@@ -603,6 +651,9 @@ mod tests {
             .is_none()
         );
         assert!(solve_linear(vec![1.0, 2.0, 2.0, 4.0], vec![1.0, 1.0]).is_none());
+        let d = inverse_diagonal(vec![4.0, 1.0, 1.0, 3.0], 2).unwrap();
+        assert!((d[0] - 3.0 / 11.0).abs() < 1e-12 && (d[1] - 4.0 / 11.0).abs() < 1e-12);
+        assert!(inverse_diagonal(vec![1.0, 2.0, 2.0, 4.0], 2).is_none());
         // Pivoting: a zero on the diagonal.
         assert_eq!(
             solve_linear(vec![0.0, 1.0, 1.0, 0.0], vec![2.0, 3.0]).unwrap(),

@@ -54,8 +54,7 @@ const REFITS: usize = 2;
 
 impl Modelled {
     fn apply(&mut self, m: &StarModel, sign: f32, floor: f64, w: usize, h: usize) {
-        m.add_to(&mut self.work, w, h, -sign, floor);
-        m.add_to(&mut self.subtracted, w, h, sign, floor);
+        m.add_to_both(&mut self.work, &mut self.subtracted, w, h, -sign, floor);
     }
 }
 
