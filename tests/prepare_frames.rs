@@ -483,6 +483,32 @@ fn outside_frames_meet_the_floors() {
     }
 }
 
+/// Issue 26: the outside generator's star-free frames (`ideal_*`: the nebula alone,
+/// sky and noise), prepared with masking on at their star's pixel: at most 2% of the
+/// crop masked (the nebula's own peak at the star is not a star: it falls as 1/r).
+#[test]
+fn ideal_frames_keep_their_pixels() {
+    let dir = outside_dir();
+    for name in ["clumps64", "turbulent64", "core64", "twostars32"] {
+        let meta: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.join(format!("{name}.json"))).unwrap(),
+        )
+        .unwrap();
+        let ideal = &meta["ideal"];
+        let sp = &ideal["star_pixel"];
+        let opts = PrepareOptions {
+            star: StarLocator::Pixel(sp[0].as_f64().unwrap(), sp[1].as_f64().unwrap()),
+            crop: Some(ideal["crop"].as_u64().unwrap() as usize),
+            ..Default::default()
+        };
+        let p = prepare(&dir.join(ideal["file"].as_str().unwrap()), &opts).unwrap();
+        let v = &p.fine.variance;
+        let lost = v.iter().filter(|x| !x.is_finite()).count() as f64 / v.len() as f64;
+        eprintln!("ideal_{name}: {:.2}% of the crop masked", 100.0 * lost);
+        assert!(lost <= 0.02, "ideal_{name}: {lost} of the crop masked");
+    }
+}
+
 /// `--central-star keep` leaves the star's light in the target and describes it:
 /// the target minus `central_psf_at` × its flux is the `subtract` target where both
 /// are unmasked, and the model holds unit counts.

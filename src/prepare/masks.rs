@@ -44,6 +44,62 @@ pub(super) struct MaskScene<'a> {
     pub star: (f64, f64),
     /// The crop's side, frame pixels.
     pub crop: usize,
+    /// The picture noise model's fraction of the signal (0 for the sky model), and
+    /// the frame without the star models (its signal).
+    pub fraction: f64,
+    pub signal: &'a [f32],
+}
+
+/// Out to where a star's model is uncertain by more than the noise: the sky's
+/// (`StarModel::uncertain_radius`), or under the picture noise model the sky's and
+/// the fraction f of the star's own light: an uncertainty U p(r) (p the profile)
+/// exceeds sqrt(floor² + (f A p(r))²) only where p(r)² (U² - f² A²) > floor², none
+/// where U <= f A (the model is as good as the picture).
+fn picture_uncertain_radius(
+    sc: &MaskScene,
+    m: &super::stars::StarModel,
+    eps: f64,
+    floor: f64,
+) -> f64 {
+    if sc.fraction <= 0.0 {
+        return m.uncertain_radius(eps, floor);
+    }
+    let u = eps * m.amp + 2.0 * m.amp_err;
+    let fa = sc.fraction * m.amp;
+    if u <= fa {
+        return 0.0;
+    }
+    moffat_radius((u * u - fa * fa).sqrt(), floor, m.alpha, m.beta)
+}
+
+/// Where the central star's light falls below the noise of a target pixel: the
+/// sky's (`floor`) or, under the picture noise model, sqrt(floor² + (f S)²) with S
+/// the median of the star-free frame in the ring at that distance (the nebula's
+/// own light there).
+fn light_radius(sc: &MaskScene, m: &super::stars::StarModel, floor: f64) -> f64 {
+    let sky = moffat_radius(m.amp, floor, m.alpha, m.beta);
+    if sc.fraction <= 0.0 {
+        return sky;
+    }
+    let reach = sky.min(sc.crop as f64 / 4.0);
+    let (cx, cy) = (
+        m.x.round().clamp(0.0, (sc.w - 1) as f64) as usize,
+        m.y.round().clamp(0.0, (sc.h - 1) as f64) as usize,
+    );
+    let a2 = m.alpha * m.alpha;
+    let mut r = 1.0;
+    while r < reach {
+        let ring: Vec<f32> = stats::annulus(sc.w, sc.h, cx, cy, r, r + 1.0)
+            .map(|i| sc.signal[i])
+            .collect();
+        let s = stats::median(&ring).unwrap_or(0.0).max(0.0);
+        let noise = (floor * floor + (sc.fraction * s).powi(2)).sqrt();
+        if m.amp * (1.0 + r * r / a2).powf(-m.beta) < noise {
+            return r;
+        }
+        r += 1.0;
+    }
+    sky
 }
 
 /// Paints every entry's mask, returns the sources in the order of the entries.
@@ -66,12 +122,12 @@ pub(super) fn star_masks(sc: &MaskScene, entries: &[Entry], mask: &mut [u8]) -> 
             // what is left of it beyond is a model error on light below the noise),
             // but no farther than a quarter of the crop: a small crop around a bright
             // star would be masked whole.
-            (Some(m), true, CentralMode::Mask) => moffat_radius(m.amp, floor, m.alpha, m.beta)
+            (Some(m), true, CentralMode::Mask) => light_radius(sc, &m, floor)
                 .min(sc.crop as f64 / 4.0)
                 .max(m.uncertain_radius(e.eps, floor)),
             // Left in the frame for the fit to model: only the clipped core is masked.
             (_, true, CentralMode::Keep) => 0.0,
-            (Some(m), _, _) => m.uncertain_radius(e.eps, floor),
+            (Some(m), _, _) => picture_uncertain_radius(sc, &m, e.eps, floor),
             (None, _, _) => 0.0,
         };
         if let Some(k) = e.part {
@@ -194,7 +250,9 @@ pub(super) fn grow_masks(
                 }
                 let i = ny * w + nx;
                 if filt[i].is_finite()
-                    && (filt[i] as f64).abs() > thresh * sc.noise_factor[i] as f64
+                    && (filt[i] as f64).abs()
+                        > thresh * sc.noise_factor[i] as f64
+                            + 3.0 * sc.fraction * (sc.signal[i] as f64).abs()
                 {
                     if mask[i] & src.kind == 0 {
                         added += 1;

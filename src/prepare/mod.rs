@@ -749,6 +749,23 @@ pub fn prepare_with(
     // Masks cover only where a star's model is uncertain by more than the noise of a
     // target pixel, which averages (crop / resolution)² frame pixels.
     let binning = (side as f64 / resolution as f64).max(1.0);
+    // The picture model's fraction on the crop before the masks (blanks and
+    // saturation left out): the central star's mask ends where its light falls
+    // below that noise.
+    let picture_fraction = if picture.is_some() {
+        let ok: Vec<bool> = (0..side * side)
+            .map(|o| {
+                let i = (o / side + y0) * w + o % side + x0;
+                data[i].is_finite() && !sat_skip[i]
+            })
+            .collect();
+        let crop_work: Vec<f32> = (0..side * side)
+            .map(|o| modelled.work[(o / side + y0) * w + o % side + x0])
+            .collect();
+        noise::picture_fraction(&crop_work, &ok, side, resolution, sky_sigma).0
+    } else {
+        0.0
+    };
     let msc = masks::MaskScene {
         noise_factor: &noise_factor,
         w,
@@ -760,6 +777,8 @@ pub fn prepare_with(
         central: opts.central_star,
         star: star0,
         crop: side,
+        fraction: picture_fraction,
+        signal: &modelled.work,
     };
     let mut mask = vec![0u8; w * h];
     masks::blank_mask(&frame.data, &mut mask);
@@ -784,7 +803,14 @@ pub fn prepare_with(
         Some(why) => {
             let ok: Vec<bool> = fine.variance.iter().map(|v| v.is_finite()).collect();
             let (f, k) = noise::picture_fraction(&fine.value, &ok, side, resolution, sky_sigma);
-            noise::add_fraction(&mut fine, resolution, f);
+            // The picture's errors follow its own signal, stars' light included.
+            let signal: Vec<f32> = (0..side * side)
+                .map(|o| {
+                    let v = data[(o / side + y0) * w + o % side + x0];
+                    if v.is_finite() { v } else { 0.0 }
+                })
+                .collect();
+            noise::add_fraction(&mut fine, &signal, resolution, f);
             NoiseNumbers {
                 model: "picture".into(),
                 why: why.clone(),

@@ -190,9 +190,10 @@ pub fn picture_fraction(
 }
 
 /// Adds the fractional floor to the fine crop's variances: (b f c)² per fine pixel,
-/// c the mean of the unmasked fine pixels of its target pixel at `n × n` (positive
-/// part), so that a target pixel's variance becomes sigma² / b² + (f c)².
-pub fn add_fraction(fine: &mut super::WeightedImage, n: usize, f: f64) {
+/// c the mean of `signal` (the picture's light before star models were subtracted,
+/// crop-sized) over the unmasked fine pixels of its target pixel at `n × n`
+/// (positive part), so that a target pixel's variance becomes sigma² / b² + (f c)².
+pub fn add_fraction(fine: &mut super::WeightedImage, signal: &[f32], n: usize, f: f64) {
     if f <= 0.0 {
         return;
     }
@@ -209,7 +210,7 @@ pub fn add_fraction(fine: &mut super::WeightedImage, n: usize, f: f64) {
         for x in 0..side {
             let i = y * side + x;
             if fine.variance[i].is_finite() {
-                sum[bin(x, y)] += fine.value[i] as f64;
+                sum[bin(x, y)] += signal[i] as f64;
                 cnt[bin(x, y)] += 1.0;
             }
         }
