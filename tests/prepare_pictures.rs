@@ -4,7 +4,6 @@
 #![allow(clippy::needless_range_loop)]
 
 #[path = "common/mod.rs"]
-#[allow(dead_code)]
 mod common;
 #[path = "common/frames.rs"]
 mod frames;

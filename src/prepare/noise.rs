@@ -102,7 +102,7 @@ pub fn picture_reason(frame: &Frame, gain: Option<f64>) -> Option<String> {
             100.0 * at_min as f64 / n as f64
         ));
     }
-    if lo >= 0.0 && hi <= 255.0 && hi >= 250.0 {
+    if lo >= 0.0 && (250.0..=255.0).contains(&hi) {
         return Some(format!(
             "values in an 8-bit range (0..255, up to {hi}) without GAIN"
         ));
@@ -243,7 +243,7 @@ mod tests {
                     .wrapping_add(1442695040888963407);
                 (s >> 11) as f64 / (1u64 << 53) as f64
             };
-            (-2.0 * u().max(1e-300).ln()).sqrt() * (6.283185307 * u()).cos()
+            (-2.0 * u().max(1e-300).ln()).sqrt() * (std::f64::consts::TAU * u()).cos()
         };
         // Errors at the target's resolution: one per 2x2 block.
         let err: Vec<f64> = (0..n * n).map(|_| g()).collect();
