@@ -352,13 +352,64 @@ fn prepare_holds_on_frames_unlike_its_own() {
     );
 }
 
-/// Where the outside generator's frames are: `../shared/frames` beside the checkout
-/// (CI lays shared/ there), or `NEBULA3D_FRAMES`.
+/// Where the outside generator's frames are: `tests/data/frames` in the repository
+/// (copies of `shared/frames`, their truth files cut to what these tests read, so a
+/// fresh clone with nothing beside it passes), or `NEBULA3D_FRAMES` (for example
+/// `../shared/frames`, whose full truth files serve as well).
 fn outside_dir() -> std::path::PathBuf {
     std::env::var_os("NEBULA3D_FRAMES")
         .map(Into::into)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/frames"))
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/frames"))
 }
+
+/// The frames the tests here read, copied from `shared/frames` (NEBULA3D_FRAMES_FROM,
+/// else `../shared/frames`) into `tests/data/frames`: each `.fits` and `.json` as it is,
+/// its `_truth.h5` cut to `image` and `starlight` (the 64³ `density` is not read):
+/// `cargo test --release --test prepare_frames -- --ignored write_test_frames`.
+#[test]
+#[ignore]
+fn write_test_frames() {
+    let from: std::path::PathBuf = std::env::var_os("NEBULA3D_FRAMES_FROM")
+        .map(Into::into)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/frames"));
+    let to = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/frames");
+    std::fs::create_dir_all(&to).unwrap();
+    for name in OUTSIDE_FRAMES {
+        for ext in ["fits", "json"] {
+            let f = format!("{name}.{ext}");
+            std::fs::copy(from.join(&f), to.join(&f)).unwrap();
+        }
+        let truth = hdf5_metno::File::open(from.join(format!("{name}_truth.h5"))).unwrap();
+        let out = hdf5_metno::File::create(to.join(format!("{name}_truth.h5"))).unwrap();
+        let image = truth.dataset("image").unwrap();
+        let data: Vec<f64> = image.read_raw().unwrap();
+        out.new_dataset::<f64>()
+            .shape(image.shape())
+            .create("image")
+            .unwrap()
+            .write_raw(&data)
+            .unwrap();
+        let star = truth.dataset("starlight").unwrap();
+        let data: Vec<f32> = star.read_raw().unwrap();
+        out.new_dataset::<f32>()
+            .shape(star.shape())
+            .create("starlight")
+            .unwrap()
+            .write_raw(&data)
+            .unwrap();
+    }
+}
+
+/// The outside frames the floors are checked on.
+const OUTSIDE_FRAMES: [&str; 7] = [
+    "clumps64",
+    "turbulent64",
+    "crowded64",
+    "widepsf64",
+    "unsaturated64",
+    "core64",
+    "sky128",
+];
 
 /// One outside frame prepared with the star's pixel and crop of its json, scored as
 /// `shared/frames/score.py prepare` does: (stars masked, stars in the target, share of
@@ -457,15 +508,7 @@ fn score_outside(name: &str, opts: PrepareOptions) -> (usize, usize, f64, f64, f
 /// written; widepsf64's mean, +0.33, is the closest).
 #[test]
 fn outside_frames_meet_the_floors() {
-    for name in [
-        "clumps64",
-        "turbulent64",
-        "crowded64",
-        "widepsf64",
-        "unsaturated64",
-        "core64",
-        "sky128",
-    ] {
+    for name in OUTSIDE_FRAMES {
         let (hit, tot, lost, rms, mean, flux) = score_outside(name, PrepareOptions::default());
         assert!(
             hit as f64 >= 0.95 * tot as f64,
