@@ -17,6 +17,7 @@
 
 pub mod batch;
 pub mod cli;
+pub mod error;
 pub mod fit;
 pub mod ingest;
 pub mod io;

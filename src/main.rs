@@ -1,4 +1,4 @@
-use nebula3d::fit::interrupt::{EXIT_INTERRUPTED, Interrupted};
+use nebula3d::fit::interrupt::EXIT_INTERRUPTED;
 use std::process::ExitCode;
 
 /// One line: every context layer joined by ": ", and any line breaks a library put in
@@ -26,6 +26,15 @@ fn fail(message: &str, code: u8, json: bool) -> ExitCode {
 }
 
 fn main() -> ExitCode {
+    // First, before any thread starts: every thread inherits the blocked signals, and
+    // one thread of ours takes them (fit/interrupt.rs).
+    if let Err(e) = nebula3d::fit::interrupt::start_signal_thread() {
+        return fail(
+            &format!("cannot start the signal thread: {e}"),
+            1,
+            std::env::args().any(|a| a == "--json"),
+        );
+    }
     // --json is global; it is looked for by hand so a command line clap refuses still
     // gets its error as JSON.
     let json = std::env::args().skip(1).any(|a| a == "--json");
@@ -53,7 +62,7 @@ fn main() -> ExitCode {
     match nebula3d::cli::run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e)
-            if e.downcast_ref::<Interrupted>().is_some()
+            if nebula3d::fit::interrupt::is_stop(&e)
                 || nebula3d::cli::exit_code(&e) == EXIT_INTERRUPTED =>
         {
             // Not a failure: the checkpoint is written and `resume` continues.

@@ -770,11 +770,11 @@ mod reconstruct {
         assert_eq!(names, ["R", "B", "V"]);
     }
 
-    /// A star 1000 times too faint: no dust can make that much light. The band fit
-    /// ends with exit status 3 and one line saying so (`poor`, the cause), its
-    /// outputs written for inspection with the grade in report.json.
+    /// A star 1000 times too faint: no dust can make that much light. Refused as the
+    /// one-band fit refuses it (issue 27: one rule for both), exit status 2 in one
+    /// line naming the band and the least luminosity that could, nothing written.
     #[test]
-    fn a_target_no_dust_can_reach_exits_3_in_one_line() {
+    fn a_target_no_dust_can_reach_is_refused_in_one_line() {
         let d = tempfile::tempdir().unwrap();
         let input = frame(d.path());
         let out = d.path().join("faint");
@@ -786,16 +786,10 @@ mod reconstruct {
             .unwrap();
         let e = String::from_utf8_lossy(&o.stderr).trim().to_string();
         eprintln!("{e}");
-        assert_eq!(o.status.code(), Some(3), "{e}");
+        assert_eq!(o.status.code(), Some(2), "{e}");
         assert_eq!(e.lines().count(), 1, "{e}");
-        assert!(e.contains("poor fit, not a result"), "{e}");
-        assert!(e.contains("fit quality poor"), "{e}");
-        assert!(e.contains("luminosity"), "{e}");
-        let report: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap())
-                .unwrap();
-        assert_eq!(report["quality"]["grade"], "poor");
-        assert!(report["quality"]["chi2_per_pixel"].as_f64().unwrap() > 10.0);
-        assert!(out.join("volume.h5").exists());
+        assert!(e.contains("too faint to light this image"), "{e}");
+        assert!(e.contains("--star-luminosity"), "{e}");
+        assert!(!out.join("volume.h5").exists());
     }
 }

@@ -40,16 +40,26 @@ pub struct PipelineFile {
 }
 
 fn one_or_many<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<toml::Table>, D::Error> {
-    #[derive(serde::Deserialize)]
-    #[serde(untagged)]
-    enum OneOrMany {
-        One(toml::Table),
-        Many(Vec<toml::Table>),
+    use serde::de::Error;
+    // By hand, not an untagged enum: its error ("did not match any variant of untagged
+    // enum") says nothing a user can act on.
+    match <toml::Value as serde::Deserialize>::deserialize(d)? {
+        toml::Value::Table(t) => Ok(vec![t]),
+        toml::Value::Array(items) => items
+            .into_iter()
+            .map(|v| match v {
+                toml::Value::Table(t) => Ok(t),
+                other => Err(D::Error::custom(format!(
+                    "a list of steps holds {} {other}, not a table of options ([[render]] or [[export]] with key = value lines)",
+                    other.type_str()
+                ))),
+            })
+            .collect(),
+        other => Err(D::Error::custom(format!(
+            "expected a table of options ([render], [[render]], [export] or [[export]]), found {} {other}",
+            other.type_str()
+        ))),
     }
-    Ok(match serde::Deserialize::deserialize(d)? {
-        OneOrMany::One(t) => vec![t],
-        OneOrMany::Many(v) => v,
-    })
 }
 
 /// A pipeline step's table as the command line it stands for: `key = value` becomes
@@ -68,6 +78,17 @@ pub fn step_argv(table: &toml::Table, out_dir: &Path) -> Result<Vec<String>> {
     };
     let mut argv = Vec::new();
     for (key, value) in table {
+        // A key is an option's name and nothing else: `"out=/x.png" = true` would be
+        // `--out=/x.png`, a value the checks below never see.
+        let well_formed = key.starts_with(|c: char| c.is_ascii_lowercase())
+            && key
+                .chars()
+                .all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_' || c == '-');
+        if !well_formed {
+            bail!(
+                "key {key:?} is not an option name (lower-case letters, digits, '_' or '-', starting with a letter)"
+            );
+        }
         let flag = format!("--{}", key.replace('_', "-"));
         let bad = || anyhow!("{key} = {value} is not a string, number, true/false or list");
         match (key.as_str(), value) {
@@ -261,7 +282,7 @@ pub struct ReconstructArgs {
     /// counts, from --star-mag with a zero point, else a guess the run warns about.
     /// With several stars, once per star in their order; `fit` fits one with the
     /// density (e.g. --star-luminosity auto --star-luminosity fit).
-    #[arg(long, value_parser = clap::value_parser!(Luminosity), action = clap::ArgAction::Append)]
+    #[arg(long, allow_hyphen_values = true, value_parser = clap::value_parser!(Luminosity), action = clap::ArgAction::Append)]
     #[serde(deserialize_with = "luminosity_list")]
     pub star_luminosity: Vec<Luminosity>,
     /// Ties a star's luminosity to the first star's: K=D makes star K (from 1) D
@@ -451,7 +472,13 @@ fn settings_checked(
     file: &PipelineFile,
 ) -> Result<crate::fit::Settings> {
     use crate::fit::{Preset, Settings, level_sizes_from};
+    // Before anything opens them (the input's checksum is read first): a FIFO would
+    // block for ever.
+    crate::io::paths::input_file(input, "the input frame")?;
     let mut prep = prep.over(&file.prepare);
+    if let Some(m) = &prep.mask {
+        crate::io::paths::input_file(m, "--mask")?;
+    }
     let mut rec = rec.over(&file.reconstruct);
     let mut teff = rec.teff;
     let mut star_mag = rec.star_mag;
@@ -712,6 +739,9 @@ impl PrepareArgs {
     }
 }
 
+/// The largest `--star-dmag` D: the span of `--star-mag`'s range.
+pub const STAR_DMAG_MAX: f64 = 70.0;
+
 /// Each star's luminosity spec from `--star-luminosity` (one per star, in order)
 /// and `--star-dmag K=D` (star K, from 1, D magnitudes fainter than the first);
 /// empty for one star given or found the usual way (the settings of old runs).
@@ -738,6 +768,7 @@ fn star_specs(
             _ => None,
         })
         .collect();
+    let mut seen: Vec<usize> = vec![];
     for d in &rec.star_dmag {
         let bad = || {
             anyhow!(
@@ -750,6 +781,18 @@ fn star_specs(
         if !m.is_finite() {
             return Err(bad());
         }
+        // A difference of two magnitudes in --star-mag's range [-30, 40]: beyond it the
+        // tied luminosity leaves float range (1e300 made it 0).
+        if m.abs() > STAR_DMAG_MAX {
+            bail!(
+                "--star-dmag {d}: {} magnitudes is outside [-{STAR_DMAG_MAX}, {STAR_DMAG_MAX}] (the difference of two --star-mag values)",
+                crate::error::num(m)
+            );
+        }
+        if seen.contains(&k) {
+            bail!("--star-dmag {d}: star {k} is tied already by another --star-dmag; give it once");
+        }
+        seen.push(k);
         if k < 2 || k > stars {
             bail!(
                 "--star-dmag {d}: there is no star {k} to tie (stars 2..{stars} can be tied to star 1)"

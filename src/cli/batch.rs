@@ -154,8 +154,7 @@ fn entries_from_catalog(
     frames: &Path,
     rep: &Reporter,
 ) -> Result<(Tables, Vec<TargetEntry>)> {
-    let text = std::fs::read_to_string(catalog)
-        .with_context(|| format!("{}: cannot read the catalog", catalog.display()))?;
+    let text = crate::io::paths::read_text(catalog, "a catalog")?;
     let cat: CatalogFile = toml::from_str(&text).map_err(|e| {
         super::invalid(anyhow!(
             "{}: {}",
@@ -225,8 +224,7 @@ fn entries_from_catalog(
 fn plan(a: &BatchCmd, dir: &Path, rep: &Reporter) -> Result<Plan> {
     let (origin, base, (defaults, entries)) = match (&a.targets, &a.catalog, &a.frames) {
         (Some(t), _, _) => {
-            let text = std::fs::read_to_string(t)
-                .with_context(|| format!("{}: cannot read the targets file", t.display()))?;
+            let text = crate::io::paths::read_text(t, "a targets file")?;
             let f: TargetsFile = toml::from_str(&text).map_err(|e| {
                 super::invalid(anyhow!(
                     "{}: {}",
@@ -257,6 +255,8 @@ fn plan(a: &BatchCmd, dir: &Path, rep: &Reporter) -> Result<Plan> {
         batch::check_name(&e.name)
             .with_context(what)
             .map_err(super::invalid)?;
+        // The target's folder lies in the batch's, and is no link out of it.
+        crate::io::paths::inside(dir, Path::new(&e.name), true).with_context(what)?;
         let mut file = PipelineFile {
             input: None,
             out: None,
@@ -524,6 +524,7 @@ fn task_cmd(dir: &Path, key: &str, in_slurm: bool, rep: &Reporter) -> Result<()>
         Ok(_) => (State::Interrupted, "--max-time reached".into()),
         Err(e) => match e.downcast_ref::<Interrupted>() {
             Some(i) => (State::Interrupted, i.to_string()),
+            None if interrupt::is_stop(e) => (State::Interrupted, format!("{e:#}")),
             None if super::exit_code(e) == super::EXIT_POOR_FIT => (State::Poor, String::new()),
             None => (State::Failed, format!("{e:#}")),
         },
@@ -533,8 +534,8 @@ fn task_cmd(dir: &Path, key: &str, in_slurm: bool, rep: &Reporter) -> Result<()>
     batch::write_summary(dir, &plan)?;
     if let Err(e) = &result
         && in_slurm
-        && e.downcast_ref::<Interrupted>()
-            .is_some_and(|i| i.signal == libc::SIGUSR1)
+        && interrupt::is_stop(e)
+        && interrupt::requested() == Some(libc::SIGUSR1)
     {
         // The time-limit warning: run again from the checkpoint in a new allocation.
         slurm::requeue_self()?;

@@ -142,6 +142,7 @@ fn this_exe() -> Option<std::path::PathBuf> {
 
 /// `VolumeFile::read`, after a child has read the file safely.
 pub fn read_volume(path: &Path) -> Result<VolumeFile> {
+    crate::io::paths::input_file(path, "a volume file")?;
     if let Some(exe) = this_exe() {
         check(&exe, Kind::Volume, path)?;
     }
@@ -150,6 +151,7 @@ pub fn read_volume(path: &Path) -> Result<VolumeFile> {
 
 /// `Checkpoint::read`, after a child has read the file safely.
 pub fn read_checkpoint(path: &Path) -> Result<Checkpoint> {
+    crate::io::paths::input_file(path, "a checkpoint")?;
     if path.exists()
         && let Some(exe) = this_exe()
     {

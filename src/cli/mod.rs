@@ -199,11 +199,20 @@ pub fn invalid(error: anyhow::Error) -> anyhow::Error {
     })
 }
 
-/// The exit status for `e`: its `Coded` status, else 1.
+/// The exit status for `e`: its `Coded` status, 2 for a library's [`Refused`], 75 for
+/// a stop by a signal, else 1.
 pub fn exit_code(e: &anyhow::Error) -> u8 {
+    if crate::fit::interrupt::is_stop(e) {
+        return crate::fit::interrupt::EXIT_INTERRUPTED;
+    }
     e.chain()
-        .find_map(|c| c.downcast_ref::<Coded>())
-        .map_or(1, |c| c.code)
+        .find_map(|c| {
+            c.downcast_ref::<Coded>().map(|c| c.code).or_else(|| {
+                c.downcast_ref::<crate::error::Refused>()
+                    .map(|_| EXIT_INVALID_VALUE)
+            })
+        })
+        .unwrap_or(1)
 }
 
 /// Parses the command line. Negative numbers are values (`--albedo -1` reaches the

@@ -155,6 +155,22 @@ pub fn refuse_unfinished(out: &Path, force: bool) -> Result<()> {
 /// The settings a resume continues with: the checkpoint's, with the input found again
 /// (a new path only with the same checksum, checked by the run) and the options given.
 pub fn resume_settings(a: &ResumeCmd) -> Result<(crate::fit::Settings, crate::fit::Checkpoint)> {
+    // The options first, refused as `reconstruct` refuses them (exit status 2).
+    if let Some(b) = &a.backend {
+        b.parse::<crate::render::BackendChoice>()
+            .map_err(|e| super::invalid(anyhow!("--backend: {e}")))?;
+    }
+    if let Some(t) = a.max_time
+        && !(t.is_finite() && t > 0.0)
+    {
+        return Err(super::invalid(anyhow!(
+            "--max-time must be a positive number of seconds"
+        )));
+    }
+    if a.device.is_some() {
+        super::args::check_device(a.backend.as_deref() == Some("cpu"), a.device)
+            .map_err(super::invalid)?;
+    }
     let c = super::isolate::read_checkpoint(&a.dir.join("checkpoint.h5"))?;
     let mut s = c.settings.clone();
     s.out = a.dir.clone();
@@ -171,6 +187,7 @@ pub fn resume_settings(a: &ResumeCmd) -> Result<(crate::fit::Settings, crate::fi
             s.input.display()
         );
     }
+    crate::io::paths::input_file(&s.input, "--input")?;
     s.input_absolute = std::fs::canonicalize(&s.input).ok();
     s.max_time = match a.max_time {
         Some(t) if !(t.is_finite() && t > 0.0) => {
@@ -195,6 +212,17 @@ pub fn reconstruct_cmd(
     rep: &Reporter,
 ) -> Result<crate::fit::Outcome> {
     crate::fit::interrupt::install().context("cannot install the signal handlers")?;
+    if let Some(d) = s.distance_pc
+        && !s.luminosity_auto
+        && !s.luminosity_default
+    {
+        // The luminosity's length unit follows --distance: say so, since the same number
+        // without --distance meant image units × (cube sides)².
+        rep.warn(format!(
+            "--star-luminosity {:e} is read in image units × pc² (--distance {d} makes the length unit pc, the cube's side its angle at {d} pc); a luminosity for a cube of side 1 is L × (the cube's side in pc)², or drop --distance",
+            s.star_luminosity
+        ));
+    }
     let t0 = Instant::now();
     let mut progress = TermProgress { rep, bar: None };
     let o = crate::fit::run(s, resume, &mut progress)?;
@@ -331,10 +359,10 @@ fn finished(s: &crate::fit::Settings, o: &crate::fit::Outcome) -> Result<()> {
     }))
 }
 
-/// `nebula3d run PIPELINE.toml`: the file's options, with flags given over them.
-pub fn run_cmd(a: &RunCmd, rep: &Reporter) -> Result<()> {
-    let text = std::fs::read_to_string(&a.pipeline)
-        .with_context(|| format!("{}: cannot read the pipeline file", a.pipeline.display()))?;
+/// A pipeline file read and checked as `run` does before the fit: its settings and
+/// its steps, each output checked to stay inside the run's folder.
+fn load_pipeline(a: &RunCmd) -> Result<(crate::fit::Settings, Vec<Step>)> {
+    let text = crate::io::paths::read_text(&a.pipeline, "a pipeline file")?;
     // A value of the wrong type is as much a refused value as one out of range.
     let file: PipelineFile = toml::from_str(&text).map_err(|e| {
         super::invalid(anyhow!(
@@ -355,12 +383,12 @@ pub fn run_cmd(a: &RunCmd, rep: &Reporter) -> Result<()> {
         .input
         .clone()
         .or(file.input.as_deref().map(rel))
-        .ok_or_else(|| anyhow!("{}: no input", a.pipeline.display()))?;
+        .ok_or_else(|| super::invalid(anyhow!("{}: no input", a.pipeline.display())))?;
     let out = a
         .out
         .clone()
         .or(file.out.as_deref().map(rel))
-        .ok_or_else(|| anyhow!("{}: no out", a.pipeline.display()))?;
+        .ok_or_else(|| super::invalid(anyhow!("{}: no out", a.pipeline.display())))?;
     let mut file = file;
     if let Some(m) = &file.prepare.mask {
         file.prepare.mask = Some(rel(m));
@@ -370,6 +398,31 @@ pub fn run_cmd(a: &RunCmd, rep: &Reporter) -> Result<()> {
     // costs seconds, not a whole fit.
     let steps = pipeline_steps(&file, &out, &rel)
         .map_err(|e| super::invalid(anyhow!("{}: {e:#}", a.pipeline.display())))?;
+    Ok((s, steps))
+}
+
+/// The run folder and every output path of the pipeline file at `path`, as `run`
+/// checks them before the fit (for the fuzzer: each lies inside the folder).
+pub fn pipeline_outputs(path: &Path) -> Result<(PathBuf, Vec<PathBuf>)> {
+    let cli = super::parse_from(["nebula3d".as_ref(), "run".as_ref(), path.as_os_str()])
+        .map_err(|e| super::invalid(anyhow!(super::clap_error_line(&e))))?;
+    let super::Command::Run(a) = cli.command else {
+        unreachable!("parsed as run")
+    };
+    let (s, steps) = load_pipeline(&a)?;
+    let mut outs = vec![];
+    for step in &steps {
+        match step {
+            Step::Render(r) => outs.extend(r.out.iter().cloned()),
+            Step::Export(e) => outs.push(e.out.clone()),
+        }
+    }
+    Ok((s.out, outs))
+}
+
+/// `nebula3d run PIPELINE.toml`: the file's options, with flags given over them.
+pub fn run_cmd(a: &RunCmd, rep: &Reporter) -> Result<()> {
+    let (s, steps) = load_pipeline(a)?;
     let _lock = lock_out(&s.out)?;
     refuse_unfinished(&s.out, a.force)?;
     // The fit's and the steps' results are `step` lines: `run` prints the one result.
@@ -377,6 +430,17 @@ pub fn run_cmd(a: &RunCmd, rep: &Reporter) -> Result<()> {
     let o = reconstruct_cmd(&s, None, &part)?;
     finished(&s, &o)?;
     for step in &steps {
+        // Checked again now that the fit has written into the folder, and the step's
+        // folders (`views/` of "views/front.png") made inside it, link by link.
+        let outs: Vec<(&Path, bool)> = match step {
+            Step::Render(r) => r.out.iter().map(|o| (o.as_path(), false)).collect(),
+            Step::Export(e) => vec![(e.out.as_path(), true)],
+        };
+        for (o, dir_ok) in outs {
+            let o = crate::io::paths::inside(&s.out, o, dir_ok)
+                .map_err(|e| anyhow!("{}: {e:#}", a.pipeline.display()))?;
+            crate::io::paths::create_parents(&s.out, &o)?;
+        }
         match step {
             Step::Render(r) => super::render::render(r, &part)?,
             Step::Export(e) => super::export::export_cmd(e, &part)?,
@@ -424,6 +488,9 @@ fn pipeline_steps(
         let r: super::render::RenderArgs = parse_step("render", argv)?;
         // What can be checked without the fitted volume is checked now.
         r.check_outputs().map_err(|e| anyhow!("[render]: {e:#}"))?;
+        for o in &r.out {
+            crate::io::paths::inside(out, o, false).map_err(|e| anyhow!("[render] out: {e:#}"))?;
+        }
         steps.push(Step::Render(Box::new(r)));
     }
     for t in &file.export {
@@ -431,6 +498,7 @@ fn pipeline_steps(
         argv.extend(step_argv(&with_paths(t), out)?);
         let e: super::export::ExportArgs = parse_step("export", argv)?;
         super::export::check_out(e.format, &e.out).map_err(|e| anyhow!("[export]: {e:#}"))?;
+        crate::io::paths::inside(out, &e.out, true).map_err(|e| anyhow!("[export] out: {e:#}"))?;
         if let Some(p) = &e.opts.dust {
             crate::model::catalog::DustModel::load(p).map_err(|e| anyhow!("[export]: {e:#}"))?;
         }

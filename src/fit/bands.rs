@@ -604,12 +604,12 @@ pub fn reconstruct_files(
     // A catalog's further stars are known once prepare has placed them: refused
     // before anything is written.
     if super::stars_of(&prepared[0], settings)?.len() > 1 {
-        return Err(crate::cli::invalid(anyhow::anyhow!(SEVERAL_STARS)));
+        return Err(crate::error::refused(anyhow::anyhow!(SEVERAL_STARS)));
     }
     let given = !(settings.luminosity_default || settings.luminosity_auto);
     let flux = match flux {
         Some(FluxScale::Fixed) if !given => {
-            return Err(crate::cli::invalid(anyhow::anyhow!(
+            return Err(crate::error::refused(anyhow::anyhow!(
                 "--band-flux given needs the star's luminosity: give --star-luminosity L"
             )));
         }
@@ -621,6 +621,9 @@ pub fn reconstruct_files(
     let l_ref = if given { settings.star_luminosity } else { 1.0 };
     let sky = settings.fit_sky == super::settings::Switch::On;
     let kappa = settings.kappa;
+    if fixed {
+        check_bands_reachable(settings, &prepared, &band_names, &dust_model, l_ref, teff)?;
+    }
     let out = &settings.out;
     std::fs::create_dir_all(out)
         .map_err(|e| anyhow::anyhow!("{}: cannot create the folder: {e}", out.display()))?;
@@ -967,4 +970,64 @@ fn grade(
     }
     let total: f64 = objective.bands.iter().map(power).sum();
     Ok(assess_bands(bands, rms(r.terms.chi2, total)))
+}
+
+/// With the star's luminosity given (`--band-flux given`), a band whose target no dust
+/// lit by that star can reach (more than 1% of its pixels above the brightest any dust
+/// can be, by 3 sigma; see `optimize::brightness_bound`) is refused before anything is
+/// written, as one band's fit refuses it: the input, not the fit, is at fault.
+fn check_bands_reachable(
+    settings: &super::Settings,
+    prepared: &[crate::prepare::Prepared],
+    band_names: &[String],
+    dust_model: &DustModel,
+    l_ref: f64,
+    teff: f64,
+) -> Result<()> {
+    let Some(&n) = settings.levels.last() else {
+        return Ok(());
+    };
+    let h = settings.cube_side / n as f64;
+    let star = super::problem_at(&prepared[0], settings, n)?.stars[0].position;
+    let tw = crate::prepare::bands::targets_at(prepared, n)?;
+    let setups = crate::render::spectral::band_setups(
+        dust_model,
+        band_names,
+        &dust_model.reference_band,
+        settings.kappa,
+        l_ref,
+        teff,
+    )?;
+    for ((name, (target, weight)), setup) in band_names.iter().zip(tw).zip(setups) {
+        let problem = super::optimize::Problem {
+            n,
+            h,
+            dust: dust_model.dust_for(name, settings.kappa)?,
+            stars: vec![Star::new(star, setup.luminosity)?],
+            target,
+            weight,
+        };
+        let bound = super::optimize::brightness_bound(&problem)?;
+        let (mut over, mut valid) = (vec![], 0usize);
+        for ((t, w), b) in problem.target.iter().zip(&problem.weight).zip(&bound) {
+            if *w <= 0.0 {
+                continue;
+            }
+            valid += 1;
+            let sigma = 1.0 / w.sqrt();
+            if *t > b + 3.0 * sigma {
+                over.push((t - 3.0 * sigma) / b.max(1e-300));
+            }
+        }
+        if valid > 0 && over.len() as f64 > 0.01 * valid as f64 {
+            over.sort_by(f64::total_cmp);
+            let need = l_ref * over[(over.len() as f64 * 0.99) as usize].max(1.0);
+            return Err(crate::error::refused(anyhow::anyhow!(
+                "band {name}: the star is too faint to light this image: {:.1}% of the pixels are brighter than any dust lit by a star of luminosity {l_ref:e} can be (in {}); a luminosity of at least {need:.3e} would fit (--star-luminosity {need:.3e}), or let the bands' brightness be fitted (--band-flux shared)",
+                100.0 * over.len() as f64 / valid as f64,
+                prepared[0].unit
+            )));
+        }
+    }
+    Ok(())
 }

@@ -224,12 +224,17 @@ impl Checkpoint {
                     "checkpoint format {v} is not this program's ({CHECKPOINT_FORMAT}); start the run afresh"
                 ),
                 Err(_) => {
-                    bail!("written by an older nebula3d (no format version); start the run afresh")
+                    bail!(
+                        "has no format version: the checkpoint is damaged or not nebula3d's; start the run afresh"
+                    )
                 }
             }
             let settings_json = read_attr_str(root, "settings")?;
-            let settings: Settings = serde_json::from_str(&settings_json)
-                .map_err(|e| anyhow!("settings are unreadable: {e}"))?;
+            let settings: Settings = serde_json::from_str(&settings_json).map_err(|_| {
+                anyhow!(
+                    "its settings are unreadable (the checkpoint is damaged); start the run afresh"
+                )
+            })?;
             settings.dust().context("settings")?;
             check_levels(&settings).context("settings")?;
             crate::model::volume::check_luminosity(settings.star_luminosity).context("settings")?;
@@ -238,7 +243,12 @@ impl Checkpoint {
                 .lines()
                 .filter(|l| !l.trim().is_empty())
                 .map(serde_json::from_str)
-                .collect::<Result<Vec<LogLine>, _>>()?;
+                .collect::<Result<Vec<LogLine>, _>>()
+                .map_err(|_| {
+                    anyhow!(
+                        "its log is unreadable (the checkpoint is damaged); start the run afresh"
+                    )
+                })?;
             // Everything a resume trusts is checked here, before the run rewrites any
             // output: the level exists, the densities have its size and are physical.
             let level = int("level")?;
@@ -298,7 +308,7 @@ impl Checkpoint {
                 settings,
             };
             let stored = read_attr_str(root, CHECKSUM_ATTR).map_err(|_| {
-                anyhow!("has no checksum (written by an older nebula3d); start the run afresh")
+                anyhow!("has no checksum (damaged, or written by an older nebula3d); start the run afresh")
             })?;
             if stored != checksum(&settings_json, &c, &log_text) {
                 bail!(

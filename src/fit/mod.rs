@@ -266,13 +266,13 @@ fn check_reachable(problem: &Problem, unit: &str) -> Result<()> {
         ratios.sort_by(f64::total_cmp);
         let need =
             problem.star().luminosity * ratios[(ratios.len() as f64 * 0.99) as usize].max(1.0);
-        bail!(
+        return Err(crate::error::refused(anyhow!(
             "the star is too faint to light this image: {:.1}% of the pixels are brighter than any dust \
              lit by a star of luminosity {:e} can be (in {unit}); a luminosity of at least {need:.3e} \
              would fit (--star-luminosity {need:.3e})",
             100.0 * ratios.len() as f64 / valid as f64,
             problem.star().luminosity
-        );
+        )));
     }
     Ok(())
 }
@@ -389,7 +389,7 @@ pub fn run(
         // A luminosity the data gave that cannot light the image: say where it came
         // from (a processed photograph's counts are not photometry).
         luminosity::Route::StarCounts { .. } | luminosity::Route::Magnitude { .. } => {
-            anyhow!("{e:#} (the luminosity came from {lum_note})")
+            crate::error::refused(anyhow!("{e:#} (the luminosity came from {lum_note})"))
         }
         _ => e,
     })?;

@@ -116,7 +116,18 @@ pub fn estimate(
     let mut areas = vec![];
     let mut sides: Vec<Image> = vec![];
     let mut rng = Rng::new(seed ^ 0x5EED_0021);
+    let stopped = |m: usize| -> Result<()> {
+        match super::interrupt::requested() {
+            Some(signal) => Err(super::interrupt::Stopped {
+                signal,
+                during: format!("the uncertainty ensemble (member {} of {members})", m + 1),
+            }
+            .into()),
+            None => Ok(()),
+        }
+    };
     for m in 0..members {
+        stopped(m)?;
         let target: Vec<f64> = p
             .target
             .iter()
@@ -146,6 +157,7 @@ pub fn estimate(
             ..Rules::default()
         });
         for _ in 0..sweeps {
+            stopped(m)?;
             opt.sweep(None);
         }
         // Welford's running mean and sum of squares, in float64.

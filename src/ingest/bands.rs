@@ -8,8 +8,20 @@
 //! (`PlaneChoice::Auto`).
 
 use super::{Frame, PlaneChoice, ReadOptions, header_value, read_frame};
-use anyhow::{Result, bail};
+use anyhow::{Result, anyhow};
 use std::path::{Path, PathBuf};
+
+/// `bail!` for refused input (exit status 2): names that do not fit, files that do
+/// not share a grid.
+macro_rules! bail {
+    ($($t:tt)*) => {
+        return Err(crate::error::refused(anyhow!($($t)*)))
+    };
+}
+
+/// The most two bands' WCSs may disagree, in pixels, anywhere on the frame: bands are
+/// fitted pixel by pixel, not resampled.
+pub const WCS_TOLERANCE_PX: f64 = 0.25;
 
 /// One band's plane and where its name came from.
 #[derive(Debug, Clone)]
@@ -29,6 +41,11 @@ pub fn read_bands(
     opts: &ReadOptions,
     names: Option<&[String]>,
 ) -> Result<Vec<BandFrame>> {
+    if let PlaneChoice::Plane(k) = opts.plane {
+        bail!(
+            "--plane {k} with --bands: every plane of a cube is a band; drop --plane, or drop --bands to fit plane {k} alone"
+        );
+    }
     let out = match paths {
         [] => bail!("no input file"),
         [one] => read_cube(one, opts, names)?,
@@ -69,7 +86,74 @@ pub fn read_bands(
             );
         }
     }
+    if paths.len() > 1 {
+        same_grid(&out)?;
+    }
     Ok(out)
+}
+
+/// Several files: their WCSs (where they have one) agree within
+/// [`WCS_TOLERANCE_PX`] at the frame's corners and centre, else refused by name.
+fn same_grid(bands: &[BandFrame]) -> Result<()> {
+    let wcs_of = |b: &BandFrame| super::wcs::Wcs::from_cards(&b.frame.cards).ok().flatten();
+    let Some(w0) = wcs_of(&bands[0]) else {
+        return Ok(());
+    };
+    let f0 = &bands[0].frame;
+    let (w, h) = (f0.width as f64, f0.height as f64);
+    let points = [(1.0, 1.0), (w, 1.0), (1.0, h), (w, h), (w / 2.0, h / 2.0)];
+    let sys = |x: &super::wcs::Wcs| x.frame().map(|f| f.describe()).unwrap_or("?");
+    for b in &bands[1..] {
+        let Some(wb) = wcs_of(b) else { continue };
+        if sys(&w0) != sys(&wb) {
+            bail!(
+                "{}: its WCS is in {} but {}'s is in {}; several bands need one pixel grid (reproject the files onto one first)",
+                b.frame.path.display(),
+                sys(&wb),
+                f0.path.display(),
+                sys(&w0)
+            );
+        }
+        for &(x, y) in &points {
+            let (lon, lat) = w0.pixel_to_world(x, y);
+            let d = match wb.world_to_pixel(lon, lat) {
+                Some((bx, by)) => (bx - x).hypot(by - y),
+                None => f64::INFINITY,
+            };
+            if !(d <= WCS_TOLERANCE_PX) {
+                bail!(
+                    "{}: its WCS puts the sky at pixel ({x:.0}, {y:.0}) of {} {} px away (more than {WCS_TOLERANCE_PX}); several bands are fitted pixel by pixel on one grid, not resampled: reproject the files onto one grid first",
+                    b.frame.path.display(),
+                    f0.path.display(),
+                    crate::error::num(d)
+                );
+            }
+        }
+    }
+    Ok(())
+}
+
+/// `--bands` names `given` where the file says `header` (FILTER and the like): refused
+/// when both are names and differ (case aside), rather than the header silently lost.
+fn agree(path: &Path, given: &str, key: &str, header: Option<&str>) -> Result<()> {
+    // A name the dust model does not know is refused later, by that name.
+    let known = |n: &str| {
+        crate::model::catalog::DustModel::default_model()
+            .band(n)
+            .is_ok()
+    };
+    if let Some(hv) = header
+        && known(given)
+        && !hv.trim().is_empty()
+        && !hv.trim().eq_ignore_ascii_case(given.trim())
+    {
+        bail!(
+            "{}: --bands names it {given} but its {key} says '{}'; give the header's band, or fix the header",
+            path.display(),
+            hv.trim()
+        );
+    }
+    Ok(())
 }
 
 fn split_names(s: &str) -> Vec<String> {
@@ -103,6 +187,21 @@ fn read_cube(path: &Path, opts: &ReadOptions, names: Option<&[String]>) -> Resul
                     path.display(),
                     n.len()
                 );
+            }
+            let header = [format!("FILTER{k}"), format!("BAND{k}")]
+                .into_iter()
+                .find_map(|key| first.key(&key).map(|v| (key, v)))
+                .or_else(|| {
+                    (planes > 1 && listed.len() == planes)
+                        .then(|| ("FILTER".to_string(), listed[k - 1].clone()))
+                })
+                .or_else(|| {
+                    (planes == 1)
+                        .then(|| filter.clone().map(|f| ("FILTER".to_string(), f)))
+                        .flatten()
+                });
+            if let Some((key, v)) = &header {
+                agree(path, &n[k - 1], key, Some(v))?;
             }
             return Ok((n[k - 1].clone(), "--bands".into()));
         }
@@ -167,7 +266,10 @@ fn read_files(
                 );
             }
             let (band, named_by) = match names {
-                Some(n) => (n[i].clone(), "--bands".to_string()),
+                Some(n) => {
+                    agree(p, &n[i], "FILTER", frame.key("FILTER").as_deref())?;
+                    (n[i].clone(), "--bands".to_string())
+                }
                 None => match frame.key("FILTER") {
                     Some(f) => (f, format!("FILTER of {}", p.display())),
                     None => bail!(

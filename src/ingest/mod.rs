@@ -137,6 +137,13 @@ fn read_inner(path: &Path, opts: &ReadOptions) -> Result<Frame> {
     if meta.is_dir() {
         bail!("is a folder, not an image file");
     }
+    if !meta.is_file() {
+        // A FIFO would block the open for ever (no writer): refused before opening.
+        return Err(crate::error::refused(anyhow!(
+            "is {}, not an image file",
+            crate::io::paths::kind_of(meta.file_type())
+        )));
+    }
     if meta.len() == 0 {
         bail!("the file is empty");
     }

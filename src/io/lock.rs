@@ -34,15 +34,42 @@ impl Drop for DirLock {
     }
 }
 
+/// Opens the lock file without following a symbolic link (a link would have the
+/// run write "pid N on HOST" over the file it points at) and without blocking on a
+/// FIFO; anything but a regular file is refused by name.
 fn open(dir: &Path) -> Result<std::fs::File> {
+    use std::os::unix::fs::OpenOptionsExt;
     let path = dir.join(LOCK_FILE);
-    std::fs::OpenOptions::new()
+    let not_a_file = |what: &str| {
+        crate::error::refused(anyhow::anyhow!(
+            "{}: the lock file is {what}, not a file; remove it (nebula3d writes a plain file there)",
+            path.display()
+        ))
+    };
+    if let Ok(m) = std::fs::symlink_metadata(&path)
+        && !m.is_file()
+    {
+        return Err(not_a_file(super::paths::kind_of(m.file_type())));
+    }
+    let f = std::fs::OpenOptions::new()
         .read(true)
         .write(true)
         .create(true)
         .truncate(false)
+        .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK)
         .open(&path)
-        .with_context(|| format!("{}: cannot open the lock file", path.display()))
+        .map_err(|e| match e.raw_os_error() {
+            Some(libc::ELOOP) => not_a_file("a symbolic link"),
+            _ => anyhow::Error::new(e)
+                .context(format!("{}: cannot open the lock file", path.display())),
+        })?;
+    let m = f
+        .metadata()
+        .with_context(|| format!("{}: cannot open the lock file", path.display()))?;
+    if !m.is_file() {
+        return Err(not_a_file(super::paths::kind_of(m.file_type())));
+    }
+    Ok(f)
 }
 
 fn try_flock(f: &std::fs::File) -> bool {

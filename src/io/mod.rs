@@ -6,6 +6,7 @@ pub mod export;
 pub mod headers;
 pub mod lock;
 pub mod output;
+pub mod paths;
 pub mod volume;
 
 /// Runs `f`, turning a panic into `Err` without the panic message on stderr: for the

@@ -94,8 +94,8 @@ impl DustModel {
     }
 
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("{}: cannot read", path.display()))?;
+        // A FIFO would block the read: refused by name (io::paths).
+        let text = crate::io::paths::read_text(path, "a dust model")?;
         Self::parse(&text, &path.display().to_string())
     }
 

@@ -6,7 +6,7 @@ use super::stars::{Saturation, part_centre};
 use super::{PrepareOptions, StarLocator};
 use crate::ingest::Frame;
 use crate::ingest::wcs::Wcs;
-use anyhow::{Result, anyhow, bail};
+use anyhow::{Result, anyhow};
 use std::path::Path;
 
 /// The largest flat-topped compact core (a plateau of pixels within 1% of its top,
@@ -125,10 +125,23 @@ pub fn locate(
     fwhm: f64,
     input: &Path,
 ) -> Result<((f64, f64), String)> {
-    let ctx = |msg: String| anyhow!("{}: {msg}", input.display());
+    // A position that cannot be used is refused input (exit status 2).
+    let ctx = |msg: String| crate::error::refused(anyhow!("{}: {msg}", input.display()));
     let (w, h) = (frame.width, frame.height);
+    let n = crate::error::num;
+    let on_frame =
+        |x: f64, y: f64| x >= 0.5 && x <= w as f64 + 0.5 && y >= 0.5 && y <= h as f64 + 0.5;
     match how {
         StarLocator::Pixel(x, y) => {
+            if !on_frame(x, y) {
+                return Err(ctx(format!(
+                    "--star-pixel {},{} is outside the {w}x{h} frame (FITS pixels run from 0.5 to {}.5 and 0.5 to {}.5)",
+                    n(x),
+                    n(y),
+                    w,
+                    h
+                )));
+            }
             Ok(((x, y), format!("star at pixel ({x:.2}, {y:.2}) as given")))
         }
         StarLocator::RaDec(ra, dec) => {
@@ -138,9 +151,16 @@ pub fn locate(
                 .map_err(|e| ctx(format!("--star-radec: {e}")))?
                 .ok_or_else(|| {
                     ctx(format!(
-                        "RA {ra}, Dec {dec} lies on the far side of the frame's projection"
+                        "the star at RA {ra}, Dec {dec} (--star-radec or --target) lies on the far side of the frame's projection"
                     ))
                 })?;
+            if !on_frame(x, y) {
+                return Err(ctx(format!(
+                    "the star at RA {ra}, Dec {dec} (--star-radec or --target) lands at pixel ({}, {}), outside the {w}x{h} frame (is the frame of this field?)",
+                    n(x),
+                    n(y)
+                )));
+            }
             let sky = wcs.frame().map(|f| f.describe()).unwrap_or("ICRS");
             Ok((
                 (x, y),
@@ -227,6 +247,13 @@ pub fn locate(
 
 /// Crop: a square centred on the star, the largest inside the frame by default.
 /// Returns the 0-based origin, side and output resolution.
+/// `bail!` for refused input (exit status 2).
+macro_rules! refuse {
+    ($($t:tt)*) => {
+        return Err(crate::error::refused(anyhow!($($t)*)))
+    };
+}
+
 pub fn crop(
     opts: &PrepareOptions,
     star: (f64, f64),
@@ -238,12 +265,16 @@ pub fn crop(
     let (px, py) = (sx - 0.5, sy - 0.5); // star in 0-based edge coordinates
     let room = px.min(w as f64 - px).min(py).min(h as f64 - py);
     let side = match opts.crop {
-        Some(0) => bail!("--crop must be at least 1 pixel"),
+        Some(0) => {
+            return Err(crate::error::refused(anyhow!(
+                "--crop must be at least 1 pixel"
+            )));
+        }
         Some(s) => s,
         None => ((2.0 * room).floor() as usize).max(1),
     };
     if side > w.min(h) {
-        bail!(
+        refuse!(
             "{}: a crop of {side} pixels is larger than the {w}x{h} frame",
             input.display()
         );
@@ -258,7 +289,7 @@ pub fn crop(
             (Some(x0), Some(y0)) => break (x0, y0),
             // Rounding can push the default square out by a pixel: one smaller.
             _ if opts.crop.is_none() && side > 1 => side -= 1,
-            _ => bail!(
+            _ => refuse!(
                 "{}: a crop of {side} pixels centred on the star at ({sx:.1}, {sy:.1}) runs off the edge of the {w}x{h} frame",
                 input.display()
             ),
@@ -266,7 +297,7 @@ pub fn crop(
     };
     let resolution = opts.resolution.unwrap_or(side);
     if resolution > side {
-        bail!(
+        refuse!(
             "{}: resolution {resolution} exceeds the crop of {side} pixels",
             input.display()
         );
