@@ -7,7 +7,16 @@
 //! - `wcs`: `Wcs::from_cards` on edited header cards, then both transforms;
 //! - `toml`: pipeline files (`PipelineFile` then `settings`) and dust model files;
 //! - `volume`: `VolumeFile::read` (HDF5, mutated at the byte level);
-//! - `checkpoint`: `Checkpoint::read` (HDF5 likewise).
+//! - `checkpoint`: `Checkpoint::read` (HDF5 likewise);
+//! - `pipeline`: pipeline files generated from the input's index (keys real, quoted,
+//!   option-like; values of every TOML type; output paths absolute, climbing, through
+//!   links, onto FIFOs and files) checked as `run` checks them before the fit; each
+//!   output it accepts is then written by the harness, and the folder around the run's
+//!   is compared with a snapshot: nothing may change outside the run's folder;
+//! - `special`: FIFOs, sockets, devices, folders and links (dangling, looping, to a
+//!   FIFO) given to every command as its input, pipeline, checkpoint, volume,
+//!   targets file or lock, through the binary: refused in one line naming the file,
+//!   within the time limit, nothing written outside the run's folder.
 //!
 //! Each reader must return `Ok` or an error, never panic, abort or hang. cfitsio and
 //! HDF5 are C libraries, and a Rust allocation failure aborts, so each target runs in
@@ -25,13 +34,15 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 /// Inputs per target in CI.
-const COUNTS: [(&str, usize); 6] = [
+const COUNTS: [(&str, usize); 8] = [
     ("fits", 20000),
     ("wcs", 30000),
     ("toml", 10000),
     ("volume", 1500),
     ("checkpoint", 1500),
     ("options", 6000),
+    ("pipeline", 3000),
+    ("special", 64),
 ];
 
 /// Longest one input may take (a hang in a C library is a finding too).
@@ -489,8 +500,455 @@ fn run_one(target: &str, data: &[u8], scratch: &Path, seed_digest: Option<&str>)
                 .map(str::to_string)
                 .collect::<Vec<_>>(),
         ),
+        "pipeline" => run_pipeline(std::str::from_utf8(data).unwrap().parse().unwrap(), scratch),
+        "special" => run_special(std::str::from_utf8(data).unwrap().parse().unwrap(), scratch),
         other => panic!("unknown fuzz target {other}"),
     }
+}
+
+/// Every entry under `dir` (links not followed) with its kind, size and time, except
+/// those under `skip`.
+fn snapshot(dir: &Path, skip: &Path) -> Vec<(PathBuf, u64, u128)> {
+    let mut out = vec![];
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        let Ok(rd) = std::fs::read_dir(&d) else {
+            continue;
+        };
+        for e in rd.flatten() {
+            let p = e.path();
+            if p.starts_with(skip) {
+                continue;
+            }
+            let Ok(m) = std::fs::symlink_metadata(&p) else {
+                continue;
+            };
+            if m.is_dir() {
+                stack.push(p.clone());
+            }
+            let t = m
+                .modified()
+                .ok()
+                .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+                .map_or(0, |d| d.as_nanos());
+            out.push((p, m.len(), t));
+        }
+    }
+    out.sort();
+    out
+}
+
+fn mkfifo(p: &Path) {
+    let c = std::ffi::CString::new(p.to_str().unwrap()).unwrap();
+    unsafe { libc::mkfifo(c.as_ptr(), 0o600) };
+}
+
+/// A run folder with traps in it: links out (to a folder, dangling, to itself), a
+/// FIFO, a file where a folder could be asked for, a folder.
+fn lay_traps(base: &Path) -> (PathBuf, PathBuf) {
+    let _ = std::fs::remove_dir_all(base);
+    let run = base.join("run");
+    let outside = base.join("outside");
+    std::fs::create_dir_all(run.join("dir")).unwrap();
+    std::fs::create_dir_all(&outside).unwrap();
+    std::fs::write(base.join("f.fits"), b"not read before the fit").unwrap();
+    std::fs::write(run.join("file"), b"x").unwrap();
+    std::os::unix::fs::symlink(&outside, run.join("link")).unwrap();
+    std::os::unix::fs::symlink(outside.join("none"), run.join("dangling")).unwrap();
+    std::os::unix::fs::symlink(run.join("loop"), run.join("loop")).unwrap();
+    std::os::unix::fs::symlink(&outside, run.join("dir/deeplink")).unwrap();
+    mkfifo(&run.join("fifo"));
+    (run, outside)
+}
+
+/// Pipeline file `i`: a few [[render]] and [[export]] tables whose keys and values are
+/// drawn from real options, option-like keys, every TOML type and trap paths.
+fn pipeline_text(i: usize, base: &Path) -> String {
+    let mut rng = Rng::new(0x919e ^ (i as u64).wrapping_mul(0x9E37_79B9));
+    let abs = base.join("outside/abs.png").display().to_string();
+    let abs_in = base.join("run/in.png").display().to_string();
+    let paths: Vec<String> = [
+        "x.png",
+        "x.fits",
+        "views/front.png",
+        "views/a/b.fits",
+        "./x.png",
+        "dir/x.png",
+        "link/x.png",
+        "link",
+        "dangling",
+        "dangling/x.png",
+        "loop",
+        "loop/x.png",
+        "fifo",
+        "file",
+        "file/x.png",
+        "dir",
+        "dir/deeplink/x.png",
+        "../x.png",
+        "a/../../x.png",
+        "..",
+        ".",
+        "",
+        "run/x.png",
+        "x.vti",
+        "radmc",
+        "/x.png",
+        "//x.png",
+        "x\u{0}.png",
+        "views/../x.png",
+        "\u{e9}t\u{e9}.png",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .chain([abs.clone(), abs_in])
+    .collect();
+    let keys = [
+        "out",
+        "size",
+        "view",
+        "bands",
+        "oversample",
+        "backend",
+        "format",
+        "distance",
+        "dust",
+        "density-unit",
+        "star_luminosity",
+        "quiet",
+        "json",
+        // Keys that are not option names.
+        "out=",
+        "--out",
+        "-o",
+        "OUT",
+        "out x",
+        "1out",
+        "out_",
+        "size=3",
+        "",
+        "o",
+        "view,out",
+        "out\u{0}",
+        "ou",
+        "help",
+        "version",
+    ];
+    let path = |rng: &mut Rng| format!("{:?}", pick(rng, &paths));
+    let value = |rng: &mut Rng, key: &str| -> String {
+        match below(rng, 9) {
+            0 | 1 | 2 if key == "out" => path(rng),
+            0 => format!("[{}, {}]", path(rng), path(rng)),
+            1 => pick(rng, &["true", "false"]).to_string(),
+            2 => format!("{}", below(rng, 5000) as i64 - 100),
+            3 => pick(rng, &["1e300", "-0.0", "nan", "inf", "0.5", "357"]).to_string(),
+            4 => pick(
+                rng,
+                &[
+                    "\"front\"",
+                    "\"side\"",
+                    "\"fits\"",
+                    "\"radmc3d\"",
+                    "\"vtk\"",
+                    "\"B,V\"",
+                ],
+            )
+            .to_string(),
+            5 => "{ a = 1 }".into(),
+            6 => "1979-05-27T07:32:00Z".into(),
+            7 => "[]".into(),
+            _ => path(rng),
+        }
+    };
+    let mut t = String::from(
+        "input = \"f.fits\"\nout = \"run\"\n[prepare]\nstar_pixel = \"32.5,32.5\"\nresolution = 16\n",
+    );
+    if i % 3 != 0 {
+        // Two in three: steps a user would write, each output a trap or a plain name
+        // (a third of those accepted), so what is accepted is exercised too.
+        let abs = base.join("outside/abs").display().to_string();
+        let stems = [
+            "x",
+            "views/x",
+            "views/a/b",
+            "dir/x",
+            "./x",
+            "y",
+            "link/x",
+            "dangling",
+            "loop/x",
+            "fifo",
+            "file/x",
+            "dir/deeplink/x",
+            "../x",
+            "a/../../x",
+            "views/../../x",
+            "run/x",
+            &abs,
+        ];
+        for _ in 0..1 + below(&mut rng, 3) {
+            let stem = if i % 3 == 2 && below(&mut rng, 3) != 0 {
+                *pick(&mut rng, &stems[..6])
+            } else {
+                *pick(&mut rng, &stems)
+            };
+            if below(&mut rng, 2) == 0 {
+                let ext = *pick(&mut rng, &["png", "fits"]);
+                t.push_str(&format!(
+                    "[[render]]\nout = {:?}\n",
+                    format!("{stem}.{ext}")
+                ));
+                if below(&mut rng, 2) == 0 {
+                    t.push_str("size = 64\nview = \"side\"\n");
+                }
+            } else {
+                let (f, ext) = *pick(
+                    &mut rng,
+                    &[("fits", ".fits"), ("vtk", ".vti"), ("radmc3d", "")],
+                );
+                t.push_str(&format!(
+                    "[[export]]\nformat = \"{f}\"\nout = {:?}\n",
+                    format!("{stem}{ext}")
+                ));
+            }
+        }
+        return t;
+    }
+    for _ in 0..1 + below(&mut rng, 3) {
+        let export = below(&mut rng, 2) == 0;
+        t.push_str(if export {
+            "[[export]]\n"
+        } else {
+            "[[render]]\n"
+        });
+        if export && below(&mut rng, 4) != 0 {
+            let f = *pick(&mut rng, &["fits", "radmc3d", "vtk"]);
+            t.push_str(&format!("format = \"{f}\"\n"));
+        }
+        let mut used = vec![];
+        for _ in 0..1 + below(&mut rng, 3) {
+            let k = *pick(&mut rng, &keys);
+            if used.contains(&k) || (export && k == "format") {
+                continue;
+            }
+            used.push(k);
+            let v = value(&mut rng, k);
+            t.push_str(&format!("{:?} = {v}\n", k));
+        }
+        if below(&mut rng, 3) != 0 && !used.contains(&"out") {
+            let v = path(&mut rng);
+            t.push_str(&format!("out = {v}\n"));
+        }
+    }
+    t
+}
+
+/// Pipeline `i` checked as `run` checks it; what it accepts is written as a step would
+/// write it; nothing outside the run's folder may change.
+fn run_pipeline(i: usize, scratch: &Path) -> Outcome {
+    let base = scratch.join("pipeline");
+    let (run, _) = lay_traps(&base);
+    let p = base.join("p.toml");
+    std::fs::write(&p, pipeline_text(i, &base)).unwrap();
+    let before = snapshot(&base, &run);
+    let r = nebula3d::cli::reconstruct::pipeline_outputs(&p);
+    let outcome = match r {
+        Ok((root, outs)) => {
+            for o in &outs {
+                let rel = o
+                    .strip_prefix(&root)
+                    .unwrap_or_else(|_| panic!("{}: outside {}", o.display(), root.display()));
+                let mut here = root.clone();
+                for c in rel.components() {
+                    assert!(
+                        matches!(c, std::path::Component::Normal(_)),
+                        "{}: {c:?}",
+                        o.display()
+                    );
+                    here.push(c);
+                    if let Ok(m) = std::fs::symlink_metadata(&here) {
+                        assert!(
+                            !m.file_type().is_symlink(),
+                            "{}: through a link",
+                            o.display()
+                        );
+                    }
+                }
+                // Written as the step would: its folders, then the file (a folder
+                // output, as an export's deck, gets a file in it).
+                nebula3d::io::paths::create_parents(&root, o).unwrap();
+                let target = if o.is_dir() {
+                    o.join("deck.inp")
+                } else {
+                    o.clone()
+                };
+                std::fs::write(&target, b"written").unwrap();
+            }
+            Outcome::Read
+        }
+        Err(e) => {
+            let code = nebula3d::cli::exit_code(&e);
+            assert!(code == 2, "exit status {code}: {e:#}");
+            assert_one_line(&format!("{e:#}"));
+            Outcome::Refused
+        }
+    };
+    let after = snapshot(&base, &run);
+    assert_eq!(
+        before, after,
+        "pipeline {i} changed the folder around the run's"
+    );
+    outcome
+}
+
+/// Special file `i % 7` given to command `i / 7 % 9` through the binary.
+fn run_special(i: usize, scratch: &Path) -> Outcome {
+    let base = scratch.join("special");
+    let _ = std::fs::remove_dir_all(&base);
+    std::fs::create_dir_all(base.join("out")).unwrap();
+    let kinds = [
+        "fifo",
+        "link-to-fifo",
+        "dangling",
+        "loop",
+        "folder",
+        "device",
+        "socket",
+    ];
+    let kind = kinds[i % kinds.len()];
+    let make = |p: &Path| -> Option<std::os::unix::net::UnixListener> {
+        match kind {
+            "fifo" => mkfifo(p),
+            "link-to-fifo" => {
+                let f = base.join("the-fifo");
+                mkfifo(&f);
+                std::os::unix::fs::symlink(&f, p).unwrap();
+            }
+            "dangling" => std::os::unix::fs::symlink(base.join("none"), p).unwrap(),
+            "loop" => std::os::unix::fs::symlink(p, p).unwrap(),
+            "folder" => std::fs::create_dir_all(p).unwrap(),
+            "device" => std::os::unix::fs::symlink("/dev/zero", p).unwrap(),
+            _ => return Some(std::os::unix::net::UnixListener::bind(p).unwrap()),
+        }
+        None
+    };
+    let out = base.join("out").display().to_string();
+    let frame = base.join("f.fits");
+    std::fs::write(&frame, b"SIMPLE").unwrap();
+    let frame = frame.display().to_string();
+    let (name, args): (&str, Vec<String>) = match i / kinds.len() % 9 {
+        0 => (
+            "x.fits",
+            vec!["prepare".into(), "{}".into(), "--out".into(), out.clone()],
+        ),
+        1 => (
+            "x.fits",
+            vec![
+                "reconstruct".into(),
+                "{}".into(),
+                "--out".into(),
+                out.clone(),
+                "--resolution".into(),
+                "16".into(),
+            ],
+        ),
+        2 => ("p.toml", vec!["run".into(), "{}".into()]),
+        3 => ("out/checkpoint.h5", vec!["resume".into(), out.clone()]),
+        4 => (
+            "v.h5",
+            vec![
+                "render".into(),
+                "{}".into(),
+                "--out".into(),
+                base.join("out/x.png").display().to_string(),
+            ],
+        ),
+        5 => (
+            "v.h5",
+            vec![
+                "export".into(),
+                "{}".into(),
+                "--format".into(),
+                "fits".into(),
+                "--out".into(),
+                base.join("out/x.fits").display().to_string(),
+            ],
+        ),
+        6 => (
+            "t.toml",
+            vec!["batch".into(), "{}".into(), "--out".into(), out.clone()],
+        ),
+        7 => (
+            "out/.nebula3d.lock",
+            vec![
+                "reconstruct".into(),
+                frame.clone(),
+                "--out".into(),
+                out.clone(),
+            ],
+        ),
+        _ => (
+            "dust.toml",
+            vec![
+                "render".into(),
+                base.join("v.h5").display().to_string(),
+                "--dust".into(),
+                "{}".into(),
+                "--out".into(),
+                base.join("out/x.png").display().to_string(),
+            ],
+        ),
+    };
+    let p = base.join(name);
+    let _keep = make(&p);
+    let args: Vec<String> = args
+        .into_iter()
+        .map(|a| {
+            if a == "{}" {
+                p.display().to_string()
+            } else {
+                a
+            }
+        })
+        .collect();
+    let before = snapshot(scratch, &base.join("out"));
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_nebula3d"))
+        .args(&args)
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if t0.elapsed() > Duration::from_secs(8) {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("{kind} as {name}: {args:?} blocked for 8 s");
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let o = child.wait_with_output().unwrap();
+    let e = String::from_utf8_lossy(&o.stderr).to_string();
+    let code = o.status.code().unwrap_or(-1);
+    assert!(code == 1 || code == 2, "{kind} as {name}: exit {code}: {e}");
+    assert!(!e.contains("panicked"), "{kind} as {name}: {e}");
+    let errors: Vec<&str> = e
+        .lines()
+        .filter(|l| l.starts_with("nebula3d: error:"))
+        .collect();
+    assert_eq!(errors.len(), 1, "{kind} as {name}: {e}");
+    let file = Path::new(name).file_name().unwrap().to_str().unwrap();
+    assert!(
+        errors[0].contains(file),
+        "{kind} as {name}: the message names no file: {e}"
+    );
+    let after = snapshot(scratch, &base.join("out"));
+    assert_eq!(
+        before, after,
+        "{kind} as {name}: wrote outside the run's folder"
+    );
+    Outcome::Refused
 }
 
 /// An error a user sees must fit on one line once main folds library line breaks;
@@ -519,7 +977,7 @@ fn fuzz_child() {
     ) else {
         return;
     };
-    let seeds = if target == "options" {
+    let seeds = if ["options", "pipeline", "special"].contains(&target.as_str()) {
         vec![]
     } else {
         seeds(&target)
@@ -547,6 +1005,8 @@ fn fuzz_child() {
         std::fs::write(&progress, i.to_string()).unwrap();
         let data = if target == "options" {
             option_input(i).join("\0").into_bytes()
+        } else if target == "pipeline" || target == "special" {
+            i.to_string().into_bytes()
         } else {
             input(&target, &seeds, i)
         };
@@ -706,6 +1166,16 @@ fn wcs_parser_never_panics() {
 #[test]
 fn pipeline_and_dust_files_never_panic() {
     fuzz("toml");
+}
+
+#[test]
+fn pipeline_outputs_stay_in_the_run_folder() {
+    fuzz("pipeline");
+}
+
+#[test]
+fn special_files_are_refused_without_blocking() {
+    fuzz("special");
 }
 
 #[test]
