@@ -7,7 +7,7 @@
 
 mod common;
 
-use common::{card, command, tan_wcs, write_fits_f32};
+use common::{card, tan_wcs, write_fits_f32};
 use nebula3d::model::synth::Rng;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -31,6 +31,16 @@ fn write_frame(path: &Path, extra: &[String]) {
     let mut cards = tan_wcs(32.5, 32.5);
     cards.extend_from_slice(extra);
     write_fits_f32(path, 64, 64, &frame(1), &cards);
+}
+
+/// The binary under test; `NEBULA3D_CONTRACT_BIN` runs the table against another
+/// build (an older main, to see which cases it breaks).
+fn command(args: &[&str]) -> std::process::Command {
+    let exe = std::env::var_os("NEBULA3D_CONTRACT_BIN")
+        .unwrap_or_else(|| env!("CARGO_BIN_EXE_nebula3d").into());
+    let mut c = std::process::Command::new(exe);
+    c.args(args);
+    c
 }
 
 fn mkfifo(path: &Path) {
@@ -257,6 +267,31 @@ fn cases(root: &Path) -> Vec<(PathBuf, Case)> {
             &[],
         )
     });
+    case(&|d| {
+        let files: Vec<String> = ["B", "V", "R"]
+            .iter()
+            .map(|b| {
+                let p = d.join(format!("{b}.fits"));
+                write_frame(&p, &[card("FILTER", &format!("'{b}'"))]);
+                p.to_str().unwrap().to_string()
+            })
+            .collect();
+        let mut a = s(&["reconstruct"]);
+        a.extend(files);
+        a.extend(s(&[
+            "--bands",
+            "auto",
+            "--teff",
+            "10000",
+            "--star-pixel",
+            "200,200",
+            "--resolution",
+            "16",
+            "--out",
+            d.join("out").to_str().unwrap(),
+        ]));
+        refused("a star off the frame, several bands", a, "200,200", &[])
+    });
     // Too faint to light the image: a refusal of the input, one band or several.
     case(&|d| {
         refused(
@@ -470,14 +505,29 @@ fn cases(root: &Path) -> Vec<(PathBuf, Case)> {
         .unwrap();
         s(&["run", p.to_str().unwrap()])
     };
-    case(&|d| {
-        refused(
-            "a [render] that is not a table",
-            pipeline(d, "render = 3\n"),
-            "p.toml",
-            &["untagged"],
-        )
-    });
+    for (cause, text) in [
+        ("a [render] that is not a table", "render = 3\n"),
+        (
+            "a star luminosity that is a word",
+            "[reconstruct]\nstar_luminosity = \"bright\"\n",
+        ),
+        (
+            "a list of star luminosities with a word",
+            "[reconstruct]\nstar_luminosity = [1e4, \"bright\"]\n",
+        ),
+    ] {
+        case(&|d| {
+            write_frame(&d.join("f.fits"), &[]);
+            let p = d.join("p.toml");
+            std::fs::write(&p, format!("input = \"f.fits\"\nout = \"out\"\n{text}")).unwrap();
+            refused(
+                cause,
+                s(&["run", p.to_str().unwrap()]),
+                "p.toml",
+                &["untagged"],
+            )
+        });
+    }
     case(&|d| {
         refused(
             "a quoted key `\"out=/abs.png\" = true`",
@@ -620,8 +670,13 @@ fn every_cause_gives_its_status_and_keeps_or_leaves_its_outputs() {
     let mut failures = vec![];
     for (dir, c) in &table {
         let before = snapshot(top.path());
-        let Some(o) = run_limited(&c.args, dir, Duration::from_secs(120)) else {
-            failures.push(format!("{}: hung (killed after 120 s)", c.cause));
+        let limit = std::env::var("NEBULA3D_CONTRACT_LIMIT")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(120);
+        let Some(o) = run_limited(&c.args, dir, Duration::from_secs(limit)) else {
+            failures.push(format!("{}: hung (killed after {limit} s)", c.cause));
+            eprintln!("{:<60} hung  FAIL", c.cause);
             continue;
         };
         let e = String::from_utf8_lossy(&o.stderr).to_string();

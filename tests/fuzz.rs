@@ -637,7 +637,7 @@ fn pipeline_text(i: usize, base: &Path) -> String {
     let path = |rng: &mut Rng| format!("{:?}", pick(rng, &paths));
     let value = |rng: &mut Rng, key: &str| -> String {
         match below(rng, 9) {
-            0 | 1 | 2 if key == "out" => path(rng),
+            0..=2 if key == "out" => path(rng),
             0 => format!("[{}, {}]", path(rng), path(rng)),
             1 => pick(rng, &["true", "false"]).to_string(),
             2 => format!("{}", below(rng, 5000) as i64 - 100),
@@ -663,7 +663,7 @@ fn pipeline_text(i: usize, base: &Path) -> String {
     let mut t = String::from(
         "input = \"f.fits\"\nout = \"run\"\n[prepare]\nstar_pixel = \"32.5,32.5\"\nresolution = 16\n",
     );
-    if i % 3 != 0 {
+    if !i.is_multiple_of(3) {
         // Two in three: steps a user would write, each output a trap or a plain name
         // (a third of those accepted), so what is accepted is exercised too.
         let abs = base.join("outside/abs").display().to_string();

@@ -221,25 +221,87 @@ fn pair_text<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<String>, D::E
     })
 }
 
-/// `star_luminosity = 1e4` or a list, one per star (`[1e4, "fit", 300]`).
+/// `star_luminosity = 1e4` or a list, one per star (`[1e4, "fit", 300]`). By hand, not
+/// an untagged enum, whose error ("did not match any variant of untagged enum") names
+/// nothing a user can act on.
 fn luminosity_list<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<Luminosity>, D::Error> {
-    #[derive(serde::Deserialize)]
-    #[serde(untagged)]
-    enum One {
-        One(Luminosity),
-        Many(Vec<Luminosity>),
+    struct V;
+    impl<'de> serde::de::Visitor<'de> for V {
+        type Value = Vec<Luminosity>;
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            f.write_str(
+                "star_luminosity: a number, \"auto\" or \"fit\", or a list of them (one per star)",
+            )
+        }
+        fn visit_f64<E: serde::de::Error>(self, v: f64) -> Result<Self::Value, E> {
+            LumVisitor.visit_f64(v).map(|l| vec![l])
+        }
+        fn visit_i64<E: serde::de::Error>(self, v: i64) -> Result<Self::Value, E> {
+            LumVisitor.visit_i64(v).map(|l| vec![l])
+        }
+        fn visit_u64<E: serde::de::Error>(self, v: u64) -> Result<Self::Value, E> {
+            LumVisitor.visit_u64(v).map(|l| vec![l])
+        }
+        fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<Self::Value, E> {
+            LumVisitor.visit_str(v).map(|l| vec![l])
+        }
+        fn visit_none<E: serde::de::Error>(self) -> Result<Self::Value, E> {
+            Ok(vec![])
+        }
+        fn visit_unit<E: serde::de::Error>(self) -> Result<Self::Value, E> {
+            Ok(vec![])
+        }
+        fn visit_seq<A: serde::de::SeqAccess<'de>>(
+            self,
+            mut seq: A,
+        ) -> Result<Self::Value, A::Error> {
+            let mut out = vec![];
+            while let Some(l) = seq.next_element::<Luminosity>()? {
+                out.push(l);
+            }
+            Ok(out)
+        }
     }
-    let v: Option<One> = serde::Deserialize::deserialize(d)?;
-    Ok(match v {
-        None => vec![],
-        Some(One::One(l)) => vec![l],
-        Some(One::Many(l)) => l,
-    })
+    d.deserialize_any(V)
+}
+
+/// One luminosity: a number, or the words auto and fit.
+struct LumVisitor;
+
+impl<'de> serde::de::Visitor<'de> for LumVisitor {
+    type Value = Luminosity;
+    fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        f.write_str("a star luminosity: a number, \"auto\" or \"fit\"")
+    }
+    fn visit_f64<E: serde::de::Error>(self, v: f64) -> Result<Luminosity, E> {
+        Ok(Luminosity::Value(v))
+    }
+    fn visit_i64<E: serde::de::Error>(self, v: i64) -> Result<Luminosity, E> {
+        Ok(Luminosity::Value(v as f64))
+    }
+    fn visit_u64<E: serde::de::Error>(self, v: u64) -> Result<Luminosity, E> {
+        Ok(Luminosity::Value(v as f64))
+    }
+    fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<Luminosity, E> {
+        match v {
+            "auto" => Ok(Luminosity::Word(AutoWord::Auto)),
+            "fit" => Ok(Luminosity::Word(AutoWord::Fit)),
+            other => Err(E::custom(format!(
+                "star luminosity \"{other}\" is not a number, \"auto\" or \"fit\""
+            ))),
+        }
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for Luminosity {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        d.deserialize_any(LumVisitor)
+    }
 }
 
 /// `--star-luminosity`: a number (image units × length²), `auto` (the first star) or
 /// `fit`; in a pipeline file a number or the string "auto" or "fit".
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 #[serde(untagged)]
 pub enum Luminosity {
     Value(f64),

@@ -545,6 +545,19 @@ pub fn check_input(
         bail!(SEVERAL_STARS);
     }
     let frames = crate::ingest::bands::read_bands(inputs, &opts.read, names)?;
+    // The star is placed on the first band before any band is prepared (prepare's own
+    // refusal would reach us as another band's failure).
+    let given = match opts.star {
+        crate::prepare::StarLocator::Pixel(x, y) => Some(crate::ingest::GivenStar::Pixel(x, y)),
+        crate::prepare::StarLocator::RaDec(a, d) => Some(crate::ingest::GivenStar::RaDec(a, d)),
+        crate::prepare::StarLocator::Auto => None,
+    };
+    if let (Some(g), Some(b)) = (given, frames.first()) {
+        let wcs = crate::ingest::wcs::Wcs::from_cards(&b.frame.cards)
+            .ok()
+            .flatten();
+        crate::ingest::place_star(g, &b.frame, wcs.as_ref(), &b.frame.path)?;
+    }
     if frames.len() < 2 {
         bail!(
             "{}: one band ({}); several bands need a cube of two or more planes, or two or more files",

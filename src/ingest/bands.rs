@@ -120,7 +120,7 @@ fn same_grid(bands: &[BandFrame]) -> Result<()> {
                 Some((bx, by)) => (bx - x).hypot(by - y),
                 None => f64::INFINITY,
             };
-            if !(d <= WCS_TOLERANCE_PX) {
+            if d.is_nan() || d > WCS_TOLERANCE_PX {
                 bail!(
                     "{}: its WCS puts the sky at pixel ({x:.0}, {y:.0}) of {} {} px away (more than {WCS_TOLERANCE_PX}); several bands are fitted pixel by pixel on one grid, not resampled: reproject the files onto one grid first",
                     b.frame.path.display(),

@@ -127,6 +127,69 @@ pub struct ReadOptions {
     pub plane: PlaneChoice,
 }
 
+/// A star's position as the user gave it (`--star-pixel`, `--star-radec`, `--target`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum GivenStar {
+    /// FITS 1-based pixel.
+    Pixel(f64, f64),
+    /// ICRS degrees.
+    RaDec(f64, f64),
+}
+
+/// A star given by pixel or RA/Dec, placed on `frame`, in FITS 1-based pixels with a
+/// sentence saying how: refused input (exit status 2) when off the frame, behind the
+/// projection or without a WCS to place it. `prepare::locate` places given stars with
+/// it; a multi-band run checks its star with it before preparing any band.
+pub fn place_star(
+    how: GivenStar,
+    frame: &Frame,
+    wcs: Option<&wcs::Wcs>,
+    input: &Path,
+) -> Result<((f64, f64), String)> {
+    let ctx = |msg: String| crate::error::refused(anyhow!("{}: {msg}", input.display()));
+    let (w, h) = (frame.width, frame.height);
+    let n = crate::error::num;
+    let on_frame =
+        |x: f64, y: f64| x >= 0.5 && x <= w as f64 + 0.5 && y >= 0.5 && y <= h as f64 + 0.5;
+    match how {
+        GivenStar::Pixel(x, y) => {
+            if !on_frame(x, y) {
+                return Err(ctx(format!(
+                    "--star-pixel {},{} is outside the {w}x{h} frame (FITS pixels run from 0.5 to {}.5 and 0.5 to {}.5)",
+                    n(x),
+                    n(y),
+                    w,
+                    h
+                )));
+            }
+            Ok(((x, y), format!("star at pixel ({x:.2}, {y:.2}) as given")))
+        }
+        GivenStar::RaDec(ra, dec) => {
+            let wcs = wcs.ok_or_else(|| ctx("--star-radec needs a celestial WCS, and this frame has none; give --star-pixel X,Y".into()))?;
+            let (x, y) = wcs
+                .radec_to_pixel(ra, dec)
+                .map_err(|e| ctx(format!("--star-radec: {e}")))?
+                .ok_or_else(|| {
+                    ctx(format!(
+                        "the star at RA {ra}, Dec {dec} (--star-radec or --target) lies on the far side of the frame's projection"
+                    ))
+                })?;
+            if !on_frame(x, y) {
+                return Err(ctx(format!(
+                    "the star at RA {ra}, Dec {dec} (--star-radec or --target) lands at pixel ({}, {}), outside the {w}x{h} frame (is the frame of this field?)",
+                    n(x),
+                    n(y)
+                )));
+            }
+            let sky = wcs.frame().map(|f| f.describe()).unwrap_or("ICRS");
+            Ok((
+                (x, y),
+                format!("star at RA {ra}, Dec {dec} (ICRS, frame {sky}) -> pixel ({x:.2}, {y:.2})"),
+            ))
+        }
+    }
+}
+
 /// Reads a frame from FITS (by content) or a photograph (by extension).
 pub fn read_frame(path: &Path, opts: &ReadOptions) -> Result<Frame> {
     read_inner(path, opts).with_context(|| path.display().to_string())

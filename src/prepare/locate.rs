@@ -128,45 +128,16 @@ pub fn locate(
     // A position that cannot be used is refused input (exit status 2).
     let ctx = |msg: String| crate::error::refused(anyhow!("{}: {msg}", input.display()));
     let (w, h) = (frame.width, frame.height);
-    let n = crate::error::num;
-    let on_frame =
-        |x: f64, y: f64| x >= 0.5 && x <= w as f64 + 0.5 && y >= 0.5 && y <= h as f64 + 0.5;
+    let given = match how {
+        StarLocator::Pixel(x, y) => Some(crate::ingest::GivenStar::Pixel(x, y)),
+        StarLocator::RaDec(ra, dec) => Some(crate::ingest::GivenStar::RaDec(ra, dec)),
+        StarLocator::Auto => None,
+    };
+    if let Some(g) = given {
+        return crate::ingest::place_star(g, frame, wcs, input);
+    }
     match how {
-        StarLocator::Pixel(x, y) => {
-            if !on_frame(x, y) {
-                return Err(ctx(format!(
-                    "--star-pixel {},{} is outside the {w}x{h} frame (FITS pixels run from 0.5 to {}.5 and 0.5 to {}.5)",
-                    n(x),
-                    n(y),
-                    w,
-                    h
-                )));
-            }
-            Ok(((x, y), format!("star at pixel ({x:.2}, {y:.2}) as given")))
-        }
-        StarLocator::RaDec(ra, dec) => {
-            let wcs = wcs.ok_or_else(|| ctx("--star-radec needs a celestial WCS, and this frame has none; give --star-pixel X,Y".into()))?;
-            let (x, y) = wcs
-                .radec_to_pixel(ra, dec)
-                .map_err(|e| ctx(format!("--star-radec: {e}")))?
-                .ok_or_else(|| {
-                    ctx(format!(
-                        "the star at RA {ra}, Dec {dec} (--star-radec or --target) lies on the far side of the frame's projection"
-                    ))
-                })?;
-            if !on_frame(x, y) {
-                return Err(ctx(format!(
-                    "the star at RA {ra}, Dec {dec} (--star-radec or --target) lands at pixel ({}, {}), outside the {w}x{h} frame (is the frame of this field?)",
-                    n(x),
-                    n(y)
-                )));
-            }
-            let sky = wcs.frame().map(|f| f.describe()).unwrap_or("ICRS");
-            Ok((
-                (x, y),
-                format!("star at RA {ra}, Dec {dec} (ICRS, frame {sky}) -> pixel ({x:.2}, {y:.2})"),
-            ))
-        }
+        StarLocator::Pixel(..) | StarLocator::RaDec(..) => unreachable!("placed above"),
         StarLocator::Auto => {
             // The header's OBJECT, if the catalog knows it and the WCS puts its star
             // on the frame.
