@@ -279,10 +279,25 @@ mod input {
             assert_eq!(b.frame.data, planes[k].data, "plane {k}");
             assert_eq!(b.named_by, format!("FILTER{}", k + 1));
         }
-        // --bands overrides; its count must match the planes.
+        // --bands names the planes where the header agrees (case aside); one that
+        // contradicts a FILTERn card is refused, naming both (issue 27: it overrode
+        // the header silently); its count must match the planes.
+        let same: Vec<String> = ["b", "v", "r"].iter().map(|s| s.to_string()).collect();
+        let b = read_bands(
+            std::slice::from_ref(&p),
+            &ReadOptions::default(),
+            Some(&same),
+        )
+        .unwrap();
+        assert_eq!(b[2].band, "r");
         let n: Vec<String> = ["U", "B", "V"].iter().map(|s| s.to_string()).collect();
-        let b = read_bands(std::slice::from_ref(&p), &ReadOptions::default(), Some(&n)).unwrap();
-        assert_eq!(b[2].band, "V");
+        let e = read_bands(std::slice::from_ref(&p), &ReadOptions::default(), Some(&n))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("--bands names it U") && e.contains("FILTER1 says 'B'"),
+            "{e}"
+        );
         let e = read_bands(&[p], &ReadOptions::default(), Some(&n[..2]))
             .unwrap_err()
             .to_string();
