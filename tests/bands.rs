@@ -279,10 +279,25 @@ mod input {
             assert_eq!(b.frame.data, planes[k].data, "plane {k}");
             assert_eq!(b.named_by, format!("FILTER{}", k + 1));
         }
-        // --bands overrides; its count must match the planes.
+        // --bands names the planes where the header agrees (case aside); one that
+        // contradicts a FILTERn card is refused, naming both (issue 27: it overrode
+        // the header silently); its count must match the planes.
+        let same: Vec<String> = ["b", "v", "r"].iter().map(|s| s.to_string()).collect();
+        let b = read_bands(
+            std::slice::from_ref(&p),
+            &ReadOptions::default(),
+            Some(&same),
+        )
+        .unwrap();
+        assert_eq!(b[2].band, "r");
         let n: Vec<String> = ["U", "B", "V"].iter().map(|s| s.to_string()).collect();
-        let b = read_bands(std::slice::from_ref(&p), &ReadOptions::default(), Some(&n)).unwrap();
-        assert_eq!(b[2].band, "V");
+        let e = read_bands(std::slice::from_ref(&p), &ReadOptions::default(), Some(&n))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("--bands names it U") && e.contains("FILTER1 says 'B'"),
+            "{e}"
+        );
         let e = read_bands(&[p], &ReadOptions::default(), Some(&n[..2]))
             .unwrap_err()
             .to_string();
@@ -770,11 +785,11 @@ mod reconstruct {
         assert_eq!(names, ["R", "B", "V"]);
     }
 
-    /// A star 1000 times too faint: no dust can make that much light. The band fit
-    /// ends with exit status 3 and one line saying so (`poor`, the cause), its
-    /// outputs written for inspection with the grade in report.json.
+    /// A star 1000 times too faint: no dust can make that much light. Refused as the
+    /// one-band fit refuses it (issue 27: one rule for both), exit status 2 in one
+    /// line naming the band and the least luminosity that could, nothing written.
     #[test]
-    fn a_target_no_dust_can_reach_exits_3_in_one_line() {
+    fn a_target_no_dust_can_reach_is_refused_in_one_line() {
         let d = tempfile::tempdir().unwrap();
         let input = frame(d.path());
         let out = d.path().join("faint");
@@ -786,16 +801,10 @@ mod reconstruct {
             .unwrap();
         let e = String::from_utf8_lossy(&o.stderr).trim().to_string();
         eprintln!("{e}");
-        assert_eq!(o.status.code(), Some(3), "{e}");
+        assert_eq!(o.status.code(), Some(2), "{e}");
         assert_eq!(e.lines().count(), 1, "{e}");
-        assert!(e.contains("poor fit, not a result"), "{e}");
-        assert!(e.contains("fit quality poor"), "{e}");
-        assert!(e.contains("luminosity"), "{e}");
-        let report: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap())
-                .unwrap();
-        assert_eq!(report["quality"]["grade"], "poor");
-        assert!(report["quality"]["chi2_per_pixel"].as_f64().unwrap() > 10.0);
-        assert!(out.join("volume.h5").exists());
+        assert!(e.contains("too faint to light this image"), "{e}");
+        assert!(e.contains("--star-luminosity"), "{e}");
+        assert!(!out.join("volume.h5").exists());
     }
 }
