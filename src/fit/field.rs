@@ -165,7 +165,8 @@ pub struct Spectrum {
 
 impl Spectrum {
     /// Level `n` of a run whose final level is `final_n` (σ is the final level's).
-    pub fn new(n: usize, final_n: usize, hyper: &Hyper) -> Self {
+    pub fn new(n: usize, final_n: usize, hyper: &Hyper) -> Result<Self> {
+        hyper.check()?;
         let np = padded(n);
         let q_sum = shape_sum(final_n, hyper);
         let big_n = (np * np * np) as f64;
@@ -190,14 +191,14 @@ impl Spectrum {
                 }
             });
         let mut planner = FftPlanner::new();
-        Self {
+        Ok(Self {
             n,
             np,
             sigma: hyper.sigma,
             factor,
             fwd: planner.plan_fft_forward(np),
             inv: planner.plan_fft_inverse(np),
-        }
+        })
     }
 
     pub fn len(&self) -> usize {
@@ -355,6 +356,7 @@ fn envelope_of(x: &[f64], r: &[f64]) -> [f64; 3] {
     solve3(ata, atb).unwrap_or([floor.ln(), 0.0, 0.0])
 }
 
+#[allow(clippy::needless_range_loop)]
 fn solve3(mut a: [[f64; 3]; 3], mut b: [f64; 3]) -> Option<[f64; 3]> {
     for col in 0..3 {
         let p = (col..3).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
@@ -409,8 +411,7 @@ impl Field {
     pub fn new(
         problem: Problem,
         rho: &[f32],
-        final_n: usize,
-        hyper: Hyper,
+        spectrum: Spectrum,
         illumination: Illumination,
         nuisance: Nuisance,
         rules: Rules,
@@ -428,8 +429,9 @@ impl Field {
             nuisance,
             unseen_weight: 0.0,
         };
-        hyper.check()?;
-        let spectrum = Spectrum::new(n, final_n, &hyper);
+        if spectrum.n != n {
+            bail!("internal: a {}³ field for a {n}³ level", spectrum.n);
+        }
         let r = distances(&problem);
         let len = spectrum.len();
         let (theta, memory) = match state {
@@ -741,7 +743,7 @@ mod tests {
     /// white noise is σ² at the final level (the normalisation).
     #[test]
     fn the_convolution_is_symmetric_and_normalised() {
-        let s = Spectrum::new(8, 8, &Hyper::default());
+        let s = Spectrum::new(8, 8, &Hyper::default()).unwrap();
         let len = s.len();
         let mut rng = 12345u64;
         let mut draw = || {
@@ -781,7 +783,10 @@ mod tests {
     #[test]
     fn transfer_keeps_a_smooth_field() {
         let h = Hyper::default();
-        let (coarse, fine) = (Spectrum::new(8, 16, &h), Spectrum::new(16, 16, &h));
+        let (coarse, fine) = (
+            Spectrum::new(8, 16, &h).unwrap(),
+            Spectrum::new(16, 16, &h).unwrap(),
+        );
         let len = coarse.len();
         // One low mode: a smooth field.
         let xi: Vec<f64> = (0..len)
@@ -855,8 +860,7 @@ mod tests {
         let mut f = Field::new(
             problem,
             &rho,
-            n,
-            Hyper::default(),
+            Spectrum::new(n, n, &Hyper::default()).unwrap(),
             Illumination::Exact,
             Nuisance::default(),
             Rules::default(),

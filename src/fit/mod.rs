@@ -587,8 +587,7 @@ pub fn run(
             OptimizerKind::Gradient if field => Box::new(field::Field::new(
                 problem,
                 &rho,
-                last_n,
-                settings.field,
+                field::Spectrum::new(n, last_n, &settings.field)?,
                 settings.fit_illumination,
                 nuisance_at(&prepared, settings, n)?,
                 rules,
@@ -803,8 +802,7 @@ pub fn run(
                 OptimizerKind::Gradient if field => Box::new(field::Field::new(
                     problem,
                     &d,
-                    last_n,
-                    settings.field,
+                    field::Spectrum::new(n, last_n, &settings.field)?,
                     settings.fit_illumination,
                     nuisance_at(&prepared, settings, n)?,
                     rules,
