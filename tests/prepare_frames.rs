@@ -398,7 +398,21 @@ fn write_test_frames() {
             .write_raw(&data)
             .unwrap();
     }
+    // The star-free frames of `ideal_frames_keep_their_pixels` (their metadata is in
+    // the frames' json, twostars32's in its own).
+    for f in IDEAL_FILES {
+        std::fs::copy(from.join(f), to.join(f)).unwrap();
+    }
 }
+
+/// The star-free ideal frames and the json that describes the two-star one.
+const IDEAL_FILES: [&str; 5] = [
+    "ideal_clumps64.fits",
+    "ideal_turbulent64.fits",
+    "ideal_core64.fits",
+    "ideal_twostars32.fits",
+    "twostars32.json",
+];
 
 /// The outside frames the floors are checked on.
 const OUTSIDE_FRAMES: [&str; 7] = [

@@ -911,7 +911,12 @@ pub fn depth(
                     let med = |k: usize| {
                         let mut v: Vec<f64> = of.iter().map(|s| s[k]).collect();
                         v.sort_by(f64::total_cmp);
-                        v[v.len() / 2]
+                        let m = v.len() / 2;
+                        if v.len().is_multiple_of(2) {
+                            0.5 * (v[m - 1] + v[m])
+                        } else {
+                            v[m]
+                        }
                     };
                     table!(
                         rep,

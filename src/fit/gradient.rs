@@ -309,18 +309,13 @@ impl Strategy for Gradient {
     }
 
     fn volume(&self) -> Volume {
-        let n = self.n();
-        Volume::from_density(n, n, n, self.problem.h, self.density()).expect("densities stay valid")
+        super::strategy::volume_of(self)
     }
 
     /// The check renders with the illumination the fit used (fast and exact differ
     /// by 0.3-2.4%, docs/BENCHMARKS.md), then restores the backend's.
     fn check_against(&self, backend: &mut dyn crate::render::Backend) -> Result<f64> {
-        let before = backend.illumination();
-        backend.set_illumination(self.objective.model.illumination);
-        let r = super::strategy::check_image(self, backend);
-        backend.set_illumination(before);
-        r
+        super::strategy::check_image_with(self, backend, self.objective.model.illumination)
     }
 
     fn gradient_state(&self) -> Option<GradientState> {
@@ -331,9 +326,6 @@ impl Strategy for Gradient {
     }
 
     fn nuisance(&self) -> Option<NuisanceFit> {
-        (self.terms.sky.is_some() || self.terms.star_flux.is_some()).then_some(NuisanceFit {
-            sky: self.terms.sky,
-            star_flux: self.terms.star_flux,
-        })
+        NuisanceFit::of(&self.terms)
     }
 }

@@ -37,6 +37,16 @@ pub struct NuisanceFit {
     pub star_flux: Option<f64>,
 }
 
+impl NuisanceFit {
+    /// What an objective's terms fitted, if anything.
+    pub fn of(terms: &super::objective::Terms) -> Option<Self> {
+        (terms.sky.is_some() || terms.star_flux.is_some()).then_some(Self {
+            sky: terms.sky,
+            star_flux: terms.star_flux,
+        })
+    }
+}
+
 pub trait Strategy {
     fn n(&self) -> usize;
     fn problem(&self) -> &Problem;
@@ -89,6 +99,25 @@ pub trait Strategy {
     fn check_against(&self, backend: &mut dyn Backend) -> Result<f64> {
         check_image(self, backend)
     }
+}
+
+/// A strategy's densities as a volume of its level.
+pub fn volume_of<S: Strategy + ?Sized>(s: &S) -> Volume {
+    let n = s.n();
+    Volume::from_density(n, n, n, s.problem().h, s.density()).expect("densities stay valid")
+}
+
+/// `check_image` with the backend set to `illumination` (the fit's), restored after.
+pub fn check_image_with<S: Strategy + ?Sized>(
+    s: &S,
+    backend: &mut dyn Backend,
+    illumination: crate::render::Illumination,
+) -> Result<f64> {
+    let before = backend.illumination();
+    backend.set_illumination(illumination);
+    let r = check_image(s, backend);
+    backend.set_illumination(before);
+    r
 }
 
 /// Relative L2 between a strategy's image and a full render of its volume.
