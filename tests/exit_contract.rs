@@ -153,6 +153,31 @@ fn cases(root: &Path) -> Vec<(PathBuf, Case)> {
         kept: false,
     };
 
+    // The random-field prior's refusals (issue 25): 2, nothing written.
+    case(&|d| {
+        refused(
+            "--prior field with Powell",
+            fit(d, &["--prior", "field", "--optimizer", "powell"]),
+            "--optimizer gradient",
+            &[],
+        )
+    });
+    case(&|d| {
+        refused(
+            "--prior field with a prior weight",
+            fit(d, &["--prior", "field", "--prior-weight", "2"]),
+            "--prior-weight",
+            &[],
+        )
+    });
+    case(&|d| {
+        refused(
+            "--prior field with --uncertainty",
+            fit(d, &["--prior", "field", "--uncertainty", "fast"]),
+            "--uncertainty",
+            &[],
+        )
+    });
     // Star positions that cannot be used: 2, nothing written.
     case(&|d| {
         refused(

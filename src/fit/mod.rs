@@ -308,6 +308,12 @@ pub fn run(
     progress: &mut dyn Progress,
 ) -> Result<Outcome> {
     let t_start = Instant::now();
+    // Before anything is read or written (the command line refuses it first).
+    if settings.prior == Prior::Field && settings.optimizer != OptimizerKind::Gradient {
+        return Err(crate::error::refused(anyhow!(
+            "--prior field is fitted by the gradient strategy only (--optimizer gradient)"
+        )));
+    }
     let out = &settings.out;
     let sum = checksum(&settings.input)?;
     if let Some(c) = &resume
@@ -474,9 +480,6 @@ pub fn run(
     // A gradient fit resumed mid-level continues from its own state; a random-field
     // fit's state also carries a finished level's ξ on to the next.
     let field = settings.prior == Prior::Field;
-    if field && settings.optimizer != OptimizerKind::Gradient {
-        bail!("--prior field is fitted by the gradient strategy only (--optimizer gradient)");
-    }
     let mut resume_state = resume
         .as_ref()
         .filter(|c| !c.level_done || field)
