@@ -1021,24 +1021,11 @@ fn check_bands_reachable(
             target,
             weight,
         };
-        let bound = super::optimize::brightness_bound(&problem)?;
-        let (mut over, mut valid) = (vec![], 0usize);
-        for ((t, w), b) in problem.target.iter().zip(&problem.weight).zip(&bound) {
-            if *w <= 0.0 {
-                continue;
-            }
-            valid += 1;
-            let sigma = 1.0 / w.sqrt();
-            if *t > b + 3.0 * sigma {
-                over.push((t - 3.0 * sigma) / b.max(1e-300));
-            }
-        }
-        if valid > 0 && over.len() as f64 > 0.01 * valid as f64 {
-            over.sort_by(f64::total_cmp);
-            let need = l_ref * over[(over.len() as f64 * 0.99) as usize].max(1.0);
+        if let Some((share, factor)) = super::unreachable(&problem)? {
+            let need = l_ref * factor;
             return Err(crate::error::refused(anyhow::anyhow!(
                 "band {name}: the star is too faint to light this image: {:.1}% of the pixels are brighter than any dust lit by a star of luminosity {l_ref:e} can be (in {}); a luminosity of at least {need:.3e} would fit (--star-luminosity {need:.3e}), or let the bands' brightness be fitted (--band-flux shared)",
-                100.0 * over.len() as f64 / valid as f64,
+                100.0 * share,
                 prepared[0].unit
             )));
         }

@@ -20,7 +20,7 @@
 //! Hyperparameters are fixed (σ, α, ℓ below): measured, not fitted (docs/MODEL.md).
 
 use super::gradient::GradientState;
-use super::lbfgs::{Memory, Point, projected_gradient_norm_within};
+use super::lbfgs::{Memory, Point};
 use super::objective::{Nuisance, Objective, Terms};
 use super::optimize::{Prior, Problem, Rules, SweepStats};
 use super::strategy::{NuisanceFit, Strategy};
@@ -599,16 +599,7 @@ impl Strategy for Field {
         _device: Option<&mut crate::render::opencl::OpenClBackend>,
     ) -> Result<SweepStats> {
         let t0 = Instant::now();
-        let start = deadline.map(|_| {
-            (
-                self.point.clone(),
-                self.memory.clone(),
-                self.terms.clone(),
-                self.x.clone(),
-            )
-        });
         let err_before = self.terms.chi2;
-        let mut evaluations = 0;
         let mut last: Option<(Terms, Vec<f64>)> = None;
         let this = &*self;
         let mut eval = |theta: &[f64]| {
@@ -616,30 +607,20 @@ impl Strategy for Field {
             last = Some((e.terms, e.x));
             (e.value, e.grad, e.diag)
         };
+        // On copies: a sweep the deadline stops leaves the state at its boundary (a
+        // checkpoint holds only whole sweeps).
         let mut point = self.point.clone();
         let mut memory = self.memory.clone();
-        let mut stopped = false;
-        for _ in 0..ITERATIONS_PER_SWEEP {
-            if let Some(dl) = deadline
-                && Instant::now() >= dl
-            {
-                stopped = true;
-                break;
-            }
-            let step =
-                memory.step_within(&mut point, f64::NEG_INFINITY, f64::INFINITY, 1.0, &mut eval);
-            evaluations += step.evaluations;
-            if !step.moved
-                || projected_gradient_norm_within(&point, f64::NEG_INFINITY, f64::INFINITY) == 0.0
-            {
-                break;
-            }
-        }
-        if stopped {
-            // Back to the sweep boundary: a checkpoint holds only whole sweeps.
-            if let Some(s) = start {
-                (self.point, self.memory, self.terms, self.x) = s;
-            }
+        let (evaluations, whole) = memory.iterate(
+            &mut point,
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+            1.0,
+            ITERATIONS_PER_SWEEP,
+            deadline,
+            &mut eval,
+        );
+        if !whole {
             return Ok(SweepStats {
                 err_before,
                 err_after: self.terms.chi2,

@@ -3,7 +3,7 @@
 //! exact adjoint. One "sweep" (the driver's unit of work, logging and checkpoints) is
 //! `ITERATIONS_PER_SWEEP` iterations.
 
-use super::lbfgs::{Memory, Point, projected_gradient_norm};
+use super::lbfgs::{Memory, Point};
 use super::objective::{Nuisance, Objective, Terms};
 use super::optimize::{Prior, Problem, Rules, SweepStats};
 use super::strategy::{NuisanceFit, Strategy};
@@ -214,7 +214,6 @@ impl Strategy for Gradient {
         // The sweep's start, to go back to when the deadline stops it (only then).
         let start = deadline.map(|_| (self.point.clone(), self.memory.clone(), self.terms.clone()));
         let err_before = self.terms.chi2;
-        let mut evaluations = 0;
         let objective = &self.objective;
         let mut last_terms: Option<Terms> = None;
         let mut eval = |x: &[f64]| {
@@ -225,32 +224,30 @@ impl Strategy for Gradient {
         };
         let first_step =
             (0.5 * self.point.x.iter().fold(0.0f64, |a, &b| a.max(b))).clamp(1e-3, 1.0);
-        for _ in 0..ITERATIONS_PER_SWEEP {
-            if let Some(dl) = deadline
-                && Instant::now() >= dl
-            {
-                // Back to the sweep boundary: a checkpoint holds only whole sweeps.
-                if let Some(start) = start {
-                    (self.point, self.memory, self.terms) = start;
-                }
-                return Ok(SweepStats {
-                    err_before,
-                    err_after: self.terms.chi2,
-                    drift: 0.0,
-                    evaluations,
-                    seconds: t0.elapsed().as_secs_f64(),
-                    complete: false,
-                    kept_lower: None,
-                    at_ceiling: 0,
-                });
+        let (evaluations, whole) = self.memory.iterate(
+            &mut self.point,
+            0.0,
+            self.upper,
+            first_step,
+            ITERATIONS_PER_SWEEP,
+            deadline,
+            &mut eval,
+        );
+        if !whole {
+            // Back to the sweep boundary: a checkpoint holds only whole sweeps.
+            if let Some(start) = start {
+                (self.point, self.memory, self.terms) = start;
             }
-            let step = self
-                .memory
-                .step(&mut self.point, self.upper, first_step, &mut eval);
-            evaluations += step.evaluations;
-            if !step.moved || projected_gradient_norm(&self.point, self.upper) == 0.0 {
-                break;
-            }
+            return Ok(SweepStats {
+                err_before,
+                err_after: self.terms.chi2,
+                drift: 0.0,
+                evaluations,
+                seconds: t0.elapsed().as_secs_f64(),
+                complete: false,
+                kept_lower: None,
+                at_ceiling: 0,
+            });
         }
         // The accepted point was the last one evaluated when the step moved; evaluate
         // afresh otherwise (a failed line search leaves other trial points behind).

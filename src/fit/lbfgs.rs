@@ -170,6 +170,36 @@ impl Memory {
         self.step_within(p, 0.0, upper, first_step, eval)
     }
 
+    /// Up to `iterations` steps from `p` in the box `lower <= x <= upper`, ending early
+    /// where a step cannot lower `f` or the projected gradient is 0. Returns the
+    /// evaluations and whether it ran to its end: false when `deadline` passed before
+    /// a step, with `p` and the memory as the last whole step left them (the caller
+    /// goes back to its own boundary).
+    #[allow(clippy::too_many_arguments)]
+    pub fn iterate(
+        &mut self,
+        p: &mut Point,
+        lower: f64,
+        upper: f64,
+        first_step: f64,
+        iterations: usize,
+        deadline: Option<std::time::Instant>,
+        eval: &mut dyn FnMut(&[f64]) -> Evaluated,
+    ) -> (u64, bool) {
+        let mut evaluations = 0;
+        for _ in 0..iterations {
+            if deadline.is_some_and(|dl| std::time::Instant::now() >= dl) {
+                return (evaluations, false);
+            }
+            let step = self.step_within(p, lower, upper, first_step, eval);
+            evaluations += step.evaluations;
+            if !step.moved || projected_gradient_norm_within(p, lower, upper) == 0.0 {
+                break;
+            }
+        }
+        (evaluations, true)
+    }
+
     /// `step` in the box `lower <= x <= upper` (infinite bounds: unconstrained, as for
     /// the random-field prior's whitened coordinates).
     pub fn step_within(

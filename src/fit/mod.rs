@@ -247,10 +247,11 @@ pub fn fill_masked(target: &mut [f64], weight: &mut [f64], n: usize, fraction: f
     }
 }
 
-/// Refuses a target that no dust can reach with this star: the brightest possible
-/// pixel is bounded (see `brightness_bound`); if the target exceeds it by 3 sigma in
-/// more than 1% of its pixels, say so with the luminosity that would be needed.
-fn check_reachable(problem: &Problem, unit: &str) -> Result<()> {
+/// Where a target is out of any dust's reach with this star: the brightest possible
+/// pixel is bounded (see `brightness_bound`); `Some((share, factor))` when the target
+/// exceeds it by 3 sigma in more than 1% of its weighted pixels, with that share and
+/// the factor on the luminosity that would reach 99% of them (at least 1).
+pub(crate) fn unreachable(problem: &Problem) -> Result<Option<(f64, f64)>> {
     let bound = brightness_bound(problem)?;
     let mut ratios = vec![];
     let mut valid = 0usize;
@@ -266,13 +267,22 @@ fn check_reachable(problem: &Problem, unit: &str) -> Result<()> {
     }
     if valid > 0 && ratios.len() as f64 > 0.01 * valid as f64 {
         ratios.sort_by(f64::total_cmp);
-        let need =
-            problem.star().luminosity * ratios[(ratios.len() as f64 * 0.99) as usize].max(1.0);
+        let factor = ratios[(ratios.len() as f64 * 0.99) as usize].max(1.0);
+        return Ok(Some((ratios.len() as f64 / valid as f64, factor)));
+    }
+    Ok(None)
+}
+
+/// Refuses a target that no dust can reach with this star (`unreachable`), with the
+/// luminosity that would be needed.
+fn check_reachable(problem: &Problem, unit: &str) -> Result<()> {
+    if let Some((share, factor)) = unreachable(problem)? {
+        let need = problem.star().luminosity * factor;
         return Err(crate::error::refused(anyhow!(
             "the star is too faint to light this image: {:.1}% of the pixels are brighter than any dust \
              lit by a star of luminosity {:e} can be (in {unit}); a luminosity of at least {need:.3e} \
              would fit (--star-luminosity {need:.3e})",
-            100.0 * ratios.len() as f64 / valid as f64,
+            100.0 * share,
             problem.star().luminosity
         )));
     }
