@@ -402,6 +402,9 @@ pub struct Field {
     memory: Memory,
     kh: f64,
     upper: f64,
+    /// The prior's centre in θ = (ξ, c): zeros for a fit; a draw from the prior for a
+    /// randomize-then-optimize sample (`set_prior_centre`).
+    centre: Vec<f64>,
 }
 
 impl Field {
@@ -481,6 +484,7 @@ impl Field {
             memory,
             kh,
             upper: rules.tau_max,
+            centre: vec![0.0; len + ENVELOPE],
         };
         f.point.x = theta;
         f.reevaluate();
@@ -514,11 +518,13 @@ impl Field {
         let curv = curv.unwrap_or_else(|| vec![0.0; x.len()]);
         let xi = &theta[..len];
         let c = &theta[len..];
-        let xi2: f64 = xi.par_iter().map(|v| v * v).sum();
+        let (xi0, c0) = self.centre.split_at(len);
+        let xi2: f64 = xi.par_iter().zip(xi0).map(|(v, m)| (v - m) * (v - m)).sum();
         let env: f64 = c
             .iter()
+            .zip(c0)
             .zip(ENVELOPE_WIDTH)
-            .map(|(c, w)| (c / w).powi(2))
+            .map(|((c, m), w)| ((c - m) / w).powi(2))
             .sum();
         terms.prior_sum = 0.5 * xi2;
         terms.prior = 0.5 * (xi2 + env);
@@ -528,7 +534,10 @@ impl Field {
         let gu: Vec<f64> = gx.iter().zip(&dx).map(|(g, d)| 0.5 * g * d).collect();
         let hu: Vec<f64> = curv.iter().zip(&dx).map(|(h, d)| 0.5 * h * d * d).collect();
         let mut grad = self.spectrum.apply(&self.spectrum.extend(&gu));
-        grad.par_iter_mut().zip(xi).for_each(|(g, x)| *g += x);
+        grad.par_iter_mut()
+            .zip(xi)
+            .zip(xi0)
+            .for_each(|((g, x), m)| *g += x - m);
         // The prior's 1 plus the data's Gauss–Newton curvature spread evenly over ξ
         // (σ² × its mean): the exact Jacobi diagonal through A (`Spectrum::curvature`)
         // converged more slowly on the bundled example (chi² per pixel 13.1 against
@@ -544,7 +553,7 @@ impl Field {
                 h += hu * p * p;
             }
             let w2 = ENVELOPE_WIDTH[j] * ENVELOPE_WIDTH[j];
-            grad.push(g + c[j] / w2);
+            grad.push(g + (c[j] - c0[j]) / w2);
             diag.push(h + 1.0 / w2);
         }
         Evaluation {
@@ -554,6 +563,29 @@ impl Field {
             terms,
             x,
         }
+    }
+
+    /// Moves the prior's centre to `centre` (θ's length: ξ on the padded grid, then the
+    /// envelope's coefficients): the prior becomes `½|ξ - ξ₀|² + ½ Σ ((c_j - c₀_j)/w_j)²`.
+    /// With ξ₀ ~ N(0, 1), c₀_j ~ N(0, w_j²) and the target's noise redrawn, the fit's
+    /// minimum is a randomize-then-optimize sample of the posterior (issue 28).
+    pub fn set_prior_centre(&mut self, centre: Vec<f64>) -> Result<()> {
+        if centre.len() != self.point.x.len() {
+            bail!(
+                "internal: a prior centre of {} values for a field of {}",
+                centre.len(),
+                self.point.x.len()
+            );
+        }
+        self.centre = centre;
+        self.memory.reset();
+        self.reevaluate();
+        Ok(())
+    }
+
+    /// θ's length: the padded grid's ξ and the envelope's coefficients.
+    pub fn parameters(&self) -> usize {
+        self.point.x.len()
     }
 
     /// The envelope's coefficients (c0, c1, c2).
@@ -846,6 +878,8 @@ mod tests {
         // Some voxels near the ceiling, where its curve bends.
         theta[len] = 2.0;
         f.upper = 14.0;
+        // A prior centre away from 0, as a randomize-then-optimize sample has.
+        f.centre = (0..len + ENVELOPE).map(|_| rng.uniform() - 0.5).collect();
         let e = f.evaluate(&theta);
         let scale = e.grad.iter().fold(0.0f64, |a, g| a.max(g.abs()));
         let mut worst = 0.0f64;
