@@ -278,7 +278,9 @@ impl Spectrum {
 }
 
 /// The unnormalised 3D FFT of a cube of side `np` (z, y, x order), in place: rows along
-/// x, then each plane transposed for y, then the cube transposed for z.
+/// x, then each plane transposed for y, then z-lines gathered per y row for z. Every
+/// pass runs in parallel over disjoint outputs, and each line's FFT is the same
+/// whatever the thread count, so the result is too.
 fn fft3(data: &mut [Complex64], np: usize, fft: &dyn Fft<f64>) {
     let plane = np * np;
     data.par_chunks_mut(plane).for_each(|p| fft.process(p));
@@ -288,11 +290,29 @@ fn fft3(data: &mut [Complex64], np: usize, fft: &dyn Fft<f64>) {
         fft.process(&mut t);
         transpose::transpose(&t, p, np, np);
     });
+    // t[y][x][z] = data[z][y][x]: each y row's z-lines contiguous, then transformed.
     let mut t = vec![Complex64::new(0.0, 0.0); data.len()];
-    // (z, [y x]) -> ([y x], z): every z-line contiguous.
-    transpose::transpose(data, &mut t, plane, np);
-    t.par_chunks_mut(plane).for_each(|p| fft.process(p));
-    transpose::transpose(&t, data, np, plane);
+    {
+        let src = &*data;
+        t.par_chunks_mut(plane).enumerate().for_each(|(y, rows)| {
+            for z in 0..np {
+                let line = &src[z * plane + y * np..z * plane + (y + 1) * np];
+                for (x, v) in line.iter().enumerate() {
+                    rows[x * np + z] = *v;
+                }
+            }
+            fft.process(rows);
+        });
+    }
+    let t = &t;
+    data.par_chunks_mut(plane).enumerate().for_each(|(z, p)| {
+        for y in 0..np {
+            let rows = &t[y * plane..(y + 1) * plane];
+            for (x, v) in p[y * np..(y + 1) * np].iter_mut().enumerate() {
+                *v = rows[x * np + z];
+            }
+        }
+    });
 }
 
 /// `T (1 - exp(-e^u / T))` and its derivative: e^u below the ceiling, T above it.
@@ -519,7 +539,13 @@ impl Field {
         let xi = &theta[..len];
         let c = &theta[len..];
         let (xi0, c0) = self.centre.split_at(len);
-        let xi2: f64 = xi.par_iter().zip(xi0).map(|(v, m)| (v - m) * (v - m)).sum();
+        let xi2 = super::lbfgs::chunked_sum(len, |r| {
+            xi[r.clone()]
+                .iter()
+                .zip(&xi0[r])
+                .map(|(v, m)| (v - m) * (v - m))
+                .sum()
+        });
         let env: f64 = c
             .iter()
             .zip(c0)
@@ -824,6 +850,42 @@ mod tests {
             scale > 0.0 && worst < 0.05 * scale,
             "worst {worst} of {scale}"
         );
+    }
+
+    /// `fft3` against the plain triple-sum DFT on a small cube of another side.
+    #[test]
+    fn fft3_is_the_dft() {
+        let np = 6;
+        let mut rng = crate::model::synth::Rng::new(3);
+        let data: Vec<Complex64> = (0..np * np * np)
+            .map(|_| Complex64::new(rng.uniform() - 0.5, rng.uniform() - 0.5))
+            .collect();
+        let mut fast = data.clone();
+        fft3(
+            &mut fast,
+            np,
+            FftPlanner::new().plan_fft_forward(np).as_ref(),
+        );
+        let w = |k: usize, j: usize| {
+            Complex64::from_polar(1.0, -std::f64::consts::TAU * (k * j) as f64 / np as f64)
+        };
+        let mut worst: f64 = 0.0;
+        for kz in 0..np {
+            for ky in 0..np {
+                for kx in 0..np {
+                    let mut sum = Complex64::new(0.0, 0.0);
+                    for z in 0..np {
+                        for y in 0..np {
+                            for x in 0..np {
+                                sum += data[(z * np + y) * np + x] * w(kz, z) * w(ky, y) * w(kx, x);
+                            }
+                        }
+                    }
+                    worst = worst.max((fast[(kz * np + ky) * np + kx] - sum).norm());
+                }
+            }
+        }
+        assert!(worst < 1e-12, "worst {worst}");
     }
 
     #[test]

@@ -12,6 +12,8 @@
 //! direction is the two-loop recursion on the free components; a direction that is
 //! not a descent one resets the memory to steepest descent.
 
+use rayon::prelude::*;
+
 use std::collections::VecDeque;
 
 /// Correction pairs kept.
@@ -44,6 +46,20 @@ pub struct Point {
 /// What the objective returns at a point: (f, ∇f, diagonal curvature or empty).
 pub type Evaluated = (f64, Vec<f64>, Vec<f64>);
 
+/// `v ← H0 v` at `p`, with `H0 = D⁻¹` from the point's `diag`, then 0 on the variables
+/// held at a bound. (A Fourier-space H0 for the random field, the inverse of the prior
+/// plus the data's mean curvature, was tried: the data's curvature near the star is far
+/// above its mean, its first steps went too far, and it ended at a higher objective.)
+fn apply_h0(p: &Point, free: &[bool], v: &mut [f64]) {
+    let hinv = inverse_diag(&p.diag, v.len());
+    v.par_iter_mut().zip(&hinv).for_each(|(v, h)| *v *= h);
+    v.par_iter_mut().zip(free).for_each(|(v, f)| {
+        if !*f {
+            *v = 0.0
+        }
+    });
+}
+
 /// The preconditioner's inverse diagonal, floored at 1e-8 of the largest curvature
 /// so that voxels the data cannot see do not take unbounded steps.
 fn inverse_diag(diag: &[f64], len: usize) -> Vec<f64> {
@@ -55,7 +71,7 @@ fn inverse_diag(diag: &[f64], len: usize) -> Vec<f64> {
         return vec![1.0; len];
     }
     let floor = 1e-8 * top;
-    diag.iter().map(|&d| 1.0 / d.max(floor)).collect()
+    diag.par_iter().map(|&d| 1.0 / d.max(floor)).collect()
 }
 
 /// What one iteration did.
@@ -66,22 +82,66 @@ pub struct Step {
     pub moved: bool,
 }
 
+/// Elements per parallel chunk. Sums run chunk by chunk and add the chunks' partial
+/// sums in order, so a result does not depend on the thread count or scheduling (a
+/// resumed fit stays bit for bit the uninterrupted one); a vector of one chunk sums in
+/// plain order.
+const CHUNK: usize = 1 << 15;
+
+/// Σ over `0..len` of `part(range)`, each range at most `CHUNK` long, in order.
+pub(crate) fn chunked_sum(len: usize, part: impl Fn(std::ops::Range<usize>) -> f64 + Sync) -> f64 {
+    if len <= CHUNK {
+        return part(0..len);
+    }
+    let parts: Vec<f64> = (0..len.div_ceil(CHUNK))
+        .into_par_iter()
+        .map(|c| part(c * CHUNK..(c * CHUNK + CHUNK).min(len)))
+        .collect();
+    parts.iter().sum()
+}
+
 fn dot32(a: &[f32], b: &[f64], free: &[bool]) -> f64 {
-    a.iter()
-        .zip(b)
-        .zip(free)
-        .filter(|(_, f)| **f)
-        .map(|((x, y), _)| *x as f64 * y)
-        .sum()
+    chunked_sum(a.len(), |r| {
+        a[r.clone()]
+            .iter()
+            .zip(&b[r.clone()])
+            .zip(&free[r])
+            .filter(|(_, f)| **f)
+            .map(|((x, y), _)| *x as f64 * y)
+            .sum()
+    })
 }
 
 fn dot32s(a: &[f32], b: &[f32], free: &[bool]) -> f64 {
-    a.iter()
-        .zip(b)
-        .zip(free)
-        .filter(|(_, f)| **f)
-        .map(|((x, y), _)| *x as f64 * *y as f64)
-        .sum()
+    chunked_sum(a.len(), |r| {
+        a[r.clone()]
+            .iter()
+            .zip(&b[r.clone()])
+            .zip(&free[r])
+            .filter(|(_, f)| **f)
+            .map(|((x, y), _)| *x as f64 * *y as f64)
+            .sum()
+    })
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    chunked_sum(a.len(), |r| {
+        a[r.clone()].iter().zip(&b[r]).map(|(x, y)| x * y).sum()
+    })
+}
+
+/// `q += c v` where free (in parallel chunks: elementwise, so exact).
+fn axpy32(q: &mut [f64], c: f64, v: &[f32], free: &[bool]) {
+    q.par_chunks_mut(CHUNK)
+        .zip(v.par_chunks(CHUNK))
+        .zip(free.par_chunks(CHUNK))
+        .for_each(|((q, v), f)| {
+            q.iter_mut().zip(v).zip(f).for_each(|((q, v), f)| {
+                if *f {
+                    *q += c * *v as f64
+                }
+            })
+        });
 }
 
 /// The largest |projected gradient| component: 0 at a bound-constrained stationary point.
@@ -91,10 +151,11 @@ pub fn projected_gradient_norm(p: &Point, upper: f64) -> f64 {
 
 /// `projected_gradient_norm` for the box `lower <= x <= upper` (infinite bounds: none).
 pub fn projected_gradient_norm_within(p: &Point, lower: f64, upper: f64) -> f64 {
-    p.x.iter()
+    // A maximum is exact in any order.
+    p.x.par_iter()
         .zip(&p.g)
         .map(|(&x, &g)| ((x - g).clamp(lower, upper) - x).abs())
-        .fold(0.0, f64::max)
+        .reduce(|| 0.0, f64::max)
 }
 
 impl Memory {
@@ -106,7 +167,7 @@ impl Memory {
     /// The search direction at `p` (zero on variables held at a bound).
     fn direction(&self, p: &Point, free: &[bool]) -> Vec<f64> {
         let mut q: Vec<f64> =
-            p.g.iter()
+            p.g.par_iter()
                 .zip(free)
                 .map(|(g, f)| if *f { *g } else { 0.0 })
                 .collect();
@@ -117,24 +178,14 @@ impl Memory {
             let sy = dot32s(&self.s[i], &self.y[i], free);
             rho[i] = if sy > 0.0 { 1.0 / sy } else { 0.0 };
             alpha[i] = rho[i] * dot32(&self.s[i], &q, free);
-            let (yi, a) = (&self.y[i], alpha[i]);
-            q.iter_mut().zip(yi).zip(free).for_each(|((q, y), f)| {
-                if *f {
-                    *q -= a * *y as f64
-                }
-            });
+            axpy32(&mut q, -alpha[i], &self.y[i], free);
         }
-        let hinv = inverse_diag(&p.diag, q.len());
-        // H0 = σ D⁻¹, σ fitted to the newest pair in D's metric (1 without pairs).
+        // H0 scaled by σ fitted to the newest pair in H0's metric (1 without pairs).
         let sigma = if k > 0 {
             let (s, y) = (&self.s[k - 1], &self.y[k - 1]);
-            let ydy: f64 = y
-                .iter()
-                .zip(&hinv)
-                .zip(free)
-                .filter(|(_, f)| **f)
-                .map(|((y, h), _)| *y as f64 * *y as f64 * h)
-                .sum();
+            let mut hy: Vec<f64> = y.par_iter().map(|&v| v as f64).collect();
+            apply_h0(p, free, &mut hy);
+            let ydy = dot32(y, &hy, free);
             if ydy > 0.0 {
                 dot32s(s, y, free) / ydy
             } else {
@@ -143,17 +194,13 @@ impl Memory {
         } else {
             1.0
         };
-        q.iter_mut().zip(&hinv).for_each(|(v, h)| *v *= sigma * h);
+        apply_h0(p, free, &mut q);
+        q.par_iter_mut().for_each(|v| *v *= sigma);
         for i in 0..k {
             let beta = rho[i] * dot32(&self.y[i], &q, free);
-            let (si, c) = (&self.s[i], alpha[i] - beta);
-            q.iter_mut().zip(si).zip(free).for_each(|((q, s), f)| {
-                if *f {
-                    *q += c * *s as f64
-                }
-            });
+            axpy32(&mut q, alpha[i] - beta, &self.s[i], free);
         }
-        q.iter_mut().for_each(|v| *v = -*v);
+        q.par_iter_mut().for_each(|v| *v = -*v);
         q
     }
 
@@ -213,19 +260,14 @@ impl Memory {
         let mut evaluations = 0;
         for attempt in 0..2 {
             let free: Vec<bool> =
-                p.x.iter()
+                p.x.par_iter()
                     .zip(&p.g)
                     .map(|(&x, &g)| !((x <= lower && g > 0.0) || (x >= upper && g < 0.0)))
                     .collect();
             let mut d = if self.s.is_empty() {
                 // The preconditioned steepest descent, no change above `first_step`.
-                let hinv = inverse_diag(&p.diag, p.x.len());
-                let d: Vec<f64> =
-                    p.g.iter()
-                        .zip(&free)
-                        .zip(&hinv)
-                        .map(|((g, f), h)| if *f { -g * h } else { 0.0 })
-                        .collect();
+                let mut d: Vec<f64> = p.g.par_iter().map(|g| -g).collect();
+                apply_h0(p, &free, &mut d);
                 let dmax = d.iter().fold(0.0f64, |a, v| a.max(v.abs()));
                 if dmax == 0.0 {
                     return Step {
@@ -238,7 +280,7 @@ impl Memory {
             } else {
                 self.direction(p, &free)
             };
-            let slope: f64 = d.iter().zip(&p.g).map(|(d, g)| d * g).sum();
+            let slope = dot(&d, &p.g);
             if slope.is_nan() || slope >= 0.0 {
                 // Not a descent direction: forget the curvature and go downhill.
                 self.reset();
@@ -250,16 +292,18 @@ impl Memory {
             let mut alpha = 1.0;
             for _ in 0..MAX_BACKTRACKS {
                 let x_new: Vec<f64> =
-                    p.x.iter()
+                    p.x.par_iter()
                         .zip(&d)
                         .map(|(x, d)| (x + alpha * d).clamp(lower, upper))
                         .collect();
-                let moved: f64 = x_new
-                    .iter()
-                    .zip(&p.x)
-                    .zip(&p.g)
-                    .map(|((a, b), g)| (a - b) * g)
-                    .sum();
+                let moved = chunked_sum(x_new.len(), |r| {
+                    x_new[r.clone()]
+                        .iter()
+                        .zip(&p.x[r.clone()])
+                        .zip(&p.g[r])
+                        .map(|((a, b), g)| (a - b) * g)
+                        .sum()
+                });
                 if moved == 0.0 {
                     break;
                 }
@@ -272,12 +316,12 @@ impl Memory {
                 evaluations += 1;
                 if f_new.is_finite() && f_new <= p.f + ARMIJO * moved {
                     let s: Vec<f32> = x_new
-                        .iter()
+                        .par_iter()
                         .zip(&p.x)
                         .map(|(a, b)| (a - b) as f32)
                         .collect();
                     let y: Vec<f32> = g_new
-                        .iter()
+                        .par_iter()
                         .zip(&p.g)
                         .map(|(a, b)| (a - b) as f32)
                         .collect();
@@ -323,6 +367,22 @@ impl Memory {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A sum over many chunks is the same on one thread and on four, bit for bit.
+    #[test]
+    fn chunked_sums_do_not_depend_on_the_threads() {
+        let a: Vec<f64> = (0..5 * CHUNK + 17)
+            .map(|i| ((i as f64) * 0.618).sin() * 1e3)
+            .collect();
+        let on = |threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| dot(&a, &a) + chunked_sum(a.len(), |r| a[r].iter().sum()))
+        };
+        assert_eq!(on(1).to_bits(), on(4).to_bits());
+    }
 
     /// A bound-constrained quadratic whose minimum has some variables at each bound.
     #[test]

@@ -188,8 +188,8 @@ impl Plausibility {
         (!what.is_empty()).then(|| {
             format!(
                 "the volume is not a plausible nebula, it holds {}: one image does not fix \
-                 the depth, and this depth is the prior's (a larger --prior-weight, or \
-                 read the side and top views with care)",
+                 the depth, and this depth is the prior's (with --prior smooth a larger \
+                 --prior-weight may keep it out; read the side and top views with care)",
                 what.join(" and ")
             )
         })
