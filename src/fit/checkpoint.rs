@@ -294,13 +294,9 @@ impl Checkpoint {
             if !(elapsed.is_finite() && elapsed >= 0.0) {
                 bail!("'elapsed' is {elapsed}, not a time");
             }
-            // A random-field fit keeps (ξ, envelope) of its padded grid, of any sign.
-            let gradient = if settings.prior == crate::fit::optimize::Prior::Field {
-                let np = crate::fit::field::padded(n);
-                read_gradient(&f, np * np * np + crate::fit::field::ENVELOPE, false)?
-            } else {
-                read_gradient(&f, voxels, true)?
-            };
+            // The strategy's state, of the size and sign its strategy says.
+            let (values, nonnegative) = crate::fit::strategy::state_shape(&settings, n);
+            let gradient = read_gradient(&f, values, nonnegative)?;
             let c = Self {
                 gradient,
                 input_checksum: read_attr_str(root, "input_checksum")?,

@@ -4,6 +4,7 @@
 
 pub mod bands;
 pub mod checkpoint;
+pub mod driver;
 pub mod field;
 pub mod figure;
 pub mod gradient;
@@ -21,21 +22,19 @@ pub mod strategy;
 pub mod uncertainty;
 pub mod upsample;
 
-use crate::fit::gradient::{Gradient, GradientState};
 use crate::fit::objective::Nuisance;
-use crate::fit::optimize::{Optimizer, Prior, Problem, Rules, SweepStats, brightness_bound};
-use crate::fit::strategy::{NuisanceFit, OptimizerKind, Powell, Strategy};
-use crate::fit::upsample::upsample;
-use crate::io::atomic;
+use crate::fit::optimize::{Prior, Problem, brightness_bound};
+use crate::fit::strategy::{OptimizerKind, Strategy};
 use crate::io::volume::{Provenance, VolumeFile};
 use crate::model::scene::{Camera, Scene, Star, ViewSpec};
 use crate::prepare::{Prepared, checksum, prepare};
 use crate::render::{Backend, BackendChoice, Image, Precision, open_backend};
 use anyhow::{Context, Result, anyhow, bail};
 pub use checkpoint::{CHECKPOINT_FORMAT, Checkpoint, LogLine};
+pub(crate) use driver::adapt_prior_weight;
+pub use driver::{PRIOR_START_SHARE, PRIOR_WEIGHT_BOUNDS, PRIOR_WEIGHT_START};
 use glam::DVec3;
 pub use settings::{Init, Preset, SMOOTH_KEEP_RADIUS, Settings, level_sizes, level_sizes_from};
-use std::path::Path;
 use std::time::Instant;
 
 /// Progress and messages, passed in so the stage knows nothing of the terminal.
@@ -89,48 +88,6 @@ pub fn render_check_bound(backend: &str) -> f64 {
     } else {
         1e-5
     }
-}
-
-/// λ of the prior to start from when the data set it (chi² per unit of the prior)
-/// and the start has no structure for `PRIOR_START_SHARE` to scale by (a flat start:
-/// the prior's sum is 0).
-pub const PRIOR_WEIGHT_START: f64 = 1.0;
-
-/// Fraction of the data's weight the prior starts with when the data set λ: at the
-/// start of the first per-voxel sweep, λ = PRIOR_START_SHARE · (weighted pixels) /
-/// (the prior's sum there), so the prior term is a tenth of a fit's chi² (one per
-/// pixel); with a flat start (prior sum 0) λ starts at `PRIOR_WEIGHT_START`.
-pub const PRIOR_START_SHARE: f64 = 0.1;
-
-/// Bounds of λ when the data set it.
-pub const PRIOR_WEIGHT_BOUNDS: (f64, f64) = (1e-6, 1e9);
-
-/// Multiplies λ after a sweep so that chi² per pixel goes to 1 (the discrepancy
-/// principle): a fit below the noise is smoothed more, one above it less; the step
-/// (the square root of the ratio, within 0.25..4) is damped so a sweep that has not
-/// converged cannot swing it far, yet λ can move by 10⁷ within a level of 12 sweeps.
-pub(crate) fn adapt_prior_weight(lambda: f64, chi2_per_pixel: f64) -> f64 {
-    if !(chi2_per_pixel.is_finite() && chi2_per_pixel > 0.0) {
-        return lambda;
-    }
-    (lambda * (1.0 / chi2_per_pixel).sqrt().clamp(0.25, 4.0))
-        .clamp(PRIOR_WEIGHT_BOUNDS.0, PRIOR_WEIGHT_BOUNDS.1)
-}
-
-/// λ for the sweep after `line` (data-set λ): adapted to its chi², except that the
-/// gradient fit moves λ only once it has converged for the current one (a fit still
-/// far from its optimum would drive λ to its floor). One rule for the run and for a
-/// resume, which finds λ from the log.
-fn next_prior_weight(line: &LogLine) -> f64 {
-    if line.stage == "gradient" && line.relative_change.abs() >= gradient::ADAPT_BELOW {
-        line.prior_weight
-    } else {
-        adapt_prior_weight(line.prior_weight, line.chi2_per_pixel)
-    }
-}
-
-fn weighted_pixels(p: &Problem) -> usize {
-    p.weight.iter().filter(|&&w| w > 0.0).count().max(1)
 }
 
 /// The stars in length units, the primary first: the crop centre is the box centre,
@@ -309,15 +266,56 @@ fn open(s: &Settings) -> Result<Box<dyn Backend>> {
     let choice: BackendChoice = s.backend.parse().map_err(|e: String| anyhow!(e))?;
     Ok(open_backend(choice, s.device, Precision::F32)?.0)
 }
-
 /// Runs (or continues, from `resume`) a reconstruction; writes everything into
-/// `settings.out`.
+/// `settings.out`: the setup (the target prepared, the luminosity found, the outputs'
+/// folder and the renderer), the levels (`driver`), then the outputs.
 pub fn run(
     settings: &Settings,
     resume: Option<Checkpoint>,
     progress: &mut dyn Progress,
 ) -> Result<Outcome> {
-    let t_start = Instant::now();
+    let started = Instant::now();
+    let mut setup = setup(settings, resume.as_ref(), progress)?;
+    let levels = driver::run(
+        driver::Run {
+            settings: &setup.settings,
+            prepared: &setup.prepared,
+            input_checksum: &setup.sum,
+            free: &setup.free,
+            backend: setup.backend.as_mut(),
+            device: setup.device.take(),
+            started,
+        },
+        resume.as_ref(),
+        progress,
+    )?;
+    outputs(&mut setup, levels, progress)
+}
+
+/// What the levels and the outputs are run on.
+struct Setup {
+    /// The run's settings with the luminosities resolved.
+    settings: Settings,
+    prepared: Prepared,
+    /// The input's checksum.
+    sum: String,
+    route: luminosity::Route,
+    /// How each star's luminosity was set.
+    routes: Vec<String>,
+    free: luminosity::Free,
+    backend: Box<dyn Backend>,
+    /// Where Powell's line searches run, if not on the CPU.
+    device: Option<crate::render::opencl::OpenClBackend>,
+}
+
+/// Everything before the levels: refusals before anything is written, the target
+/// prepared, the stars and their luminosities, the outputs' folder with prepare's
+/// outputs, the renderer and the line searches' device.
+fn setup(
+    settings: &Settings,
+    resume: Option<&Checkpoint>,
+    progress: &mut dyn Progress,
+) -> Result<Setup> {
     // Before anything is read or written (the command line refuses it first).
     if settings.prior == Prior::Field && settings.optimizer != OptimizerKind::Gradient {
         return Err(crate::error::refused(anyhow!(
@@ -326,7 +324,7 @@ pub fn run(
     }
     let out = &settings.out;
     let sum = checksum(&settings.input)?;
-    if let Some(c) = &resume
+    if let Some(c) = resume
         && c.input_checksum != sum
     {
         bail!(
@@ -415,7 +413,7 @@ pub fn run(
     std::fs::create_dir_all(out)
         .with_context(|| format!("{}: cannot create the folder", out.display()))?;
     crate::prepare::write_outputs(&prepared, out)?;
-    let mut backend = open(settings)?;
+    let backend = open(settings)?;
     let gradient_fit = settings.optimizer == OptimizerKind::Gradient;
     // The Powell line searches run on an OpenCL device where one is chosen; the
     // gradient fit runs on the CPU (rayon).
@@ -442,412 +440,66 @@ pub fn run(
         backend.describe()
     ));
 
-    let (line_tol, sweep_tol, preset_sweeps) = settings.preset.tolerances();
-    let max_sweeps = settings.sweeps.unwrap_or(preset_sweeps);
-    let check_bound = render_check_bound(&backend.describe());
-    let (mut worst_check, mut exceeded) = (0.0f64, false);
-    // λ goes on from the last sweep the checkpoint logged, so a resume is exact.
-    // None: set from the state at the first per-voxel sweep (see PRIOR_START_SHARE).
-    let mut lambda: Option<f64> = match (settings.prior, settings.prior_weight) {
-        (Prior::None, _) => Some(0.0),
-        // The field's balance is the noise's and its own variance: λ stays 1.
-        (Prior::Field, _) => Some(1.0),
-        (_, Some(w)) => Some(w),
-        (_, None) => resume
-            .as_ref()
-            .and_then(|c| c.log.iter().rev().find(|l| l.stage != "uniform-depth"))
-            .filter(|l| l.prior_weight > 0.0)
-            // The sweep after it used λ as an unbroken run left it (`next_prior_weight`).
-            .map(next_prior_weight),
-    };
-    let rho_step = 1e-3 / (settings.kappa.max(1e-300) * settings.cube_side);
-    let elapsed0 = resume.as_ref().map(|c| c.elapsed).unwrap_or(0.0);
-    // --max-time counts this invocation only: a resume gets a fresh budget.
-    let deadline = settings
-        .max_time
-        // A budget too long for an Instant is no deadline (not a panic).
-        .and_then(|t| std::time::Duration::try_from_secs_f64(t).ok())
-        .and_then(|d| t_start.checked_add(d));
-    // The first sweep of an invocation always completes, so that a chain of short
-    // `resume --max-time` runs ends even where one sweep outlasts the budget.
-    let mut swept = false;
-    let mut log = resume.as_ref().map(|c| c.log.clone()).unwrap_or_default();
-    // log.jsonl restarts from what the checkpoint knew: sweeps after it are redone.
-    atomic::write_with(&out.join("log.jsonl"), |tmp| {
-        let text: String = log
-            .iter()
-            .map(|l| serde_json::to_string(l).map(|s| s + "\n"))
-            .collect::<Result<_, _>>()?;
-        Ok(std::fs::write(tmp, text)?)
+    Ok(Setup {
+        settings: resolved,
+        prepared,
+        sum,
+        route,
+        routes,
+        free,
+        backend,
+        device: device_opt,
     })
-    .with_context(|| format!("{}: cannot write", out.join("log.jsonl").display()))?;
-    let (mut level, mut sweep0, mut density) = match &resume {
-        // The checkpoint closed a level: start the next from its densities.
-        Some(c) if c.level_done => (c.level + 1, 0, Some(c.density.clone())),
-        Some(c) => (c.level, c.sweep, Some(c.density.clone())),
-        None => (0, 0, None),
-    };
-    // A gradient fit resumed mid-level continues from its own state; a random-field
-    // fit's state also carries a finished level's ξ on to the next.
-    let field = settings.prior == Prior::Field;
-    let mut resume_state = resume
-        .as_ref()
-        .filter(|c| !c.level_done || field)
-        .and_then(|c| c.gradient.clone());
-    let ckpt_path = out.join("checkpoint.h5");
-    // Checkpoints are taken between sweeps only (position 0), see `Checkpoint`.
-    let checkpoint = |level: usize,
-                      sweep: usize,
-                      level_done: bool,
-                      density: &[f32],
-                      gradient: Option<GradientState>,
-                      log: &[LogLine]| {
-        Checkpoint {
-            settings: settings.clone(),
-            input_checksum: sum.clone(),
-            level,
-            sweep,
-            level_done,
-            density: density.to_vec(),
-            log: log.to_vec(),
-            elapsed: elapsed0 + t_start.elapsed().as_secs_f64(),
-            finished: level_done && level + 1 == settings.levels.len(),
-            gradient: if level_done && !field { None } else { gradient },
-        }
-        .write(&ckpt_path)
-    };
-    let mut last_ckpt = Instant::now();
-    let mut complete = true;
-    let mut final_opt: Option<Box<dyn Strategy>> = None;
-    while level < settings.levels.len() {
-        let n = settings.levels[level];
-        let problem = problem_at(&prepared, settings, n)?;
-        let rho = match density.take() {
-            Some(d) if d.len() == n * n * n => d,
-            Some(d) => {
-                let prev = settings.levels[level - 1];
-                let grid = crate::model::volume::Volume::new(n, n, n, problem.h)?;
-                let stars: Vec<DVec3> = problem
-                    .stars
-                    .iter()
-                    .map(|s| grid.to_grid(s.position))
-                    .collect();
-                upsample(&d, prev, n, settings.smooth, &stars, SMOOTH_KEEP_RADIUS)
-            }
-            None => vec![rho_step as f32; n * n * n],
-        };
-        let npix = weighted_pixels(&problem) as f64;
-        let mut rules = Rules {
-            prior: settings.prior,
-            prior_weight: lambda.unwrap_or(0.0),
-            ..Rules::default()
-        };
-        progress.level_start(level, n, max_sweeps);
-        let mut sweep = sweep0;
-        // The uniform-depth fit runs on the Powell optimizer (its column line
-        // searches need the footprints); a gradient fit starts from its densities.
-        let mut powell = None;
-        // Fitted luminosities start from these densities unless they are the flat
-        // start (see `Optimizer::set_free_luminosities`).
-        let fitted_start = level > 0 || sweep0 > 0 || settings.init.columns_at(level);
-        // A level resumed mid-way has its uniform-depth start in its densities already.
-        let rho = if settings.init.columns_at(level) && sweep0 == 0 {
-            let mut columns =
-                Optimizer::new(problem.clone(), rho, settings.order, rho_step, line_tol)?;
-            columns.set_rules(rules);
-            for k in 0..preset_sweeps {
-                let s = columns.sweep_columns();
-                let line = log_line(
-                    n,
-                    columns.relative_rms(),
-                    &s,
-                    level,
-                    k,
-                    "uniform-depth",
-                    0.0,
-                    npix,
-                    elapsed0 + t_start.elapsed().as_secs_f64(),
-                );
-                append_log(out, &line)?;
-                log.push(line.clone());
-                progress.sweep(&line);
-                if line.relative_change < sweep_tol {
-                    break;
-                }
-            }
-            progress.note(&format!(
-                "uniform-depth fit at {n}³: relative rms {:.4e}, chi² per pixel {:.3}",
-                columns.relative_rms(),
-                columns.err() / npix
-            ));
-            let rho = columns.rho.clone();
-            powell = Some(columns);
-            rho
-        } else {
-            rho
-        };
-        sweep0 = 0;
-        let mut opt: Box<dyn Strategy> = match settings.optimizer {
-            OptimizerKind::Powell => {
-                let o = match powell {
-                    Some(o) => o,
-                    None => Optimizer::new(problem, rho, settings.order, rho_step, line_tol)?,
-                };
-                let mut p = Powell(o);
-                p.set_rules(rules);
-                Box::new(p)
-            }
-            OptimizerKind::Gradient if field => Box::new(field::Field::new(
-                problem,
-                &rho,
-                field::Spectrum::new(n, last_n, &settings.field)?,
-                settings.fit_illumination,
-                nuisance_at(&prepared, settings, n)?,
-                rules,
-                resume_state.take(),
-            )?),
-            OptimizerKind::Gradient => {
-                let nuisance = nuisance_at(&prepared, settings, n)?;
-                Box::new(Gradient::new(
-                    problem,
-                    &rho,
-                    settings.fit_illumination,
-                    nuisance,
-                    rules,
-                    resume_state.take(),
-                )?)
-            }
-        };
-        if !free.is_empty() {
-            opt.set_free_luminosities(free.clone(), fitted_start)?;
-        }
-        if lambda.is_none() {
-            // A function of the densities only, so a resume finds the same λ.
-            let sum = opt.prior_sum(settings.prior);
-            let w = if sum > 0.0 {
-                (PRIOR_START_SHARE * npix / sum).clamp(PRIOR_WEIGHT_BOUNDS.0, PRIOR_WEIGHT_BOUNDS.1)
-            } else {
-                PRIOR_WEIGHT_START
-            };
-            lambda = Some(w);
-            rules.prior_weight = w;
-            opt.set_rules(rules);
-        }
-        let mut boundary = opt.density();
-        // With λ set from the data and not yet settled, a level may run up to twice
-        // the preset's sweeps (not past an explicit --sweeps).
-        let adaptive = !matches!(settings.prior, Prior::None | Prior::Field)
-            && settings.prior_weight.is_none();
-        // A random field's L-BFGS may run up to twice as long while it still gains.
-        let sweep_cap = if (adaptive || field) && settings.sweeps.is_none() {
-            2 * max_sweeps
-        } else {
-            max_sweeps
-        };
-        // A level goes on after every checkpoint it wrote (one is written only when
-        // the level is not done), so a resumed level starts unsettled.
-        let mut settled_now = !adaptive && !field;
-        while sweep < max_sweeps || (!settled_now && sweep < sweep_cap) {
-            let dl = if swept { deadline } else { None };
-            swept = true;
-            let s = opt.sweep(dl, device_opt.as_mut())?;
-            let mut line = log_line(
-                n,
-                opt.relative_rms(),
-                &s,
-                level,
-                sweep,
-                opt.stage(),
-                rules.prior_weight,
-                npix,
-                elapsed0 + t_start.elapsed().as_secs_f64(),
-            );
-            let change = line.relative_change;
-            // Every sweep ends with a full render by the backend: the incremental
-            // bookkeeping must agree with the renderer, not only with itself. Beyond
-            // the renderer's precision the run says so and goes on: a finished fit is
-            // never thrown away by a check.
-            line.render_check = if s.complete {
-                opt.check_against(backend.as_mut())?
-            } else {
-                0.0
-            };
-            worst_check = worst_check.max(line.render_check).max(s.drift);
-            if (line.render_check > check_bound || s.drift > check_bound) && !exceeded {
-                exceeded = true;
-                progress.note(&format!(
-                    "warning: the optimizer's image differs from a full render on {} by {:.1e} (drift {:.1e}), above the {:.0e} its precision allows; the fit goes on and the volume is written",
-                    backend.describe(),
-                    line.render_check,
-                    s.drift,
-                    check_bound
-                ));
-            }
-            if !s.complete {
-                complete = false;
-                progress.note("--max-time reached: stopping; `nebula3d resume` continues from the last checkpoint");
-                break;
-            }
-            log.push(line.clone());
-            append_log(out, &line)?;
-            progress.sweep(&line);
-            sweep += 1;
-            boundary = opt.density();
-            if adaptive {
-                let w = next_prior_weight(&line);
-                lambda = Some(w);
-                if w != rules.prior_weight {
-                    rules.prior_weight = w;
-                    opt.set_rules(rules);
-                }
-            }
-            // With λ still moving, a small change of Err does not end the level; λ at
-            // a bound cannot move further.
-            let settled = if field {
-                change.abs() < sweep_tol
-            } else {
-                !adaptive
-                    || (0.8..=1.25).contains(&line.chi2_per_pixel)
-                    || rules.prior_weight <= PRIOR_WEIGHT_BOUNDS.0
-                    || rules.prior_weight >= PRIOR_WEIGHT_BOUNDS.1
-            };
-            settled_now = settled;
-            let done = (settled && (change.abs() < sweep_tol || sweep >= max_sweeps))
-                || sweep >= sweep_cap;
-            let stop = interrupt::requested();
-            if !done
-                && (stop.is_some()
-                    || last_ckpt.elapsed().as_secs_f64() >= settings.checkpoint_every)
-            {
-                // The gradient fit's state after λ moved: a resume rebuilds it exactly.
-                checkpoint(level, sweep, false, &boundary, opt.gradient_state(), &log)?;
-                last_ckpt = Instant::now();
-            }
-            if let Some(signal) = stop
-                && !done
-            {
-                progress.level_end();
-                return Err(interrupt::Interrupted {
-                    signal,
-                    level,
-                    sweep,
-                }
-                .into());
-            }
-            if done {
-                break;
-            }
-        }
-        progress.level_end();
-        if !complete {
-            // Keep the last sweep boundary in the checkpoint so a resume is exact
-            // (an incomplete gradient sweep is back at its boundary already).
-            checkpoint(level, sweep, false, &boundary, opt.gradient_state(), &log)?;
-            final_opt = Some(opt);
-            break;
-        }
-        let check = opt.check_against(backend.as_mut())?;
-        worst_check = worst_check.max(check);
-        exceeded |= check > check_bound;
-        let nuisance_note = match opt.nuisance() {
-            Some(f) => nuisance_note(&f, &prepared.unit),
-            None => String::new(),
-        };
-        progress.note(&format!(
-            "level {}³ done: relative rms {:.4e}, chi² per pixel {:.3}{}{}; {} agrees with the optimizer's image to {:.1e}{}",
-            n,
-            opt.relative_rms(),
-            opt.err() / npix,
-            if rules.prior != Prior::None { format!(", prior {} weight {:.3e}", rules.prior, rules.prior_weight) } else { String::new() },
-            nuisance_note,
-            backend.describe(),
-            check,
-            if check > check_bound { format!(" (above the {check_bound:.0e} its precision allows)") } else { String::new() }
-        ));
-        let dens = opt.density();
-        // A random field passes its ξ on (the next level starts a fresh memory).
-        let carry = opt
-            .gradient_state()
-            .filter(|_| field)
-            .map(|g| GradientState {
-                x: g.x,
-                memory: Default::default(),
-            });
-        checkpoint(level, sweep, true, &dens, carry.clone(), &log)?;
-        resume_state = carry;
-        last_ckpt = Instant::now();
-        // After the last level only the outputs remain: write them rather than stop.
-        if let Some(signal) = interrupt::requested()
-            && level + 1 < settings.levels.len()
-        {
-            let (level, sweep) = (level + 1, 0);
-            return Err(interrupt::Interrupted {
-                signal,
-                level,
-                sweep,
-            }
-            .into());
-        }
-        density = Some(dens);
-        level += 1;
-        final_opt = Some(opt);
-    }
-    let opt: Box<dyn Strategy> = match final_opt {
-        Some(o) => o,
-        None => {
-            // Resumed from a finished checkpoint: rebuild the final level's state.
-            let n = last_n;
-            let d = density.context("checkpoint has no densities")?;
-            let problem = problem_at(&prepared, settings, n)?;
-            let rules = Rules {
-                prior: settings.prior,
-                prior_weight: lambda.unwrap_or(0.0),
-                ..Rules::default()
-            };
-            let mut o: Box<dyn Strategy> = match settings.optimizer {
-                OptimizerKind::Powell => Box::new(Powell(Optimizer::new(
-                    problem,
-                    d,
-                    settings.order,
-                    rho_step,
-                    line_tol,
-                )?)),
-                OptimizerKind::Gradient if field => Box::new(field::Field::new(
-                    problem,
-                    &d,
-                    field::Spectrum::new(n, last_n, &settings.field)?,
-                    settings.fit_illumination,
-                    nuisance_at(&prepared, settings, n)?,
-                    rules,
-                    resume_state.take(),
-                )?),
-                OptimizerKind::Gradient => Box::new(Gradient::new(
-                    problem,
-                    &d,
-                    settings.fit_illumination,
-                    nuisance_at(&prepared, settings, n)?,
-                    rules,
-                    None,
-                )?),
-            };
-            if !free.is_empty() {
-                o.set_free_luminosities(free.clone(), true)?;
-            }
-            o
-        }
-    };
-    let mut o = finish(
+}
+
+/// Everything after the levels: volume.h5, the views, the uncertainty ensemble and
+/// the report.
+fn outputs(
+    setup: &mut Setup,
+    levels: driver::Levels,
+    progress: &mut dyn Progress,
+) -> Result<Outcome> {
+    let Setup {
         settings,
-        &prepared,
-        opt.as_ref(),
-        backend.as_mut(),
-        &sum,
+        prepared,
+        sum,
+        route,
+        routes,
+        free,
+        backend,
+        ..
+    } = setup;
+    let (settings, prepared, sum, route, free) =
+        (&*settings, &*prepared, &*sum, route.clone(), &*free);
+    let driver::Levels {
+        strategy: opt,
         log,
         complete,
-        &routes,
+        prior_weight,
+        worst_check,
+        exceeded,
+    } = levels;
+    let out = &settings.out;
+    let (line_tol, _, preset_sweeps) = settings.preset.tolerances();
+    let rho_step = driver::rho_step(settings);
+    let mut o = finish(
+        settings,
+        prepared,
+        opt.as_ref(),
+        backend.as_mut(),
+        sum,
+        log,
+        complete,
+        routes,
     )?;
     progress.note(&luminosity::physical_note(&o.volume_file));
-    o.stars = opt.problem().stars.iter().copied().zip(routes).collect();
+    o.stars = opt
+        .problem()
+        .stars
+        .iter()
+        .copied()
+        .zip(routes.iter().cloned())
+        .collect();
     if o.stars.len() > 1 || !free.is_empty() {
         let list: Vec<String> = o
             .stars
@@ -866,7 +518,7 @@ pub fn run(
         rho_step,
         line_tol,
         prior: settings.prior,
-        prior_weight: lambda.unwrap_or(0.0),
+        prior_weight,
         preset_sweeps,
     };
     let mode = if complete {
@@ -894,7 +546,7 @@ pub fn run(
     report::write_all(
         out,
         settings,
-        &prepared,
+        prepared,
         opt.problem(),
         &o,
         ens.as_ref(),
@@ -927,68 +579,6 @@ fn nuisance_at(p: &Prepared, s: &Settings, n: usize) -> Result<Nuisance> {
         sky: s.fit_sky == Switch::On,
         star_psf,
     })
-}
-
-/// ", sky plane a + b x + c y (unit), central star flux F" for a level's line.
-fn nuisance_note(f: &NuisanceFit, unit: &str) -> String {
-    let mut s = String::new();
-    if let Some([a, b, c]) = f.sky {
-        s += &format!(", residual sky {a:.4e} {b:+.3e} x {c:+.3e} y ({unit}; x, y in cube sides)");
-    }
-    if let Some(flux) = f.star_flux {
-        s += &format!(", central star flux {flux:.4e} ({unit} x pixels)");
-    }
-    s
-}
-
-/// The log line of a finished sweep (its render check is filled in by the caller).
-#[allow(clippy::too_many_arguments)]
-fn log_line(
-    n: usize,
-    relative_rms: f64,
-    s: &SweepStats,
-    level: usize,
-    sweep: usize,
-    stage: &str,
-    prior_weight: f64,
-    npix: f64,
-    elapsed: f64,
-) -> LogLine {
-    LogLine {
-        level,
-        n,
-        sweep,
-        err: s.err_after,
-        relative_rms,
-        relative_change: if s.err_before > 0.0 {
-            (s.err_before - s.err_after) / s.err_before
-        } else {
-            0.0
-        },
-        drift: s.drift,
-        render_check: 0.0,
-        evaluations: s.evaluations,
-        seconds: s.seconds,
-        elapsed,
-        stage: stage.into(),
-        chi2_per_pixel: s.err_after / npix,
-        prior_weight,
-        kept_lower: s.kept_lower,
-        at_ceiling: s.at_ceiling,
-    }
-}
-
-fn append_log(out: &Path, line: &LogLine) -> Result<()> {
-    use std::io::Write;
-    let mut f = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(out.join("log.jsonl"))
-        .with_context(|| format!("{}: cannot write log.jsonl", out.display()))?;
-    // One write of the whole line, unbuffered, so a failure is seen here.
-    f.write_all(format!("{}\n", serde_json::to_string(line)?).as_bytes())
-        .with_context(|| format!("{}: cannot write", out.join("log.jsonl").display()))?;
-    Ok(())
 }
 
 #[allow(clippy::too_many_arguments)]

@@ -1,13 +1,20 @@
 //! The fit's strategies behind one interface. A strategy holds one level's state and
-//! advances it a sweep at a time; the driver (`fit::run`) owns the levels, the prior's
-//! weight schedule, checkpoints and interrupts, and does not know which it drives.
+//! advances it a sweep at a time; the driver (`fit::driver`) owns the levels, the
+//! prior's weight schedule, checkpoints and interrupts, and does not know which it
+//! drives. `build` is the one place a strategy is made: a new optimizer or prior is
+//! its own file, an enum value and an arm there.
 //!
 //! - `powell`: the paper's shell-ordered per-voxel line searches with footprints
 //!   (`fit::optimize::Optimizer`), on the CPU or an OpenCL device.
 //! - `gradient`: projected L-BFGS on the exact adjoint (`fit::gradient`).
+//! - `gradient` with `--prior field`: L-BFGS on a random field's whitened
+//!   coordinates (`fit::field`).
 
-use super::gradient::GradientState;
+use super::field::{Field, Spectrum};
+use super::gradient::{Gradient, GradientState};
+use super::objective::Nuisance;
 use super::optimize::{Optimizer, Prior, Problem, Rules, SweepStats};
+use super::settings::Settings;
 use crate::model::scene::{Camera, Scene, ViewSpec};
 use crate::model::volume::Volume;
 use crate::render::Backend;
@@ -44,6 +51,104 @@ impl NuisanceFit {
             sky: terms.sky,
             star_flux: terms.star_flux,
         })
+    }
+}
+
+/// Where a level's strategy starts.
+pub enum Start {
+    /// From densities (the flat start, or the level before upsampled).
+    Densities(Vec<f32>),
+    /// From the uniform-depth column fit: Powell goes on with its optimizer, the
+    /// others start from its densities.
+    Columns(Box<Optimizer>),
+}
+
+/// One level of a run, as a strategy is built for it.
+pub struct Level<'a> {
+    pub settings: &'a Settings,
+    pub problem: Problem,
+    /// The side of the run's last level (a random field's spectrum is the final one's).
+    pub final_n: usize,
+    /// The nuisance terms the gradient strategies fit (`fit::nuisance_at`).
+    pub nuisance: Nuisance,
+    pub rules: Rules,
+    /// Powell's smallest density step and line-search tolerance.
+    pub rho_step: f64,
+    pub line_tol: f64,
+}
+
+/// The strategy of `settings.optimizer` and `settings.prior` for `level`, from
+/// `start`, or from `state` where a checkpoint (or the level before, for a random
+/// field) has one: the one place a strategy is chosen and made.
+pub fn build(
+    level: Level,
+    start: Start,
+    state: Option<GradientState>,
+) -> Result<Box<dyn Strategy>> {
+    let Level {
+        settings: s,
+        problem,
+        final_n,
+        nuisance,
+        rules,
+        rho_step,
+        line_tol,
+    } = level;
+    let n = problem.n;
+    let rho = |start: Start| match start {
+        Start::Densities(d) => d,
+        Start::Columns(o) => o.rho,
+    };
+    Ok(match (s.optimizer, s.prior) {
+        (OptimizerKind::Powell, _) => {
+            let o = match start {
+                Start::Columns(o) => *o,
+                Start::Densities(d) => Optimizer::new(problem, d, s.order, rho_step, line_tol)?,
+            };
+            let mut p = Powell(o);
+            p.set_rules(rules);
+            Box::new(p)
+        }
+        (OptimizerKind::Gradient, Prior::Field) => Box::new(Field::new(
+            problem,
+            &rho(start),
+            Spectrum::new(n, final_n, &s.field)?,
+            s.fit_illumination,
+            nuisance,
+            rules,
+            state,
+        )?),
+        (OptimizerKind::Gradient, _) => Box::new(Gradient::new(
+            problem,
+            &rho(start),
+            s.fit_illumination,
+            nuisance,
+            rules,
+            state,
+        )?),
+    })
+}
+
+/// Whether the strategy of `settings` keeps state beyond the densities that a
+/// checkpoint must hold, and whether that state passes from one level to the next
+/// (a random field's ξ does; the gradient's optical depths are the densities').
+pub fn state_kind(settings: &Settings) -> (bool, bool) {
+    match (settings.optimizer, settings.prior) {
+        (OptimizerKind::Powell, _) => (false, false),
+        (OptimizerKind::Gradient, Prior::Field) => (true, true),
+        (OptimizerKind::Gradient, _) => (true, false),
+    }
+}
+
+/// How many values a checkpoint's strategy state holds at a level of side `n`, and
+/// whether they are >= 0 (optical depths) or of any sign (a field's ξ and envelope).
+pub fn state_shape(settings: &Settings, n: usize) -> (usize, bool) {
+    match settings.prior {
+        Prior::Field => {
+            let np = super::field::padded(n);
+            (np * np * np + super::field::ENVELOPE, false)
+        }
+        _ => (n * n * n, true),
     }
 }
 
