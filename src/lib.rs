@@ -5,6 +5,8 @@
 //!
 //! - `cli`: the command line (argument types, lowering to settings, one file per
 //!   command, progress and messages); nothing below imports it.
+//! - `bench`: the benchmarks' fixtures and fits (ideal frames of known nebulae, their
+//!   settings and scores); `cli::bench` times and prints them.
 //! - `fit`: the reconstruction: settings, the per-voxel optimizer, levels, checkpoints,
 //!   outputs and the report figure.
 //! - `prepare`: sky, noise, masks, the crop and resampling that make the target.
@@ -16,6 +18,7 @@
 //!   camera, catalogs, synthetic nebulae.
 
 pub mod batch;
+pub mod bench;
 pub mod cli;
 pub mod error;
 pub mod fit;

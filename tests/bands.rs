@@ -500,8 +500,6 @@ mod reconstruct {
         assert!(e.contains("band 'X'"), "{e}");
         let e = run(&["--bands", "auto"]);
         assert!(e.contains("--teff"), "{e}");
-        let e = run(&["--bands", "auto", "--teff", "9000", "--max-time", "10"]);
-        assert!(e.contains("--max-time") && e.contains("--bands"), "{e}");
         // Several stars with several bands: refused before anything is written.
         let e = run(&[
             "--bands",
@@ -518,6 +516,84 @@ mod reconstruct {
             "0.3",
         ]);
         assert!(e.contains("several stars with several bands"), "{e}");
+    }
+
+    /// The volume of a run's volume.h5, bit for bit.
+    fn volume_bits(out: &std::path::Path) -> Vec<u32> {
+        VolumeFile::read(&out.join("volume.h5"))
+            .unwrap()
+            .volume
+            .density
+            .iter()
+            .map(|d| d.to_bits())
+            .collect()
+    }
+
+    /// The band fit runs in the level driver: `--max-time` stops it with exit 75 (as
+    /// one band's, README's exit table) and a checkpoint that knows its bands, and a
+    /// chain of `resume --max-time` runs ends at the uninterrupted run's volume, bit
+    /// for bit (mid-level checkpoints hold the optical depths, the L-BFGS memory and,
+    /// in the log, λ).
+    #[test]
+    fn a_band_fit_stopped_by_max_time_resumes_to_the_uninterrupted_volume() {
+        use nebula3d::fit::Checkpoint;
+        let d = tempfile::tempdir().unwrap();
+        let input = frame(d.path());
+        let with = |out: &std::path::Path, extra: &[&str]| {
+            let mut a = flags(&input, out);
+            a.extend(["--checkpoint-every", "0"].iter().map(|s| s.to_string()));
+            a.extend(extra.iter().map(|s| s.to_string()));
+            a
+        };
+        let reference = d.path().join("reference");
+        let (code, e) = nebula3d(&with(&reference, &[]));
+        assert_eq!(code, Some(0), "{e}");
+        let want = volume_bits(&reference);
+        let out = d.path().join("chain");
+        let (code, e) = nebula3d(&with(&out, &["--max-time", "0.05"]));
+        assert_eq!(code, Some(75), "{e}");
+        assert!(e.contains("--max-time") && !e.contains('\n'), "{e}");
+        let mut mid_level = 0;
+        let mut resumes = 0;
+        loop {
+            let c = Checkpoint::read(&out.join("checkpoint.h5")).unwrap();
+            let b = c
+                .bands
+                .as_ref()
+                .expect("a band fit's checkpoint names its bands");
+            assert_eq!(b.inputs, std::slice::from_ref(&input));
+            if c.finished {
+                break;
+            }
+            if let Some(g) = &c.gradient {
+                mid_level += 1;
+                let n = c.settings.levels[c.level];
+                assert_eq!(g.x.len(), n * n * n);
+            }
+            resumes += 1;
+            assert!(resumes < 200, "resume --max-time makes no progress");
+            let r = [
+                "resume".to_string(),
+                out.display().to_string(),
+                "--max-time".into(),
+                "0.05".into(),
+                "-q".into(),
+            ];
+            let (code, e) = nebula3d(&r);
+            assert!(matches!(code, Some(0 | 75)), "{code:?}: {e}");
+        }
+        assert!(
+            mid_level >= 1,
+            "no checkpoint stopped a level mid-way ({resumes} resumes)"
+        );
+        assert!(
+            volume_bits(&out) == want,
+            "the band fit after {resumes} --max-time resumes differs from the uninterrupted one"
+        );
+        let report: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap())
+                .unwrap();
+        assert_eq!(report["complete"], true);
     }
 
     /// The synthetic cube's own flags on the command line (`ideal_settings`).

@@ -346,7 +346,12 @@ fn check_explains_something(s: &crate::fit::Settings, o: &crate::fit::Outcome) -
 /// A run that --max-time stopped ends with exit status 75, like a signal: its
 /// checkpoint is written and `resume` continues; only a finished fit exits 0.
 fn finished(s: &crate::fit::Settings, o: &crate::fit::Outcome) -> Result<()> {
-    if o.complete {
+    stopped_unless(s, o.complete)
+}
+
+/// The exit of a run `--max-time` stopped (75, as a signal's): its checkpoint resumes it.
+fn stopped_unless(s: &crate::fit::Settings, complete: bool) -> Result<()> {
+    if complete {
         return Ok(());
     }
     Err(anyhow::Error::new(super::Coded {
@@ -526,6 +531,18 @@ pub fn resume_cmd(a: &ResumeCmd, rep: &Reporter) -> Result<()> {
             a.dir.display()
         ));
     }
+    if let Some(b) = c.bands.clone() {
+        // The first file is the settings' input (found again above); the others
+        // where they were, as given or absolute.
+        let mut inputs = vec![s.input.clone()];
+        for (p, abs) in b.inputs.iter().zip(&b.absolute).skip(1) {
+            inputs.push(match abs {
+                Some(abs) if !p.exists() => abs.clone(),
+                _ => p.clone(),
+            });
+        }
+        return bands_run(&s, &inputs, b.names.as_deref(), b.flux, Some(c), rep);
+    }
     let o = reconstruct_cmd(&s, Some(c), rep)?;
     finished(&s, &o)
 }
@@ -564,8 +581,8 @@ pub enum BandFlux {
 }
 
 /// `reconstruct --bands`: one density fitted to every band (`fit::bands::reconstruct`),
-/// always with the gradient strategy (Powell's line searches fit one band). It runs
-/// to the end: no checkpoints, `--max-time` or resume yet.
+/// always with the gradient strategy (Powell's line searches fit one band), through
+/// the level driver: checkpoints, `--max-time` and `resume` as one band has them.
 fn bands_cmd(
     s: &crate::fit::Settings,
     a: &ReconstructCmd,
@@ -576,11 +593,6 @@ fn bands_cmd(
     if a.rec.optimizer == Some(OptimizerKind::Powell) {
         return Err(super::invalid(anyhow!(
             "several bands need --optimizer gradient (Powell's per-voxel line searches fit one band)"
-        )));
-    }
-    if s.max_time.is_some() {
-        return Err(super::invalid(anyhow!(
-            "--max-time is not available with --bands yet (the multi-band fit keeps no checkpoints)"
         )));
     }
     if s.uncertainty != crate::fit::uncertainty::Mode::Off {
@@ -594,13 +606,27 @@ fn bands_cmd(
     crate::fit::bands::check_input(s, &a.input, names.as_deref()).map_err(super::invalid)?;
     let _lock = lock_out(&s.out)?;
     refuse_unfinished(&s.out, a.force)?;
-    let t0 = Instant::now();
     let flux = a.band_flux.map(|f| match f {
         BandFlux::Given => crate::fit::bands::FluxScale::Fixed,
         BandFlux::Shared => crate::fit::bands::FluxScale::Common,
         BandFlux::PerBand => crate::fit::bands::FluxScale::PerBand,
     });
-    let o = crate::fit::bands::reconstruct_files(s, &a.input, names.as_deref(), flux)?;
+    bands_run(s, &a.input, names.as_deref(), flux, None, rep)
+}
+
+/// A multi-band fit (new, or resumed from `resume`) and what it prints.
+fn bands_run(
+    s: &crate::fit::Settings,
+    inputs: &[PathBuf],
+    names: Option<&[String]>,
+    flux: Option<crate::fit::bands::FluxScale>,
+    resume: Option<crate::fit::Checkpoint>,
+    rep: &Reporter,
+) -> Result<()> {
+    crate::fit::interrupt::install().context("cannot install the signal handlers")?;
+    let t0 = Instant::now();
+    let mut progress = TermProgress { rep, bar: None };
+    let o = crate::fit::bands::reconstruct_files(s, inputs, names, flux, resume, &mut progress)?;
     for note in &o.notes {
         rep.say(note.clone());
     }
@@ -618,7 +644,8 @@ fn bands_cmd(
         })
         .collect();
     rep.say(format!(
-        "{}-band {}³ reconstruction (gradient optimizer) in {:.1} s: {}; star luminosity {:.4e} in {} ({}); outputs in {}: volume.h5 (with /bands), targets.fits, fronts.fits, report.json",
+        "{} {}-band {}³ reconstruction (gradient optimizer) in {:.1} s: {}; star luminosity {:.4e} in {} ({}); outputs in {}: volume.h5 (with /bands), targets.fits, fronts.fits, report.json, log.jsonl, checkpoint.h5",
+        if o.complete { "finished the" } else { "stopped (--max-time) the" },
         per_band.len(),
         o.volume_file.volume.nx,
         t0.elapsed().as_secs_f64(),
@@ -630,7 +657,7 @@ fn bands_cmd(
     ));
     rep.json(serde_json::json!({
         "command": "reconstruct",
-        "complete": true,
+        "complete": o.complete,
         "n": o.volume_file.volume.nx,
         "chi2_per_pixel": o.quality.chi2_per_pixel,
         "star_luminosity": o.luminosity,
@@ -638,6 +665,8 @@ fn bands_cmd(
         "quality": o.quality,
         "out": s.out,
     }));
+    // A stopped fit is graded once it has finished.
+    stopped_unless(s, o.complete)?;
     rep.say(o.quality.summary());
     // As the one-band run (`check_explains_something`): a poor fit is not a result.
     let v = &o.volume_file.volume;

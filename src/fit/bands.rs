@@ -17,7 +17,7 @@
 //! `s = 1`, a fixed scale and the same options this is `fit::objective` to the bit
 //! (tests/bands.rs pins it).
 
-use super::lbfgs::{Memory, Point, projected_gradient_norm};
+use super::lbfgs::{Memory, Point};
 use super::objective::{prior_terms, regular_terms, solve_amplitudes};
 use super::optimize::Prior;
 use crate::model::catalog::DustModel;
@@ -29,7 +29,7 @@ use glam::DVec3;
 use rayon::prelude::*;
 
 /// Which flux scale each band's image is fitted with.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 pub enum FluxScale {
     /// The bands' brightness as the star's luminosity and spectrum give it.
     #[default]
@@ -393,119 +393,353 @@ pub fn scaled_start(objective: &BandsObjective, base: &[f64], upper: f64) -> Vec
     scaled(c_best)
 }
 
-/// How a bands fit went.
+/// The bands' fit at the last level, as the outputs use it.
 #[derive(Debug, Clone)]
 pub struct BandsFit {
     pub x: Vec<f64>,
     pub terms: BandsTerms,
-    pub iterations: u64,
-    pub evaluations: u64,
     /// The prior's weight at the end.
     pub prior_weight: f64,
 }
 
-/// Projected L-BFGS on `objective` from `x0` within `[0, upper]`, `sweeps` rounds of
-/// `fit::gradient::ITERATIONS_PER_SWEEP` iterations, as the gradient strategy does:
-/// with `adapt`, λ starts at `PRIOR_START_SHARE` of the data's weight and follows
-/// chi² per pixel towards 1 once a round changed chi² by less than `ADAPT_BELOW`.
-pub fn fit(
-    objective: &mut BandsObjective,
-    x0: Vec<f64>,
+/// The bands' strategy: projected L-BFGS on `BandsObjective` (the gradient strategy's
+/// sweep, `gradient::sweep_box`), one level's state for the level driver.
+pub struct Bands {
+    objective: BandsObjective,
+    /// The first band's one-band problem: the level's grid and star for the driver.
+    problem: super::optimize::Problem,
+    /// Each band's dust and star, for the render check.
+    setups: Vec<crate::render::spectral::BandSetup>,
+    point: Point,
+    terms: BandsTerms,
+    memory: Memory,
+    /// κ h of the reference band: optical depth per voxel per unit of density.
+    kh: f64,
     upper: f64,
-    sweeps: usize,
-    adapt: bool,
-) -> BandsFit {
-    let npix = objective.pixels() as f64;
-    if adapt && objective.prior != Prior::None {
-        let sum = prior_terms(objective.prior, 1.0, objective.n, &x0, None);
-        objective.prior_weight = if sum > 0.0 {
-            (super::PRIOR_START_SHARE * npix / sum)
-                .clamp(super::PRIOR_WEIGHT_BOUNDS.0, super::PRIOR_WEIGHT_BOUNDS.1)
-        } else {
-            super::PRIOR_WEIGHT_START
+}
+
+impl Bands {
+    /// A level's fit of `objective` from optical depths `x0` (reference band), or
+    /// from `state` where a checkpoint has one.
+    pub fn new(
+        mut objective: BandsObjective,
+        problem: super::optimize::Problem,
+        setups: Vec<crate::render::spectral::BandSetup>,
+        kh: f64,
+        x0: Vec<f64>,
+        rules: super::optimize::Rules,
+        state: Option<super::gradient::GradientState>,
+    ) -> Result<Self> {
+        objective.prior = rules.prior;
+        objective.prior_weight = rules.prior_weight;
+        objective.unseen_weight = rules.tie;
+        objective.validate()?;
+        let n = objective.n;
+        let (x, memory) = match state {
+            Some(s) if s.x.len() == n * n * n => (s.x, s.memory),
+            _ => (x0, Memory::default()),
         };
+        let (terms, g, diag) = objective.evaluate_with_curvature(&x, true);
+        Ok(Self {
+            point: Point {
+                f: terms.value,
+                x,
+                g,
+                diag: diag.unwrap_or_default(),
+            },
+            terms,
+            memory,
+            objective,
+            problem,
+            setups,
+            kh,
+            upper: rules.tau_max,
+        })
     }
-    let (terms, g, diag) = objective.evaluate_with_curvature(&x0, true);
-    let mut point = Point {
-        f: terms.value,
-        x: x0,
-        g,
-        diag: diag.unwrap_or_default(),
-    };
-    let mut terms = terms;
-    let mut memory = Memory::default();
-    let (mut iterations, mut evaluations) = (0u64, 0u64);
-    for _ in 0..sweeps {
-        let before = terms.chi2;
-        let first_step = (0.5 * point.x.iter().fold(0.0f64, |a, &b| a.max(b))).clamp(1e-3, 1.0);
-        let mut stalled = false;
-        {
-            let o = &*objective;
-            let mut eval = |x: &[f64]| {
+
+    fn reevaluate(&mut self) {
+        let (terms, g, diag) = self.objective.evaluate_with_curvature(&self.point.x, true);
+        self.point.f = terms.value;
+        self.point.g = g;
+        self.point.diag = diag.unwrap_or_default();
+        self.terms = terms;
+    }
+}
+
+impl super::strategy::Strategy for Bands {
+    fn n(&self) -> usize {
+        self.objective.n
+    }
+
+    fn problem(&self) -> &super::optimize::Problem {
+        &self.problem
+    }
+
+    fn stage(&self) -> &'static str {
+        "bands"
+    }
+
+    fn pixels(&self) -> usize {
+        self.objective.pixels()
+    }
+
+    fn sweep(
+        &mut self,
+        deadline: Option<std::time::Instant>,
+        _device: Option<&mut crate::render::opencl::OpenClBackend>,
+    ) -> Result<super::optimize::SweepStats> {
+        let o = &self.objective;
+        Ok(super::gradient::sweep_box(
+            &mut self.point,
+            &mut self.memory,
+            &mut self.terms,
+            self.upper,
+            deadline,
+            |t: &BandsTerms| t.chi2,
+            &|x: &[f64]| {
                 let (t, g, d) = o.evaluate_with_curvature(x, true);
-                (t.value, g, d.unwrap_or_default())
-            };
-            for _ in 0..super::gradient::ITERATIONS_PER_SWEEP {
-                let step = memory.step(&mut point, upper, first_step, &mut eval);
-                evaluations += step.evaluations;
-                iterations += 1;
-                if !step.moved || projected_gradient_norm(&point, upper) == 0.0 {
-                    stalled = true;
+                let f = t.value;
+                (t, f, g, d.unwrap_or_default())
+            },
+        ))
+    }
+
+    /// chi² over all bands.
+    fn err(&self) -> f64 {
+        self.terms.chi2
+    }
+
+    /// The first band's dust image.
+    fn image(&self) -> Vec<f64> {
+        self.terms.bands[0].image.clone()
+    }
+
+    fn density(&self) -> Vec<f32> {
+        self.point.x.iter().map(|&x| (x / self.kh) as f32).collect()
+    }
+
+    fn prior_sum(&self, prior: Prior) -> f64 {
+        prior_terms(prior, 1.0, self.objective.n, &self.point.x, None)
+    }
+
+    fn set_rules(&mut self, rules: super::optimize::Rules) {
+        let o = &self.objective;
+        if rules.prior != o.prior
+            || rules.prior_weight != o.prior_weight
+            || rules.tau_max != self.upper
+        {
+            self.objective.prior = rules.prior;
+            self.objective.prior_weight = rules.prior_weight;
+            self.upper = rules.tau_max;
+            // The curvature pairs belong to the old objective.
+            self.memory.reset();
+            self.reevaluate();
+        }
+    }
+
+    fn set_free_luminosities(&mut self, free: super::luminosity::Free, _now: bool) -> Result<()> {
+        if !free.is_empty() {
+            bail!("internal: several bands fit the star's brightness by their flux scales");
+        }
+        Ok(())
+    }
+
+    fn volume(&self) -> crate::model::volume::Volume {
+        super::strategy::volume_of(self)
+    }
+
+    /// sqrt(chi² / Σ w t²) over all bands.
+    fn relative_rms(&self) -> f64 {
+        let den: f64 = self
+            .objective
+            .bands
+            .iter()
+            .map(|b| {
+                b.weight
+                    .iter()
+                    .zip(&b.target)
+                    .map(|(w, t)| w * t * t)
+                    .sum::<f64>()
+            })
+            .sum();
+        if den > 0.0 {
+            (self.err() / den).sqrt()
+        } else {
+            0.0
+        }
+    }
+
+    /// The largest over the bands of the relative L2 between the band's dust image
+    /// and a full render in that band's dust and star, with the fit's illumination.
+    fn check_against(&self, backend: &mut dyn crate::render::Backend) -> Result<f64> {
+        use crate::model::scene::{Camera, Scene, ViewSpec};
+        let vol = self.volume();
+        let cam = Camera::new(ViewSpec::Front, &vol, None, Some(1))?;
+        let before = backend.illumination();
+        backend.set_illumination(self.objective.bands[0].model.illumination);
+        let mut worst = 0.0f64;
+        let mut result = Ok(());
+        for (s, b) in self.setups.iter().zip(&self.terms.bands) {
+            let star = [Star::new(self.problem.star().position, s.luminosity)?];
+            let img =
+                Scene::new(&vol, s.dust, &star).and_then(|scene| backend.render(&scene, &cam));
+            match img {
+                Ok(img) => {
+                    worst = worst.max(crate::render::relative_l2_of(
+                        b.image
+                            .iter()
+                            .zip(&img.data)
+                            .map(|(a, b)| (*a as f32 as f64, *b as f64)),
+                    ))
+                }
+                Err(e) => {
+                    result = Err(e);
                     break;
                 }
             }
         }
-        terms = objective.evaluate(&point.x).0;
-        let change = (before - terms.chi2) / before.max(1e-300);
-        if adapt && objective.prior != Prior::None && change.abs() < super::gradient::ADAPT_BELOW {
-            let w = super::adapt_prior_weight(objective.prior_weight, terms.chi2 / npix);
-            if w != objective.prior_weight {
-                objective.prior_weight = w;
-                memory.reset();
-                let (t, g, d) = objective.evaluate_with_curvature(&point.x, true);
-                point.f = t.value;
-                point.g = g;
-                point.diag = d.unwrap_or_default();
-                terms = t;
-                continue;
-            }
-        }
-        if stalled {
-            break;
-        }
+        backend.set_illumination(before);
+        result.map(|_| worst)
     }
-    BandsFit {
-        x: point.x,
-        terms,
-        iterations,
-        evaluations,
-        prior_weight: objective.prior_weight,
+
+    fn gradient_state(&self) -> Option<super::gradient::GradientState> {
+        Some(super::gradient::GradientState {
+            x: self.point.x.clone(),
+            memory: self.memory.clone(),
+        })
     }
 }
 
-/// The uniform-depth column fit (Powell's, as `reconstruct` starts) of one band's
-/// problem, `preset`'s sweeps: optical depths in that band's dust.
-pub fn uniform_depth_start(
-    problem: super::optimize::Problem,
-    preset: super::Preset,
-) -> Result<Vec<f64>> {
-    let (n, kh) = (problem.n, problem.dust.kappa * problem.h);
-    let (line_tol, sweep_tol, sweeps) = preset.tolerances();
-    let rho_step = 1e-3 / (problem.dust.kappa * problem.h * n as f64);
-    let mut columns = super::optimize::Optimizer::new(
-        problem,
-        vec![rho_step as f32; n * n * n],
-        super::optimize::Order::Shells,
-        rho_step,
-        line_tol,
-    )?;
-    for _ in 0..sweeps {
-        let s = columns.sweep_columns();
-        if s.err_before <= 0.0 || (s.err_before - s.err_after) / s.err_before < sweep_tol {
-            break;
-        }
+/// Each band's target and weights (`n × n`) at side `n`, in the bands' order.
+pub type Targets<'a> = dyn Fn(usize) -> Result<Vec<(Vec<f64>, Vec<f64>)>> + 'a;
+
+/// The bands' fit as the level driver runs it (`fit::driver::Fit`): each level's
+/// objective from `targets` (each band's target and weights at a side), and the first
+/// band's one-band problem for the driver's uniform-depth start, whose densities in
+/// that band's dust are the reference band's (`x_b = s_b x` and `κ_b = s_b κ`).
+pub struct BandsLevels<'a> {
+    pub settings: &'a super::Settings,
+    /// The bands in the order they are fitted; the uniform-depth start fits the first.
+    pub names: Vec<String>,
+    pub dust_model: DustModel,
+    pub targets: &'a Targets<'a>,
+    /// The star (length units) and its luminosity in the reference band.
+    pub star: DVec3,
+    pub l_ref: f64,
+    pub teff: f64,
+    /// A sky plane per band.
+    pub sky: bool,
+    pub flux: FluxScale,
+    /// A flat start is scaled to the factor that fits the bands best (`scaled_start`).
+    pub scaled_flat_start: bool,
+    pub unit: String,
+    /// What a checkpoint holds to resume the run (None: no resume, as in the bench).
+    pub run: Option<super::BandsRun>,
+}
+
+impl BandsLevels<'_> {
+    fn setups(&self) -> Result<Vec<crate::render::spectral::BandSetup>> {
+        crate::render::spectral::band_setups(
+            &self.dust_model,
+            &self.names,
+            &self.dust_model.reference_band,
+            self.settings.kappa,
+            self.l_ref,
+            self.teff,
+        )
     }
-    Ok(columns.rho.iter().map(|&r| r as f64 * kh).collect())
+
+    /// The objective at side `n`, the prior's weight 0 (the driver's rules set it).
+    pub fn objective(&self, n: usize) -> Result<BandsObjective> {
+        let models = band_models(
+            n,
+            self.settings.cube_side / n as f64,
+            &self.dust_model,
+            &self.names,
+            self.settings.kappa,
+            self.star,
+            self.l_ref,
+            self.teff,
+            self.settings.fit_illumination,
+        )?;
+        let bands = models
+            .into_iter()
+            .zip((self.targets)(n)?)
+            .map(|((name, tau_scale, model), (target, weight))| Band {
+                name,
+                tau_scale,
+                model,
+                target,
+                weight,
+            })
+            .collect();
+        Ok(BandsObjective {
+            n,
+            bands,
+            sky: self.sky,
+            flux: self.flux,
+            prior: self.settings.prior,
+            prior_weight: 0.0,
+            unseen_weight: super::optimize::TIE_CHI2,
+        })
+    }
+}
+
+impl super::driver::Fit for BandsLevels<'_> {
+    fn problem(&self, n: usize) -> Result<super::optimize::Problem> {
+        let first = self.setups()?.swap_remove(0);
+        let (target, weight) = (self.targets)(n)?.swap_remove(0);
+        Ok(super::optimize::Problem {
+            n,
+            h: self.settings.cube_side / n as f64,
+            dust: first.dust,
+            stars: vec![Star::new(self.star, first.luminosity)?],
+            target,
+            weight,
+        })
+    }
+
+    fn build(
+        &self,
+        level: super::strategy::Level,
+        start: super::strategy::Start,
+        state: Option<super::gradient::GradientState>,
+    ) -> Result<Box<dyn super::strategy::Strategy>> {
+        use super::strategy::Start;
+        let n = level.problem.n;
+        let objective = self.objective(n)?;
+        let kh = self.settings.kappa * level.problem.h;
+        let upper = level.rules.tau_max;
+        let rho = match start {
+            Start::Densities(d) => d,
+            Start::Columns(o) => o.rho,
+        };
+        let flat = rho.iter().all(|&r| r == rho[0]);
+        let x0 = if self.scaled_flat_start && flat && state.is_none() {
+            scaled_start(&objective, &vec![1.0; n * n * n], upper)
+        } else {
+            rho.iter()
+                .map(|&r| (r as f64 * kh).clamp(0.0, upper))
+                .collect()
+        };
+        Ok(Box::new(Bands::new(
+            objective,
+            level.problem,
+            self.setups()?,
+            kh,
+            x0,
+            level.rules,
+            state,
+        )?))
+    }
+
+    fn unit(&self) -> &str {
+        &self.unit
+    }
+
+    fn bands(&self) -> Option<super::BandsRun> {
+        self.run.clone()
+    }
 }
 
 /// What a multi-band reconstruction gives back.
@@ -521,6 +755,8 @@ pub struct BandsOutcome {
     pub notes: Vec<String>,
     /// The bands' grade (`fit::quality::assess_bands`); `poor` is not a result.
     pub quality: super::quality::BandsQuality,
+    /// False where `--max-time` stopped the run (its checkpoint resumes it).
+    pub complete: bool,
 }
 
 /// The refusal of several illuminating stars (the band models hold one star).
@@ -593,20 +829,33 @@ pub fn check_input(
 /// Writes volume.h5 (with `/bands/<name>`), targets.fits and fronts.fits (one plane
 /// per band), the first band's prepare outputs, and report.json with per-band chi².
 pub fn reconstruct(settings: &super::Settings, names: Option<&[String]>) -> Result<BandsOutcome> {
-    reconstruct_files(settings, std::slice::from_ref(&settings.input), names, None)
+    reconstruct_files(
+        settings,
+        std::slice::from_ref(&settings.input),
+        names,
+        None,
+        None,
+        &mut super::Silent,
+    )
 }
 
 /// `reconstruct` of the bands in `inputs`: one cube, or one file per band (named by
 /// their `FILTER` or `names`; `settings.input` is the first). `flux`: how the bands'
 /// brightness is scaled; None: fixed by a given luminosity, else one scale for all.
+/// The levels run in `fit::driver` (checkpoints, `resume`, `--max-time`, interrupts),
+/// continuing from `resume` where given.
 pub fn reconstruct_files(
     settings: &super::Settings,
     inputs: &[std::path::PathBuf],
     names: Option<&[String]>,
     flux: Option<FluxScale>,
+    resume: Option<super::Checkpoint>,
+    progress: &mut dyn super::Progress,
 ) -> Result<BandsOutcome> {
     use crate::io::output::{Card, card, write_fits};
     use crate::model::volume::Volume;
+    let started = std::time::Instant::now();
+    let asked = flux;
     let opts0 = settings.prepare_options()?;
     let (frames, band_names, teff) = check_input(settings, inputs, names)?;
     let dust_model = DustModel::default_model();
@@ -637,121 +886,98 @@ pub fn reconstruct_files(
     if fixed {
         check_bands_reachable(settings, &prepared, &band_names, &dust_model, l_ref, teff)?;
     }
+    // Several files: each one's checksum, in band order.
+    let sum = prepared
+        .iter()
+        .map(|p| p.checksum.as_str())
+        .collect::<Vec<_>>()
+        .join(", ");
+    if let Some(c) = &resume
+        && c.input_checksum != sum
+    {
+        bail!(
+            "{}: the inputs changed since the checkpoint was written ({sum} now, {} then); refusing to resume",
+            settings.input.display(),
+            c.input_checksum
+        );
+    }
     let out = &settings.out;
     std::fs::create_dir_all(out)
         .map_err(|e| anyhow::anyhow!("{}: cannot create the folder: {e}", out.display()))?;
     crate::prepare::write_outputs(&prepared[0], out)?;
-    let (_, _, preset_sweeps) = settings.preset.tolerances();
-    let sweeps = settings.sweeps.unwrap_or(2 * preset_sweeps);
-    let mut x: Option<(usize, Vec<f64>)> = None;
-    let mut last: Option<(BandsFit, BandsObjective, DVec3)> = None;
-    for &n in &settings.levels {
-        let h = settings.cube_side / n as f64;
-        let star = super::problem_at(&prepared[0], settings, n)?.stars[0].position;
+    let star = super::star_positions(&prepared[0], settings.cube_side)[0];
+    // Each band's target at a level, masked pixels filled as one band's are.
+    let targets = |n: usize| -> Result<Vec<(Vec<f64>, Vec<f64>)>> {
         let mut tw = crate::prepare::bands::targets_at(&prepared, n)?;
         if settings.masked_weight > 0.0 {
             for (t, w) in tw.iter_mut() {
                 super::fill_masked(t, w, n, settings.masked_weight);
             }
         }
-        let models = band_models(
-            n,
-            h,
-            &dust_model,
-            &band_names,
-            kappa,
-            star,
-            l_ref,
-            teff,
-            settings.fit_illumination,
-        )?;
-        let bands: Vec<Band> = models
-            .into_iter()
-            .zip(tw)
-            .map(|((name, tau_scale, model), (target, weight))| Band {
-                name,
-                tau_scale,
-                model,
-                target,
-                weight,
-            })
-            .collect();
-        let mut objective = BandsObjective {
-            n,
-            bands,
-            sky,
-            flux,
-            prior: settings.prior,
-            prior_weight: settings.prior_weight.unwrap_or(0.0),
-            unseen_weight: super::optimize::TIE_CHI2,
-        };
-        objective.validate()?;
-        let x0 = match x.take() {
-            None => {
-                // The first band's uniform-depth fit, in the reference band's depths.
-                let b = &objective.bands[0];
-                let dust = dust_model.dust_for(&b.name, kappa)?;
-                let l_b = crate::render::spectral::band_setups(
-                    &dust_model,
-                    std::slice::from_ref(&b.name),
-                    &dust_model.reference_band,
-                    kappa,
-                    l_ref,
-                    teff,
-                )?[0]
-                    .luminosity;
-                let problem = super::optimize::Problem {
-                    n,
-                    h,
-                    dust,
-                    stars: vec![Star::new(star, l_b)?],
-                    target: b.target.clone(),
-                    weight: b.weight.clone(),
-                };
-                let s = b.tau_scale;
-                uniform_depth_start(problem, settings.preset)?
-                    .into_iter()
-                    .map(|v| v / s)
-                    .collect()
-            }
-            Some((pm, prev)) => {
-                let rho: Vec<f32> = prev.iter().map(|&v| (v * pm as f64) as f32).collect();
-                let grid = Volume::new(n, n, n, h)?.to_grid(star);
-                super::upsample::upsample(
-                    &rho,
-                    pm,
-                    n,
-                    settings.smooth,
-                    &[grid],
-                    super::SMOOTH_KEEP_RADIUS,
-                )
+        Ok(tw)
+    };
+    let fit = BandsLevels {
+        settings,
+        names: band_names.clone(),
+        dust_model: dust_model.clone(),
+        targets: &targets,
+        star,
+        l_ref,
+        teff,
+        sky,
+        flux,
+        scaled_flat_start: false,
+        unit: prepared[0].unit.clone(),
+        run: Some(super::BandsRun {
+            inputs: inputs.to_vec(),
+            absolute: inputs
                 .iter()
-                .map(|&r| r as f64 / n as f64)
-                .collect()
-            }
-        };
-        let r = fit(
-            &mut objective,
-            x0,
-            super::optimize::TAU_MAX,
-            sweeps,
-            settings.prior_weight.is_none(),
-        );
-        notes.push(format!(
-            "{n}³: chi² per pixel {:.3} ({}), {} iterations",
-            r.terms.chi2 / objective.pixels() as f64,
-            r.terms
-                .bands
-                .iter()
-                .map(|b| format!("{} {:.3}", b.name, b.chi2 / b.pixels.max(1) as f64))
-                .collect::<Vec<_>>()
-                .join(", "),
-            r.iterations
-        ));
-        x = Some((n, r.x.clone()));
-        last = Some((r, objective, star));
-    }
-    let (r, objective, star) = last.ok_or_else(|| anyhow::anyhow!("no levels"))?;
+                .map(|p| std::fs::canonicalize(p).ok())
+                .collect(),
+            names: names.map(|n| n.to_vec()),
+            flux: asked,
+        }),
+    };
+    let mut backend = super::open(settings)?;
+    let levels = super::driver::run(
+        super::driver::Run {
+            settings,
+            fit: &fit,
+            input_checksum: &sum,
+            free: &Default::default(),
+            backend: backend.as_mut(),
+            device: None,
+            started,
+        },
+        resume.as_ref(),
+        progress,
+    )?;
+    let n = *settings
+        .levels
+        .last()
+        .ok_or_else(|| anyhow::anyhow!("no levels"))?;
+    let x = levels
+        .strategy
+        .gradient_state()
+        .ok_or_else(|| anyhow::anyhow!("internal: the bands' fit keeps its optical depths"))?
+        .x;
+    let mut objective = fit.objective(n)?;
+    objective.prior_weight = levels.prior_weight;
+    let r = BandsFit {
+        terms: objective.evaluate(&x).0,
+        x,
+        prior_weight: levels.prior_weight,
+    };
+    notes.push(format!(
+        "{n}³: chi² per pixel {:.3} ({})",
+        r.terms.chi2 / objective.pixels() as f64,
+        r.terms
+            .bands
+            .iter()
+            .map(|b| format!("{} {:.3}", b.name, b.chi2 / b.pixels.max(1) as f64))
+            .collect::<Vec<_>>()
+            .join(", "),
+    ));
     let n = objective.n;
     let h = settings.cube_side / n as f64;
     let kh = kappa * h;
@@ -837,15 +1063,7 @@ pub fn reconstruct_files(
                 .map(|p| p.display().to_string())
                 .collect::<Vec<_>>()
                 .join(", "),
-            input_checksum: if inputs.len() > 1 {
-                prepared
-                    .iter()
-                    .map(|p| p.checksum.as_str())
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            } else {
-                prepared[0].checksum.clone()
-            },
+            input_checksum: sum.clone(),
             optimizer_settings: serde_json::to_string(settings)?,
             final_error: r.terms.chi2,
             ..Default::default()
@@ -874,6 +1092,7 @@ pub fn reconstruct_files(
         "star_teff": teff,
         "prior_weight": r.prior_weight,
         "optimizer": "gradient",
+        "complete": levels.complete,
         "quality": quality,
     });
     crate::io::atomic::write_with(&out.join("report.json"), |tmp| {
@@ -883,6 +1102,7 @@ pub fn reconstruct_files(
         )?)
     })?;
     Ok(BandsOutcome {
+        complete: levels.complete,
         volume_file: vf,
         terms: r.terms,
         luminosity,

@@ -63,6 +63,18 @@ pub struct Checkpoint {
     /// and the L-BFGS memory), so a resume continues bit for bit; None for Powell,
     /// whose state is a function of the densities.
     pub gradient: Option<crate::fit::gradient::GradientState>,
+    /// A multi-band run's inputs (None for one band).
+    pub bands: Option<BandsRun>,
+}
+
+/// What a multi-band run fits beyond its settings: the files (as given, and
+/// absolute), the names given with --bands, the flux scale asked for.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BandsRun {
+    pub inputs: Vec<std::path::PathBuf>,
+    pub absolute: Vec<Option<std::path::PathBuf>>,
+    pub names: Option<Vec<String>>,
+    pub flux: Option<crate::fit::bands::FluxScale>,
 }
 
 fn attr_str(loc: &hdf5::Location, name: &str, v: &str) -> Result<()> {
@@ -86,7 +98,7 @@ const CHECKSUM_ATTR: &str = "checksum_sha256";
 
 /// SHA-256 over everything a resume trusts: the densities, the settings text as
 /// stored, where the run stands, the input's checksum and the log.
-fn checksum(settings_json: &str, c: &Checkpoint, log_text: &str) -> String {
+fn checksum(settings_json: &str, c: &Checkpoint, log_text: &str, bands: Option<&str>) -> String {
     let mut nums: Vec<u8> = Vec::new();
     for x in [
         c.level as i64,
@@ -119,6 +131,9 @@ fn checksum(settings_json: &str, c: &Checkpoint, log_text: &str) -> String {
     // Only where there is one, so Powell checkpoints keep their checksums.
     if c.gradient.is_some() {
         parts.push(&gradient);
+    }
+    if let Some(b) = bands {
+        parts.push(b.as_bytes());
     }
     crate::io::volume::sha256_parts(&parts)
 }
@@ -153,7 +168,15 @@ impl Checkpoint {
             attr_str(root, "settings", &settings)?;
             attr_str(root, "input_checksum", &self.input_checksum)?;
             attr_str(root, "log", &log)?;
-            attr_str(root, CHECKSUM_ATTR, &checksum(&settings, self, &log))?;
+            let bands = self.bands.as_ref().map(serde_json::to_string).transpose()?;
+            if let Some(b) = &bands {
+                attr_str(root, "bands", b)?;
+            }
+            attr_str(
+                root,
+                CHECKSUM_ATTR,
+                &checksum(&settings, self, &log, bands.as_deref()),
+            )?;
             for (k, v) in [
                 ("level", self.level as i64),
                 ("sweep", self.sweep as i64),
@@ -297,7 +320,19 @@ impl Checkpoint {
             // The strategy's state, of the size and sign its strategy says.
             let (values, nonnegative) = crate::fit::strategy::state_shape(&settings, n);
             let gradient = read_gradient(&f, values, nonnegative)?;
+            // Only a multi-band run has them.
+            let bands_json = read_attr_str(root, "bands").ok();
+            let bands = bands_json
+                .as_deref()
+                .map(serde_json::from_str::<BandsRun>)
+                .transpose()
+                .map_err(|_| {
+                    anyhow!(
+                        "its bands are unreadable (the checkpoint is damaged); start the run afresh"
+                    )
+                })?;
             let c = Self {
+                bands,
                 gradient,
                 input_checksum: read_attr_str(root, "input_checksum")?,
                 level: level as usize,
@@ -312,7 +347,7 @@ impl Checkpoint {
             let stored = read_attr_str(root, CHECKSUM_ATTR).map_err(|_| {
                 anyhow!("has no checksum (damaged, or written by an older nebula3d); start the run afresh")
             })?;
-            if stored != checksum(&settings_json, &c, &log_text) {
+            if stored != checksum(&settings_json, &c, &log_text, bands_json.as_deref()) {
                 bail!(
                     "checksum mismatch: the densities, the settings or the run's state are not \
                      what nebula3d wrote (the checkpoint is damaged or was edited); start the run afresh"

@@ -6,7 +6,7 @@
 //! bit: everything it decides is a function of the checkpoint (densities, the
 //! strategy's state, the log).
 
-use super::checkpoint::{Checkpoint, LogLine};
+use super::checkpoint::{BandsRun, Checkpoint, LogLine};
 use super::gradient::{self, GradientState};
 use super::interrupt;
 use super::luminosity::Free;
@@ -42,7 +42,7 @@ pub const PRIOR_WEIGHT_BOUNDS: (f64, f64) = (1e-6, 1e9);
 /// principle): a fit below the noise is smoothed more, one above it less; the step
 /// (the square root of the ratio, within 0.25..4) is damped so a sweep that has not
 /// converged cannot swing it far, yet λ can move by 10⁷ within a level of 12 sweeps.
-pub(crate) fn adapt_prior_weight(lambda: f64, chi2_per_pixel: f64) -> f64 {
+fn adapt_prior_weight(lambda: f64, chi2_per_pixel: f64) -> f64 {
     if !(chi2_per_pixel.is_finite() && chi2_per_pixel > 0.0) {
         return lambda;
     }
@@ -55,7 +55,8 @@ pub(crate) fn adapt_prior_weight(lambda: f64, chi2_per_pixel: f64) -> f64 {
 /// far from its optimum would drive λ to its floor). One rule for the run and for a
 /// resume, which finds λ from the log.
 fn next_prior_weight(line: &LogLine) -> f64 {
-    if line.stage == "gradient" && line.relative_change.abs() >= gradient::ADAPT_BELOW {
+    let lbfgs = matches!(line.stage.as_str(), "gradient" | "bands");
+    if lbfgs && line.relative_change.abs() >= gradient::ADAPT_BELOW {
         line.prior_weight
     } else {
         adapt_prior_weight(line.prior_weight, line.chi2_per_pixel)
@@ -66,6 +67,57 @@ fn weighted_pixels(p: &Problem) -> usize {
     p.weight.iter().filter(|&&w| w > 0.0).count().max(1)
 }
 
+/// What the driver fits at each level: one band (`OneBand`) or several
+/// (`fit::bands::BandsLevels`). The driver does the rest.
+pub trait Fit {
+    /// The level's one-band problem: its grid and stars (the upsample keeps the
+    /// stars' neighbourhoods) and the target the uniform-depth start fits.
+    fn problem(&self, n: usize) -> Result<Problem>;
+    /// The level's strategy (`level.problem` is `problem`'s).
+    fn build(
+        &self,
+        level: strategy::Level,
+        start: Start,
+        state: Option<GradientState>,
+    ) -> Result<Box<dyn Strategy>>;
+    /// The image unit, for the notes.
+    fn unit(&self) -> &str;
+    /// What a checkpoint holds beyond the settings to resume the fit.
+    fn bands(&self) -> Option<BandsRun> {
+        None
+    }
+}
+
+/// The one-band fit of a prepared target.
+pub struct OneBand<'a> {
+    pub settings: &'a Settings,
+    pub prepared: &'a Prepared,
+}
+
+impl Fit for OneBand<'_> {
+    fn problem(&self, n: usize) -> Result<Problem> {
+        problem_at(self.prepared, self.settings, n)
+    }
+
+    fn build(
+        &self,
+        level: strategy::Level,
+        start: Start,
+        state: Option<GradientState>,
+    ) -> Result<Box<dyn Strategy>> {
+        // The gradient strategies' nuisance terms (Powell fits none).
+        let nuisance = match self.settings.optimizer {
+            strategy::OptimizerKind::Powell => Default::default(),
+            _ => nuisance_at(self.prepared, self.settings, level.problem.n)?,
+        };
+        strategy::build(level, nuisance, start, state)
+    }
+
+    fn unit(&self) -> &str {
+        &self.prepared.unit
+    }
+}
+
 /// The smallest density step of Powell's line searches (and the flat start's density).
 pub fn rho_step(s: &Settings) -> f64 {
     1e-3 / (s.kappa.max(1e-300) * s.cube_side)
@@ -74,7 +126,7 @@ pub fn rho_step(s: &Settings) -> f64 {
 /// What the levels are run on: the setup's products.
 pub struct Run<'a> {
     pub settings: &'a Settings,
-    pub prepared: &'a Prepared,
+    pub fit: &'a dyn Fit,
     /// The input's checksum, recorded in every checkpoint.
     pub input_checksum: &'a str,
     /// The stars whose luminosities the fit finds.
@@ -115,6 +167,7 @@ struct Checkpoints<'a> {
     carried: bool,
     /// When the last was written.
     last: Instant,
+    bands: Option<BandsRun>,
 }
 
 impl Checkpoints<'_> {
@@ -142,6 +195,7 @@ impl Checkpoints<'_> {
             } else {
                 state
             },
+            bands: self.bands.clone(),
         }
         .write(&self.path)?;
         self.last = Instant::now();
@@ -153,7 +207,7 @@ impl Checkpoints<'_> {
 pub fn run(run: Run, resume: Option<&Checkpoint>, progress: &mut dyn Progress) -> Result<Levels> {
     let Run {
         settings,
-        prepared,
+        fit,
         input_checksum,
         free,
         backend,
@@ -220,13 +274,9 @@ pub fn run(run: Run, resume: Option<&Checkpoint>, progress: &mut dyn Progress) -
         started,
         carried,
         last: Instant::now(),
+        bands: fit.bands(),
     };
     let elapsed = || elapsed0 + started.elapsed().as_secs_f64();
-    // The gradient strategies' nuisance terms (Powell fits none).
-    let nuisance = |n: usize| match settings.optimizer {
-        strategy::OptimizerKind::Powell => Ok(Default::default()),
-        _ => nuisance_at(prepared, settings, n),
-    };
     let rules_of = |prior_weight: f64| Rules {
         prior: settings.prior,
         prior_weight,
@@ -236,7 +286,7 @@ pub fn run(run: Run, resume: Option<&Checkpoint>, progress: &mut dyn Progress) -
     let mut final_opt: Option<Box<dyn Strategy>> = None;
     while level < settings.levels.len() {
         let n = settings.levels[level];
-        let problem = problem_at(prepared, settings, n)?;
+        let problem = fit.problem(n)?;
         let rho = match density.take() {
             Some(d) if d.len() == n * n * n => d,
             Some(d) => {
@@ -251,6 +301,7 @@ pub fn run(run: Run, resume: Option<&Checkpoint>, progress: &mut dyn Progress) -
             }
             None => vec![rho_step as f32; n * n * n],
         };
+        // The uniform-depth start's pixels, then the strategy's.
         let npix = weighted_pixels(&problem) as f64;
         let mut rules = rules_of(lambda.unwrap_or(0.0));
         progress.level_start(level, n, max_sweeps);
@@ -295,10 +346,9 @@ pub fn run(run: Run, resume: Option<&Checkpoint>, progress: &mut dyn Progress) -
             Start::Densities(rho)
         };
         sweep0 = 0;
-        let mut opt = strategy::build(
+        let mut opt = fit.build(
             strategy::Level {
                 settings,
-                nuisance: nuisance(n)?,
                 problem,
                 final_n: last_n,
                 rules,
@@ -308,6 +358,7 @@ pub fn run(run: Run, resume: Option<&Checkpoint>, progress: &mut dyn Progress) -
             start,
             resume_state.take(),
         )?;
+        let npix = opt.pixels() as f64;
         if !free.is_empty() {
             opt.set_free_luminosities(free.clone(), fitted_start)?;
         }
@@ -440,7 +491,7 @@ pub fn run(run: Run, resume: Option<&Checkpoint>, progress: &mut dyn Progress) -
         worst_check = worst_check.max(check);
         exceeded |= check > check_bound;
         let nuisance_note = match opt.nuisance() {
-            Some(f) => nuisance_note(&f, &prepared.unit),
+            Some(f) => nuisance_note(&f, fit.unit()),
             None => String::new(),
         };
         progress.note(&format!(
@@ -488,11 +539,10 @@ pub fn run(run: Run, resume: Option<&Checkpoint>, progress: &mut dyn Progress) -
             // Resumed from a finished checkpoint: rebuild the final level's state.
             let n = last_n;
             let d = density.context("checkpoint has no densities")?;
-            let mut o = strategy::build(
+            let mut o = fit.build(
                 strategy::Level {
                     settings,
-                    nuisance: nuisance(n)?,
-                    problem: problem_at(prepared, settings, n)?,
+                    problem: fit.problem(n)?,
                     final_n: last_n,
                     rules: rules_of(lambda.unwrap_or(0.0)),
                     rho_step,

@@ -30,6 +30,81 @@ pub struct GradientState {
     pub memory: Memory,
 }
 
+/// A point's terms, objective value, gradient and curvature, as `sweep_box` evaluates.
+pub(crate) type Evaluate<'a, T> = &'a dyn Fn(&[f64]) -> (T, f64, Vec<f64>, Vec<f64>);
+
+/// One sweep of projected L-BFGS in `[0, upper]`: `ITERATIONS_PER_SWEEP` iterations of
+/// `memory` from `point`, `terms` (of which `chi2` is the data term) following the
+/// accepted point. Where `deadline` stops it, everything goes back to the sweep's
+/// start (a checkpoint holds only whole sweeps). The gradient and the bands strategies
+/// sweep with it.
+pub(crate) fn sweep_box<T: Clone>(
+    point: &mut Point,
+    memory: &mut Memory,
+    terms: &mut T,
+    upper: f64,
+    deadline: Option<Instant>,
+    chi2: fn(&T) -> f64,
+    evaluate: Evaluate<T>,
+) -> SweepStats {
+    let t0 = Instant::now();
+    // The sweep's start, to go back to when the deadline stops it (only then).
+    let start = deadline.map(|_| (point.clone(), memory.clone(), terms.clone()));
+    let err_before = chi2(terms);
+    let mut last: Option<(T, f64)> = None;
+    let mut eval = |x: &[f64]| {
+        let (t, f, g, diag) = evaluate(x);
+        last = Some((t, f));
+        (f, g, diag)
+    };
+    let first_step = (0.5 * point.x.iter().fold(0.0f64, |a, &b| a.max(b))).clamp(1e-3, 1.0);
+    let (evaluations, whole) = memory.iterate(
+        point,
+        0.0,
+        upper,
+        first_step,
+        ITERATIONS_PER_SWEEP,
+        deadline,
+        &mut eval,
+    );
+    if !whole {
+        // Back to the sweep boundary: a checkpoint holds only whole sweeps.
+        if let Some(start) = start {
+            (*point, *memory, *terms) = start;
+        }
+        return SweepStats {
+            err_before,
+            err_after: chi2(terms),
+            drift: 0.0,
+            evaluations,
+            seconds: t0.elapsed().as_secs_f64(),
+            complete: false,
+            kept_lower: None,
+            at_ceiling: 0,
+        };
+    }
+    // The accepted point was the last one evaluated when the step moved; evaluate
+    // afresh otherwise (a failed line search leaves other trial points behind).
+    match last {
+        Some((t, f)) if f == point.f => *terms = t,
+        _ => {
+            let (t, f, g, diag) = evaluate(&point.x);
+            (point.f, point.g, point.diag) = (f, g, diag);
+            *terms = t;
+        }
+    }
+    SweepStats {
+        err_before,
+        err_after: chi2(terms),
+        drift: 0.0,
+        evaluations,
+        seconds: t0.elapsed().as_secs_f64(),
+        complete: true,
+        kept_lower: None,
+        at_ceiling: point.x.iter().filter(|&&x| x >= upper).count() as u64,
+    }
+}
+
 pub struct Gradient {
     pub problem: Problem,
     objective: Objective,
@@ -211,64 +286,26 @@ impl Strategy for Gradient {
         _device: Option<&mut crate::render::opencl::OpenClBackend>,
     ) -> Result<SweepStats> {
         let t0 = Instant::now();
-        // The sweep's start, to go back to when the deadline stops it (only then).
-        let start = deadline.map(|_| (self.point.clone(), self.memory.clone(), self.terms.clone()));
-        let err_before = self.terms.chi2;
         let objective = &self.objective;
-        let mut last_terms: Option<Terms> = None;
-        let mut eval = |x: &[f64]| {
-            let (t, g, diag) = objective.evaluate_with_curvature(x, true);
-            let f = t.value;
-            last_terms = Some(t);
-            (f, g, diag.unwrap_or_default())
-        };
-        let first_step =
-            (0.5 * self.point.x.iter().fold(0.0f64, |a, &b| a.max(b))).clamp(1e-3, 1.0);
-        let (evaluations, whole) = self.memory.iterate(
+        let mut s = sweep_box(
             &mut self.point,
-            0.0,
+            &mut self.memory,
+            &mut self.terms,
             self.upper,
-            first_step,
-            ITERATIONS_PER_SWEEP,
             deadline,
-            &mut eval,
+            |t: &Terms| t.chi2,
+            &|x: &[f64]| {
+                let (t, g, diag) = objective.evaluate_with_curvature(x, true);
+                let f = t.value;
+                (t, f, g, diag.unwrap_or_default())
+            },
         );
-        if !whole {
-            // Back to the sweep boundary: a checkpoint holds only whole sweeps.
-            if let Some(start) = start {
-                (self.point, self.memory, self.terms) = start;
-            }
-            return Ok(SweepStats {
-                err_before,
-                err_after: self.terms.chi2,
-                drift: 0.0,
-                evaluations,
-                seconds: t0.elapsed().as_secs_f64(),
-                complete: false,
-                kept_lower: None,
-                at_ceiling: 0,
-            });
+        if s.complete {
+            self.project_luminosities()?;
+            s.err_after = self.terms.chi2;
+            s.seconds = t0.elapsed().as_secs_f64();
         }
-        // The accepted point was the last one evaluated when the step moved; evaluate
-        // afresh otherwise (a failed line search leaves other trial points behind).
-        match last_terms {
-            Some(t) if t.value == self.point.f && t.image.len() == self.terms.image.len() => {
-                self.terms = t
-            }
-            _ => self.reevaluate(),
-        }
-        self.project_luminosities()?;
-        let ceiling = self.upper;
-        Ok(SweepStats {
-            err_before,
-            err_after: self.terms.chi2,
-            drift: 0.0,
-            evaluations,
-            seconds: t0.elapsed().as_secs_f64(),
-            complete: true,
-            kept_lower: None,
-            at_ceiling: self.point.x.iter().filter(|&&x| x >= ceiling).count() as u64,
-        })
+        Ok(s)
     }
 
     fn err(&self) -> f64 {

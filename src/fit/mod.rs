@@ -30,8 +30,7 @@ use crate::model::scene::{Camera, Scene, Star, ViewSpec};
 use crate::prepare::{Prepared, checksum, prepare};
 use crate::render::{Backend, BackendChoice, Image, Precision, open_backend};
 use anyhow::{Context, Result, anyhow, bail};
-pub use checkpoint::{CHECKPOINT_FORMAT, Checkpoint, LogLine};
-pub(crate) use driver::adapt_prior_weight;
+pub use checkpoint::{BandsRun, CHECKPOINT_FORMAT, Checkpoint, LogLine};
 pub use driver::{PRIOR_START_SHARE, PRIOR_WEIGHT_BOUNDS, PRIOR_WEIGHT_START};
 use glam::DVec3;
 pub use settings::{Init, Preset, SMOOTH_KEEP_RADIUS, Settings, level_sizes, level_sizes_from};
@@ -279,7 +278,10 @@ pub fn run(
     let levels = driver::run(
         driver::Run {
             settings: &setup.settings,
-            prepared: &setup.prepared,
+            fit: &driver::OneBand {
+                settings: &setup.settings,
+                prepared: &setup.prepared,
+            },
             input_checksum: &setup.sum,
             free: &setup.free,
             backend: setup.backend.as_mut(),

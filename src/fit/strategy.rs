@@ -69,19 +69,19 @@ pub struct Level<'a> {
     pub problem: Problem,
     /// The side of the run's last level (a random field's spectrum is the final one's).
     pub final_n: usize,
-    /// The nuisance terms the gradient strategies fit (`fit::nuisance_at`).
-    pub nuisance: Nuisance,
     pub rules: Rules,
     /// Powell's smallest density step and line-search tolerance.
     pub rho_step: f64,
     pub line_tol: f64,
 }
 
-/// The strategy of `settings.optimizer` and `settings.prior` for `level`, from
-/// `start`, or from `state` where a checkpoint (or the level before, for a random
-/// field) has one: the one place a strategy is chosen and made.
+/// The one-band strategy of `settings.optimizer` and `settings.prior` for `level`
+/// (the gradient strategies with `nuisance`), from `start`, or from `state` where a
+/// checkpoint (or the level before, for a random field) has one: the one place a
+/// strategy is chosen and made.
 pub fn build(
     level: Level,
+    nuisance: Nuisance,
     start: Start,
     state: Option<GradientState>,
 ) -> Result<Box<dyn Strategy>> {
@@ -89,7 +89,6 @@ pub fn build(
         settings: s,
         problem,
         final_n,
-        nuisance,
         rules,
         rho_step,
         line_tol,
@@ -166,6 +165,15 @@ pub trait Strategy {
     ) -> Result<SweepStats>;
     /// The data term: Σ w (model − target)².
     fn err(&self) -> f64;
+    /// Pixels with weight (chi² per pixel is `err` over them).
+    fn pixels(&self) -> usize {
+        self.problem()
+            .weight
+            .iter()
+            .filter(|&&w| w > 0.0)
+            .count()
+            .max(1)
+    }
     /// The dust's front view (without nuisance terms).
     fn image(&self) -> Vec<f64>;
     fn density(&self) -> Vec<f32>;
