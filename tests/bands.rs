@@ -500,6 +500,17 @@ mod reconstruct {
         assert!(e.contains("band 'X'"), "{e}");
         let e = run(&["--bands", "auto"]);
         assert!(e.contains("--teff"), "{e}");
+        let e = run(&[
+            "--bands",
+            "auto",
+            "--teff",
+            "9000",
+            "--optimizer",
+            "gradient",
+            "--prior",
+            "field",
+        ]);
+        assert!(e.contains("--prior field") && e.contains("--bands"), "{e}");
         // Several stars with several bands: refused before anything is written.
         let e = run(&[
             "--bands",

@@ -775,6 +775,11 @@ pub fn check_input(
         .first()
         .ok_or_else(|| anyhow::anyhow!("no input file"))?;
     let opts = settings.prepare_options()?;
+    if settings.prior == Prior::Field {
+        bail!(
+            "--prior field is not available with --bands yet (the random field is fitted to one band)"
+        );
+    }
     // Further stars given by the user are refused before anything is read or written
     // (a catalog's further stars once prepare has placed them, in `reconstruct_files`).
     if !opts.other_stars.is_empty() {

@@ -317,9 +317,6 @@ impl Checkpoint {
             if !(elapsed.is_finite() && elapsed >= 0.0) {
                 bail!("'elapsed' is {elapsed}, not a time");
             }
-            // The strategy's state, of the size and sign its strategy says.
-            let (values, nonnegative) = crate::fit::strategy::state_shape(&settings, n);
-            let gradient = read_gradient(&f, values, nonnegative)?;
             // Only a multi-band run has them.
             let bands_json = read_attr_str(root, "bands").ok();
             let bands = bands_json
@@ -331,6 +328,13 @@ impl Checkpoint {
                         "its bands are unreadable (the checkpoint is damaged); start the run afresh"
                     )
                 })?;
+            // The strategy's state, of the size and sign its strategy says (the bands'
+            // strategy keeps optical depths).
+            let (values, nonnegative) = match &bands {
+                Some(_) => (voxels, true),
+                None => crate::fit::strategy::state_shape(&settings, n),
+            };
+            let gradient = read_gradient(&f, values, nonnegative)?;
             let c = Self {
                 bands,
                 gradient,
