@@ -523,14 +523,8 @@ impl super::strategy::Strategy for Bands {
     }
 
     fn set_rules(&mut self, rules: super::optimize::Rules) {
-        let o = &self.objective;
-        if rules.prior != o.prior
-            || rules.prior_weight != o.prior_weight
-            || rules.tau_max != self.upper
-        {
-            self.objective.prior = rules.prior;
-            self.objective.prior_weight = rules.prior_weight;
-            self.upper = rules.tau_max;
+        let o = &mut self.objective;
+        if rules.take_into(&mut o.prior, &mut o.prior_weight, &mut self.upper) {
             // The curvature pairs belong to the old objective.
             self.memory.reset();
             self.reevaluate();

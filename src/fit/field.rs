@@ -679,16 +679,11 @@ impl Strategy for Field {
             &mut eval,
         );
         if !whole {
-            return Ok(SweepStats {
+            return Ok(SweepStats::stopped(
                 err_before,
-                err_after: self.terms.chi2,
-                drift: 0.0,
                 evaluations,
-                seconds: t0.elapsed().as_secs_f64(),
-                complete: false,
-                kept_lower: None,
-                at_ceiling: 0,
-            });
+                t0.elapsed().as_secs_f64(),
+            ));
         }
         let accepted = point.f;
         self.point = point;

@@ -74,13 +74,7 @@ pub(crate) fn sweep_box<T: Clone>(
         }
         return SweepStats {
             err_before,
-            err_after: chi2(terms),
-            drift: 0.0,
-            evaluations,
-            seconds: t0.elapsed().as_secs_f64(),
-            complete: false,
-            kept_lower: None,
-            at_ceiling: 0,
+            ..SweepStats::stopped(chi2(terms), evaluations, t0.elapsed().as_secs_f64())
         };
     }
     // The accepted point was the last one evaluated when the step moved; evaluate
@@ -325,13 +319,8 @@ impl Strategy for Gradient {
     }
 
     fn set_rules(&mut self, rules: Rules) {
-        let changed = rules.prior != self.objective.prior
-            || rules.prior_weight != self.objective.prior_weight
-            || rules.tau_max != self.upper;
-        if changed {
-            self.objective.prior = rules.prior;
-            self.objective.prior_weight = rules.prior_weight;
-            self.upper = rules.tau_max;
+        let o = &mut self.objective;
+        if rules.take_into(&mut o.prior, &mut o.prior_weight, &mut self.upper) {
             // The curvature pairs belong to the old objective.
             self.memory.reset();
             self.reevaluate();

@@ -100,26 +100,19 @@ pub(crate) fn chunked_sum(len: usize, part: impl Fn(std::ops::Range<usize>) -> f
     parts.iter().sum()
 }
 
-fn dot32(a: &[f32], b: &[f64], free: &[bool]) -> f64 {
+/// Σ a·b over the free components, in float64 (the pairs are stored in float32).
+fn dot_free<A: Copy + Into<f64> + Sync, B: Copy + Into<f64> + Sync>(
+    a: &[A],
+    b: &[B],
+    free: &[bool],
+) -> f64 {
     chunked_sum(a.len(), |r| {
         a[r.clone()]
             .iter()
             .zip(&b[r.clone()])
             .zip(&free[r])
             .filter(|(_, f)| **f)
-            .map(|((x, y), _)| *x as f64 * y)
-            .sum()
-    })
-}
-
-fn dot32s(a: &[f32], b: &[f32], free: &[bool]) -> f64 {
-    chunked_sum(a.len(), |r| {
-        a[r.clone()]
-            .iter()
-            .zip(&b[r.clone()])
-            .zip(&free[r])
-            .filter(|(_, f)| **f)
-            .map(|((x, y), _)| *x as f64 * *y as f64)
+            .map(|((x, y), _)| (*x).into() * (*y).into())
             .sum()
     })
 }
@@ -175,9 +168,9 @@ impl Memory {
         let mut alpha = vec![0.0; k];
         let mut rho = vec![0.0; k];
         for i in (0..k).rev() {
-            let sy = dot32s(&self.s[i], &self.y[i], free);
+            let sy = dot_free(&self.s[i], &self.y[i], free);
             rho[i] = if sy > 0.0 { 1.0 / sy } else { 0.0 };
-            alpha[i] = rho[i] * dot32(&self.s[i], &q, free);
+            alpha[i] = rho[i] * dot_free(&self.s[i], &q, free);
             axpy32(&mut q, -alpha[i], &self.y[i], free);
         }
         // H0 scaled by σ fitted to the newest pair in H0's metric (1 without pairs).
@@ -185,9 +178,9 @@ impl Memory {
             let (s, y) = (&self.s[k - 1], &self.y[k - 1]);
             let mut hy: Vec<f64> = y.par_iter().map(|&v| v as f64).collect();
             apply_h0(p, free, &mut hy);
-            let ydy = dot32(y, &hy, free);
+            let ydy = dot_free(y, &hy, free);
             if ydy > 0.0 {
-                dot32s(s, y, free) / ydy
+                dot_free(s, y, free) / ydy
             } else {
                 1.0
             }
@@ -197,7 +190,7 @@ impl Memory {
         apply_h0(p, free, &mut q);
         q.par_iter_mut().for_each(|v| *v *= sigma);
         for i in 0..k {
-            let beta = rho[i] * dot32(&self.y[i], &q, free);
+            let beta = rho[i] * dot_free(&self.y[i], &q, free);
             axpy32(&mut q, alpha[i] - beta, &self.s[i], free);
         }
         q.par_iter_mut().for_each(|v| *v = -*v);
@@ -326,8 +319,8 @@ impl Memory {
                         .map(|(a, b)| (a - b) as f32)
                         .collect();
                     let all = vec![true; s.len()];
-                    let sy = dot32s(&s, &y, &all);
-                    let yy = dot32s(&y, &y, &all);
+                    let sy = dot_free(&s, &y, &all);
+                    let yy = dot_free(&y, &y, &all);
                     // Keep the pair only where it carries positive curvature.
                     if sy > 1e-12 * yy && sy > 0.0 {
                         if self.s.len() == MEMORY {

@@ -270,6 +270,33 @@ pub struct SweepStats {
     pub at_ceiling: u64,
 }
 
+impl Rules {
+    /// Writes this prior, weight and ceiling into a strategy's own copies; true when
+    /// any changed (the strategy then re-evaluates and drops its curvature pairs).
+    pub fn take_into(&self, prior: &mut Prior, weight: &mut f64, upper: &mut f64) -> bool {
+        let changed =
+            self.prior != *prior || self.prior_weight != *weight || self.tau_max != *upper;
+        (*prior, *weight, *upper) = (self.prior, self.prior_weight, self.tau_max);
+        changed
+    }
+}
+
+impl SweepStats {
+    /// A sweep the deadline stopped: the state is back at its start, error `err`.
+    pub fn stopped(err: f64, evaluations: u64, seconds: f64) -> Self {
+        Self {
+            err_before: err,
+            err_after: err,
+            drift: 0.0,
+            evaluations,
+            seconds,
+            complete: false,
+            kept_lower: None,
+            at_ceiling: 0,
+        }
+    }
+}
+
 pub struct Optimizer {
     pub problem: Problem,
     geo: Geometry,
