@@ -18,18 +18,17 @@ fn masked_share(p: &nebula3d::prepare::Prepared) -> f64 {
 }
 
 /// The generator's nebulae with no star at all (none in the field, none at the
-/// centre), prepared with masking on and the star's place given: the floor
-/// is at most 2% of the crop masked. NOT MET yet (`--ignored --nocapture` prints the
-/// shares: up to about half the crop on some seeds): with no star on the frame the
-/// fallback PSF is the width of the nebula's own knots, which then pass for stars.
-/// The outside generator's star-free frames do meet it
-/// (`prepare_frames::ideal_frames_keep_their_pixels`).
+/// centre), prepared with masking on and the star's place given, 20 seeds: the
+/// issue's floor is at most 2% of the crop masked on every one. With no star on the
+/// frame the half-maximum widths of the brightest peaks are the nebula's knots (8-18
+/// px here); a fallback PSF that wide is not believed (`psf::MAX_UNMEASURED_FWHM`),
+/// so the knots fail the point-source width test, and a broad knot's top is not a
+/// clipped star.
 #[test]
-#[ignore]
 fn nebulae_without_stars_keep_their_pixels() {
     let dir = tempfile::tempdir().unwrap();
     let mut worst: f64 = 0.0;
-    for seed in 0..12u64 {
+    for seed in 0..20u64 {
         let mut spec = Spec::draw(seed, 192);
         spec.n_stars = 0;
         spec.star_snr = 0.0;

@@ -1008,8 +1008,9 @@ fn measure_psf(
             psf::MIN_PSF_STARS
         ),
         (0, None) => format!(
-            "PSF FWHM {:.2} px (half-maximum width of the brightest unsaturated peaks, at least 1.5 px; 3 px without any) and beta {:.2} are defaults: fewer than {} isolated, unsaturated, well-fitted stars qualified for a measurement",
+            "PSF FWHM {:.2} px (half-maximum width of the brightest unsaturated peaks, at least 1.5 px; 3 px without any or where they are wider than {} px, the nebula's knots) and beta {:.2} are defaults: fewer than {} isolated, unsaturated, well-fitted stars qualified for a measurement",
             psf.fwhm,
+            psf::MAX_UNMEASURED_FWHM,
             psf.beta,
             psf::MIN_PSF_STARS
         ),

@@ -10,6 +10,11 @@ pub const DEFAULT_BETA: f64 = 2.5;
 /// fewer the stated defaults are used (one star is no measurement).
 /// (Three or four suffice when they agree within 10%.)
 pub const MIN_PSF_STARS: usize = 5;
+/// The widest PSF (FWHM, px) believed without a measurement: a star field's PSF that
+/// wide would hold stars bright and broad enough to measure it (the outside frames'
+/// widest is 5.2 px, the project's generator's 6). Wider half-maximum widths of
+/// unmeasured peaks are the nebula's knots, which would then pass for stars.
+pub const MAX_UNMEASURED_FWHM: f64 = 8.0;
 
 /// Moffat alpha of a profile with this FWHM and beta (the one place it is computed).
 pub fn moffat_alpha(fwhm: f64, beta: f64) -> f64 {
@@ -678,11 +683,13 @@ pub fn measure(
         // A single undersampled fit (below 1.5 px) is not told from texture.
         let few = (!fw.is_empty())
             .then(|| median_f64(&mut fw))
-            .filter(|f| *f >= 1.5);
+            .filter(|f| (1.5..=MAX_UNMEASURED_FWHM).contains(f));
         return Psf {
             fwhm: given_fwhm
                 .or(few)
-                .or(start_fwhm.map(|f| f.max(1.5)))
+                .or(start_fwhm
+                    .map(|f| f.max(1.5))
+                    .filter(|f| *f <= MAX_UNMEASURED_FWHM))
                 .unwrap_or(DEFAULT_FWHM),
             beta: DEFAULT_BETA,
             stars: 0,

@@ -195,15 +195,25 @@ pub fn saturation_candidates(data: &[f32], w: usize, h: usize, header: Option<f6
         .map(|&v| v.is_finite() && v as f64 >= cut)
         .collect();
     // Without `SATURATE`, a part is a clipped top only if two or more of its pixels
-    // share the maximum exactly (clipping makes them equal) or it is wider than an
-    // unclipped peak's top 3% can be: an unsaturated star centred on a pixel corner
-    // puts four nearly equal pixels within 3% of its peak.
+    // share the maximum exactly (clipping makes them equal), or it is wide (9 pixels
+    // or more) and flat: two thirds of it within 1% of its own top (a clip after a
+    // flat field or a colour mix). An unsaturated star centred on a pixel corner puts
+    // four nearly equal pixels within 3% of its peak; a broad knot of the nebula
+    // puts many there, spread evenly over the 3% (a third within 1%).
     let exact = 1e-6 * (max - med).abs() + 4.0 * f32::EPSILON as f64 * max.abs();
+    let flat = |c: &[usize]| {
+        let top = c.iter().map(|&i| data[i] as f64).fold(f64::MIN, f64::max);
+        let near = c
+            .iter()
+            .filter(|&&i| top - data[i] as f64 <= 0.01 * (max - med).abs())
+            .count();
+        3 * near >= 2 * c.len()
+    };
     let parts: Vec<Vec<usize>> = components(&pixels, w, h)
         .into_iter()
         .filter(|c| {
             header.is_some()
-                || c.len() >= 9
+                || c.len() >= 9 && flat(c)
                 || c.len() >= 2
                     && c.iter()
                         .filter(|&&i| (max - data[i] as f64) <= exact)
