@@ -215,3 +215,4 @@ fn pictures_get_a_noise_model_of_their_own() {
         "{sd_sky}"
     );
 }
+

@@ -284,3 +284,52 @@ fn a_batch_marks_the_poor_target_poor_and_exits_3() {
     assert_eq!(html.matches("<img ").count(), 2);
     assert!(html.contains("class=\"poor\">poor<"));
 }
+
+/// The report's input panel is the crop at the frame's resolution: every pixel
+/// without a measurement, and only those, tinted (here the user's mask, magenta), in
+/// place (row 0 at the top), and the masked share it prints is the crop's.
+#[test]
+fn the_input_panel_shows_the_crops_masks_and_their_share() {
+    use nebula3d::prepare::{PrepareOptions, StarLocator, prepare};
+    let tmp = tempfile::tempdir().unwrap();
+    let input = frame(tmp.path());
+    // A user mask over a block left of and below the star: frame pixels x 9..14,
+    // y 10..13 (0-based; the crop starts near 8, 8).
+    let side = 2 * N;
+    let user: Vec<f32> = (0..side * side)
+        .map(|i| ((9..14).contains(&(i % side)) && (10..13).contains(&(i / side))) as u8 as f32)
+        .collect();
+    let mask = tmp.path().join("mask.fits");
+    common::write_fits_f32(&mask, side, side, &user, &[]);
+    let p = prepare(
+        &input,
+        &PrepareOptions {
+            star: StarLocator::Pixel(CENTRE.0, CENTRE.1),
+            crop: Some(N),
+            mask_stars: false,
+            user_mask: Some(mask),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let (raster, share) = nebula3d::fit::report::input_raster(&p);
+    assert_eq!((raster.width, raster.height), (N, N));
+    let (x0, y0) = p.crop_origin;
+    let mut tinted = 0;
+    for row in 0..N {
+        for x in 0..N {
+            let px = raster.rgb[row * N + x];
+            let (fx, fy) = (x + x0, N - 1 - row + y0);
+            let masked = (9..14).contains(&fx) && (10..13).contains(&fy);
+            assert_eq!(px[0] != px[1], masked, "pixel ({fx}, {fy}): {px:?}");
+            if masked {
+                // Half-way to magenta.
+                assert!(px[0] >= 127 && px[2] >= 127 && px[1] <= 128, "{px:?}");
+                tinted += 1;
+            }
+        }
+    }
+    assert!(tinted > 0, "the mask does not reach the crop");
+    assert_eq!(share, nebula3d::fit::report::masked_share(&p));
+    assert_eq!(share, tinted as f64 / (N * N) as f64);
+}

@@ -215,30 +215,67 @@ fn convergence(log: &[LogLine], prior: Prior) -> Panel {
     })
 }
 
-/// The input frame with its masks: the left half of prepare's mask.png.
-fn input_panel(out: &Path, p: &Prepared) -> Option<Panel> {
-    let img = image::open(out.join("mask.png")).ok()?.to_rgb8();
-    let (w2, h) = (img.width() as usize, img.height() as usize);
-    let step = p.frame.width.max(p.frame.height).div_ceil(1024).max(1);
-    let w = p.frame.width.div_ceil(step).min(w2);
-    let rgb = (0..h)
-        .flat_map(|y| (0..w).map(move |x| (x, y)))
-        .map(|(x, y)| img.get_pixel(x as u32, y as u32).0)
+/// The crop at the frame's resolution as the fit sees it: the frame less its sky,
+/// each pixel without a measurement tinted by why (mask.png's colours), and the
+/// masked share (`masked_share`). Crops wider than 1024 px are shown shrunk.
+pub fn input_raster(p: &Prepared) -> (Raster, f64) {
+    let (x0, y0) = p.crop_origin;
+    let (s, w) = (p.fine.side, p.frame.width);
+    let shown = |x: usize, y: usize| {
+        let i = (y + y0) * w + x + x0;
+        p.frame.data[i] - p.sky_model[i]
+    };
+    let values: Vec<f32> = (0..s * s)
+        .map(|o| shown(o % s, o / s))
+        .filter(|v| v.is_finite())
         .collect();
-    Some(Panel::Image(ImagePanel {
-        title: "input frame with masks (mask.png), crop green".into(),
-        raster: Raster {
-            width: w,
-            height: h,
+    let stretch = Stretch::for_values(values.iter());
+    let step = s.div_ceil(1024).max(1);
+    let n = s.div_ceil(step);
+    let mut rgb = Vec::with_capacity(n * n);
+    for row in 0..n {
+        let y = (n - 1 - row) * step;
+        for x in (0..n).map(|k| k * step) {
+            let o = y * s + x;
+            let v = shown(x, y);
+            let g = if v.is_finite() {
+                figure::grey(stretch.apply(v))[0]
+            } else {
+                0
+            };
+            let tint = (!p.fine.variance[o].is_finite())
+                .then(|| crate::prepare::mask_tint(p.fine.mask[o]).unwrap_or([255, 0, 255]));
+            rgb.push(crate::prepare::tinted(g, tint));
+        }
+    }
+    (
+        Raster {
+            width: n,
+            height: n,
             rgb,
         },
-        x: 0.5..p.frame.width as f64 + 0.5,
-        y: 0.5..p.frame.height as f64 + 0.5,
+        masked_share(p),
+    )
+}
+
+/// The input panel: `input_raster` in frame coordinates, the star marked.
+fn input_panel(p: &Prepared) -> Panel {
+    let (raster, share) = input_raster(p);
+    let (x0, y0) = (p.crop_origin.0 as f64, p.crop_origin.1 as f64);
+    let s = p.fine.side as f64;
+    Panel::Image(ImagePanel {
+        title: format!(
+            "input crop, {:.1}% masked (red stars, yellow saturated, cyan the star's glare)",
+            100.0 * share
+        ),
+        raster,
+        x: x0 + 0.5..x0 + s + 0.5,
+        y: y0 + 0.5..y0 + s + 0.5,
         x_label: "frame x (px)".into(),
         y_label: "frame y (px)".into(),
         bar: None,
-        marker: None,
-    }))
+        marker: Some(p.star_frame),
+    })
 }
 
 /// A view of the fitted volume in its own stretch.
@@ -357,7 +394,7 @@ pub fn write_all(
     let tau_hi = percentile(tau.clone(), 0.995).max(1e-6);
     let depth = "−z, depth (away from the front-view observer)";
     let mut panels = vec![];
-    panels.extend(input_panel(out, prepared));
+    panels.push(input_panel(prepared));
     panels.push(brightness(
         &format!("prepared target at {n}² (masked magenta)"),
         &problem.target,
@@ -717,8 +754,8 @@ fn html(
 <p>Input <code>{input}</code>, program {version}.</p>
 <p class="verdict {grade}">Fit quality <b>{grade}</b>: chi² per measured pixel {chi2:.3} (residual/noise {ron:.2}), {masked:.1}% of the target masked.{cause}</p>
 <h2>Main figure</h2>
-<figure><img id="main" src="{fig}" alt="input frame with masks, prepared target, fitted front view, residual over noise, column optical depth, side and top views, convergence" width="{fw}" height="{fh}">
-<figcaption>Top: the input frame with its masks, the prepared target, the fit's front view in the same stretch, and the residual over the noise (blue: model too faint, red: too bright). Bottom: column optical depth, side and top views of the fitted volume (each in its own stretch), and chi² and the prior's weight per sweep. Also in <code>report.png</code>.</figcaption></figure>
+<figure><img id="main" src="{fig}" alt="input crop with its masks, prepared target, fitted front view, residual over noise, column optical depth, side and top views, convergence" width="{fw}" height="{fh}">
+<figcaption>Top: the input crop at the frame's resolution with its masks and their share, the prepared target, the fit's front view in the same stretch, and the residual over the noise (blue: model too faint, red: too bright). Bottom: column optical depth, side and top views of the fitted volume (each in its own stretch), and chi² and the prior's weight per sweep. Also in <code>report.png</code>.</figcaption></figure>
 <h2>Depth</h2>
 <figure><img id="depth" src="{depth}" alt="mass per depth plane" width="{dw}" height="{dh}">
 <figcaption>The dust's mass per depth plane (κ·M of each plane z). One image does not fix the depth: a single tall bar is a sheet at one depth, a fit's artefact rather than a nebula (a fit at the noise with a sheet or a runaway voxel is graded at best fair).</figcaption></figure>

@@ -36,6 +36,8 @@ pub(super) struct MaskScene<'a> {
     pub sat: &'a Saturation,
     /// The noise of a target pixel, in frame units: what a model's error must stay under.
     pub floor: f64,
+    /// Frame pixels across a target pixel (`floor` times it is the sky's pixel noise).
+    pub binning: f64,
     /// The local pixel noise over the sky's (`stats::local_noise`, at least 1).
     pub noise_factor: &'a [f32],
     pub scale: f64,
@@ -100,6 +102,52 @@ fn light_radius(sc: &MaskScene, m: &super::stars::StarModel, floor: f64) -> f64 
         r += 1.0;
     }
     sky
+}
+
+/// Where no star measured the PSF its error in a star's core (`Psf::epsilon`) is a
+/// guess: each foreground star's own is measured instead, the rms of the residual in
+/// its core (1.5 FWHM, at least 2 px) about the ring just outside, less the local
+/// pixel noise, over its peak. It only lowers the guess, and not below 2%: a star
+/// whose model leaves little is masked only where that little stands above the
+/// noise, and what a mask then misses the grown masks still take.
+pub(super) fn measured_errors(sc: &MaskScene, skip: &[bool], work: &[f32], entries: &mut [Entry]) {
+    if sc.psf.stars > 0 {
+        return;
+    }
+    let (w, h) = (sc.w, sc.h);
+    let r_core = (1.5 * sc.psf.fwhm).max(2.0);
+    for e in entries
+        .iter_mut()
+        .filter(|e| e.kind != MASK_GLARE && e.part.is_none())
+    {
+        let Some(m) = e.model.filter(|m| m.amp > 0.0) else {
+            continue;
+        };
+        let (ix, iy) = (
+            m.x.round().clamp(0.0, (w - 1) as f64) as usize,
+            m.y.round().clamp(0.0, (h - 1) as f64) as usize,
+        );
+        let ring: Vec<f32> = stats::annulus(w, h, ix, iy, r_core, r_core + 2.0)
+            .filter(|&i| !skip[i] && work[i].is_finite())
+            .map(|i| work[i])
+            .collect();
+        let Some(bg) = stats::median(&ring) else {
+            continue;
+        };
+        let (mut s2, mut n) = (0.0, 0usize);
+        for i in stats::annulus(w, h, ix, iy, 0.0, r_core) {
+            if !skip[i] && work[i].is_finite() {
+                s2 += (work[i] as f64 - bg).powi(2);
+                n += 1;
+            }
+        }
+        if n < 5 {
+            continue;
+        }
+        let noise = sc.floor * sc.binning * sc.noise_factor[iy * w + ix] as f64;
+        let rms = (s2 / n as f64 - noise * noise).max(0.0).sqrt();
+        e.eps = (rms / m.amp).clamp(0.02, e.eps.max(0.02));
+    }
 }
 
 /// Paints every entry's mask, returns the sources in the order of the entries.

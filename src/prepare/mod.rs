@@ -22,7 +22,7 @@ pub mod stats;
 mod subtract;
 
 pub use noise::{NoiseModel, NoiseNumbers};
-pub use outputs::{checksum, provenance_cards, write_mask_png, write_outputs};
+pub use outputs::{checksum, mask_tint, provenance_cards, tinted, write_mask_png, write_outputs};
 use psf::moffat_fwhm;
 pub use psf::{Psf, moffat_alpha, moffat_radius};
 pub use sky::Background;
@@ -773,6 +773,7 @@ pub fn prepare_with(
         psf: &psf,
         sat: &sat,
         floor: sky_sigma / binning,
+        binning,
         scale: opts.mask_radius_scale,
         central: opts.central_star,
         star: star0,
@@ -780,6 +781,9 @@ pub fn prepare_with(
         fraction: picture_fraction,
         signal: &modelled.work,
     };
+    if opts.mask_stars {
+        masks::measured_errors(&msc, &skip, &modelled.work, &mut modelled.entries);
+    }
     let mut mask = vec![0u8; w * h];
     masks::blank_mask(&frame.data, &mut mask);
     let sources = masks::star_masks(&msc, &modelled.entries, &mut mask);

@@ -215,6 +215,30 @@ pub fn write_outputs(p: &Prepared, dir: &Path) -> Result<()> {
 /// left the frame as read, with red foreground stars, yellow saturation, cyan glare,
 /// magenta user mask and blanks, blue where star models were subtracted; right the
 /// frame after subtraction with the same masks; green crop, a cross at the star.
+/// The colour of a masked pixel, by why it is masked (the central star's glare,
+/// saturation, a star, the user's mask or a blank); None where unmasked.
+pub fn mask_tint(bits: u8) -> Option<[u8; 3]> {
+    if bits & MASK_GLARE != 0 {
+        Some([0, 220, 255])
+    } else if bits & MASK_SATURATED != 0 {
+        Some([255, 220, 0])
+    } else if bits & MASK_STAR != 0 {
+        Some([255, 40, 40])
+    } else if bits & (MASK_USER | MASK_BLANK) != 0 {
+        Some([255, 0, 255])
+    } else {
+        None
+    }
+}
+
+/// A grey level, half-way to `tint` where there is one.
+pub fn tinted(g: u8, tint: Option<[u8; 3]>) -> [u8; 3] {
+    match tint {
+        Some(t) => [0, 1, 2].map(|c| ((g as u16 + t[c] as u16) / 2) as u8),
+        None => [g, g, g],
+    }
+}
+
 pub fn write_mask_png(p: &Prepared, path: &Path) -> Result<()> {
     let frame = &p.frame;
     let (w, h) = (frame.width, frame.height);
@@ -247,24 +271,11 @@ pub fn write_mask_png(p: &Prepared, path: &Path) -> Result<()> {
                 } else {
                     0
                 };
-                let m = mask[i];
-                let tint: Option<[u8; 3]> = if m & MASK_GLARE != 0 {
-                    Some([0, 220, 255])
-                } else if m & MASK_SATURATED != 0 {
-                    Some([255, 220, 0])
-                } else if m & MASK_STAR != 0 {
-                    Some([255, 40, 40])
-                } else if m & (MASK_USER | MASK_BLANK) != 0 {
-                    Some([255, 0, 255])
-                } else if panel == 0 && sub > floor {
-                    Some([60, 90, 255])
-                } else {
-                    None
-                };
-                let px = match tint {
-                    Some(t) => [0, 1, 2].map(|c| ((g as u16 + t[c] as u16) / 2) as u8),
-                    None => [g, g, g],
-                };
+                let tint = mask_tint(mask[i]).or_else(|| {
+                    // Where a star's model was subtracted (left panel: the frame as read).
+                    (panel == 0 && sub > floor).then_some([60, 90, 255])
+                });
+                let px = tinted(g, tint);
                 let col = ox + panel * (ow + gap);
                 img.put_pixel(col as u32, (oh - 1 - oy) as u32, image::Rgb(px));
             }
