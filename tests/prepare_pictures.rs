@@ -215,4 +215,3 @@ fn pictures_get_a_noise_model_of_their_own() {
         "{sd_sky}"
     );
 }
-

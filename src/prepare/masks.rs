@@ -50,13 +50,17 @@ pub(super) struct MaskScene<'a> {
     /// the frame without the star models (its signal).
     pub fraction: f64,
     pub signal: &'a [f32],
+    /// The star models subtracted (the picture's errors follow its light too).
+    pub stars: &'a [f32],
 }
 
 /// Out to where a star's model is uncertain by more than the noise: the sky's
 /// (`StarModel::uncertain_radius`), or under the picture noise model the sky's and
-/// the fraction f of the star's own light: an uncertainty U p(r) (p the profile)
-/// exceeds sqrt(floor² + (f A p(r))²) only where p(r)² (U² - f² A²) > floor², none
-/// where U <= f A (the model is as good as the picture).
+/// the fraction f of the light there, the star's own (A p(r), p the profile) and the
+/// nebula's under it (S, the median of the frame without stars 2-4 FWHM out): an
+/// uncertainty U p(r) exceeds sqrt(floor² + (f A p(r))² + (f S)²) only where
+/// p(r)² (U² - f² A²) > floor² + (f S)², none where U <= f A (the model is as good
+/// as the picture). The cross term 2 f² A p S is left out: the mask is the larger.
 fn picture_uncertain_radius(
     sc: &MaskScene,
     m: &super::stars::StarModel,
@@ -71,7 +75,18 @@ fn picture_uncertain_radius(
     if u <= fa {
         return 0.0;
     }
-    moffat_radius((u * u - fa * fa).sqrt(), floor, m.alpha, m.beta)
+    let (ix, iy) = (
+        m.x.round().clamp(0.0, (sc.w - 1) as f64) as usize,
+        m.y.round().clamp(0.0, (sc.h - 1) as f64) as usize,
+    );
+    let fwhm = sc.psf.fwhm.max(1.0);
+    let ring: Vec<f32> = stats::annulus(sc.w, sc.h, ix, iy, 2.0 * fwhm, 4.0 * fwhm)
+        .map(|i| sc.signal[i])
+        .filter(|v| v.is_finite())
+        .collect();
+    let fs = sc.fraction * stats::median(&ring).unwrap_or(0.0).max(0.0);
+    let noise = (floor * floor + fs * fs).sqrt();
+    moffat_radius((u * u - fa * fa).sqrt(), noise, m.alpha, m.beta)
 }
 
 /// Where the central star's light falls below the noise of a target pixel: the
@@ -235,8 +250,10 @@ pub(super) fn blank_mask(data: &[f32], mask: &mut [u8]) {
 
 /// Grows each subtracted star's mask over the pixels around it where the residual,
 /// filtered at the PSF's scale and freed of the nebula's smooth light, stands above
-/// 3 times its noise (a star model that is off by more than the noise), out to 2 FWHM
-/// beyond its mask. Returns the pixels added.
+/// 3 times its noise (a star model that is off by more than the noise; under the
+/// picture noise model, plus 3 times its fraction of the light there, the star's
+/// included, as the weights have it), out to 2 FWHM beyond its mask. Returns the
+/// pixels added.
 pub(super) fn grow_masks(
     sc: &MaskScene,
     work: &[f32],
@@ -300,7 +317,7 @@ pub(super) fn grow_masks(
                 if filt[i].is_finite()
                     && (filt[i] as f64).abs()
                         > thresh * sc.noise_factor[i] as f64
-                            + 3.0 * sc.fraction * (sc.signal[i] as f64).abs()
+                            + 3.0 * sc.fraction * (sc.signal[i] as f64 + sc.stars[i] as f64).abs()
                 {
                     if mask[i] & src.kind == 0 {
                         added += 1;

@@ -780,6 +780,7 @@ pub fn prepare_with(
         crop: side,
         fraction: picture_fraction,
         signal: &modelled.work,
+        stars: &modelled.subtracted,
     };
     if opts.mask_stars {
         masks::measured_errors(&msc, &skip, &modelled.work, &mut modelled.entries);
