@@ -264,10 +264,7 @@ fn input_panel(p: &Prepared) -> Panel {
     let (x0, y0) = (p.crop_origin.0 as f64, p.crop_origin.1 as f64);
     let s = p.fine.side as f64;
     Panel::Image(ImagePanel {
-        title: format!(
-            "input crop, {:.1}% masked (red stars, yellow saturated, cyan the star's glare)",
-            100.0 * share
-        ),
+        title: format!("input crop, {:.1}% masked", 100.0 * share),
         raster,
         x: x0 + 0.5..x0 + s + 0.5,
         y: y0 + 0.5..y0 + s + 0.5,
@@ -755,7 +752,7 @@ fn html(
 <p class="verdict {grade}">Fit quality <b>{grade}</b>: chi² per measured pixel {chi2:.3} (residual/noise {ron:.2}), {masked:.1}% of the target masked.{cause}</p>
 <h2>Main figure</h2>
 <figure><img id="main" src="{fig}" alt="input crop with its masks, prepared target, fitted front view, residual over noise, column optical depth, side and top views, convergence" width="{fw}" height="{fh}">
-<figcaption>Top: the input crop at the frame's resolution with its masks and their share, the prepared target, the fit's front view in the same stretch, and the residual over the noise (blue: model too faint, red: too bright). Bottom: column optical depth, side and top views of the fitted volume (each in its own stretch), and chi² and the prior's weight per sweep. Also in <code>report.png</code>.</figcaption></figure>
+<figcaption>Top: the input crop at the frame's resolution, its masked pixels tinted (red: stars, yellow: saturated, cyan: the central star's glare, magenta: blank or your mask) and their share in its title, the prepared target, the fit's front view in the same stretch, and the residual over the noise (blue: model too faint, red: too bright). Bottom: column optical depth, side and top views of the fitted volume (each in its own stretch), and chi² and the prior's weight per sweep. Also in <code>report.png</code>.</figcaption></figure>
 <h2>Depth</h2>
 <figure><img id="depth" src="{depth}" alt="mass per depth plane" width="{dw}" height="{dh}">
 <figcaption>The dust's mass per depth plane (κ·M of each plane z). One image does not fix the depth: a single tall bar is a sheet at one depth, a fit's artefact rather than a nebula (a fit at the noise with a sheet or a runaway voxel is graded at best fair).</figcaption></figure>

@@ -714,7 +714,7 @@ pub fn prepare_with(
     stages.next(STAGES[6]);
     // The sky again, on the frame without the star models: faint stars' wings and
     // blends no longer raise its boxes (nor its noise).
-    let (sky, data, sky_sigma) = if opts.mask_stars {
+    let (mut sky, mut data, sky_sigma) = if opts.mask_stars {
         let clean: Vec<f32> = frame
             .data
             .iter()
@@ -737,6 +737,17 @@ pub fn prepare_with(
     } else {
         (sky, data, sky_sigma)
     };
+    if picture.is_some()
+        && let Some((lo, _)) = noise::black_point(&frame)
+    {
+        noise::sky_below_black_point(
+            &frame.data,
+            lo,
+            &mut sky.model,
+            &mut data,
+            &mut modelled.work,
+        );
+    }
     // The local noise, on the frame without any star (the central one's profile
     // would count as noise).
     let noise_factor: Vec<f32> = stats::local_noise(&modelled.work, w, h, 32, sky_sigma)

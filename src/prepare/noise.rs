@@ -86,21 +86,16 @@ pub fn picture_reason(frame: &Frame, gain: Option<f64>) -> Option<String> {
     if o.contains("BITPIX 8") {
         return Some("8-bit integer data without GAIN".into());
     }
-    let (mut lo, mut hi, mut n) = (f32::INFINITY, f32::NEG_INFINITY, 0usize);
+    if let Some((lo, share)) = black_point(frame) {
+        return Some(format!(
+            "clipped values: {:.1}% of the pixels at the minimum {lo}",
+            100.0 * share
+        ));
+    }
+    let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
     for &v in frame.data.iter().filter(|v| v.is_finite()) {
         lo = lo.min(v);
         hi = hi.max(v);
-        n += 1;
-    }
-    if n == 0 {
-        return None;
-    }
-    let at_min = frame.data.iter().filter(|&&v| v == lo).count();
-    if at_min as f64 >= 1e-3 * n as f64 && at_min >= 20 {
-        return Some(format!(
-            "clipped values: {:.1}% of the pixels at the minimum {lo}",
-            100.0 * at_min as f64 / n as f64
-        ));
     }
     if lo >= 0.0 && (250.0..=255.0).contains(&hi) {
         return Some(format!(
@@ -108,6 +103,44 @@ pub fn picture_reason(frame: &Frame, gain: Option<f64>) -> Option<String> {
         ));
     }
     None
+}
+
+/// A clipped black point: the frame's minimum when 0.1% or more of its finite
+/// pixels (20 at least) sit exactly at it, with that share.
+pub fn black_point(frame: &Frame) -> Option<(f32, f64)> {
+    let (mut lo, mut n) = (f32::INFINITY, 0usize);
+    for &v in frame.data.iter().filter(|v| v.is_finite()) {
+        lo = lo.min(v);
+        n += 1;
+    }
+    let at_min = frame.data.iter().filter(|&&v| v == lo).count();
+    (n > 0 && at_min as f64 >= 1e-3 * n as f64 && at_min >= 20)
+        .then(|| (lo, at_min as f64 / n as f64))
+}
+
+/// Where a picture clipped its sky to the black point `lo`, the sky there lies at or
+/// below it: a clipped pixel's sky is lowered to `lo` where the model puts it above
+/// (a sky interpolated from brighter surroundings would leave the pixel below any
+/// nebula, by many of the sky's sigmas), and the frame without the sky (`data`, and
+/// `work` without the stars too) follows. Returns the pixels changed.
+pub fn sky_below_black_point(
+    raw: &[f32],
+    lo: f32,
+    sky: &mut [f32],
+    data: &mut [f32],
+    work: &mut [f32],
+) -> usize {
+    let mut changed = 0;
+    for i in 0..raw.len() {
+        if raw[i] == lo && sky[i] > lo {
+            let d = sky[i] - lo;
+            sky[i] = lo;
+            data[i] += d;
+            work[i] += d;
+            changed += 1;
+        }
+    }
+    changed
 }
 
 /// The fractional floor f of a picture's errors: the crop (`value`, `ok` where
