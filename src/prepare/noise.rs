@@ -265,6 +265,21 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_clipped_sky_lies_at_or_below_the_black_point() {
+        // Pixels at the black point 0 under a sky of 1 are lowered to it; one under a
+        // sky already below it, and one above the clip, keep their sky.
+        let raw = [0.0f32, 0.0, 5.0, 0.0];
+        let mut sky = [1.0f32, -0.5, 1.0, 2.0];
+        let mut data: Vec<f32> = raw.iter().zip(&sky).map(|(r, s)| r - s).collect();
+        let mut work: Vec<f32> = data.iter().map(|d| d - 0.25).collect();
+        let n = sky_below_black_point(&raw, 0.0, &mut sky, &mut data, &mut work);
+        assert_eq!(n, 2);
+        assert_eq!(sky, [0.0, -0.5, 1.0, 0.0]);
+        assert_eq!(data, [0.0, 0.5, 4.0, 0.0]);
+        assert_eq!(work, [-0.25, 0.25, 3.75, -0.25]);
+    }
+
+    #[test]
     fn the_fraction_of_a_picture_is_measured_back() {
         // A smooth ramp of signal with errors of 8% of it, and a faint sky noise.
         let (side, n) = (128, 64);

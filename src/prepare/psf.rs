@@ -674,8 +674,9 @@ pub fn measure(
     }
     if !enough(&fits) {
         // Not a measurement: the FWHM is the median of the few well-fitted stars
-        // when at least 1.5 px (else the half-maximum width, at least 1.5 px, else the default), the beta
-        // the default.
+        // when 1.5 to MAX_UNMEASURED_FWHM px (else the half-maximum width, at least
+        // 1.5 px and at most MAX_UNMEASURED_FWHM, else the default), the beta the
+        // default.
         let mut fw: Vec<f64> = fits
             .iter()
             .map(|f| moffat_fwhm(f.p[ALPHA], f.p[BETA]))

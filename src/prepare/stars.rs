@@ -491,3 +491,26 @@ pub fn part_centre(c: &[usize], w: usize) -> (f64, f64, f64) {
     let _ = cy;
     (cx, y, r_eq.max(widest as f64 / 2.0))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A broad unclipped peak puts many pixels within 3% of the maximum, spread over
+    /// that range: not a clipped top. The same peak clipped below its top is one.
+    #[test]
+    fn a_broad_peak_is_not_a_clipped_top_but_a_clipped_one_is() {
+        let (w, h) = (41, 41);
+        let peak: Vec<f32> = (0..w * h)
+            .map(|i| {
+                let (dx, dy) = ((i % w) as f64 - 20.3, (i / w) as f64 - 19.8);
+                (1000.0 * (-(dx * dx + dy * dy) / (2.0 * 8.0 * 8.0)).exp()) as f32
+            })
+            .collect();
+        let s = saturation_candidates(&peak, w, h, None);
+        assert!(s.parts.is_empty(), "{} parts", s.parts.len());
+        let clipped: Vec<f32> = peak.iter().map(|v| v.min(900.0)).collect();
+        let s = saturation_candidates(&clipped, w, h, None);
+        assert_eq!(s.parts.len(), 1);
+    }
+}
