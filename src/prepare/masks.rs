@@ -36,6 +36,8 @@ pub(super) struct MaskScene<'a> {
     pub sat: &'a Saturation,
     /// The noise of a target pixel, in frame units: what a model's error must stay under.
     pub floor: f64,
+    /// Frame pixels across a target pixel (`floor` times it is the sky's pixel noise).
+    pub binning: f64,
     /// The local pixel noise over the sky's (`stats::local_noise`, at least 1).
     pub noise_factor: &'a [f32],
     pub scale: f64,
@@ -48,13 +50,17 @@ pub(super) struct MaskScene<'a> {
     /// the frame without the star models (its signal).
     pub fraction: f64,
     pub signal: &'a [f32],
+    /// The star models subtracted (the picture's errors follow its light too).
+    pub stars: &'a [f32],
 }
 
 /// Out to where a star's model is uncertain by more than the noise: the sky's
 /// (`StarModel::uncertain_radius`), or under the picture noise model the sky's and
-/// the fraction f of the star's own light: an uncertainty U p(r) (p the profile)
-/// exceeds sqrt(floor² + (f A p(r))²) only where p(r)² (U² - f² A²) > floor², none
-/// where U <= f A (the model is as good as the picture).
+/// the fraction f of the light there, the star's own (A p(r), p the profile) and the
+/// nebula's under it (S, the median of the frame without stars 2-4 FWHM out): an
+/// uncertainty U p(r) exceeds sqrt(floor² + (f A p(r))² + (f S)²) only where
+/// p(r)² (U² - f² A²) > floor² + (f S)², none where U <= f A (the model is as good
+/// as the picture). The cross term 2 f² A p S is left out: the mask is the larger.
 fn picture_uncertain_radius(
     sc: &MaskScene,
     m: &super::stars::StarModel,
@@ -69,7 +75,18 @@ fn picture_uncertain_radius(
     if u <= fa {
         return 0.0;
     }
-    moffat_radius((u * u - fa * fa).sqrt(), floor, m.alpha, m.beta)
+    let (ix, iy) = (
+        m.x.round().clamp(0.0, (sc.w - 1) as f64) as usize,
+        m.y.round().clamp(0.0, (sc.h - 1) as f64) as usize,
+    );
+    let fwhm = sc.psf.fwhm.max(1.0);
+    let ring: Vec<f32> = stats::annulus(sc.w, sc.h, ix, iy, 2.0 * fwhm, 4.0 * fwhm)
+        .map(|i| sc.signal[i])
+        .filter(|v| v.is_finite())
+        .collect();
+    let fs = sc.fraction * stats::median(&ring).unwrap_or(0.0).max(0.0);
+    let noise = (floor * floor + fs * fs).sqrt();
+    moffat_radius((u * u - fa * fa).sqrt(), noise, m.alpha, m.beta)
 }
 
 /// Where the central star's light falls below the noise of a target pixel: the
@@ -100,6 +117,52 @@ fn light_radius(sc: &MaskScene, m: &super::stars::StarModel, floor: f64) -> f64 
         r += 1.0;
     }
     sky
+}
+
+/// Where no star measured the PSF its error in a star's core (`Psf::epsilon`) is a
+/// guess: each foreground star's own is measured instead, the rms of the residual in
+/// its core (1.5 FWHM, at least 2 px) about the ring just outside, less the local
+/// pixel noise, over its peak. It only lowers the guess, and not below 2%: a star
+/// whose model leaves little is masked only where that little stands above the
+/// noise, and what a mask then misses the grown masks still take.
+pub(super) fn measured_errors(sc: &MaskScene, skip: &[bool], work: &[f32], entries: &mut [Entry]) {
+    if sc.psf.stars > 0 {
+        return;
+    }
+    let (w, h) = (sc.w, sc.h);
+    let r_core = (1.5 * sc.psf.fwhm).max(2.0);
+    for e in entries
+        .iter_mut()
+        .filter(|e| e.kind != MASK_GLARE && e.part.is_none())
+    {
+        let Some(m) = e.model.filter(|m| m.amp > 0.0) else {
+            continue;
+        };
+        let (ix, iy) = (
+            m.x.round().clamp(0.0, (w - 1) as f64) as usize,
+            m.y.round().clamp(0.0, (h - 1) as f64) as usize,
+        );
+        let ring: Vec<f32> = stats::annulus(w, h, ix, iy, r_core, r_core + 2.0)
+            .filter(|&i| !skip[i] && work[i].is_finite())
+            .map(|i| work[i])
+            .collect();
+        let Some(bg) = stats::median(&ring) else {
+            continue;
+        };
+        let (mut s2, mut n) = (0.0, 0usize);
+        for i in stats::annulus(w, h, ix, iy, 0.0, r_core) {
+            if !skip[i] && work[i].is_finite() {
+                s2 += (work[i] as f64 - bg).powi(2);
+                n += 1;
+            }
+        }
+        if n < 5 {
+            continue;
+        }
+        let noise = sc.floor * sc.binning * sc.noise_factor[iy * w + ix] as f64;
+        let rms = (s2 / n as f64 - noise * noise).max(0.0).sqrt();
+        e.eps = (rms / m.amp).clamp(0.02, e.eps.max(0.02));
+    }
 }
 
 /// Paints every entry's mask, returns the sources in the order of the entries.
@@ -187,8 +250,10 @@ pub(super) fn blank_mask(data: &[f32], mask: &mut [u8]) {
 
 /// Grows each subtracted star's mask over the pixels around it where the residual,
 /// filtered at the PSF's scale and freed of the nebula's smooth light, stands above
-/// 3 times its noise (a star model that is off by more than the noise), out to 2 FWHM
-/// beyond its mask. Returns the pixels added.
+/// 3 times its noise (a star model that is off by more than the noise; under the
+/// picture noise model, plus 3 times its fraction of the light there, the star's
+/// included, as the weights have it), out to 2 FWHM beyond its mask. Returns the
+/// pixels added.
 pub(super) fn grow_masks(
     sc: &MaskScene,
     work: &[f32],
@@ -252,7 +317,7 @@ pub(super) fn grow_masks(
                 if filt[i].is_finite()
                     && (filt[i] as f64).abs()
                         > thresh * sc.noise_factor[i] as f64
-                            + 3.0 * sc.fraction * (sc.signal[i] as f64).abs()
+                            + 3.0 * sc.fraction * (sc.signal[i] as f64 + sc.stars[i] as f64).abs()
                 {
                     if mask[i] & src.kind == 0 {
                         added += 1;

@@ -22,7 +22,7 @@ pub mod stats;
 mod subtract;
 
 pub use noise::{NoiseModel, NoiseNumbers};
-pub use outputs::{checksum, provenance_cards, write_mask_png, write_outputs};
+pub use outputs::{checksum, mask_tint, provenance_cards, tinted, write_mask_png, write_outputs};
 use psf::moffat_fwhm;
 pub use psf::{Psf, moffat_alpha, moffat_radius};
 pub use sky::Background;
@@ -714,7 +714,7 @@ pub fn prepare_with(
     stages.next(STAGES[6]);
     // The sky again, on the frame without the star models: faint stars' wings and
     // blends no longer raise its boxes (nor its noise).
-    let (sky, data, sky_sigma) = if opts.mask_stars {
+    let (mut sky, mut data, sky_sigma) = if opts.mask_stars {
         let clean: Vec<f32> = frame
             .data
             .iter()
@@ -737,6 +737,17 @@ pub fn prepare_with(
     } else {
         (sky, data, sky_sigma)
     };
+    if picture.is_some()
+        && let Some((lo, _)) = noise::black_point(&frame)
+    {
+        noise::sky_below_black_point(
+            &frame.data,
+            lo,
+            &mut sky.model,
+            &mut data,
+            &mut modelled.work,
+        );
+    }
     // The local noise, on the frame without any star (the central one's profile
     // would count as noise).
     let noise_factor: Vec<f32> = stats::local_noise(&modelled.work, w, h, 32, sky_sigma)
@@ -773,13 +784,18 @@ pub fn prepare_with(
         psf: &psf,
         sat: &sat,
         floor: sky_sigma / binning,
+        binning,
         scale: opts.mask_radius_scale,
         central: opts.central_star,
         star: star0,
         crop: side,
         fraction: picture_fraction,
         signal: &modelled.work,
+        stars: &modelled.subtracted,
     };
+    if opts.mask_stars {
+        masks::measured_errors(&msc, &skip, &modelled.work, &mut modelled.entries);
+    }
     let mut mask = vec![0u8; w * h];
     masks::blank_mask(&frame.data, &mut mask);
     let sources = masks::star_masks(&msc, &modelled.entries, &mut mask);
@@ -1008,8 +1024,9 @@ fn measure_psf(
             psf::MIN_PSF_STARS
         ),
         (0, None) => format!(
-            "PSF FWHM {:.2} px (half-maximum width of the brightest unsaturated peaks, at least 1.5 px; 3 px without any) and beta {:.2} are defaults: fewer than {} isolated, unsaturated, well-fitted stars qualified for a measurement",
+            "PSF FWHM {:.2} px (half-maximum width of the brightest unsaturated peaks, at least 1.5 px; 3 px without any or where they are wider than {} px, the nebula's knots) and beta {:.2} are defaults: fewer than {} isolated, unsaturated, well-fitted stars qualified for a measurement",
             psf.fwhm,
+            psf::MAX_UNMEASURED_FWHM,
             psf.beta,
             psf::MIN_PSF_STARS
         ),
