@@ -10,11 +10,12 @@ use serde::{Deserialize, Serialize};
 /// chi² per measured pixel at or below which a fit is `good` (residual/noise ≤ 1.41).
 pub const GOOD_CHI2: f64 = 2.0;
 
-/// chi² per measured pixel above which a fit is `poor` (residual/noise above 3.16):
-/// the model misses the target by more than three noise sigmas on average. The
-/// bundled photograph (chi² 4.1, a non-linear stretch) is `fair`; a star 1/3 as
-/// luminous as the truth (177) or 11 px from its place (46) is `poor`.
-pub const POOR_CHI2: f64 = 10.0;
+/// chi² per measured pixel from which a fit is `poor` (residual/noise 3 or more): the
+/// model misses the target by three noise sigmas on average, so the stated noise does
+/// not describe the misfit. The bundled photograph (chi² 3.3 under the picture noise
+/// model) is `fair`; a star 1/3 as luminous as the truth (177) or 11 px from its place
+/// (46) is `poor`.
+pub const POOR_CHI2: f64 = 9.0;
 
 /// Relative rms at or above which a fit explains almost nothing of its target,
 /// whatever its chi² (1 is what an empty volume gives; 0.95 leaves under 10% of the
@@ -343,7 +344,7 @@ pub fn assess(
 fn grade_of(m: usize, chi2: f64, relative_rms: f64, empty_volume: bool) -> Grade {
     if m == 0
         || !chi2.is_finite()
-        || chi2 > POOR_CHI2
+        || chi2 >= POOR_CHI2
         || relative_rms >= EXPLAINS_NOTHING_RMS
         || empty_volume
     {
@@ -635,6 +636,29 @@ mod tests {
         );
         assert_eq!(q.grade, Grade::Good);
         assert!(q.cause.is_empty());
+        // Residuals of ±3 sigma are poor, of ±2.75 sigma fair (issue 26's floor); a
+        // sigma of 1/8 keeps every value exact in float32, so chi² is 9 exactly.
+        let p8 = problem(n, t.clone(), 0.125);
+        for (k, want) in [(3.0, Grade::Poor), (2.75, Grade::Fair)] {
+            let off: Vec<f32> = t
+                .iter()
+                .enumerate()
+                .map(|(i, v)| (v + if i % 2 == 0 { 0.125 * k } else { -0.125 * k }) as f32)
+                .collect();
+            let q = assess(
+                &p8,
+                &image(n, off),
+                &masked,
+                0.0,
+                0.05 * k,
+                false,
+                (4.0, 4.0),
+                0.1,
+                0,
+                &smooth(n),
+            );
+            assert_eq!(q.grade, want, "{k} sigma: chi² {}", q.chi2_per_pixel);
+        }
         // Half the brightness everywhere: far above the noise, too faint overall.
         let faint: Vec<f32> = t.iter().map(|v| (0.5 * v) as f32).collect();
         let q = assess(
@@ -650,7 +674,7 @@ mod tests {
             &smooth(n),
         );
         assert_eq!(q.grade, Grade::Poor);
-        assert!(q.chi2_per_pixel > POOR_CHI2);
+        assert!(q.chi2_per_pixel >= POOR_CHI2);
         assert!(q.cause.contains("luminosity"), "{}", q.cause);
     }
 

@@ -660,7 +660,7 @@ fn html(
         row(
             "fit quality",
             format!(
-                "<b>{grade}</b>: chi² per measured pixel {:.3} (residual/noise {:.2}); good ≤ {}, poor &gt; {}",
+                "<b>{grade}</b>: chi² per measured pixel {:.3} (residual/noise {:.2}); good ≤ {}, poor ≥ {}",
                 q.chi2_per_pixel,
                 q.residual_over_noise,
                 crate::fit::quality::GOOD_CHI2,
