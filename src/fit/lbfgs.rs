@@ -52,12 +52,18 @@ pub type Evaluated = (f64, Vec<f64>, Vec<f64>);
 /// above its mean, its first steps went too far, and it ended at a higher objective.)
 fn apply_h0(p: &Point, free: &[bool], v: &mut [f64]) {
     let hinv = inverse_diag(&p.diag, v.len());
-    v.par_iter_mut().zip(&hinv).for_each(|(v, h)| *v *= h);
-    v.par_iter_mut().zip(free).for_each(|(v, f)| {
-        if !*f {
-            *v = 0.0
-        }
-    });
+    v.par_iter_mut()
+        .with_min_len(CHUNK)
+        .zip(&hinv)
+        .for_each(|(v, h)| *v *= h);
+    v.par_iter_mut()
+        .with_min_len(CHUNK)
+        .zip(free)
+        .for_each(|(v, f)| {
+            if !*f {
+                *v = 0.0
+            }
+        });
 }
 
 /// The preconditioner's inverse diagonal, floored at 1e-8 of the largest curvature
@@ -71,7 +77,10 @@ fn inverse_diag(diag: &[f64], len: usize) -> Vec<f64> {
         return vec![1.0; len];
     }
     let floor = 1e-8 * top;
-    diag.par_iter().map(|&d| 1.0 / d.max(floor)).collect()
+    diag.par_iter()
+        .with_min_len(CHUNK)
+        .map(|&d| 1.0 / d.max(floor))
+        .collect()
 }
 
 /// What one iteration did.
@@ -82,7 +91,8 @@ pub struct Step {
     pub moved: bool,
 }
 
-/// Elements per parallel chunk. Sums run chunk by chunk and add the chunks' partial
+/// Elements per parallel chunk (and the least a parallel task takes: smaller vectors
+/// stay on one thread, where rayon's overhead would outweigh the work). Sums run chunk by chunk and add the chunks' partial
 /// sums in order, so a result does not depend on the thread count or scheduling (a
 /// resumed fit stays bit for bit the uninterrupted one); a vector of one chunk sums in
 /// plain order.
@@ -146,6 +156,7 @@ pub fn projected_gradient_norm(p: &Point, upper: f64) -> f64 {
 pub fn projected_gradient_norm_within(p: &Point, lower: f64, upper: f64) -> f64 {
     // A maximum is exact in any order.
     p.x.par_iter()
+        .with_min_len(CHUNK)
         .zip(&p.g)
         .map(|(&x, &g)| ((x - g).clamp(lower, upper) - x).abs())
         .reduce(|| 0.0, f64::max)
@@ -161,6 +172,7 @@ impl Memory {
     fn direction(&self, p: &Point, free: &[bool]) -> Vec<f64> {
         let mut q: Vec<f64> =
             p.g.par_iter()
+                .with_min_len(CHUNK)
                 .zip(free)
                 .map(|(g, f)| if *f { *g } else { 0.0 })
                 .collect();
@@ -176,7 +188,11 @@ impl Memory {
         // H0 scaled by σ fitted to the newest pair in H0's metric (1 without pairs).
         let sigma = if k > 0 {
             let (s, y) = (&self.s[k - 1], &self.y[k - 1]);
-            let mut hy: Vec<f64> = y.par_iter().map(|&v| v as f64).collect();
+            let mut hy: Vec<f64> = y
+                .par_iter()
+                .with_min_len(CHUNK)
+                .map(|&v| v as f64)
+                .collect();
             apply_h0(p, free, &mut hy);
             let ydy = dot_free(y, &hy, free);
             if ydy > 0.0 {
@@ -188,12 +204,14 @@ impl Memory {
             1.0
         };
         apply_h0(p, free, &mut q);
-        q.par_iter_mut().for_each(|v| *v *= sigma);
+        q.par_iter_mut()
+            .with_min_len(CHUNK)
+            .for_each(|v| *v *= sigma);
         for i in 0..k {
             let beta = rho[i] * dot_free(&self.y[i], &q, free);
             axpy32(&mut q, alpha[i] - beta, &self.s[i], free);
         }
-        q.par_iter_mut().for_each(|v| *v = -*v);
+        q.par_iter_mut().with_min_len(CHUNK).for_each(|v| *v = -*v);
         q
     }
 
@@ -254,12 +272,13 @@ impl Memory {
         for attempt in 0..2 {
             let free: Vec<bool> =
                 p.x.par_iter()
+                    .with_min_len(CHUNK)
                     .zip(&p.g)
                     .map(|(&x, &g)| !((x <= lower && g > 0.0) || (x >= upper && g < 0.0)))
                     .collect();
             let mut d = if self.s.is_empty() {
                 // The preconditioned steepest descent, no change above `first_step`.
-                let mut d: Vec<f64> = p.g.par_iter().map(|g| -g).collect();
+                let mut d: Vec<f64> = p.g.par_iter().with_min_len(CHUNK).map(|g| -g).collect();
                 apply_h0(p, &free, &mut d);
                 let dmax = d.iter().fold(0.0f64, |a, v| a.max(v.abs()));
                 if dmax == 0.0 {
@@ -286,6 +305,7 @@ impl Memory {
             for _ in 0..MAX_BACKTRACKS {
                 let x_new: Vec<f64> =
                     p.x.par_iter()
+                        .with_min_len(CHUNK)
                         .zip(&d)
                         .map(|(x, d)| (x + alpha * d).clamp(lower, upper))
                         .collect();
@@ -310,11 +330,13 @@ impl Memory {
                 if f_new.is_finite() && f_new <= p.f + ARMIJO * moved {
                     let s: Vec<f32> = x_new
                         .par_iter()
+                        .with_min_len(CHUNK)
                         .zip(&p.x)
                         .map(|(a, b)| (a - b) as f32)
                         .collect();
                     let y: Vec<f32> = g_new
                         .par_iter()
+                        .with_min_len(CHUNK)
                         .zip(&p.g)
                         .map(|(a, b)| (a - b) as f32)
                         .collect();
