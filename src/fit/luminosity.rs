@@ -31,20 +31,35 @@ pub fn header_zero_point(cards: &[String]) -> Option<(f64, &'static str)> {
 /// The least luminosity at which at most 1% of the weighted pixels are brighter (by
 /// 3 sigma) than any dust can make them (see `brightness_bound`), for `problem`'s
 /// geometry; the image is linear in L.
+///
+/// Where the noise is as large as the signal (a picture noise model's fractional floor
+/// of tens of percent), 3 sigma below the target is at or under 0 for 99% of the
+/// pixels and says nothing: the target's own values then set the least instead.
 pub fn least_reachable(problem: &Problem) -> Result<f64> {
     let bound = brightness_bound(problem)?;
-    let mut ratios: Vec<f64> = vec![];
-    for ((t, w), b) in problem.target.iter().zip(&problem.weight).zip(&bound) {
-        if *w > 0.0 {
-            ratios.push(((t - 3.0 / w.sqrt()) / b.max(1e-300)).max(0.0));
+    let percentile = |shift: f64| -> Option<f64> {
+        let mut ratios: Vec<f64> = vec![];
+        for ((t, w), b) in problem.target.iter().zip(&problem.weight).zip(&bound) {
+            if *w > 0.0 {
+                ratios.push(((t - shift / w.sqrt()) / b.max(1e-300)).max(0.0));
+            }
         }
-    }
-    if ratios.is_empty() {
+        if ratios.is_empty() {
+            return None;
+        }
+        ratios.sort_by(f64::total_cmp);
+        let k = ((ratios.len() as f64 * 0.99) as usize).min(ratios.len() - 1);
+        Some(ratios[k])
+    };
+    let Some(noisy) = percentile(3.0) else {
         return Ok(problem.star().luminosity);
-    }
-    ratios.sort_by(f64::total_cmp);
-    let k = ((ratios.len() as f64 * 0.99) as usize).min(ratios.len() - 1);
-    Ok(problem.star().luminosity * ratios[k].max(1e-300))
+    };
+    let ratio = if noisy > 0.0 {
+        noisy
+    } else {
+        percentile(0.0).unwrap_or(0.0)
+    };
+    Ok(problem.star().luminosity * ratio.max(1e-300))
 }
 
 /// How the luminosity was found.
@@ -567,4 +582,45 @@ fn solve(mut a: Vec<Vec<f64>>, mut b: Vec<f64>) -> Option<Vec<f64>> {
         x[c] = (b[c] - s) / a[c][c];
     }
     Some(x)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::dust::Dust;
+    use crate::model::scene::Star;
+
+    fn problem(sigma_over_signal: f64) -> Problem {
+        let n = 8;
+        let target: Vec<f64> = (0..n * n).map(|i| 1.0 + (i % 5) as f64).collect();
+        let weight = target
+            .iter()
+            .map(|t| 1.0 / (sigma_over_signal * t).powi(2))
+            .collect();
+        Problem {
+            n,
+            h: 1.0 / n as f64,
+            dust: Dust::new(0.6, 0.6, 1.0).unwrap(),
+            stars: vec![Star::new(glam::DVec3::ZERO, 1.0).unwrap()],
+            target,
+            weight,
+        }
+    }
+
+    /// With noise as large as the signal (a picture's fractional floor of 40%), the
+    /// least luminosity comes from the target's values, not from 3 sigma below them
+    /// (which is under 0 everywhere and gave 1e-300); with small noise it is 3 sigma
+    /// below, so a little lower than the noise-free one.
+    #[test]
+    fn the_least_luminosity_survives_noise_as_large_as_the_signal() {
+        let noise_free = least_reachable(&problem(1e-12)).unwrap();
+        let large = least_reachable(&problem(0.4)).unwrap();
+        let small = least_reachable(&problem(0.01)).unwrap();
+        assert!(noise_free > 1e-6, "{noise_free}");
+        assert!(
+            (large / noise_free - 1.0).abs() < 1e-9,
+            "{large} vs {noise_free}"
+        );
+        assert!(small < noise_free && small > 0.9 * noise_free, "{small}");
+    }
 }
