@@ -170,10 +170,21 @@ fn cases(root: &Path) -> Vec<(PathBuf, Case)> {
             &[],
         )
     });
+    // The band fit has no ensemble (issue 28: every fit gives intervals or refuses).
     case(&|d| {
         refused(
-            "--prior field with --uncertainty",
-            fit(d, &["--prior", "field", "--uncertainty", "fast"]),
+            "--uncertainty with --bands",
+            fit(
+                d,
+                &[
+                    "--bands",
+                    "auto",
+                    "--teff",
+                    "10000",
+                    "--uncertainty",
+                    "fast",
+                ],
+            ),
             "--uncertainty",
             &[],
         )

@@ -60,6 +60,15 @@ fn fit(input: &Path, out: &Path, n: usize, mode: &str) -> std::process::Output {
     ])
 }
 
+const ENSEMBLE_DATASETS: [&str; 6] = [
+    "density_lo",
+    "density_hi",
+    "density_std",
+    "density_median",
+    "density_lo95",
+    "density_hi95",
+];
+
 fn dataset(path: &Path, name: &str) -> Option<(Vec<usize>, Vec<f32>)> {
     let f = hdf5::File::open(path).unwrap();
     let ds = f.dataset(name).ok()?;
@@ -76,7 +85,7 @@ fn off_adds_nothing_and_fast_adds_intervals_shaped_like_the_density() {
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     let vol = off.join("volume.h5");
     assert!(dataset(&vol, "density").is_some());
-    for name in ["density_lo", "density_hi", "density_std"] {
+    for name in ENSEMBLE_DATASETS {
         assert!(dataset(&vol, name).is_none(), "{name} written with off");
         assert!(!off.join(format!("{name}.fits")).exists());
     }
@@ -104,7 +113,20 @@ fn off_adds_nothing_and_fast_adds_intervals_shaped_like_the_density() {
         assert!(sd[i] >= 0.0 && sd[i].is_finite());
     }
     assert!(sd.iter().any(|&s| s > 0.0), "no spread at all");
-    for name in ["density_lo", "density_hi", "density_std"] {
+    let (_, lo95) = dataset(&vol, "density_lo95").unwrap();
+    let (_, hi95) = dataset(&vol, "density_hi95").unwrap();
+    let (_, median) = dataset(&vol, "density_median").unwrap();
+    for i in 0..rho.len() {
+        assert!(
+            lo95[i] <= lo[i] && hi[i] <= hi95[i],
+            "voxel {i}: 95% inside 68%"
+        );
+        assert_eq!(
+            median[i], rho[i],
+            "voxel {i}: the noise route's centre is the fit"
+        );
+    }
+    for name in ENSEMBLE_DATASETS {
         assert!(fast.join(format!("{name}.fits")).exists(), "{name}.fits");
     }
     let r = nebula3d::fit::report::Numbers::read(&fast.join("report.json")).unwrap();
@@ -185,4 +207,28 @@ fn calibration_on_ten_seeds() {
         );
     }
     println!("| mean | | {:.1}% | {:.1}% |", 10.0 * sv, 10.0 * sa);
+}
+
+/// The honest test at a small size (issue 28): nebulae drawn from the random-field
+/// prior itself, fitted with `--prior field --uncertainty fast`; if the posterior
+/// samples are right the 68% and 95% intervals hold about that share of the true
+/// voxels. The band is loose (two seeds of 4096 correlated voxels), but an ensemble
+/// that does not sample the prior's freedom fails it: members refitted from the
+/// unshifted best fit held the truth in under 1% of voxels.
+#[test]
+fn prior_draws_are_covered_under_the_field_prior() {
+    use nebula3d::fit::calibration;
+    let tmp = tempfile::tempdir().unwrap();
+    let seeds = [1u64, 2];
+    let (mut c68, mut c95) = (0.0, 0.0);
+    for seed in seeds {
+        let r =
+            calibration::one(tmp.path(), 16, seed, nebula3d::fit::uncertainty::Mode::Fast).unwrap();
+        let c = r.coverage;
+        assert!(c.all95 >= c.all68 && c.dense95 >= c.dense68, "{c:?}");
+        c68 += c.all68 / seeds.len() as f64;
+        c95 += c.all95 / seeds.len() as f64;
+    }
+    assert!((0.45..=0.85).contains(&c68), "68% intervals hold {c68}");
+    assert!((0.75..=0.995).contains(&c95), "95% intervals hold {c95}");
 }

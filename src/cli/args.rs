@@ -421,8 +421,9 @@ pub struct ReconstructArgs {
     /// Star temperature in kelvin (recorded for spectral renders).
     #[arg(long, allow_hyphen_values = true, value_parser = super::ranges::real_in("teff"))]
     pub teff: Option<f64>,
-    /// Per-voxel uncertainty: off (default, costs nothing), fast (3 noise-realisation
-    /// fits of the last level, 1 sweep each) or full (12, the preset's sweeps).
+    /// Per-voxel uncertainty: off (default, costs nothing), fast or full. With
+    /// --prior field: posterior samples (4 refits of 12 sweeps, or 8 of 24); otherwise
+    /// 3 noise-realisation fits of 1 sweep, or 12 of the preset's sweeps.
     #[arg(long, value_parser = clap::value_parser!(crate::fit::uncertainty::Mode))]
     pub uncertainty: Option<crate::fit::uncertainty::Mode>,
     /// Distance in pc (default the --target's): lengths in pc from the frame's WCS,
@@ -699,9 +700,6 @@ fn settings_checked(
                 "--prior-weight with --prior field: the field's weight is set by the noise \
                  and the field's own variance, not by a λ"
             );
-        }
-        if s.uncertainty != crate::fit::uncertainty::Mode::Off {
-            bail!("--uncertainty with --prior field is not available yet (issue 28)");
         }
     }
     // The density of optical depth 1 across the box is 1/(kappa x side): it must stay

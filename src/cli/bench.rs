@@ -9,7 +9,8 @@ use clap::Args;
 
 #[derive(Args, Debug)]
 pub struct BenchArgs {
-    /// What to time: render, illumination, adjoint, reconstruct, depth or presets.
+    /// What to time: render, illumination, adjoint, reconstruct, depth, presets or
+    /// coverage (the intervals of `--uncertainty` under `--prior field`).
     pub what: String,
     /// Cube sizes.
     #[arg(long, default_value = "32,64,128,256", value_delimiter = ',', value_parser = super::ranges::int_in::<usize>("sizes"))]
@@ -45,6 +46,9 @@ pub struct BenchArgs {
     /// (kind, fit) also gets a line of medians over the seeds.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=1000))]
     pub seeds: u64,
+    /// bench coverage: the ensemble whose intervals are scored (fast or full).
+    #[arg(long, default_value = "fast", value_parser = clap::value_parser!(crate::fit::uncertainty::Mode))]
+    pub uncertainty: crate::fit::uncertainty::Mode,
 }
 
 use super::Reporter;

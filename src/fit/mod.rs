@@ -3,6 +3,7 @@
 //! batch-queue pre-emption, and write the volume, views and a report figure.
 
 pub mod bands;
+pub mod calibration;
 pub mod checkpoint;
 pub mod field;
 pub mod figure;
@@ -868,6 +869,16 @@ pub fn run(
         prior: settings.prior,
         prior_weight: lambda.unwrap_or(0.0),
         preset_sweeps,
+        // With the field the members are posterior samples refitted from its θ.
+        field: match opt.gradient_state().filter(|_| field) {
+            Some(state) => Some(uncertainty::FieldKnobs {
+                hyper: settings.field,
+                illumination: settings.fit_illumination,
+                nuisance: nuisance_at(&prepared, settings, opt.n())?,
+                state,
+            }),
+            None => None,
+        },
     };
     let mode = if complete {
         settings.uncertainty
@@ -887,7 +898,7 @@ pub fn run(
     if let Some(e) = &ens {
         e.write(out, &o.volume_file)?;
         progress.note(&format!(
-            "uncertainty ({mode}): {} members of {} sweep{} in {:.1} s; /density_lo, /density_hi, /density_std in volume.h5, density_{{lo,hi,std}}.fits; κ·M 68% interval {:.4e} to {:.4e}",
+            "uncertainty ({mode}): {} members of {} sweep{} in {:.1} s; /density_{{lo,hi,std,median,lo95,hi95}} in volume.h5 and as FITS beside it; κ·M 68% interval {:.4e} to {:.4e}",
             e.members, e.sweeps, if e.sweeps == 1 { "" } else { "s" }, e.seconds, e.extinction_area_interval.0, e.extinction_area_interval.1
         ));
     }

@@ -87,6 +87,34 @@ pub struct UncertaintyNumbers {
     /// Median over the lit front-view pixels of the column optical depth's 68%
     /// interval width over its value.
     pub column_tau_relative_width: f64,
+    /// Each member's chi² per pixel against its own noisy target (a member far above
+    /// the main fit's has not converged).
+    #[serde(default)]
+    pub member_chi2_per_pixel: Vec<f64>,
+    /// Whether the members are posterior samples (`--prior field`).
+    #[serde(default)]
+    pub posterior: bool,
+}
+
+/// The report's uncertainty line: what the ensemble gave and what it covers.
+fn uncertainty_text(u: Option<&UncertaintyNumbers>, lu: &str) -> String {
+    let Some(u) = u else {
+        return "off (--uncertainty fast|full gives per-voxel 68% and 95% intervals)".into();
+    };
+    let covers = if u.posterior {
+        "Posterior samples of the random-field model: on nebulae drawn from the prior the intervals are calibrated (docs/BENCHMARKS.md, \"Uncertainty under the random-field prior\"); they hold only as far as the prior and the physics fit the nebula"
+    } else {
+        "It covers the noise, the prior's weight and some of the depth the image leaves open, not the fit's systematic bias: on frames with known truth far fewer than 68% of the true densities fall inside (docs/BENCHMARKS.md, docs/MODEL.md); --prior field gives posterior samples"
+    };
+    format!(
+        "{} ({}; {:.1} s): κ·M 68% interval {:.4e} to {:.4e} {lu}²; column optical depth's 68% interval, median width over value {:.1}%; per voxel /density_lo, /density_hi (68%), /density_lo95, /density_hi95, /density_median, /density_std in volume.h5. {covers}",
+        escape(&u.mode),
+        escape(&u.method),
+        u.seconds,
+        u.extinction_area_lo,
+        u.extinction_area_hi,
+        100.0 * u.column_tau_relative_width
+    )
 }
 
 /// Dust opacity (cm²/g) the mass is given for: Draine's Milky Way dust at V, as
@@ -329,6 +357,8 @@ pub fn write_all(
                 extinction_area_lo: e.extinction_area_interval.0,
                 extinction_area_hi: e.extinction_area_interval.1,
                 column_tau_relative_width: percentile(widths, 0.5),
+                member_chi2_per_pixel: e.member_chi2.clone(),
+                posterior: e.route == crate::fit::uncertainty::Route::Posterior,
             }
         }),
     };
@@ -672,18 +702,7 @@ fn html(
         ),
         row(
             "uncertainty",
-            match &x.uncertainty {
-                None => "off (--uncertainty fast|full gives per-voxel 68% intervals)".into(),
-                Some(u) => format!(
-                    "{} ({}; {:.1} s): κ·M 68% interval {:.4e} to {:.4e} {lu}²; column optical depth's 68% interval, median width over value {:.1}%; per voxel /density_lo, /density_hi, /density_std in volume.h5. It covers the noise, the prior's weight and some of the depth the image leaves open, not the fit's systematic bias: on frames with known truth far fewer than 68% of the true densities fall inside (docs/BENCHMARKS.md, docs/MODEL.md)",
-                    escape(&u.mode),
-                    escape(&u.method),
-                    u.seconds,
-                    u.extinction_area_lo,
-                    u.extinction_area_hi,
-                    100.0 * u.column_tau_relative_width
-                ),
-            },
+            uncertainty_text(x.uncertainty.as_ref(), &lu),
         ),
         row(
             "grid, sweeps, time",

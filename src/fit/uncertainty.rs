@@ -1,19 +1,31 @@
 //! Per-voxel uncertainty (`--uncertainty off|fast|full`): an ensemble of fits of the
 //! last level, each to the target with a fresh noise realisation drawn from its
-//! weights (σ = 1/√w per pixel) and with the prior's weight λ drawn log-normally
-//! around the main fit's, started from the main fit's columns with part of each
-//! column's dust moved in depth (`redistribute`). The spread of
-//! the members is the uncertainty: per voxel their standard deviation, and a 68%
-//! interval around the main fit's density (docs/MODEL.md says what it does and does
-//! not cover). `off` runs nothing and writes nothing.
+//! weights (σ = 1/√w per pixel). Two routes, by prior:
+//!
+//! - `--prior field`: randomize-then-optimize samples of the posterior. Each member
+//!   also redraws the prior's centre (ξ₀ ~ N(0, 1), c₀_j ~ N(0, w_j²)) and refits from
+//!   the main fit's θ; for a linear-Gaussian model the minimum is an exact posterior
+//!   draw. The intervals are a Gaussian in ln ρ from the members' mean and spread
+//!   (`field_members`, `log_quantiles`).
+//! - the other priors: the prior's weight λ drawn log-normally around the main fit's,
+//!   started from the main fit's columns with part of each column's dust moved in
+//!   depth (`redistribute`); a 68% interval around the main fit's density, which
+//!   covers the noise but not the prior's bias (docs/MODEL.md).
+//!
+//! `off` runs nothing and writes nothing.
 
+use crate::fit::field::{self, Field, Hyper};
+use crate::fit::gradient::GradientState;
+use crate::fit::objective::Nuisance;
 use crate::fit::optimize::{Optimizer, Order, Prior, Problem, Rules};
 use crate::fit::report::column_tau;
+use crate::fit::strategy::Strategy;
 use crate::io::atomic;
 use crate::io::volume::VolumeFile;
 use crate::model::scene::{Camera, Scene, ViewSpec};
 use crate::model::synth::Rng;
-use crate::render::{Backend, Image};
+use crate::model::volume::Volume;
+use crate::render::{Backend, Illumination, Image};
 use anyhow::{Context, Result};
 use hdf5_metno as hdf5;
 use serde::{Deserialize, Serialize};
@@ -26,10 +38,10 @@ pub enum Mode {
     /// No ensemble: nothing is run or written.
     #[default]
     Off,
-    /// `FAST_MEMBERS` members of `FAST_SWEEPS` sweeps each.
+    /// `FAST_MEMBERS` members of `FAST_SWEEPS` sweeps each (`FIELD_FAST` with the field).
     Fast,
     /// `FULL_MEMBERS` members of the preset's sweeps per level each (at least
-    /// `FAST_SWEEPS`).
+    /// `FAST_SWEEPS`; `FIELD_FULL` with the field).
     Full,
 }
 
@@ -39,46 +51,103 @@ pub const FAST_MEMBERS: usize = 3;
 pub const FAST_SWEEPS: usize = 1;
 pub const FULL_MEMBERS: usize = 12;
 
+/// `--prior field`: (members, L-BFGS sweeps of `field::ITERATIONS_PER_SWEEP`
+/// iterations each) for `fast` and `full`, from the costs measured at 64³
+/// (docs/BENCHMARKS.md, "Uncertainty under the random-field prior").
+pub const FIELD_FAST: (usize, usize) = (4, 12);
+pub const FIELD_FULL: (usize, usize) = (8, 24);
+
 /// Spread of ln λ over the members: λ varies by a factor of about 1.6 (1σ), as
 /// widely as the discrepancy principle's λ moves between comparable fits.
 pub const LN_LAMBDA_SIGMA: f64 = 0.5;
 
-/// The half-width of the 68% interval in units of the members' standard deviation:
-/// Student's t (0.84 quantile, K−1 degrees of freedom) times √(1 + 1/K), the
-/// prediction interval of a new draw from K samples of a normal distribution.
-pub fn half_width_factor(k: usize) -> f64 {
-    // t quantiles at 0.8413 for 1..=15 degrees of freedom, then the normal's 1.
-    const T: [f64; 15] = [
+/// The two central intervals the ensemble gives.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Level {
+    /// 68.27% (16–84%).
+    P68,
+    /// 95% (2.5–97.5%).
+    P95,
+}
+
+/// Student's t quantile (0.8413 for `P68`, 0.975 for `P95`) at `df` degrees of freedom:
+/// the table to 15, then the Cornish–Fisher expansion about the normal's quantile.
+fn t_quantile(df: usize, level: Level) -> f64 {
+    const T68: [f64; 15] = [
         1.837, 1.321, 1.197, 1.142, 1.111, 1.091, 1.077, 1.067, 1.059, 1.053, 1.048, 1.043, 1.040,
         1.037, 1.034,
     ];
-    let t = if k >= 2 && k - 1 <= T.len() {
-        T[k - 2]
-    } else {
-        1.0
+    const T95: [f64; 15] = [
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
+        2.145, 2.131,
+    ];
+    let (table, z) = match level {
+        Level::P68 => (&T68, 1.0),
+        Level::P95 => (&T95, 1.959964),
     };
-    t * (1.0 + 1.0 / k.max(1) as f64).sqrt()
+    match df {
+        0 => z,
+        1..=15 => table[df - 1],
+        _ => {
+            let v = df as f64;
+            let (z3, z5) = (z * z * z, z * z * z * z * z);
+            z + (z3 + z) / (4.0 * v) + (5.0 * z5 + 16.0 * z3 + 3.0 * z) / (96.0 * v * v)
+        }
+    }
+}
+
+/// The half-width of an interval in units of the members' standard deviation:
+/// Student's t (K−1 degrees of freedom) times √(1 + 1/K), the prediction interval
+/// of a new draw from K samples of a normal distribution.
+pub fn half_width_factor(k: usize, level: Level) -> f64 {
+    t_quantile(k.saturating_sub(1), level) * (1.0 + 1.0 / k.max(1) as f64).sqrt()
+}
+
+/// Which ensemble ran.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Route {
+    /// `--prior field`: randomize-then-optimize posterior samples.
+    Posterior,
+    /// The other priors: noise and λ redrawn around the main fit.
+    Noise,
 }
 
 /// What the ensemble gives.
 #[derive(Debug, Clone)]
 pub struct Ensemble {
     pub mode: Mode,
+    pub route: Route,
     pub members: usize,
     pub sweeps: usize,
-    /// Per voxel, (nz, ny, nx) order as `/density`.
+    /// Per voxel, (nz, ny, nx) order as `/density`: the members' standard deviation,
+    /// the interval's centre (`Route::Posterior`: the members' median; `Noise`: the
+    /// main fit) and the 68% and 95% intervals.
     pub std: Vec<f32>,
+    pub median: Vec<f32>,
     pub lo: Vec<f32>,
     pub hi: Vec<f32>,
+    pub lo95: Vec<f32>,
+    pub hi95: Vec<f32>,
     /// Per front-view pixel: the 68% interval of the column optical depth.
     pub column_tau_lo: Vec<f64>,
     pub column_tau_hi: Vec<f64>,
-    /// κ·M of every member, and its 68% interval around the main fit's.
+    /// κ·M of every member, and its 68% interval.
     pub extinction_area: Vec<f64>,
     pub extinction_area_interval: (f64, f64),
     /// Per side-view pixel: the members' standard deviation of the side view.
     pub side_std: Image,
+    /// Each member's chi² per weighted pixel against its own noisy target.
+    pub member_chi2: Vec<f64>,
     pub seconds: f64,
+}
+
+/// What a random-field fit's members need beyond the problem: the main fit's
+/// hyperparameters, illumination, nuisance terms and final state θ.
+pub struct FieldKnobs {
+    pub hyper: Hyper,
+    pub illumination: Illumination,
+    pub nuisance: Nuisance,
+    pub state: GradientState,
 }
 
 /// Knobs of the main fit the members reuse.
@@ -89,12 +158,142 @@ pub struct Knobs {
     pub prior: Prior,
     pub prior_weight: f64,
     pub preset_sweeps: usize,
+    /// `Some` with `--prior field`: the members are posterior samples.
+    pub field: Option<FieldKnobs>,
+}
+
+/// (members, sweeps) of `mode` with these knobs; None for `off`.
+pub fn size(mode: Mode, k: &Knobs) -> Option<(usize, usize)> {
+    match (mode, k.field.is_some()) {
+        (Mode::Off, _) => None,
+        (Mode::Fast, true) => Some(FIELD_FAST),
+        (Mode::Full, true) => Some(FIELD_FULL),
+        (Mode::Fast, false) => Some((FAST_MEMBERS, FAST_SWEEPS)),
+        (Mode::Full, false) => Some((FULL_MEMBERS, k.preset_sweeps.max(FAST_SWEEPS))),
+    }
+}
+
+/// The target plus a fresh noise realisation from its weights (σ = 1/√w).
+fn redraw_noise(p: &Problem, rng: &mut Rng) -> Vec<f64> {
+    p.target
+        .iter()
+        .zip(&p.weight)
+        .map(|(t, w)| {
+            if *w > 0.0 {
+                t + rng.normal() / w.sqrt()
+            } else {
+                *t
+            }
+        })
+        .collect()
+}
+
+/// One randomize-then-optimize member: the prior's centre drawn from the prior
+/// itself (ξ₀ ~ N(0, 1), c₀_j ~ N(0, w_j²)), then `sweeps` L-BFGS sweeps from the main
+/// fit's θ with ξ shifted by ξ₀. For a linear-Gaussian model the member's minimum
+/// is ξ_MAP + (I + H)⁻¹ (ξ₀ + Jᵀ W ε): in the directions the data do not constrain
+/// (almost all of ξ) the shifted start is already there, so the sweeps only undo ξ₀
+/// where the image pins it. From the unshifted θ the members moved little in 40
+/// iterations and held the truth in under 1% of voxels at 16³.
+fn field_member(
+    problem: Problem,
+    rho: &[f32],
+    f: &FieldKnobs,
+    sweeps: usize,
+    rng: &mut Rng,
+    stopped: &dyn Fn() -> Result<()>,
+) -> Result<(Volume, f64)> {
+    let n = problem.n;
+    let len = f.state.x.len() - field::ENVELOPE;
+    let mut centre: Vec<f64> = (0..len).map(|_| rng.normal()).collect();
+    centre.extend(field::ENVELOPE_WIDTH.map(|w| w * rng.normal()));
+    // The envelope's few coefficients are pinned by the data: they start where the
+    // main fit left them.
+    let mut start = f.state.x.clone();
+    for (x, c) in start.iter_mut().zip(&centre[..len]) {
+        *x += c;
+    }
+    let mut fit = Field::new(
+        problem,
+        rho,
+        field::Spectrum::new(n, n, &f.hyper)?,
+        f.illumination,
+        f.nuisance.clone(),
+        Rules::default(),
+        Some(GradientState {
+            x: start,
+            memory: Default::default(),
+        }),
+    )?;
+    fit.set_prior_centre(centre)?;
+    for _ in 0..sweeps {
+        stopped()?;
+        fit.sweep(None, None)?;
+    }
+    Ok((fit.volume(), fit.err()))
+}
+
+/// One member of the noise route: λ drawn log-normally, the start's depth mixed.
+fn noise_member(
+    problem: Problem,
+    rho: &[f32],
+    k: &Knobs,
+    sweeps: usize,
+    rng: &mut Rng,
+    stopped: &dyn Fn() -> Result<()>,
+) -> Result<(Volume, f64)> {
+    let start = redistribute(rho, problem.n, rng);
+    let mut opt = Optimizer::new(problem, start, k.order, k.rho_step, k.line_tol)?;
+    let lambda = if k.prior == Prior::None {
+        0.0
+    } else {
+        k.prior_weight * (LN_LAMBDA_SIGMA * rng.normal()).exp()
+    };
+    opt.set_rules(Rules {
+        prior: k.prior,
+        prior_weight: lambda,
+        ..Rules::default()
+    });
+    for _ in 0..sweeps {
+        stopped()?;
+        opt.sweep(None);
+    }
+    Ok((opt.volume(), opt.err()))
+}
+
+/// Mean and sample standard deviation (K − 1) of `xs`.
+fn mean_sd(xs: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
+    let n = xs.clone().count() as f64;
+    let m = xs.clone().sum::<f64>() / n;
+    let s = (xs.map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0).max(1.0)).sqrt();
+    (m, s)
+}
+
+/// The densest value a log-normal interval is taken over: below it, ln ρ is the
+/// floor's (no member of a field fit reaches 0; a float32 underflow could).
+const LOG_FLOOR: f64 = 1e-30;
+
+/// The centre and interval of `level` from the members' values `xs`:
+/// `Route::Posterior` a Gaussian in ln x (median e^m, bounds e^(m ± c s)), the
+/// noise route the main fit's `main` ± c s in x, clipped at 0.
+pub fn interval(route: Route, xs: &[f64], main: f64, level: Level) -> (f64, f64, f64) {
+    let c = half_width_factor(xs.len(), level);
+    match route {
+        Route::Posterior => {
+            let (m, s) = mean_sd(xs.iter().map(|x| x.max(LOG_FLOOR).ln()));
+            (m.exp(), (m - c * s).exp(), (m + c * s).exp())
+        }
+        Route::Noise => {
+            let (_, s) = mean_sd(xs.iter().copied());
+            (main, (main - c * s).max(0.0), main + c * s)
+        }
+    }
 }
 
 /// Runs the ensemble for `mode` around the main fit (`problem`, the last level's,
 /// and its densities `rho`); None for `off`. `seed` makes it reproducible (the
-/// input's checksum). The members run the per-voxel line searches whichever
-/// strategy made the main fit.
+/// input's checksum). Without the field the members run the per-voxel line searches
+/// whichever strategy made the main fit.
 pub fn estimate(
     mode: Mode,
     p: &Problem,
@@ -104,117 +303,87 @@ pub fn estimate(
     backend: &mut dyn Backend,
     vf: &VolumeFile,
 ) -> Result<Option<Ensemble>> {
-    let (members, sweeps) = match mode {
-        Mode::Off => return Ok(None),
-        Mode::Fast => (FAST_MEMBERS, FAST_SWEEPS),
-        Mode::Full => (FULL_MEMBERS, k.preset_sweeps.max(FAST_SWEEPS)),
+    let Some((members, sweeps)) = size(mode, k) else {
+        return Ok(None);
+    };
+    let route = if k.field.is_some() {
+        Route::Posterior
+    } else {
+        Route::Noise
     };
     let t0 = Instant::now();
-    let nv = rho.len();
-    let (mut mean, mut m2) = (vec![0.0f64; nv], vec![0.0f64; nv]);
+    let mut fits: Vec<Vec<f32>> = vec![];
     let mut cols: Vec<Vec<f64>> = vec![];
     let mut areas = vec![];
     let mut sides: Vec<Image> = vec![];
     let mut rng = Rng::new(seed ^ 0x5EED_0021);
-    let stopped = |m: usize| -> Result<()> {
-        match super::interrupt::requested() {
-            Some(signal) => Err(super::interrupt::Stopped {
-                signal,
-                during: format!("the uncertainty ensemble (member {} of {members})", m + 1),
-            }
-            .into()),
-            None => Ok(()),
-        }
-    };
+    let stars = vf.scene_stars()?;
+    let npix = p.weight.iter().filter(|&&w| w > 0.0).count().max(1) as f64;
+    let mut member_chi2 = vec![];
     for m in 0..members {
-        stopped(m)?;
-        let target: Vec<f64> = p
-            .target
-            .iter()
-            .zip(&p.weight)
-            .map(|(t, w)| {
-                if *w > 0.0 {
-                    t + rng.normal() / w.sqrt()
-                } else {
-                    *t
+        let stopped = || -> Result<()> {
+            match super::interrupt::requested() {
+                Some(signal) => Err(super::interrupt::Stopped {
+                    signal,
+                    during: format!("the uncertainty ensemble (member {} of {members})", m + 1),
                 }
-            })
-            .collect();
+                .into()),
+                None => Ok(()),
+            }
+        };
+        stopped()?;
         let problem = Problem {
-            target,
+            target: redraw_noise(p, &mut rng),
             ..p.clone()
         };
-        let start = redistribute(rho, p.n, &mut rng);
-        let mut opt = Optimizer::new(problem, start, k.order, k.rho_step, k.line_tol)?;
-        let lambda = if k.prior == Prior::None {
-            0.0
-        } else {
-            k.prior_weight * (LN_LAMBDA_SIGMA * rng.normal()).exp()
+        let (v, err) = match &k.field {
+            Some(f) => field_member(problem, rho, f, sweeps, &mut rng, &stopped)?,
+            None => noise_member(problem, rho, k, sweeps, &mut rng, &stopped)?,
         };
-        opt.set_rules(Rules {
-            prior: k.prior,
-            prior_weight: lambda,
-            ..Rules::default()
-        });
-        for _ in 0..sweeps {
-            stopped(m)?;
-            opt.sweep(None);
-        }
-        // Welford's running mean and sum of squares, in float64.
-        for (i, &r) in opt.rho.iter().enumerate() {
-            let d = r as f64 - mean[i];
-            mean[i] += d / (m + 1) as f64;
-            m2[i] += d * (r as f64 - mean[i]);
-        }
-        let v = opt.volume();
         cols.push(column_tau(&v, p.dust.kappa));
         areas.push(
             p.dust.kappa * v.density.iter().map(|&d| d as f64).sum::<f64>() * v.voxel_size.powi(3),
         );
-        let stars = vf.scene_stars()?;
         let scene = Scene::new(&v, vf.dust, &stars)?;
         sides.push(backend.render(&scene, &Camera::new(ViewSpec::Side, &v, None, Some(1))?)?);
+        fits.push(v.density);
+        member_chi2.push(err / npix);
     }
-    let c = half_width_factor(members);
-    let denom = (members.max(2) - 1) as f64;
-    let std: Vec<f32> = m2.iter().map(|s| (s / denom).sqrt() as f32).collect();
     let centre = &vf.volume.density;
-    let lo = centre
-        .iter()
-        .zip(&std)
-        .map(|(r, s)| (r - c as f32 * s).max(0.0))
-        .collect();
-    let hi = centre
-        .iter()
-        .zip(&std)
-        .map(|(r, s)| r + c as f32 * s)
-        .collect();
-    let spread = |xs: &[f64], centre: f64| {
-        let n = xs.len() as f64;
-        let m = xs.iter().sum::<f64>() / n;
-        let s = (xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0).max(1.0)).sqrt();
-        ((centre - c * s).max(0.0), centre + c * s)
-    };
+    let nv = centre.len();
+    let mut out = [(); 6].map(|_| vec![0f32; nv]);
+    let mut xs = vec![0.0; members];
+    for i in 0..nv {
+        for (x, f) in xs.iter_mut().zip(&fits) {
+            *x = f[i] as f64;
+        }
+        let main = centre[i] as f64;
+        let (med, lo, hi) = interval(route, &xs, main, Level::P68);
+        let (_, lo95, hi95) = interval(route, &xs, main, Level::P95);
+        for (o, v) in out
+            .iter_mut()
+            .zip([mean_sd(xs.iter().copied()).1, med, lo, hi, lo95, hi95])
+        {
+            o[i] = v as f32;
+        }
+    }
+    let [std, median, lo, hi, lo95, hi95] = out;
     let main_cols = column_tau(&vf.volume, p.dust.kappa);
     let (mut column_tau_lo, mut column_tau_hi) = (vec![], vec![]);
     for (px, &c0) in main_cols.iter().enumerate() {
         let xs: Vec<f64> = cols.iter().map(|c| c[px]).collect();
-        let (a, b) = spread(&xs, c0);
+        let (_, a, b) = interval(route, &xs, c0, Level::P68);
         column_tau_lo.push(a);
         column_tau_hi.push(b);
     }
     let v = &vf.volume;
     let main_area =
         p.dust.kappa * v.density.iter().map(|&d| d as f64).sum::<f64>() * v.voxel_size.powi(3);
-    let extinction_area_interval = spread(&areas, main_area);
+    let (_, a, b) = interval(route, &areas, main_area, Level::P68);
     let side_std = {
         let (w, h) = (sides[0].width, sides[0].height);
         let data = (0..w * h)
-            .map(|i| {
-                let xs: Vec<f64> = sides.iter().map(|s| s.data[i] as f64).collect();
-                let m = xs.iter().sum::<f64>() / xs.len() as f64;
-                (xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / denom).sqrt() as f32
-            })
+            .map(|i| mean_sd(sides.iter().map(|s| s.data[i] as f64)).1 as f32)
             .collect();
         Image {
             width: w,
@@ -224,16 +393,21 @@ pub fn estimate(
     };
     Ok(Some(Ensemble {
         mode,
+        route,
         members,
         sweeps,
         std,
+        median,
         lo,
         hi,
+        lo95,
+        hi95,
         column_tau_lo,
         column_tau_hi,
         extinction_area: areas,
-        extinction_area_interval,
+        extinction_area_interval: (a, b),
         side_std,
+        member_chi2,
         seconds: t0.elapsed().as_secs_f64(),
     }))
 }
@@ -289,21 +463,49 @@ fn redistribute(rho: &[f32], n: usize, rng: &mut Rng) -> Vec<f32> {
 }
 
 impl Ensemble {
-    /// Adds /density_lo, /density_hi and /density_std (shaped, chunked and
-    /// compressed as /density) to the volume file, atomically (a copy is written and
-    /// renamed over it); and writes density_lo.fits, density_hi.fits and
-    /// density_std.fits beside it, in the units `nebula3d export --format fits` uses.
+    /// The per-voxel datasets: (name, values, description).
+    pub fn datasets(&self) -> [(&'static str, &Vec<f32>, &'static str); 6] {
+        let (centre, lo, hi, lo95, hi95) = match self.route {
+            Route::Posterior => (
+                "median of the posterior samples (a Gaussian in ln density from the members)",
+                "16% quantile of the posterior samples (68% interval, lower bound)",
+                "84% quantile of the posterior samples (68% interval, upper bound)",
+                "2.5% quantile of the posterior samples (95% interval, lower bound)",
+                "97.5% quantile of the posterior samples (95% interval, upper bound)",
+            ),
+            Route::Noise => (
+                "the main fit's density (the intervals' centre)",
+                "68% interval of the density, lower bound (main fit - t std of the ensemble)",
+                "68% interval of the density, upper bound (main fit + t std of the ensemble)",
+                "95% interval of the density, lower bound (main fit - t std of the ensemble)",
+                "95% interval of the density, upper bound (main fit + t std of the ensemble)",
+            ),
+        };
+        [
+            ("density_lo", &self.lo, lo),
+            ("density_hi", &self.hi, hi),
+            (
+                "density_std",
+                &self.std,
+                "standard deviation of the density over the ensemble",
+            ),
+            ("density_median", &self.median, centre),
+            ("density_lo95", &self.lo95, lo95),
+            ("density_hi95", &self.hi95, hi95),
+        ]
+    }
+
+    /// Adds the per-voxel datasets (`datasets`: shaped, chunked and compressed as
+    /// /density) to the volume file, atomically (a copy is written and renamed over
+    /// it); and writes each as NAME.fits beside it, in the units `nebula3d export
+    /// --format fits` uses.
     pub fn write(&self, out: &Path, vf: &VolumeFile) -> Result<()> {
         let path = out.join("volume.h5");
         let v = &vf.volume;
         atomic::write_with(&path, |tmp| {
             std::fs::copy(&path, tmp)?;
             let file = crate::io::h5::open_rw(tmp)?;
-            for (name, data) in [
-                ("density_lo", &self.lo),
-                ("density_hi", &self.hi),
-                ("density_std", &self.std),
-            ] {
+            for (name, data, what) in self.datasets() {
                 let arr = ndarray::Array3::from_shape_vec((v.nz, v.ny, v.nx), data.clone())?;
                 let ds = file
                     .new_dataset_builder()
@@ -312,10 +514,6 @@ impl Ensemble {
                     .deflate(4)
                     .with_data(&arr)
                     .create(name)?;
-                let what = match name {
-                    "density_std" => "standard deviation of the density over the ensemble",
-                    _ => "68% interval of the density (main fit ± t·std of the ensemble)",
-                };
                 ds.new_attr::<hdf5::types::VarLenUnicode>()
                     .create("description")?
                     .write_scalar(&what.parse::<hdf5::types::VarLenUnicode>()?)?;
@@ -330,25 +528,39 @@ impl Ensemble {
             Ok(())
         })
         .with_context(|| format!("{}: cannot add the uncertainty", path.display()))?;
-        for (name, data) in [
-            ("density_lo.fits", &self.lo),
-            ("density_hi.fits", &self.hi),
-            ("density_std.fits", &self.std),
-        ] {
+        for (name, data, _) in self.datasets() {
             let mut part = vf.clone();
             part.volume.density = data.clone();
-            crate::io::export::write_fits(&part, &out.join(name), crate::fit::report::OPACITY_CGS)?;
+            crate::io::export::write_fits(
+                &part,
+                &out.join(format!("{name}.fits")),
+                crate::fit::report::OPACITY_CGS,
+            )?;
         }
         Ok(())
     }
 
     pub fn method(&self) -> String {
-        format!(
-            "ensemble of {} fits of the last level ({} sweeps each, started from the main fit's \
-             columns with part of their dust moved in depth) to noise realisations drawn from the \
-             target's weights, lambda drawn log-normally (sigma {LN_LAMBDA_SIGMA} in ln)",
-            self.members, self.sweeps
-        )
+        match self.route {
+            Route::Posterior => format!(
+                "randomize-then-optimize posterior samples under the random-field prior: {} \
+                 refits of the last level ({} L-BFGS sweeps of {} iterations each, from the \
+                 main fit), each to a noise realisation drawn from the target's weights with \
+                 the prior's centre drawn from the prior; quantiles from a Gaussian in ln \
+                 density with the members' mean and spread (Student's t prediction factors); \
+                 hyperparameters fixed",
+                self.members,
+                self.sweeps,
+                field::ITERATIONS_PER_SWEEP
+            ),
+            Route::Noise => format!(
+                "ensemble of {} fits of the last level ({} sweeps each, started from the main \
+                 fit's columns with part of their dust moved in depth) to noise realisations \
+                 drawn from the target's weights, lambda drawn log-normally (sigma \
+                 {LN_LAMBDA_SIGMA} in ln)",
+                self.members, self.sweeps
+            ),
+        }
     }
 }
 
@@ -358,11 +570,34 @@ mod tests {
 
     #[test]
     fn the_interval_factor_is_the_normal_prediction_interval() {
-        // Large K: the normal's 1σ; K = 4: t(3) = 1.197 times √1.25.
-        assert!((half_width_factor(4) - 1.197 * 1.25f64.sqrt()).abs() < 1e-12);
-        assert!((half_width_factor(1000) - 1.0005).abs() < 1e-3);
-        for k in 2..40 {
-            assert!(half_width_factor(k) >= half_width_factor(k + 1));
+        // Large K: the normal's quantiles; K = 4: t(3) times √1.25.
+        assert!((half_width_factor(4, Level::P68) - 1.197 * 1.25f64.sqrt()).abs() < 1e-12);
+        assert!((half_width_factor(4, Level::P95) - 3.182 * 1.25f64.sqrt()).abs() < 1e-12);
+        assert!((half_width_factor(1000, Level::P68) - 1.0005).abs() < 1e-3);
+        assert!((half_width_factor(1000, Level::P95) - 1.961).abs() < 2e-3);
+        // The expansion past the table meets it: t(16) just below t(15).
+        for level in [Level::P68, Level::P95] {
+            let (t15, t16) = (t_quantile(15, level), t_quantile(16, level));
+            assert!(t16 < t15 && t15 - t16 < 0.02, "{t15} {t16}");
+            for k in 2..60 {
+                assert!(half_width_factor(k, level) >= half_width_factor(k + 1, level));
+            }
         }
+    }
+
+    /// The posterior route's interval is a Gaussian in ln x: members e^{±1} give the
+    /// median 1 and bounds e^{±c·s}; the noise route's is centred on the main fit.
+    #[test]
+    fn intervals_are_log_normal_for_the_field_and_linear_otherwise() {
+        let xs = [1f64.exp(), (-1f64).exp(), 1f64.exp(), (-1f64).exp()];
+        let s = (4.0f64 / 3.0).sqrt();
+        let (med, lo, hi) = interval(Route::Posterior, &xs, 5.0, Level::P68);
+        let c = half_width_factor(4, Level::P68);
+        assert!((med - 1.0).abs() < 1e-12);
+        assert!((lo - (-c * s).exp()).abs() < 1e-12 && (hi - (c * s).exp()).abs() < 1e-12);
+        let (m, lo, hi) = interval(Route::Noise, &[1.0, 3.0], 2.5, Level::P95);
+        let c = half_width_factor(2, Level::P95) * 2f64.sqrt();
+        assert_eq!(m, 2.5);
+        assert!(lo == 0.0 && (hi - (2.5 + c)).abs() < 1e-12);
     }
 }
