@@ -25,7 +25,7 @@ pub const NOISE: f64 = 1e-2;
 /// thinning away from the star), at the ceiling `TAU_MAX` at most.
 pub fn prior_draw(n: usize, seed: u64, hyper: &Hyper) -> Result<Volume> {
     let spectrum = Spectrum::new(n, n, hyper)?;
-    let mut rng = Rng::new(seed ^ 0xC0FE_E28);
+    let mut rng = Rng::new(seed ^ 0x0C0F_EE28);
     let np = padded(n);
     let xi: Vec<f64> = (0..np * np * np).map(|_| rng.normal()).collect();
     let field = spectrum.crop(&spectrum.apply(&xi));
