@@ -574,7 +574,7 @@ mod tests {
         assert!((half_width_factor(4, Level::P68) - 1.197 * 1.25f64.sqrt()).abs() < 1e-12);
         assert!((half_width_factor(4, Level::P95) - 3.182 * 1.25f64.sqrt()).abs() < 1e-12);
         assert!((half_width_factor(1000, Level::P68) - 1.0005).abs() < 1e-3);
-        assert!((half_width_factor(1000, Level::P95) - 1.961).abs() < 2e-3);
+        assert!((half_width_factor(1000, Level::P95) - 1.9633).abs() < 1e-3);
         // The expansion past the table meets it: t(16) just below t(15).
         for level in [Level::P68, Level::P95] {
             let (t15, t16) = (t_quantile(15, level), t_quantile(16, level));
