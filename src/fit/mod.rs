@@ -3,6 +3,7 @@
 //! batch-queue pre-emption, and write the volume, views and a report figure.
 
 pub mod bands;
+pub mod calibration;
 pub mod checkpoint;
 pub mod driver;
 pub mod field;
@@ -522,6 +523,16 @@ fn outputs(
         prior: settings.prior,
         prior_weight,
         preset_sweeps,
+        // With the field the members are posterior samples refitted from its θ.
+        field: match opt.gradient_state().filter(|_| field) {
+            Some(state) => Some(uncertainty::FieldKnobs {
+                hyper: settings.field,
+                illumination: settings.fit_illumination,
+                nuisance: nuisance_at(&prepared, settings, opt.n())?,
+                state,
+            }),
+            None => None,
+        },
     };
     let mode = if complete {
         settings.uncertainty
@@ -541,7 +552,7 @@ fn outputs(
     if let Some(e) = &ens {
         e.write(out, &o.volume_file)?;
         progress.note(&format!(
-            "uncertainty ({mode}): {} members of {} sweep{} in {:.1} s; /density_lo, /density_hi, /density_std in volume.h5, density_{{lo,hi,std}}.fits; κ·M 68% interval {:.4e} to {:.4e}",
+            "uncertainty ({mode}): {} members of {} sweep{} in {:.1} s; /density_{{lo,hi,std,median,lo95,hi95}} in volume.h5 and as FITS beside it; κ·M 68% interval {:.4e} to {:.4e}",
             e.members, e.sweeps, if e.sweeps == 1 { "" } else { "s" }, e.seconds, e.extinction_area_interval.0, e.extinction_area_interval.1
         ));
     }
