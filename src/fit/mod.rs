@@ -524,11 +524,14 @@ fn outputs(
         prior_weight,
         preset_sweeps,
         // With the field the members are posterior samples refitted from its θ.
-        field: match opt.gradient_state().filter(|_| field) {
+        field: match opt
+            .gradient_state()
+            .filter(|_| settings.prior == Prior::Field)
+        {
             Some(state) => Some(uncertainty::FieldKnobs {
                 hyper: settings.field,
                 illumination: settings.fit_illumination,
-                nuisance: nuisance_at(&prepared, settings, opt.n())?,
+                nuisance: nuisance_at(prepared, settings, opt.n())?,
                 state,
             }),
             None => None,
