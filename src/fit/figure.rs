@@ -292,6 +292,16 @@ fn log_range(values: impl Iterator<Item = f64>) -> Range<f64> {
 }
 
 fn line_panel(area: &Area, p: &LinePanel) -> Result<()> {
+    // A log axis's ticks fall between decades as 9.9999999e-6: two significant digits.
+    fn log_tick(v: f64) -> String {
+        if v != 0.0 && !(1e-3..1e4).contains(&v.abs()) {
+            format!("{v:.0e}")
+        } else {
+            // Two significant digits, printed plainly (0.001, 0.15, 2500).
+            let s = format!("{v:.1e}");
+            format!("{}", s.parse::<f64>().unwrap_or(v))
+        }
+    }
     let xmax = p.left.1.iter().map(|q| q.0).fold(1.0f64, f64::max).max(1.0);
     let ly = log_range(
         p.left
@@ -314,6 +324,7 @@ fn line_panel(area: &Area, p: &LinePanel) -> Result<()> {
         .configure_mesh()
         .x_desc(&p.x_label)
         .y_desc(&p.left.0)
+        .y_label_formatter(&|v| log_tick(*v))
         .label_style((FONT, 11))
         .axis_desc_style((FONT, 12))
         .light_line_style(WHITE.mix(0.0))
@@ -323,6 +334,7 @@ fn line_panel(area: &Area, p: &LinePanel) -> Result<()> {
         chart
             .configure_secondary_axes()
             .y_desc(name)
+            .y_label_formatter(&|v| log_tick(*v))
             .label_style((FONT, 11))
             .axis_desc_style((FONT, 12))
             .draw()
