@@ -142,6 +142,11 @@ pub fn one(dir: &Path, n: usize, seed: u64, mode: Mode) -> Result<Seed> {
 /// `nebula3d bench coverage`: `seeds` prior draws at each size, one table line each
 /// and the mean over the seeds, through `line`.
 pub fn run(sizes: &[usize], seeds: u64, mode: Mode, mut line: impl FnMut(&str)) -> Result<()> {
+    if mode == Mode::Off {
+        return Err(crate::error::refused(anyhow::anyhow!(
+            "bench coverage scores the intervals of --uncertainty fast or full, not off"
+        )));
+    }
     let tmp = tempfile::tempdir()?;
     // NEBULA3D_BENCH_KEEP=DIR keeps the frames and fits (as `bench reconstruct`).
     let dir = match std::env::var("NEBULA3D_BENCH_KEEP") {
