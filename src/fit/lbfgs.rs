@@ -185,16 +185,20 @@ impl Memory {
             alpha[i] = rho[i] * dot_free(&self.s[i], &q, free);
             axpy32(&mut q, -alpha[i], &self.y[i], free);
         }
-        // H0 scaled by σ fitted to the newest pair in H0's metric (1 without pairs).
+        // H0 = σ D⁻¹, σ fitted to the newest pair in D's metric (1 without pairs); the
+        // products in the order they always had, so small fits keep their numbers.
+        let hinv = inverse_diag(&p.diag, q.len());
         let sigma = if k > 0 {
             let (s, y) = (&self.s[k - 1], &self.y[k - 1]);
-            let mut hy: Vec<f64> = y
-                .par_iter()
-                .with_min_len(CHUNK)
-                .map(|&v| v as f64)
-                .collect();
-            apply_h0(p, free, &mut hy);
-            let ydy = dot_free(y, &hy, free);
+            let ydy = chunked_sum(y.len(), |r| {
+                y[r.clone()]
+                    .iter()
+                    .zip(&hinv[r.clone()])
+                    .zip(&free[r])
+                    .filter(|(_, f)| **f)
+                    .map(|((y, h), _)| *y as f64 * *y as f64 * h)
+                    .sum()
+            });
             if ydy > 0.0 {
                 dot_free(s, y, free) / ydy
             } else {
@@ -203,10 +207,10 @@ impl Memory {
         } else {
             1.0
         };
-        apply_h0(p, free, &mut q);
         q.par_iter_mut()
             .with_min_len(CHUNK)
-            .for_each(|v| *v *= sigma);
+            .zip(&hinv)
+            .for_each(|(v, h)| *v *= sigma * h);
         for i in 0..k {
             let beta = rho[i] * dot_free(&self.y[i], &q, free);
             axpy32(&mut q, alpha[i] - beta, &self.s[i], free);
