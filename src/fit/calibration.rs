@@ -1,7 +1,7 @@
 //! `nebula3d bench coverage`: the honest test of `--uncertainty` under `--prior field`.
 //! Nebulae are drawn from the prior itself (ξ ~ N(0, 1) through the field's own
 //! spectrum, on a plausible envelope about the star), rendered by the CPU renderer
-//! into an ideal frame with noise (`cli::bench::ideal_frame`), fitted by `fit::run`
+//! into an ideal frame with noise (`bench::ideal_frame`), fitted by `fit::run`
 //! as `reconstruct --prior field --uncertainty MODE` would, and the truth is compared
 //! with the intervals written to volume.h5. If the prior is right the coverage must
 //! be: 68% of the voxels inside the 68% interval, 95% inside the 95% one.
@@ -115,9 +115,9 @@ pub struct Seed {
 pub fn one(dir: &Path, n: usize, seed: u64, mode: Mode) -> Result<Seed> {
     let truth = prior_draw(n, seed, &Hyper::default())?;
     let frame = dir.join(format!("prior{n}_{seed}.fits"));
-    crate::cli::bench::ideal_frame(&frame, &truth, NOISE, seed)?;
+    crate::bench::ideal_frame(&frame, &truth, NOISE, seed)?;
     let out = dir.join(format!("prior{n}_{seed}"));
-    let mut s = crate::cli::bench::ideal_settings(&frame, &out, n, crate::fit::Preset::Balanced)?;
+    let mut s = crate::bench::ideal_settings(&frame, &out, n, crate::fit::Preset::Balanced)?;
     s.prior = crate::fit::optimize::Prior::Field;
     s.optimizer = crate::fit::strategy::OptimizerKind::Gradient;
     s.uncertainty = mode;
