@@ -656,57 +656,33 @@ impl Strategy for Field {
         deadline: Option<Instant>,
         _device: Option<&mut crate::render::opencl::OpenClBackend>,
     ) -> Result<SweepStats> {
-        let t0 = Instant::now();
-        let err_before = self.terms.chi2;
-        let mut last: Option<(Terms, Vec<f64>)> = None;
-        let this = &*self;
-        let mut eval = |theta: &[f64]| {
-            let e = this.evaluate(theta);
-            last = Some((e.terms, e.x));
-            (e.value, e.grad, e.diag)
-        };
-        // On copies: a sweep the deadline stops leaves the state at its boundary (a
-        // checkpoint holds only whole sweeps).
+        // On copies, as `evaluate` borrows the field; the terms and optical depths
+        // follow the accepted point together.
         let mut point = self.point.clone();
         let mut memory = self.memory.clone();
-        let (evaluations, whole) = memory.iterate(
+        let mut state = (self.terms.clone(), std::mem::take(&mut self.x));
+        let this = &*self;
+        let mut s = super::gradient::sweep_within(
             &mut point,
-            f64::NEG_INFINITY,
-            f64::INFINITY,
+            &mut memory,
+            &mut state,
+            (f64::NEG_INFINITY, f64::INFINITY),
             1.0,
             ITERATIONS_PER_SWEEP,
             deadline,
-            &mut eval,
+            |t: &(Terms, Vec<f64>)| t.0.chi2,
+            &|theta: &[f64]| {
+                let e = this.evaluate(theta);
+                ((e.terms, e.x), e.value, e.grad, e.diag)
+            },
         );
-        if !whole {
-            return Ok(SweepStats::stopped(
-                err_before,
-                evaluations,
-                t0.elapsed().as_secs_f64(),
-            ));
+        (self.point, self.memory) = (point, memory);
+        (self.terms, self.x) = state;
+        if s.complete {
+            let ceiling = 0.999 * self.upper;
+            s.at_ceiling = self.x.iter().filter(|&&x| x >= ceiling).count() as u64;
         }
-        let accepted = point.f;
-        self.point = point;
-        self.memory = memory;
-        // The accepted point was the last one evaluated when the step moved.
-        match last {
-            Some((t, x)) if 0.5 * t.chi2 + t.prior == accepted => {
-                self.terms = t;
-                self.x = x;
-            }
-            _ => self.reevaluate(),
-        }
-        let ceiling = 0.999 * self.upper;
-        Ok(SweepStats {
-            err_before,
-            err_after: self.terms.chi2,
-            drift: 0.0,
-            evaluations,
-            seconds: t0.elapsed().as_secs_f64(),
-            complete: true,
-            kept_lower: None,
-            at_ceiling: self.x.iter().filter(|&&x| x >= ceiling).count() as u64,
-        })
+        Ok(s)
     }
 
     fn err(&self) -> f64 {

@@ -47,6 +47,35 @@ pub(crate) fn sweep_box<T: Clone>(
     chi2: fn(&T) -> f64,
     evaluate: Evaluate<T>,
 ) -> SweepStats {
+    let first_step = (0.5 * point.x.iter().fold(0.0f64, |a, &b| a.max(b))).clamp(1e-3, 1.0);
+    sweep_within(
+        point,
+        memory,
+        terms,
+        (0.0, upper),
+        first_step,
+        ITERATIONS_PER_SWEEP,
+        deadline,
+        chi2,
+        evaluate,
+    )
+}
+
+/// `sweep_box` in the box `bounds` (infinite: unconstrained, as the random field's
+/// whitened coordinates), `iterations` of them, with `first_step` bounding a
+/// steepest-descent step.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn sweep_within<T: Clone>(
+    point: &mut Point,
+    memory: &mut Memory,
+    terms: &mut T,
+    (lower, upper): (f64, f64),
+    first_step: f64,
+    iterations: usize,
+    deadline: Option<Instant>,
+    chi2: fn(&T) -> f64,
+    evaluate: Evaluate<T>,
+) -> SweepStats {
     let t0 = Instant::now();
     // The sweep's start, to go back to when the deadline stops it (only then).
     let start = deadline.map(|_| (point.clone(), memory.clone(), terms.clone()));
@@ -57,15 +86,8 @@ pub(crate) fn sweep_box<T: Clone>(
         last = Some((t, f));
         (f, g, diag)
     };
-    let first_step = (0.5 * point.x.iter().fold(0.0f64, |a, &b| a.max(b))).clamp(1e-3, 1.0);
     let (evaluations, whole) = memory.iterate(
-        point,
-        0.0,
-        upper,
-        first_step,
-        ITERATIONS_PER_SWEEP,
-        deadline,
-        &mut eval,
+        point, lower, upper, first_step, iterations, deadline, &mut eval,
     );
     if !whole {
         // Back to the sweep boundary: a checkpoint holds only whole sweeps.
