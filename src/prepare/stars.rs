@@ -311,31 +311,20 @@ impl StarModel {
         sign: f32,
         floor: f64,
     ) {
-        let r = moffat_radius(self.amp.abs(), floor, self.alpha, self.beta).min(600.0) + 1.0;
-        let (x0, x1) = (
-            (self.x - r).floor().max(0.0) as usize,
-            ((self.x + r).ceil().max(0.0) as usize).min(w - 1),
-        );
-        let (y0, y1) = (
-            (self.y - r).floor().max(0.0) as usize,
-            ((self.y + r).ceil().max(0.0) as usize).min(h - 1),
-        );
-        let a2 = self.alpha * self.alpha;
-        let tab = super::psf::MoffatTable::of(self.beta);
-        for y in y0..=y1 {
-            for x in x0..=x1 {
-                let d2 = (x as f64 - self.x).powi(2) + (y as f64 - self.y).powi(2);
-                if d2 <= r * r {
-                    let v = (self.amp * tab.at(d2 / a2)) as f32;
-                    img[y * w + x] += sign * v;
-                    other[y * w + x] -= sign * v;
-                }
-            }
-        }
+        self.each_pixel(w, h, floor, |i, v| {
+            img[i] += sign * v;
+            other[i] -= sign * v;
+        });
     }
 
     /// Adds `sign` × the model to `img` out to where it falls below `floor`.
     pub fn add_to(&self, img: &mut [f32], w: usize, h: usize, sign: f32, floor: f64) {
+        self.each_pixel(w, h, floor, |i, v| img[i] += sign * v);
+    }
+
+    /// The model's value at each pixel of a `w` × `h` frame out to where it falls
+    /// below `floor`, with the pixel's index.
+    fn each_pixel(&self, w: usize, h: usize, floor: f64, mut at: impl FnMut(usize, f32)) {
         let r = moffat_radius(self.amp.abs(), floor, self.alpha, self.beta).min(600.0) + 1.0;
         let (x0, x1) = (
             (self.x - r).floor().max(0.0) as usize,
@@ -351,7 +340,7 @@ impl StarModel {
             for x in x0..=x1 {
                 let d2 = (x as f64 - self.x).powi(2) + (y as f64 - self.y).powi(2);
                 if d2 <= r * r {
-                    img[y * w + x] += sign * (self.amp * tab.at(d2 / a2)) as f32;
+                    at(y * w + x, (self.amp * tab.at(d2 / a2)) as f32);
                 }
             }
         }
