@@ -158,6 +158,62 @@ fn adjoint_matches_finite_differences() {
     }
 }
 
+/// The linearised front view `J v` (Newton–CG's products) against central differences
+/// of the forward pass along random directions, and against the adjoint: `<J v, w>`
+/// equals `<v, Jᵀ w>` to rounding, in every case (thin to thick, star in a voxel,
+/// g near ±1, the fast sweep).
+#[test]
+fn linearised_forward_matches_differences_and_the_adjoint() {
+    let mut rng = Rng::new(0x2545f4914f6cdd1d);
+    for case in cases() {
+        let m = model(&case);
+        let x = random_tau(&mut rng, m.len(), case.tau_max);
+        let fwd = m.forward(&x);
+        for _ in 0..3 {
+            // A direction of both signs, scaled to each voxel's depth (as a log step).
+            let v: Vec<f64> = x
+                .iter()
+                .map(|&xv| (rng.uniform() - 0.5) * xv.max(1e-2))
+                .collect();
+            let jv = m.linearised(&x, &fwd, &v);
+            let along = |t: f64| {
+                let xt: Vec<f64> = x.iter().zip(&v).map(|(a, b)| a + t * b).collect();
+                m.forward(&xt).image
+            };
+            let central = |t: f64| -> Vec<f64> {
+                along(t)
+                    .iter()
+                    .zip(along(-t))
+                    .map(|(a, b)| (a - b) / (2.0 * t))
+                    .collect()
+            };
+            let (c1, c2) = (central(1e-3), central(5e-4));
+            let scale = jv.iter().fold(0.0f64, |a, g| a.max(g.abs()));
+            assert!(scale > 0.0, "{}: J v is zero", case.name);
+            let worst = jv
+                .iter()
+                .zip(c1.iter().zip(&c2))
+                .map(|(j, (a, b))| (j - (4.0 * b - a) / 3.0).abs())
+                .fold(0.0f64, f64::max);
+            assert!(
+                worst < 1e-7 * scale,
+                "{}: J v vs differences, worst {worst:e} of {scale:e}",
+                case.name
+            );
+            let w: Vec<f64> = (0..case.n * case.n).map(|_| rng.uniform() - 0.4).collect();
+            let jtw = m.gradient(&x, &fwd, &w);
+            let lhs: f64 = jv.iter().zip(&w).map(|(a, b)| a * b).sum();
+            let rhs: f64 = v.iter().zip(&jtw).map(|(a, b)| a * b).sum();
+            let size: f64 = jv.iter().zip(&w).map(|(a, b)| (a * b).abs()).sum();
+            assert!(
+                (lhs - rhs).abs() <= 1e-12 * size,
+                "{}: <J v, w> {lhs:e} vs <v, Jt w> {rhs:e}",
+                case.name
+            );
+        }
+    }
+}
+
 /// The forward pass is MODEL.md's front view: it equals the renderer's.
 #[test]
 fn forward_equals_the_renderer() {

@@ -158,7 +158,15 @@ fn cases(root: &Path) -> Vec<(PathBuf, Case)> {
         refused(
             "--prior field with Powell",
             fit(d, &["--prior", "field", "--optimizer", "powell"]),
-            "--optimizer gradient",
+            "--optimizer newton",
+            &[],
+        )
+    });
+    case(&|d| {
+        refused(
+            "--optimizer newton without --prior field",
+            fit(d, &["--optimizer", "newton"]),
+            "add --prior field",
             &[],
         )
     });

@@ -300,9 +300,9 @@ pub fn fit_ideal(
         s.prior = variant.parse().map_err(parse_err)?;
         s.init = crate::fit::Init::Flat;
     }
-    // The random field is fitted by the gradient strategy in its own coordinates.
+    // The random field is fitted by Newton–CG in its own coordinates.
     if s.prior == crate::fit::optimize::Prior::Field {
-        s.optimizer = crate::fit::strategy::OptimizerKind::Gradient;
+        s.optimizer = crate::fit::strategy::OptimizerKind::Newton;
     }
     let _ = std::fs::remove_dir_all(out);
     let t0 = Instant::now();

@@ -434,8 +434,9 @@ pub struct ReconstructArgs {
     /// turns a zero point into L_sun.
     #[arg(long)]
     pub band: Option<String>,
-    /// Strategy: gradient (L-BFGS on the exact adjoint, every voxel at once) or
-    /// powell (the paper's shell-ordered per-voxel line searches).
+    /// Strategy: gradient (L-BFGS on the exact adjoint, every voxel at once), powell
+    /// (the paper's shell-ordered per-voxel line searches) or newton (Gauss–Newton
+    /// with conjugate gradients: --prior field only, and its default).
     #[arg(long, value_parser = clap::value_parser!(crate::fit::strategy::OptimizerKind))]
     pub optimizer: Option<crate::fit::strategy::OptimizerKind>,
     /// Illumination inside the gradient fit: exact, fast or auto (default: fast from
@@ -669,10 +670,10 @@ fn settings_checked(
             d => d,
         },
         band: rec.band,
-        // The random field is fitted in its whitened coordinates by the gradient fit.
+        // The random field is fitted in its whitened coordinates by Newton–CG.
         optimizer: rec.optimizer.unwrap_or(
             if rec.prior == Some(crate::fit::optimize::Prior::Field) {
-                crate::fit::strategy::OptimizerKind::Gradient
+                crate::fit::strategy::OptimizerKind::Newton
             } else {
                 crate::fit::settings::DEFAULT_OPTIMIZER
             },
@@ -688,11 +689,11 @@ fn settings_checked(
     };
     s.dust()?;
     if s.prior == crate::fit::optimize::Prior::Field {
-        if s.optimizer != crate::fit::strategy::OptimizerKind::Gradient {
+        if !s.optimizer.is_gradient_based() {
             bail!(
-                "--prior field is fitted by the gradient strategy in the field's own \
-                 coordinates; Powell's per-voxel line searches cannot take it (use \
-                 --optimizer gradient, or leave --optimizer out)"
+                "--prior field is fitted in the field's own coordinates by newton or \
+                 gradient; Powell's per-voxel line searches cannot take it (use \
+                 --optimizer newton, or leave --optimizer out)"
             );
         }
         if s.prior_weight.is_some() {
@@ -701,6 +702,14 @@ fn settings_checked(
                  and the field's own variance, not by a λ"
             );
         }
+    }
+    if s.optimizer == crate::fit::strategy::OptimizerKind::Newton
+        && s.prior != crate::fit::optimize::Prior::Field
+    {
+        bail!(
+            "--optimizer newton fits the random field only: add --prior field, or use \
+             --optimizer gradient or powell"
+        );
     }
     // The density of optical depth 1 across the box is 1/(kappa x side): it must stay
     // well inside float32 at every resolution.

@@ -119,7 +119,7 @@ pub fn one(dir: &Path, n: usize, seed: u64, mode: Mode) -> Result<Seed> {
     let out = dir.join(format!("prior{n}_{seed}"));
     let mut s = crate::bench::ideal_settings(&frame, &out, n, crate::fit::Preset::Balanced)?;
     s.prior = crate::fit::optimize::Prior::Field;
-    s.optimizer = crate::fit::strategy::OptimizerKind::Gradient;
+    s.optimizer = crate::fit::strategy::OptimizerKind::Newton;
     s.uncertainty = mode;
     let _ = std::fs::remove_dir_all(&out);
     let t0 = std::time::Instant::now();

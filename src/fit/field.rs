@@ -57,6 +57,12 @@ pub const ENVELOPE_WIDTH: [f64; 3] = [10.0, 30.0, 60.0];
 /// L-BFGS iterations per sweep (the driver's unit of work, logging and checkpoints).
 pub const ITERATIONS_PER_SWEEP: usize = 20;
 
+/// Newton–CG's sweep: steps until this many metric products and evaluations are
+/// spent, each step's CG capped at as many products. On two prior draws at 32³ a cap
+/// of 20 ended at chi² per pixel 5.5 and 34, 50 at 2.0 and 3.7, 100 at 1.5 and 1.1
+/// in twice 50's time (docs/BENCHMARKS.md, "Newton–CG").
+pub const PRODUCTS_PER_SWEEP: usize = 50;
+
 /// Parameters beyond ξ: the envelope's three coefficients.
 pub const ENVELOPE: usize = 3;
 
@@ -425,12 +431,43 @@ pub struct Field {
     /// The prior's centre in θ = (ξ, c): zeros for a fit; a draw from the prior for a
     /// randomize-then-optimize sample (`set_prior_centre`).
     centre: Vec<f64>,
+    solver: Solver,
+}
+
+/// How the field's objective is minimised (`--optimizer newton` or `gradient`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Solver {
+    /// L-BFGS on (ξ, c), `ITERATIONS_PER_SWEEP` iterations a sweep.
+    Lbfgs,
+    /// Gauss–Newton with CG (`fit::newton`) on the Fisher metric plus the prior's,
+    /// steps until a sweep has used `PRODUCTS_PER_SWEEP` gradients' worth of work.
+    #[default]
+    Newton,
+}
+
+impl Solver {
+    pub fn of(kind: super::strategy::OptimizerKind) -> Self {
+        match kind {
+            super::strategy::OptimizerKind::Newton => Self::Newton,
+            _ => Self::Lbfgs,
+        }
+    }
+}
+
+/// The linearisation at one point that the metric products `M v` reuse: the optical
+/// depths, their derivative in u, the forward pass and the nuisance columns fitted.
+struct Linear {
+    x: Vec<f64>,
+    dx: Vec<f64>,
+    fwd: crate::render::adjoint::Forward,
+    cols: Vec<Vec<f64>>,
 }
 
 impl Field {
     /// A level's fit of side `problem.n` in a run whose last level is `final_n`: from
     /// `state` (this level's, or a coarser level's ξ passed on), else from the densities
     /// `rho` (ξ = 0 and the envelope that fits them).
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
         problem: Problem,
         rho: &[f32],
@@ -439,6 +476,7 @@ impl Field {
         nuisance: Nuisance,
         rules: Rules,
         state: Option<GradientState>,
+        solver: Solver,
     ) -> Result<Self> {
         let n = problem.n;
         let kh = problem.dust.kappa * problem.h;
@@ -505,6 +543,7 @@ impl Field {
             kh,
             upper: rules.tau_max,
             centre: vec![0.0; len + ENVELOPE],
+            solver,
         };
         f.point.x = theta;
         f.reevaluate();
@@ -591,6 +630,97 @@ impl Field {
         }
     }
 
+    fn linearise(&self, theta: &[f64], terms: &Terms) -> Linear {
+        let (x, dx) = self.depths(theta);
+        let fwd = self.objective.model.forward(&x);
+        let cols = self.objective.active_columns(terms);
+        Linear { x, dx, fwd, cols }
+    }
+
+    /// `M v` for the Gauss–Newton metric `M = Jᵀ W J + P` in θ at `lin`: `J` the
+    /// image's Jacobian through the ceiling, exp and the FFT, the nuisance terms
+    /// projected out, `P` the prior's (1 on ξ, 1/w_j² on the envelope).
+    fn metric(&self, lin: &Linear, v: &[f64]) -> Vec<f64> {
+        let len = self.spectrum.len();
+        let (vxi, vc) = v.split_at(len);
+        let s = self.spectrum.crop(&self.spectrum.apply(vxi));
+        let dx: Vec<f64> = s
+            .par_iter()
+            .zip(&self.r)
+            .zip(&lin.dx)
+            .map(|((s, r), d)| (vc[0] + vc[1] * r + vc[2] * r * r + s) * d)
+            .collect();
+        let mut ji = self.objective.model.linearised(&lin.x, &lin.fwd, &dx);
+        self.objective.project_out(&lin.cols, &mut ji);
+        ji.iter_mut()
+            .zip(&self.objective.weight)
+            .for_each(|(j, w)| *j *= w);
+        let gx = self.objective.model.gradient(&lin.x, &lin.fwd, &ji);
+        let gu: Vec<f64> = gx.iter().zip(&lin.dx).map(|(g, d)| g * d).collect();
+        let mut out = self.spectrum.apply(&self.spectrum.extend(&gu));
+        out.par_iter_mut().zip(vxi).for_each(|(o, v)| *o += v);
+        for (j, w) in ENVELOPE_WIDTH.iter().enumerate() {
+            let g: f64 = gu
+                .iter()
+                .zip(&self.r)
+                .map(|(g, r)| g * r.powi(j as i32))
+                .sum();
+            out.push(g + vc[j] / (w * w));
+        }
+        out
+    }
+
+    /// One sweep of Newton–CG: steps until `PRODUCTS_PER_SWEEP` gradients' worth of
+    /// products and evaluations are spent (each step at most that many products).
+    fn sweep_newton(&mut self, deadline: Option<Instant>) -> SweepStats {
+        let t0 = Instant::now();
+        let err_before = self.terms.chi2;
+        let mut point = self.point.clone();
+        let mut state = (self.terms.clone(), self.x.clone());
+        let (mut used, mut work) = (0u64, 0u64);
+        let budget = PRODUCTS_PER_SWEEP as u64;
+        let this = &*self;
+        while used < budget {
+            let lin = this.linearise(&point.x, &state.0);
+            let (s, t) = super::newton::step(
+                &mut point,
+                &mut |v| this.metric(&lin, v),
+                &mut |theta: &[f64]| {
+                    let e = this.evaluate(theta);
+                    ((e.terms, e.x), e.value, e.grad, e.diag)
+                },
+                PRODUCTS_PER_SWEEP,
+                deadline,
+            );
+            // The linearisation's forward pass, the products, the line search.
+            used += 1 + s.products + s.evaluations;
+            work += s.products + s.evaluations;
+            if s.stopped {
+                // Back to the sweep's start: a checkpoint holds only whole sweeps.
+                return SweepStats {
+                    err_before,
+                    ..SweepStats::stopped(err_before, work, t0.elapsed().as_secs_f64())
+                };
+            }
+            match t {
+                Some(t) => state = t,
+                None => break,
+            }
+        }
+        self.point = point;
+        (self.terms, self.x) = state;
+        SweepStats {
+            err_before,
+            err_after: self.terms.chi2,
+            drift: 0.0,
+            evaluations: work,
+            seconds: t0.elapsed().as_secs_f64(),
+            complete: true,
+            kept_lower: None,
+            at_ceiling: 0,
+        }
+    }
+
     /// Moves the prior's centre to `centre` (θ's length: ξ on the padded grid, then the
     /// envelope's coefficients): the prior becomes `½|ξ - ξ₀|² + ½ Σ ((c_j - c₀_j)/w_j)²`.
     /// With ξ₀ ~ N(0, 1), c₀_j ~ N(0, w_j²) and the target's noise redrawn, the fit's
@@ -656,6 +786,14 @@ impl Strategy for Field {
         deadline: Option<Instant>,
         _device: Option<&mut crate::render::opencl::OpenClBackend>,
     ) -> Result<SweepStats> {
+        if self.solver == Solver::Newton {
+            let mut s = self.sweep_newton(deadline);
+            if s.complete {
+                let ceiling = 0.999 * self.upper;
+                s.at_ceiling = self.x.iter().filter(|&&x| x >= ceiling).count() as u64;
+            }
+            return Ok(s);
+        }
         // On copies, as `evaluate` borrows the field; the terms and optical depths
         // follow the accepted point together.
         let mut point = self.point.clone();
@@ -876,6 +1014,83 @@ mod tests {
         assert!((ceiling(-5.0, 14.0).0 / (-5.0f64).exp() - 1.0).abs() < 1e-3);
     }
 
+    /// Newton–CG's metric products: `M` is symmetric, and `vᵀ M v` is the prior's
+    /// `vᵀ P v` plus `|P⊥ J v|²_W` with `J v` from central differences of the image
+    /// (the sky plane's columns projected out, as variable projection's Jacobian).
+    #[test]
+    fn the_metric_is_the_gauss_newton_product() {
+        use crate::model::dust::Dust;
+        use crate::model::scene::Star;
+        let n = 6;
+        let dust = Dust::new(0.6, 0.6, 1.0).unwrap();
+        let star = Star::new(glam::DVec3::new(0.03, -0.02, 0.01), 1.0).unwrap();
+        let mut rng = crate::model::synth::Rng::new(11);
+        let problem = Problem {
+            n,
+            h: 1.0 / n as f64,
+            dust,
+            stars: vec![star],
+            target: (0..n * n).map(|_| 0.02 * rng.uniform()).collect(),
+            weight: (0..n * n).map(|_| 1e7 * (0.5 + rng.uniform())).collect(),
+        };
+        let nuisance = Nuisance {
+            sky: true,
+            star_psf: None,
+        };
+        let f = Field::new(
+            problem,
+            &vec![0.3f32; n * n * n],
+            Spectrum::new(n, n, &Hyper::default()).unwrap(),
+            Illumination::Exact,
+            nuisance,
+            Rules::default(),
+            None,
+            Solver::Newton,
+        )
+        .unwrap();
+        let len = f.spectrum.len();
+        let mut theta: Vec<f64> = (0..len).map(|_| rng.uniform() - 0.5).collect();
+        theta.extend([-1.0, 0.5, -2.0]);
+        let e = f.evaluate(&theta);
+        let lin = f.linearise(&theta, &e.terms);
+        let draw = |rng: &mut crate::model::synth::Rng| -> Vec<f64> {
+            (0..len + ENVELOPE).map(|_| rng.uniform() - 0.5).collect()
+        };
+        let (v, w) = (draw(&mut rng), draw(&mut rng));
+        let (mv, mw) = (f.metric(&lin, &v), f.metric(&lin, &w));
+        let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+        let (a, b) = (dot(&mv, &w), dot(&v, &mw));
+        assert!((a - b).abs() < 1e-10 * a.abs().max(1.0), "{a} vs {b}");
+        let image = |t: &[f64]| f.objective.model.forward(&f.depths(t).0).image;
+        let step = 1e-5;
+        let shifted =
+            |s: f64| -> Vec<f64> { theta.iter().zip(&v).map(|(t, d)| t + s * d).collect() };
+        let mut jv: Vec<f64> = image(&shifted(step))
+            .iter()
+            .zip(image(&shifted(-step)))
+            .map(|(p, m)| (p - m) / (2.0 * step))
+            .collect();
+        f.objective.project_out(&lin.cols, &mut jv);
+        let data: f64 = jv
+            .iter()
+            .zip(&f.objective.weight)
+            .map(|(j, w)| w * j * j)
+            .sum();
+        let prior: f64 = dot(&v[..len], &v[..len])
+            + (0..ENVELOPE)
+                .map(|j| (v[len + j] / ENVELOPE_WIDTH[j]).powi(2))
+                .sum::<f64>();
+        let vmv = dot(&v, &mv);
+        assert!(
+            data > prior,
+            "the data term should matter: {data} vs {prior}"
+        );
+        assert!(
+            (vmv - (data + prior)).abs() < 1e-6 * vmv,
+            "vᵀMv {vmv} vs {data} + {prior}"
+        );
+    }
+
     /// ∂E/∂θ (through the ceiling, exp, the FFT and the adjoint renderer) against
     /// central finite differences, on ξ components and the envelope's coefficients.
     #[test]
@@ -903,6 +1118,7 @@ mod tests {
             Nuisance::default(),
             Rules::default(),
             None,
+            Solver::Lbfgs,
         )
         .unwrap();
         let len = f.spectrum.len();

@@ -13,6 +13,7 @@ pub mod interrupt;
 pub mod lbfgs;
 pub mod linesearch;
 pub mod luminosity;
+pub mod newton;
 pub mod objective;
 pub mod optimize;
 pub mod prior;
@@ -320,9 +321,14 @@ fn setup(
     progress: &mut dyn Progress,
 ) -> Result<Setup> {
     // Before anything is read or written (the command line refuses it first).
-    if settings.prior == Prior::Field && settings.optimizer != OptimizerKind::Gradient {
+    if settings.prior == Prior::Field && !settings.optimizer.is_gradient_based() {
         return Err(crate::error::refused(anyhow!(
-            "--prior field is fitted by the gradient strategy only (--optimizer gradient)"
+            "--prior field is fitted by --optimizer newton or gradient only"
+        )));
+    }
+    if settings.optimizer == OptimizerKind::Newton && settings.prior != Prior::Field {
+        return Err(crate::error::refused(anyhow!(
+            "--optimizer newton fits the random field only (--prior field)"
         )));
     }
     let out = &settings.out;
@@ -417,7 +423,7 @@ fn setup(
         .with_context(|| format!("{}: cannot create the folder", out.display()))?;
     crate::prepare::write_outputs(&prepared, out)?;
     let backend = open(settings)?;
-    let gradient_fit = settings.optimizer == OptimizerKind::Gradient;
+    let gradient_fit = settings.optimizer.is_gradient_based();
     // The Powell line searches run on an OpenCL device where one is chosen; the
     // gradient fit runs on the CPU (rayon).
     let mut device_opt = if gradient_fit {
@@ -533,6 +539,7 @@ fn outputs(
                 illumination: settings.fit_illumination,
                 nuisance: nuisance_at(prepared, settings, opt.n())?,
                 state,
+                solver: crate::fit::field::Solver::of(settings.optimizer),
             }),
             None => None,
         },

@@ -126,6 +126,31 @@ impl Objective {
         cols
     }
 
+    /// The nuisance columns fitted at the point of `terms`: all of them, less the
+    /// star's where its flux was held at 0 (the bound is active there).
+    pub(crate) fn active_columns(&self, terms: &Terms) -> Vec<Vec<f64>> {
+        let mut cols = self.columns();
+        if self.nuisance.star_psf.is_some() && terms.star_flux == Some(0.0) {
+            cols.pop();
+        }
+        cols
+    }
+
+    /// `y ← y - B a`, `a` the weighted least-squares amplitudes of the columns `B`
+    /// for `y`: the part of an image change the nuisance terms cannot absorb
+    /// (variable projection's Jacobian is this projection of the image's).
+    pub(crate) fn project_out(&self, cols: &[Vec<f64>], y: &mut [f64]) {
+        if cols.is_empty() {
+            return;
+        }
+        let amp = solve_amplitudes(cols, &self.weight, y);
+        for (c, a) in cols.iter().zip(&amp) {
+            if *a != 0.0 {
+                y.iter_mut().zip(c).for_each(|(y, b)| *y -= a * b);
+            }
+        }
+    }
+
     /// chi², ∂chi²/∂I, and the nuisance amplitudes that minimise chi² for this image.
     fn data_term(&self, fwd: &Forward) -> (f64, Vec<f64>, Option<[f64; 3]>, Option<f64>) {
         let cols = self.columns();

@@ -10,7 +10,7 @@
 //! - `gradient` with `--prior field`: L-BFGS on a random field's whitened
 //!   coordinates (`fit::field`).
 
-use super::field::{Field, Spectrum};
+use super::field::{Field, Solver, Spectrum};
 use super::gradient::{Gradient, GradientState};
 use super::objective::Nuisance;
 use super::optimize::{Optimizer, Prior, Problem, Rules, SweepStats};
@@ -19,7 +19,7 @@ use crate::model::scene::{Camera, Scene, ViewSpec};
 use crate::model::volume::Volume;
 use crate::render::Backend;
 use crate::render::opencl::OpenClBackend;
-use anyhow::Result;
+use anyhow::{Result, bail};
 use std::time::Instant;
 
 /// Which strategy fits the density.
@@ -31,9 +31,20 @@ pub enum OptimizerKind {
     Powell,
     /// Projected L-BFGS on the exact gradient of the whole objective.
     Gradient,
+    /// Gauss–Newton with conjugate gradients (`fit::newton`) on the random field's
+    /// whitened coordinates: `--prior field` only, and its default.
+    Newton,
 }
 
-crate::keywords!(OptimizerKind { Powell => "powell", Gradient => "gradient" });
+crate::keywords!(OptimizerKind { Powell => "powell", Gradient => "gradient", Newton => "newton" });
+
+impl OptimizerKind {
+    /// Whether the strategy fits every voxel at once from the exact adjoint, on the
+    /// CPU, with the nuisance terms (everything but Powell).
+    pub fn is_gradient_based(self) -> bool {
+        self != Self::Powell
+    }
+}
 
 /// The nuisance terms a strategy fitted with the density.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -108,7 +119,7 @@ pub fn build(
             p.set_rules(rules);
             Box::new(p)
         }
-        (OptimizerKind::Gradient, Prior::Field) => Box::new(Field::new(
+        (OptimizerKind::Gradient | OptimizerKind::Newton, Prior::Field) => Box::new(Field::new(
             problem,
             &rho(start),
             Spectrum::new(n, final_n, &s.field)?,
@@ -116,7 +127,11 @@ pub fn build(
             nuisance,
             rules,
             state,
+            Solver::of(s.optimizer),
         )?),
+        (OptimizerKind::Newton, _) => {
+            bail!("--optimizer newton fits the random field only (--prior field)")
+        }
         (OptimizerKind::Gradient, _) => Box::new(Gradient::new(
             problem,
             &rho(start),
@@ -134,8 +149,8 @@ pub fn build(
 pub fn state_kind(settings: &Settings) -> (bool, bool) {
     match (settings.optimizer, settings.prior) {
         (OptimizerKind::Powell, _) => (false, false),
-        (OptimizerKind::Gradient, Prior::Field) => (true, true),
-        (OptimizerKind::Gradient, _) => (true, false),
+        (OptimizerKind::Gradient | OptimizerKind::Newton, Prior::Field) => (true, true),
+        (OptimizerKind::Gradient | OptimizerKind::Newton, _) => (true, false),
     }
 }
 

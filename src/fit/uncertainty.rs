@@ -148,6 +148,7 @@ pub struct FieldKnobs {
     pub illumination: Illumination,
     pub nuisance: Nuisance,
     pub state: GradientState,
+    pub solver: field::Solver,
 }
 
 /// Knobs of the main fit the members reuse.
@@ -224,6 +225,7 @@ fn field_member(
             x: start,
             memory: Default::default(),
         }),
+        f.solver,
     )?;
     fit.set_prior_centre(centre)?;
     for _ in 0..sweeps {

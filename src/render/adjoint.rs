@@ -171,6 +171,43 @@ impl FrontModel {
         Forward { image, lit, t }
     }
 
+    /// The linearised front view `J dx = (∂I/∂x) dx` at the state `fwd` of
+    /// `forward(x)`: the image's first-order change for a change `dx` of the optical
+    /// depths, exact (not a finite difference). With `gradient` (`Jᵀ`) it makes the
+    /// Gauss–Newton products `Jᵀ W J v` of the field fit's Newton–CG. The chain rule
+    /// through the same three places as `gradient`, per voxel `v` of a column:
+    /// `dI += T_v (e^{-x_v} L_v dx_v - a_v Σ_k lit_k dτ_k - a_v L_v Σ_{w before v} dx_w)`
+    /// with `dτ_k = M_k dx` (one illumination per star, as the forward pass).
+    pub fn linearised(&self, x: &[f64], fwd: &Forward, dx: &[f64]) -> Vec<f64> {
+        let n = self.n;
+        let nxy = n * n;
+        let dtau: Vec<Vec<f64>> = self
+            .illumination_ops
+            .iter()
+            .map(|op| op.apply(dx))
+            .collect();
+        (0..nxy)
+            .into_par_iter()
+            .map(|p| {
+                // `before`: Σ dx of the voxels between this one and the observer.
+                let (mut before, mut sum) = (0.0, 0.0);
+                for z in (0..n).rev() {
+                    let v = z * nxy + p;
+                    let e = (-x[v]).exp();
+                    let a = -(-x[v]).exp_m1();
+                    let (mut l, mut dl) = (0.0, 0.0);
+                    for (lk, dk) in fwd.lit.iter().zip(&dtau) {
+                        l += lk[v];
+                        dl += lk[v] * dk[v];
+                    }
+                    sum += fwd.t[v] * (e * l * dx[v] - a * dl - a * l * before);
+                    before += dx[v];
+                }
+                sum
+            })
+            .collect()
+    }
+
     /// ∂E/∂x for `dimage = ∂E/∂I` (per pixel), at the state `fwd` of `forward(x)`.
     pub fn gradient(&self, x: &[f64], fwd: &Forward, dimage: &[f64]) -> Vec<f64> {
         self.gradient_and_curvature(x, fwd, dimage, None).0
