@@ -158,7 +158,7 @@ fn cases(root: &Path) -> Vec<(PathBuf, Case)> {
         refused(
             "--prior field with Powell",
             fit(d, &["--prior", "field", "--optimizer", "powell"]),
-            "--optimizer newton",
+            "--optimizer gradient",
             &[],
         )
     });

@@ -354,12 +354,23 @@ fn gradient_fit_resumes_bit_for_bit() {
 
 /// The random-field fit through a chain of `--max-time` resumes: its checkpoints hold
 /// (ξ, envelope) and the L-BFGS memory mid-level and a finished level's ξ for the
-/// next, and the resumed volume is the uninterrupted one, bit for bit.
+/// next, and the resumed volume is the uninterrupted one, bit for bit; with
+/// `--optimizer newton` too (no memory: a sweep is a function of θ alone).
 #[test]
 fn field_fit_resumes_bit_for_bit() {
+    field_chain(&[]);
+}
+
+#[test]
+fn newton_field_fit_resumes_bit_for_bit() {
+    field_chain(&["--optimizer", "newton"]);
+}
+
+fn field_chain(solver: &[&str]) {
     let root = tempfile::tempdir().unwrap();
     let with = |out: &Path, extra: &[&str]| -> Vec<String> {
         let mut e = vec!["--prior", "field"];
+        e.extend_from_slice(solver);
         e.extend_from_slice(extra);
         fit_args(EXAMPLE, out, &e)
             .into_iter()

@@ -222,8 +222,14 @@ fn prior_draws_are_covered_under_the_field_prior() {
     let seeds = [1u64, 2];
     let (mut c68, mut c95) = (0.0, 0.0);
     for seed in seeds {
-        let r =
-            calibration::one(tmp.path(), 16, seed, nebula3d::fit::uncertainty::Mode::Fast).unwrap();
+        let r = calibration::one(
+            tmp.path(),
+            16,
+            seed,
+            nebula3d::fit::uncertainty::Mode::Fast,
+            Default::default(),
+        )
+        .unwrap();
         let c = r.coverage;
         assert!(c.all95 >= c.all68 && c.dense95 >= c.dense68, "{c:?}");
         c68 += c.all68 / seeds.len() as f64;

@@ -172,6 +172,7 @@ pub fn ideal_settings(
         ..Default::default()
     };
     Ok(crate::fit::Settings {
+        sampler: Default::default(),
         prepare: prep,
         ..synthetic_settings(frame, out, n, dust, preset)?
     })
@@ -187,6 +188,7 @@ pub fn synthetic_settings(
     preset: crate::fit::Preset,
 ) -> Result<crate::fit::Settings> {
     Ok(crate::fit::Settings {
+        sampler: Default::default(),
         input: frame.to_path_buf(),
         out: out.to_path_buf(),
         prepare: crate::prepare::PrepareOptions::default(),
@@ -300,9 +302,9 @@ pub fn fit_ideal(
         s.prior = variant.parse().map_err(parse_err)?;
         s.init = crate::fit::Init::Flat;
     }
-    // The random field is fitted by Newton–CG in its own coordinates.
+    // The random field is fitted by the gradient strategy in its own coordinates.
     if s.prior == crate::fit::optimize::Prior::Field {
-        s.optimizer = crate::fit::strategy::OptimizerKind::Newton;
+        s.optimizer = crate::fit::strategy::OptimizerKind::Gradient;
     }
     let _ = std::fs::remove_dir_all(out);
     let t0 = Instant::now();

@@ -434,9 +434,9 @@ pub struct ReconstructArgs {
     /// turns a zero point into L_sun.
     #[arg(long)]
     pub band: Option<String>,
-    /// Strategy: gradient (L-BFGS on the exact adjoint, every voxel at once), powell
-    /// (the paper's shell-ordered per-voxel line searches) or newton (Gauss–Newton
-    /// with conjugate gradients: --prior field only, and its default).
+    /// Strategy: gradient (L-BFGS on the exact adjoint, every voxel at once; the
+    /// default with --prior field), powell (the paper's shell-ordered per-voxel line
+    /// searches) or newton (Gauss–Newton with conjugate gradients; --prior field only).
     #[arg(long, value_parser = clap::value_parser!(crate::fit::strategy::OptimizerKind))]
     pub optimizer: Option<crate::fit::strategy::OptimizerKind>,
     /// Illumination inside the gradient fit: exact, fast or auto (default: fast from
@@ -663,6 +663,9 @@ fn settings_checked(
         init: rec.init.unwrap_or(crate::fit::settings::DEFAULT_INIT),
         sweeps: rec.sweeps,
         uncertainty: rec.uncertainty.unwrap_or_default(),
+        // MGVI's samples are measured by `bench coverage --sampler mgvi` only: at the
+        // fit they are not calibrated (docs/BENCHMARKS.md, "Newton–CG").
+        sampler: Default::default(),
         distance_pc: match distance {
             Some(d) if !(d.is_finite() && d > 0.0) => {
                 bail!("--distance must be a positive number of parsecs (got {d})")
@@ -670,10 +673,11 @@ fn settings_checked(
             d => d,
         },
         band: rec.band,
-        // The random field is fitted in its whitened coordinates by Newton–CG.
+        // The random field is fitted in its whitened coordinates by L-BFGS: Newton–CG
+        // reaches lower chi² but worse volumes on outside frames (docs/BENCHMARKS.md).
         optimizer: rec.optimizer.unwrap_or(
             if rec.prior == Some(crate::fit::optimize::Prior::Field) {
-                crate::fit::strategy::OptimizerKind::Newton
+                crate::fit::strategy::OptimizerKind::Gradient
             } else {
                 crate::fit::settings::DEFAULT_OPTIMIZER
             },
@@ -691,9 +695,9 @@ fn settings_checked(
     if s.prior == crate::fit::optimize::Prior::Field {
         if !s.optimizer.is_gradient_based() {
             bail!(
-                "--prior field is fitted in the field's own coordinates by newton or \
-                 gradient; Powell's per-voxel line searches cannot take it (use \
-                 --optimizer newton, or leave --optimizer out)"
+                "--prior field is fitted in the field's own coordinates by gradient or \
+                 newton; Powell's per-voxel line searches cannot take it (use \
+                 --optimizer gradient, or leave --optimizer out)"
             );
         }
         if s.prior_weight.is_some() {

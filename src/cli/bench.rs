@@ -50,6 +50,11 @@ pub struct BenchArgs {
     /// bench coverage: the ensemble whose intervals are scored (fast or full).
     #[arg(long, default_value = "fast", value_parser = clap::value_parser!(crate::fit::uncertainty::Mode))]
     pub uncertainty: crate::fit::uncertainty::Mode,
+    /// bench coverage: how the posterior is sampled: rto (what reconstruct does) or
+    /// mgvi (the Gaussian of the Fisher metric plus the prior at the fit, measured
+    /// against it and not calibrated: docs/BENCHMARKS.md).
+    #[arg(long, default_value = "rto", value_parser = clap::value_parser!(crate::fit::uncertainty::Sampler))]
+    pub sampler: crate::fit::uncertainty::Sampler,
 }
 
 use super::Reporter;

@@ -315,7 +315,9 @@ fn bench_cmd(a: &BenchArgs, rep: &Reporter) -> Result<()> {
         "depth" => bench::depth(&a.sizes, &a.kinds, &a.variants, a.seeds, rep),
         "presets" => bench::presets(&a.sizes, rep),
         "coverage" => {
-            crate::fit::calibration::run(&a.sizes, a.seeds, a.uncertainty, |l| println!("{l}"))
+            crate::fit::calibration::run(&a.sizes, a.seeds, a.uncertainty, a.sampler, |l| {
+                println!("{l}")
+            })
         }
         other => Err(invalid(anyhow!(
             "unknown benchmark '{other}'; available: render, illumination, adjoint, reconstruct, depth, presets, coverage"

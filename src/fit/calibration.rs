@@ -8,7 +8,7 @@
 
 use crate::fit::field::{Hyper, Spectrum, padded};
 use crate::fit::optimize::TAU_MAX;
-use crate::fit::uncertainty::Mode;
+use crate::fit::uncertainty::{Mode, Sampler};
 use crate::model::synth::Rng;
 use crate::model::volume::Volume;
 use anyhow::{Context, Result};
@@ -112,15 +112,16 @@ pub struct Seed {
 }
 
 /// One seed: a prior draw of side `n`, its ideal frame, the fit with `mode`.
-pub fn one(dir: &Path, n: usize, seed: u64, mode: Mode) -> Result<Seed> {
+pub fn one(dir: &Path, n: usize, seed: u64, mode: Mode, sampler: Sampler) -> Result<Seed> {
     let truth = prior_draw(n, seed, &Hyper::default())?;
     let frame = dir.join(format!("prior{n}_{seed}.fits"));
     crate::bench::ideal_frame(&frame, &truth, NOISE, seed)?;
     let out = dir.join(format!("prior{n}_{seed}"));
     let mut s = crate::bench::ideal_settings(&frame, &out, n, crate::fit::Preset::Balanced)?;
     s.prior = crate::fit::optimize::Prior::Field;
-    s.optimizer = crate::fit::strategy::OptimizerKind::Newton;
+    s.optimizer = crate::fit::strategy::OptimizerKind::Gradient;
     s.uncertainty = mode;
+    s.sampler = sampler;
     let _ = std::fs::remove_dir_all(&out);
     let t0 = std::time::Instant::now();
     let o = crate::fit::run(&s, None, &mut crate::fit::Silent)?;
@@ -141,7 +142,13 @@ pub fn one(dir: &Path, n: usize, seed: u64, mode: Mode) -> Result<Seed> {
 
 /// `nebula3d bench coverage`: `seeds` prior draws at each size, one table line each
 /// and the mean over the seeds, through `line`.
-pub fn run(sizes: &[usize], seeds: u64, mode: Mode, mut line: impl FnMut(&str)) -> Result<()> {
+pub fn run(
+    sizes: &[usize],
+    seeds: u64,
+    mode: Mode,
+    sampler: Sampler,
+    mut line: impl FnMut(&str),
+) -> Result<()> {
     if mode == Mode::Off {
         return Err(crate::error::refused(anyhow::anyhow!(
             "bench coverage scores the intervals of --uncertainty fast or full, not off"
@@ -161,7 +168,7 @@ pub fn run(sizes: &[usize], seeds: u64, mode: Mode, mut line: impl FnMut(&str)) 
     for &n in sizes {
         let mut sum = Coverage::default();
         for seed in 1..=seeds {
-            let r = one(&dir, n, seed, mode)?;
+            let r = one(&dir, n, seed, mode, sampler)?;
             let c = r.coverage;
             line(&format!(
                 "| {n}³ | {seed} | {:.1}% | {:.1}% | {:.1}% | {:.1}% | {:.2} | {:.2} | {:.1} | {:.1} |",

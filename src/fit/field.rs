@@ -437,11 +437,11 @@ pub struct Field {
 /// How the field's objective is minimised (`--optimizer newton` or `gradient`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Solver {
-    /// L-BFGS on (ξ, c), `ITERATIONS_PER_SWEEP` iterations a sweep.
+    /// L-BFGS on (ξ, c), `ITERATIONS_PER_SWEEP` iterations a sweep (the default).
+    #[default]
     Lbfgs,
     /// Gauss–Newton with CG (`fit::newton`) on the Fisher metric plus the prior's,
     /// steps until a sweep has used `PRODUCTS_PER_SWEEP` gradients' worth of work.
-    #[default]
     Newton,
 }
 
@@ -719,6 +719,74 @@ impl Field {
             kept_lower: None,
             at_ceiling: 0,
         }
+    }
+
+    /// A draw `δ ~ N(0, M⁻¹)` of the Laplace (Fisher) approximation of the posterior
+    /// about the current point, `M` the metric of `metric`: the right-hand side
+    /// `b = J_θᵀ W P⊥ n + P^{1/2} ε` (`n` a pixel noise draw, `ε ~ N(0, 1)`) has
+    /// covariance `M`, so `M⁻¹ b` has `M⁻¹` (MGVI's samples, Knollmüller & Enßlin
+    /// 2019). CG to `tolerance` of `|b|` or `cap` products; returns δ and the products.
+    pub fn metric_sample(
+        &self,
+        rng: &mut crate::model::synth::Rng,
+        cap: usize,
+        tolerance: f64,
+    ) -> (Vec<f64>, u64) {
+        let lin = self.linearise(&self.point.x, &self.terms);
+        let w = &self.objective.weight;
+        let mut noise: Vec<f64> = w
+            .iter()
+            .map(|&w| {
+                let e = rng.normal();
+                if w > 0.0 { e / w.sqrt() } else { 0.0 }
+            })
+            .collect();
+        self.objective.project_out(&lin.cols, &mut noise);
+        noise.iter_mut().zip(w).for_each(|(n, w)| *n *= w);
+        let gx = self.objective.model.gradient(&lin.x, &lin.fwd, &noise);
+        let gu: Vec<f64> = gx.iter().zip(&lin.dx).map(|(g, d)| g * d).collect();
+        let mut b = self.spectrum.apply(&self.spectrum.extend(&gu));
+        for v in b.iter_mut() {
+            *v += rng.normal();
+        }
+        for (j, width) in ENVELOPE_WIDTH.iter().enumerate() {
+            let g: f64 = gu
+                .iter()
+                .zip(&self.r)
+                .map(|(g, r)| g * r.powi(j as i32))
+                .sum();
+            b.push(g + rng.normal() / width);
+        }
+        let (delta, products) = super::newton::conjugate_gradient(
+            &mut |v| self.metric(&lin, v),
+            &b,
+            &self.point.diag,
+            cap,
+            tolerance,
+            None,
+        )
+        .expect("no deadline");
+        (delta, products)
+    }
+
+    /// θ: the padded grid's ξ, then the envelope's coefficients.
+    pub fn theta(&self) -> &[f64] {
+        &self.point.x
+    }
+
+    /// Moves the fit to `theta` (the optimizer's memory is dropped).
+    pub fn move_to(&mut self, theta: Vec<f64>) -> Result<()> {
+        if theta.len() != self.point.x.len() {
+            bail!(
+                "internal: a θ of {} values for a field of {}",
+                theta.len(),
+                self.point.x.len()
+            );
+        }
+        self.point.x = theta;
+        self.memory.reset();
+        self.reevaluate();
+        Ok(())
     }
 
     /// Moves the prior's centre to `centre` (θ's length: ξ on the padded grid, then the
@@ -1088,6 +1156,56 @@ mod tests {
         assert!(
             (vmv - (data + prior)).abs() < 1e-6 * vmv,
             "vᵀMv {vmv} vs {data} + {prior}"
+        );
+    }
+
+    /// MGVI's draws have covariance `M⁻¹`: over many draws the mean of `δᵀ M δ` is
+    /// θ's dimension (`E[bᵀ M⁻¹ b] = tr(M⁻¹ M)`), within the sampling error.
+    #[test]
+    fn metric_samples_have_the_inverse_metric_as_covariance() {
+        use crate::model::dust::Dust;
+        use crate::model::scene::Star;
+        let n = 4;
+        let dust = Dust::new(0.6, 0.6, 1.0).unwrap();
+        let star = Star::new(glam::DVec3::new(0.03, -0.02, 0.01), 1.0).unwrap();
+        let mut rng = crate::model::synth::Rng::new(5);
+        let problem = Problem {
+            n,
+            h: 1.0 / n as f64,
+            dust,
+            stars: vec![star],
+            target: (0..n * n).map(|_| 0.02 * rng.uniform()).collect(),
+            weight: (0..n * n).map(|_| 1e7 * (0.5 + rng.uniform())).collect(),
+        };
+        let f = Field::new(
+            problem,
+            &vec![0.3f32; n * n * n],
+            Spectrum::new(n, n, &Hyper::default()).unwrap(),
+            Illumination::Exact,
+            Nuisance {
+                sky: true,
+                star_psf: None,
+            },
+            Rules::default(),
+            None,
+            Solver::Newton,
+        )
+        .unwrap();
+        let lin = f.linearise(&f.point.x, &f.terms);
+        let dim = f.parameters();
+        let draws = 400;
+        let mut sum = 0.0;
+        for _ in 0..draws {
+            let (d, _) = f.metric_sample(&mut rng, 4 * dim, 1e-10);
+            let md = f.metric(&lin, &d);
+            sum += d.iter().zip(&md).map(|(a, b)| a * b).sum::<f64>();
+        }
+        let mean = sum / draws as f64;
+        // δᵀMδ is χ² with `dim` degrees of freedom: its mean's sd is √(2 dim / draws).
+        let tol = 4.0 * (2.0 * dim as f64 / draws as f64).sqrt();
+        assert!(
+            (mean - dim as f64).abs() < tol,
+            "mean {mean} against {dim} ± {tol}"
         );
     }
 

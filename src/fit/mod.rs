@@ -540,6 +540,7 @@ fn outputs(
                 nuisance: nuisance_at(prepared, settings, opt.n())?,
                 state,
                 solver: crate::fit::field::Solver::of(settings.optimizer),
+                sampler: settings.sampler,
             }),
             None => None,
         },

@@ -182,6 +182,9 @@ pub struct Settings {
     /// The random-field prior's hyperparameters (`--prior field`).
     #[serde(default)]
     pub field: crate::fit::field::Hyper,
+    /// How `--uncertainty` samples the posterior under `--prior field`.
+    #[serde(default)]
+    pub sampler: crate::fit::uncertainty::Sampler,
 }
 
 /// The strategy the command line uses when `--optimizer` is not given.

@@ -32,7 +32,7 @@ pub enum OptimizerKind {
     /// Projected L-BFGS on the exact gradient of the whole objective.
     Gradient,
     /// Gauss–Newton with conjugate gradients (`fit::newton`) on the random field's
-    /// whitened coordinates: `--prior field` only, and its default.
+    /// whitened coordinates: `--prior field` only.
     Newton,
 }
 

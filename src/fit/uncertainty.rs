@@ -149,7 +149,32 @@ pub struct FieldKnobs {
     pub nuisance: Nuisance,
     pub state: GradientState,
     pub solver: field::Solver,
+    pub sampler: Sampler,
 }
+
+/// How `--prior field`'s posterior samples are drawn.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Sampler {
+    /// Randomize-then-optimize: each member refits with the noise and the prior's
+    /// centre redrawn (`field_member`).
+    #[default]
+    Rto,
+    /// The Gaussian `N(θ_MAP, M⁻¹)` of the Fisher metric plus the prior at the main
+    /// fit (MGVI's samples), one CG solve per antithetic pair (`Field::metric_sample`).
+    Mgvi,
+}
+
+crate::keywords!(Sampler { Rto => "rto", Mgvi => "mgvi" });
+
+/// MGVI: CG per sample to this share of the right-hand side, at most `MGVI_CAP`
+/// metric products.
+pub const MGVI_TOLERANCE: f64 = 0.01;
+pub const MGVI_CAP: usize = 200;
+
+/// MGVI's members for `fast` and `full` (antithetic pairs: half as many CG solves).
+pub const MGVI_FAST: usize = 8;
+pub const MGVI_FULL: usize = 16;
 
 /// Knobs of the main fit the members reuse.
 pub struct Knobs {
@@ -163,10 +188,57 @@ pub struct Knobs {
     pub field: Option<FieldKnobs>,
 }
 
+fn mgvi(k: &Knobs) -> bool {
+    k.field.as_ref().is_some_and(|f| f.sampler == Sampler::Mgvi)
+}
+
+/// MGVI's members: `members` (even) samples `θ_MAP ± δ` of the main fit's Laplace
+/// approximation, each with its chi² against the target.
+fn mgvi_members(
+    p: &Problem,
+    rho: &[f32],
+    f: &FieldKnobs,
+    members: usize,
+    rng: &mut Rng,
+    stopped: &dyn Fn(usize) -> Result<()>,
+) -> Result<Vec<(Volume, f64)>> {
+    let n = p.n;
+    let mut fit = Field::new(
+        p.clone(),
+        rho,
+        field::Spectrum::new(n, n, &f.hyper)?,
+        f.illumination,
+        f.nuisance.clone(),
+        Rules::default(),
+        Some(f.state.clone()),
+        f.solver,
+    )?;
+    let centre = fit.theta().to_vec();
+    let mut out = vec![];
+    while out.len() < members {
+        stopped(out.len())?;
+        let (delta, _) = fit.metric_sample(rng, MGVI_CAP, MGVI_TOLERANCE);
+        for sign in [1.0, -1.0] {
+            let theta = centre
+                .iter()
+                .zip(&delta)
+                .map(|(c, d)| c + sign * d)
+                .collect();
+            fit.move_to(theta)?;
+            out.push((fit.volume(), fit.err()));
+        }
+        fit.move_to(centre.clone())?;
+    }
+    out.truncate(members);
+    Ok(out)
+}
+
 /// (members, sweeps) of `mode` with these knobs; None for `off`.
 pub fn size(mode: Mode, k: &Knobs) -> Option<(usize, usize)> {
     match (mode, k.field.is_some()) {
         (Mode::Off, _) => None,
+        (Mode::Fast, true) if mgvi(k) => Some((MGVI_FAST, 0)),
+        (Mode::Full, true) if mgvi(k) => Some((MGVI_FULL, 0)),
         (Mode::Fast, true) => Some(FIELD_FAST),
         (Mode::Full, true) => Some(FIELD_FULL),
         (Mode::Fast, false) => Some((FAST_MEMBERS, FAST_SWEEPS)),
@@ -322,25 +394,36 @@ pub fn estimate(
     let stars = vf.scene_stars()?;
     let npix = p.weight.iter().filter(|&&w| w > 0.0).count().max(1) as f64;
     let mut member_chi2 = vec![];
-    for m in 0..members {
-        let stopped = || -> Result<()> {
-            match super::interrupt::requested() {
-                Some(signal) => Err(super::interrupt::Stopped {
-                    signal,
-                    during: format!("the uncertainty ensemble (member {} of {members})", m + 1),
-                }
-                .into()),
-                None => Ok(()),
+    let stopped_at = |m: usize| -> Result<()> {
+        match super::interrupt::requested() {
+            Some(signal) => Err(super::interrupt::Stopped {
+                signal,
+                during: format!("the uncertainty ensemble (member {} of {members})", m + 1),
             }
-        };
+            .into()),
+            None => Ok(()),
+        }
+    };
+    let mut sampled = match &k.field {
+        Some(f) if f.sampler == Sampler::Mgvi => {
+            mgvi_members(p, rho, f, members, &mut rng, &stopped_at)?.into_iter()
+        }
+        _ => vec![].into_iter(),
+    };
+    for m in 0..members {
+        let stopped = || stopped_at(m);
         stopped()?;
-        let problem = Problem {
-            target: redraw_noise(p, &mut rng),
-            ..p.clone()
-        };
-        let (v, err) = match &k.field {
-            Some(f) => field_member(problem, rho, f, sweeps, &mut rng, &stopped)?,
-            None => noise_member(problem, rho, k, sweeps, &mut rng, &stopped)?,
+        let (v, err) = if let Some(s) = sampled.next() {
+            s
+        } else {
+            let problem = Problem {
+                target: redraw_noise(p, &mut rng),
+                ..p.clone()
+            };
+            match &k.field {
+                Some(f) => field_member(problem, rho, f, sweeps, &mut rng, &stopped)?,
+                None => noise_member(problem, rho, k, sweeps, &mut rng, &stopped)?,
+            }
         };
         cols.push(column_tau(&v, p.dust.kappa));
         areas.push(
