@@ -1,7 +1,7 @@
 //! The point-spread function: one Moffat helper, a Levenberg–Marquardt fit of a
 //! Moffat star on a plane, and the PSF measured on isolated, unsaturated stars.
 
-use super::stats::{annulus_medians, median_f64, solve_linear};
+use super::stats::{annulus_medians, median_f64};
 
 /// Stated defaults when too few stars qualify for a measurement.
 pub const DEFAULT_FWHM: f64 = 3.0;
@@ -225,20 +225,77 @@ pub fn fit_moffat(
     bounds: (f64, f64, f64, f64),
     max_shift: f64,
 ) -> Option<Fit> {
-    let idx: Vec<usize> = (0..NP).filter(|&k| free[k]).collect();
-    let k = idx.len();
+    let mut idx = [0usize; NP];
+    let mut k = 0;
+    for (i, _) in free.iter().enumerate().filter(|f| *f.1) {
+        idx[k] = i;
+        k += 1;
+    }
     if s.px.len() < k + 3 {
         return None;
     }
+    // The number of free parameters as a constant: the normal equations live on the
+    // stack and their loops unroll (a star's fit is millions of pixel visits).
+    macro_rules! fit {
+        ($($n:literal)*) => {
+            match k {
+                $($n => fit_free::<$n>(s, init, free, idx[..$n].try_into().unwrap(), sigma, bounds, max_shift),)*
+                _ => None,
+            }
+        };
+    }
+    fit!(1 2 3 4 5 6 7 8 9 10 11)
+}
+
+/// A stamp pixel with the factors of the background terms that do not depend on the
+/// parameters: x, y, value, then x - cx, y - cy and their products (the Jacobian's
+/// columns of the slopes and curvatures).
+type Pixel = [f64; 8];
+
+/// `fit_moffat` with `K` free parameters, `idx` their indices.
+#[allow(clippy::too_many_arguments)]
+fn fit_free<const K: usize>(
+    s: &Stamp,
+    init: [f64; NP],
+    free: [bool; NP],
+    idx: [usize; K],
+    sigma: f64,
+    bounds: (f64, f64, f64, f64),
+    max_shift: f64,
+) -> Option<Fit> {
     // With beta fixed (and within bounds) the profile comes from its table.
     let tab = (!free[BETA] && (bounds.2..=bounds.3).contains(&init[BETA]))
         .then(|| MoffatTable::of(init[BETA]));
     let tab = tab.as_ref();
-    let chi = |p: &[f64; NP]| -> f64 {
+    let px: Vec<Pixel> =
         s.px.iter()
-            .map(|&(x, y, v)| (v - eval(p, s.cx, s.cy, x, y, None, tab)).powi(2))
-            .sum()
+            .map(|&(x, y, v)| {
+                let (u, w) = (x - s.cx, y - s.cy);
+                [x, y, v, u, w, u * u, u * w, w * w]
+            })
+            .collect();
+    // The model at a pixel as `eval` computes it, with the profile's terms.
+    let model = |p: &[f64; NP], q: &Pixel| {
+        let (dx, dy) = (q[0] - p[X], q[1] - p[Y]);
+        let a2 = p[ALPHA] * p[ALPHA];
+        let r2 = dx * dx + dy * dy;
+        let t = r2 / a2;
+        let u = 1.0 + t;
+        let ub = match tab {
+            Some(tb) => tb.at(t),
+            None => u.powf(-p[BETA]),
+        };
+        let (cu, cv) = (q[3], q[4]);
+        let m = p[A] * ub
+            + p[5]
+            + p[6] * cu
+            + p[7] * cv
+            + p[8] * cu * cu
+            + p[9] * cu * cv
+            + p[10] * cv * cv;
+        (m, dx, dy, a2, r2, u, ub)
     };
+    let chi = |p: &[f64; NP]| -> f64 { px.iter().map(|q| (q[2] - model(p, q).0).powi(2)).sum() };
     let clamp = |p: &mut [f64; NP]| {
         p[ALPHA] = p[ALPHA].clamp(bounds.0, bounds.1);
         p[BETA] = p[BETA].clamp(bounds.2, bounds.3);
@@ -254,24 +311,38 @@ pub fn fit_moffat(
     let mut c = chi(&p);
     let mut lambda = 1e-3;
     let normal = |p: &[f64; NP]| {
-        let mut jtj = vec![0.0; k * k];
-        let mut jtr = vec![0.0; k];
+        let mut jtj = [[0.0; K]; K];
+        let mut jtr = [0.0; K];
         let mut j = [0.0; NP];
-        if !free[BETA] {
-            j[BETA] = f64::NAN;
-        }
-        for &(x, y, v) in &s.px {
-            let r = v - eval(p, s.cx, s.cy, x, y, Some(&mut j), tab);
-            for (a, &ia) in idx.iter().enumerate() {
-                jtr[a] += j[ia] * r;
-                for (b, &ib) in idx.iter().enumerate().skip(a) {
-                    jtj[a * k + b] += j[ia] * j[ib];
+        // NaN marks beta fixed (and, as in `eval`, stays once a pixel made it NaN).
+        let mut jb = if free[BETA] { 0.0 } else { f64::NAN };
+        for q in &px {
+            let (m, dx, dy, a2, r2, u, ub) = model(p, q);
+            let r = q[2] - m;
+            let g = p[A] * p[BETA] * ub / u * 2.0 / a2;
+            j[A] = ub;
+            j[X] = g * dx;
+            j[Y] = g * dy;
+            j[ALPHA] = g * r2 / p[ALPHA];
+            jb = if jb.is_nan() {
+                f64::NAN
+            } else {
+                -p[A] * ub * u.ln()
+            };
+            j[BETA] = jb;
+            j[5] = 1.0;
+            j[6..].copy_from_slice(&q[3..]);
+            let jj: [f64; K] = std::array::from_fn(|a| j[idx[a]]);
+            for a in 0..K {
+                jtr[a] += jj[a] * r;
+                for b in a..K {
+                    jtj[a][b] += jj[a] * jj[b];
                 }
             }
         }
-        for a in 0..k {
+        for a in 0..K {
             for b in 0..a {
-                jtj[a * k + b] = jtj[b * k + a];
+                jtj[a][b] = jtj[b][a];
             }
         }
         (jtj, jtr)
@@ -280,12 +351,12 @@ pub fn fit_moffat(
         let (jtj, jtr) = normal(&p);
         let mut improved = false;
         for _ in 0..12 {
-            let mut m = jtj.clone();
-            for a in 0..k {
-                m[a * k + a] *= 1.0 + lambda;
-                m[a * k + a] += 1e-12;
+            let mut m = jtj;
+            for (a, row) in m.iter_mut().enumerate() {
+                row[a] *= 1.0 + lambda;
+                row[a] += 1e-12;
             }
-            let Some(d) = solve_linear(m, jtr.clone()) else {
+            let Some(d) = solve_small(m, jtr) else {
                 lambda *= 10.0;
                 continue;
             };
@@ -311,11 +382,11 @@ pub fn fit_moffat(
             break;
         }
     }
-    let dof = (s.px.len() - k) as f64;
+    let dof = (s.px.len() - K) as f64;
     let chi2 = c / dof / (sigma * sigma).max(1e-300);
     let (jtj, _) = normal(&p);
     let mut err = [0.0; NP];
-    let diag = super::stats::inverse_diagonal(jtj, k)?;
+    let diag = super::stats::inverse_diagonal(jtj.concat(), K)?;
     for (a, &ia) in idx.iter().enumerate() {
         err[ia] = (diag[a].max(0.0) * c / dof).sqrt();
     }
@@ -325,6 +396,40 @@ pub fn fit_moffat(
         chi2,
         n: s.px.len(),
     })
+}
+
+/// `stats::solve_linear` on a `K × K` system on the stack (the same operations in the
+/// same order, so the same solution to the bit).
+fn solve_small<const K: usize>(mut a: [[f64; K]; K], mut b: [f64; K]) -> Option<[f64; K]> {
+    let scale = a.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
+    if !(scale > 0.0 && scale.is_finite()) {
+        return None;
+    }
+    for c in 0..K {
+        let p = (c..K).max_by(|&i, &j| a[i][c].abs().total_cmp(&a[j][c].abs()))?;
+        if a[p][c].abs() <= 1e-14 * scale {
+            return None;
+        }
+        if p != c {
+            a.swap(p, c);
+            b.swap(p, c);
+        }
+        for r in c + 1..K {
+            let f = a[r][c] / a[c][c];
+            if f != 0.0 {
+                for k in c..K {
+                    a[r][k] -= f * a[c][k];
+                }
+                b[r] -= f * b[c];
+            }
+        }
+    }
+    let mut x = [0.0; K];
+    for r in (0..K).rev() {
+        let s: f64 = (r + 1..K).map(|k| a[r][k] * x[k]).sum();
+        x[r] = (b[r] - s) / a[r][r];
+    }
+    x.iter().all(|v| v.is_finite()).then_some(x)
 }
 
 /// FWHM from the half-maximum area of the brightest unsaturated peaks: the start of
