@@ -1,7 +1,9 @@
 //! The point-spread function: one Moffat helper, a Levenberg–Marquardt fit of a
 //! Moffat star on a plane, and the PSF measured on isolated, unsaturated stars.
 
-use super::stats::{annulus_medians, median_f64};
+use super::stats::{annulus_median, median_f64};
+use rayon::prelude::*;
+use std::collections::HashMap;
 
 /// Stated defaults when too few stars qualify for a measurement.
 pub const DEFAULT_FWHM: f64 = 3.0;
@@ -234,12 +236,16 @@ pub fn fit_moffat(
     if s.px.len() < k + 3 {
         return None;
     }
+    // Without curvature (its terms fixed at 0) the model skips them: they add only
+    // zeros, which change no sum they enter.
+    let curved = (8..NP).any(|i| free[i] || init[i] != 0.0);
     // The number of free parameters as a constant: the normal equations live on the
     // stack and their loops unroll (a star's fit is millions of pixel visits).
     macro_rules! fit {
         ($($n:literal)*) => {
-            match k {
-                $($n => fit_free::<$n>(s, init, free, idx[..$n].try_into().unwrap(), sigma, bounds, max_shift),)*
+            match (k, curved) {
+                $(($n, true) => fit_free::<$n, true>(s, init, free, idx[..$n].try_into().unwrap(), sigma, bounds, max_shift),
+                ($n, false) => fit_free::<$n, false>(s, init, free, idx[..$n].try_into().unwrap(), sigma, bounds, max_shift),)*
                 _ => None,
             }
         };
@@ -252,9 +258,10 @@ pub fn fit_moffat(
 /// columns of the slopes and curvatures).
 type Pixel = [f64; 8];
 
-/// `fit_moffat` with `K` free parameters, `idx` their indices.
+/// `fit_moffat` with `K` free parameters, `idx` their indices; the curvature terms
+/// only where `CURVED`.
 #[allow(clippy::too_many_arguments)]
-fn fit_free<const K: usize>(
+fn fit_free<const K: usize, const CURVED: bool>(
     s: &Stamp,
     init: [f64; NP],
     free: [bool; NP],
@@ -266,7 +273,7 @@ fn fit_free<const K: usize>(
     // With beta fixed (and within bounds) the profile comes from its table.
     let tab = (!free[BETA] && (bounds.2..=bounds.3).contains(&init[BETA]))
         .then(|| MoffatTable::of(init[BETA]));
-    let tab = tab.as_ref();
+    let tab = tab.as_ref().map(|t| (&t.tab[..], (t.tab.len() - 2) as f64));
     let px: Vec<Pixel> =
         s.px.iter()
             .map(|&(x, y, v)| {
@@ -282,20 +289,43 @@ fn fit_free<const K: usize>(
         let t = r2 / a2;
         let u = 1.0 + t;
         let ub = match tab {
-            Some(tb) => tb.at(t),
+            // `MoffatTable::at`.
+            Some((tb, end)) => {
+                let x = t * TABLE_STEPS;
+                if x < end {
+                    let i = x as usize;
+                    let f = x - i as f64;
+                    let (a, b) = (tb[i] as f64, tb[i + 1] as f64);
+                    a + (b - a) * f
+                } else {
+                    u.powf(-p[BETA])
+                }
+            }
             None => u.powf(-p[BETA]),
         };
         let (cu, cv) = (q[3], q[4]);
-        let m = p[A] * ub
-            + p[5]
-            + p[6] * cu
-            + p[7] * cv
-            + p[8] * cu * cu
-            + p[9] * cu * cv
-            + p[10] * cv * cv;
+        let m = if CURVED {
+            p[A] * ub
+                + p[5]
+                + p[6] * cu
+                + p[7] * cv
+                + p[8] * cu * cu
+                + p[9] * cu * cv
+                + p[10] * cv * cv
+        } else {
+            p[A] * ub + p[5] + p[6] * cu + p[7] * cv
+        };
         (m, dx, dy, a2, r2, u, ub)
     };
-    let chi = |p: &[f64; NP]| -> f64 { px.iter().map(|q| (q[2] - model(p, q).0).powi(2)).sum() };
+    // A sum of squares from +0 (as `Sum` from -0: the same for any pixel).
+    let chi = |p: &[f64; NP]| -> f64 {
+        let mut c = 0.0;
+        for q in &px {
+            let r = q[2] - model(p, q).0;
+            c += r * r;
+        }
+        c
+    };
     let clamp = |p: &mut [f64; NP]| {
         p[ALPHA] = p[ALPHA].clamp(bounds.0, bounds.1);
         p[BETA] = p[BETA].clamp(bounds.2, bounds.3);
@@ -519,7 +549,9 @@ fn enough(fits: &[Fit]) -> bool {
 }
 
 /// Moffat fits (all parameters free) to the isolated, unsaturated peaks above
-/// `snr` sigma with no neighbour brighter than `rel` of them within 5 FWHM.
+/// `snr` sigma with no neighbour brighter than `rel` of them within 5 FWHM. A peak's
+/// fit depends on `f0` but not on `snr` and `rel`: `memo` keeps those made with this
+/// `f0` (by the peak's index), so a looser choice fits only the peaks it adds.
 #[allow(clippy::too_many_arguments)]
 fn fit_stars(
     data: &[f32],
@@ -533,12 +565,13 @@ fn fit_stars(
     snr: f64,
     rel: f64,
     tol: f64,
+    memo: &mut HashMap<usize, Option<Fit>>,
 ) -> Vec<Fit> {
     let r_iso = 5.0 * f0;
     let r_fit = (4.0 * f0).clamp(5.0, 30.0);
-    let mut cands: Vec<&(usize, usize, f64, f64)> = peaks
-        .iter()
-        .filter(|p| {
+    let mut cands: Vec<usize> = (0..peaks.len())
+        .filter(|&i| {
+            let p = &peaks[i];
             p.3 > snr * sigma
                 && p.0 as f64 >= r_fit
                 && p.1 as f64 >= r_fit
@@ -546,7 +579,7 @@ fn fit_stars(
                 && (p.1 as f64) < h as f64 - r_fit
         })
         .collect();
-    cands.sort_by(|a, b| b.3.total_cmp(&a.3));
+    cands.sort_by(|&a, &b| peaks[b].3.total_cmp(&peaks[a].3));
     let isolated = |p: &(usize, usize, f64, f64)| {
         peaks.iter().all(|q| {
             (q.0 == p.0 && q.1 == p.1)
@@ -555,57 +588,86 @@ fn fit_stars(
                 || q.3 < rel * p.3
         })
     };
-    let mut fits = vec![];
-    for p in cands.into_iter().filter(|p| isolated(p)).take(80) {
-        let (x, y) = (p.0 as f64, p.1 as f64);
-        let ri = r_fit.ceil() as isize;
-        let touches_bad = (-ri..=ri).any(|dy| {
-            (-ri..=ri).any(|dx| {
-                let (xx, yy) = (p.0 as isize + dx, p.1 as isize + dy);
-                xx >= 0
-                    && yy >= 0
-                    && (xx as usize) < w
-                    && (yy as usize) < h
-                    && bad[yy as usize * w + xx as usize]
-            })
-        });
-        if touches_bad || flat_top(data, w, h, p.0, p.1) {
-            continue;
-        }
-        let s = stamp(data, w, h, x, y, r_fit, None);
-        let (bg, _) = annulus_medians(data, data, w, h, p.0, p.1, 0.8 * r_fit, r_fit);
-        let amp = data[p.1 * w + p.0] as f64 - bg;
-        let b0 = 3.0;
-        let init = [
-            amp,
-            x,
-            y,
-            moffat_alpha(f0, b0),
-            b0,
-            bg,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-        ];
-        // A plane under the star: curvature trades against the wings' beta on a stamp
-        // this small.
-        let mut free = [true; NP];
-        for f in free.iter_mut().skip(8) {
-            *f = false;
-        }
-        if given_fwhm.is_some() {
-            free[ALPHA] = false;
-        }
-        let Some(f) = fit_moffat(&s, init, free, sigma, (0.2, 60.0, 1.05, 15.0), 2.0) else {
-            continue;
-        };
-        if accept(&f, snr, sigma, tol) {
-            fits.push(f);
-        }
+    let chosen: Vec<usize> = cands
+        .into_iter()
+        .filter(|&i| isolated(&peaks[i]))
+        .take(80)
+        .collect();
+    // The fits not made yet, in parallel (each on its own stamp), kept in order.
+    let todo: Vec<usize> = chosen
+        .iter()
+        .copied()
+        .filter(|i| !memo.contains_key(i))
+        .collect();
+    let got: Vec<Option<Fit>> = todo
+        .par_iter()
+        .map(|&i| fit_peak(data, w, h, &peaks[i], bad, sigma, f0, given_fwhm, r_fit))
+        .collect();
+    memo.extend(todo.into_iter().zip(got));
+    chosen
+        .iter()
+        .filter_map(|i| memo[i])
+        .filter(|f| accept(f, snr, sigma, tol))
+        .collect()
+}
+
+/// A peak's Moffat fit (all parameters free) on its stamp of radius `r_fit`; None
+/// where the stamp touches `bad` pixels, the peak is a flat (clipped) top or the fit
+/// fails.
+#[allow(clippy::too_many_arguments)]
+fn fit_peak(
+    data: &[f32],
+    w: usize,
+    h: usize,
+    p: &(usize, usize, f64, f64),
+    bad: &[bool],
+    sigma: f64,
+    f0: f64,
+    given_fwhm: Option<f64>,
+    r_fit: f64,
+) -> Option<Fit> {
+    let (x, y) = (p.0 as f64, p.1 as f64);
+    let ri = r_fit.ceil() as isize;
+    let touches_bad = (-ri..=ri).any(|dy| {
+        (-ri..=ri).any(|dx| {
+            let (xx, yy) = (p.0 as isize + dx, p.1 as isize + dy);
+            xx >= 0
+                && yy >= 0
+                && (xx as usize) < w
+                && (yy as usize) < h
+                && bad[yy as usize * w + xx as usize]
+        })
+    });
+    if touches_bad || flat_top(data, w, h, p.0, p.1) {
+        return None;
     }
-    fits
+    let s = stamp(data, w, h, x, y, r_fit, None);
+    let bg = annulus_median(data, w, h, p.0, p.1, 0.8 * r_fit, r_fit);
+    let amp = data[p.1 * w + p.0] as f64 - bg;
+    let b0 = 3.0;
+    let init = [
+        amp,
+        x,
+        y,
+        moffat_alpha(f0, b0),
+        b0,
+        bg,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+    ];
+    // A plane under the star: curvature trades against the wings' beta on a stamp
+    // this small.
+    let mut free = [true; NP];
+    for f in free.iter_mut().skip(8) {
+        *f = false;
+    }
+    if given_fwhm.is_some() {
+        free[ALPHA] = false;
+    }
+    fit_moffat(&s, init, free, sigma, (0.2, 60.0, 1.05, 15.0), 2.0)
 }
 
 /// Plausible profiles only, and a fit that describes the star: its residual rms
@@ -634,34 +696,53 @@ pub fn measure_on_stamps(
     given_fwhm: Option<f64>,
     tol: f64,
 ) -> Result<Psf, Option<(f64, f64)>> {
+    let fit_on = |(s, amp): &(Stamp, f64)| {
+        let b0 = 3.0;
+        let init = [
+            *amp,
+            s.cx,
+            s.cy,
+            moffat_alpha(f0, b0),
+            b0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+        ];
+        let mut free = [true; NP];
+        for f in free.iter_mut().skip(8) {
+            *f = false;
+        }
+        if given_fwhm.is_some() {
+            free[ALPHA] = false;
+        }
+        fit_moffat(s, init, free, sigma, (0.2, 60.0, 1.05, 15.0), 2.0)
+    };
+    // Each stamp's fit (the same at either threshold), made once, in parallel.
+    let mut memo: Vec<Option<Option<Fit>>> = vec![None; stamps.len()];
     let mut rough = (vec![], vec![]);
     for snr in [25.0, 10.0] {
         let mut fits = vec![];
         let mut used = vec![];
         rough = (vec![], vec![]);
-        for (s, amp) in stamps.iter().filter(|(_, a)| *a > snr * sigma).take(80) {
-            let b0 = 3.0;
-            let init = [
-                *amp,
-                s.cx,
-                s.cy,
-                moffat_alpha(f0, b0),
-                b0,
-                0.0,
-                0.0,
-                0.0,
-                0.0,
-                0.0,
-                0.0,
-            ];
-            let mut free = [true; NP];
-            for f in free.iter_mut().skip(8) {
-                *f = false;
-            }
-            if given_fwhm.is_some() {
-                free[ALPHA] = false;
-            }
-            let fit = fit_moffat(s, init, free, sigma, (0.2, 60.0, 1.05, 15.0), 2.0);
+        let chosen: Vec<usize> = (0..stamps.len())
+            .filter(|&k| stamps[k].1 > snr * sigma)
+            .take(80)
+            .collect();
+        let todo: Vec<usize> = chosen
+            .iter()
+            .copied()
+            .filter(|&k| memo[k].is_none())
+            .collect();
+        let got: Vec<Option<Fit>> = todo.par_iter().map(|&k| fit_on(&stamps[k])).collect();
+        for (k, f) in todo.into_iter().zip(got) {
+            memo[k] = Some(f);
+        }
+        for k in chosen {
+            let s = &stamps[k].0;
+            let fit = memo[k].expect("fitted above");
             if let Some(f) = fit {
                 let fw = moffat_fwhm(f.p[ALPHA], f.p[BETA]);
                 if (1.0..30.0).contains(&fw)
@@ -695,15 +776,18 @@ fn summarize(fits: &[Fit], stamps: &[&Stamp], sigma: f64, given_fwhm: Option<f64
     let fwhm = given_fwhm.unwrap_or_else(|| median_f64(&mut fw));
     let beta = median_f64(&mut be);
     let alpha = moffat_alpha(fwhm, beta);
-    let mut eps = vec![];
-    for (f, s) in fits.iter().zip(stamps) {
-        let mut init = f.p;
-        init[ALPHA] = alpha;
-        init[BETA] = beta;
-        let free = [
-            true, true, true, false, false, true, true, true, false, false, false,
-        ];
-        if let Some(g) = fit_moffat(s, init, free, sigma, (alpha, alpha, beta, beta), 1.0) {
+    // Each star refitted with the common profile (in parallel, kept in order).
+    let mut eps: Vec<f64> = fits
+        .par_iter()
+        .zip(stamps)
+        .filter_map(|(f, s)| {
+            let mut init = f.p;
+            init[ALPHA] = alpha;
+            init[BETA] = beta;
+            let free = [
+                true, true, true, false, false, true, true, true, false, false, false,
+            ];
+            let g = fit_moffat(s, init, free, sigma, (alpha, alpha, beta, beta), 1.0)?;
             let core = (1.5 * fwhm).max(2.0);
             let (mut s2, mut n) = (0.0, 0);
             for &(x, y, v) in &s.px {
@@ -712,11 +796,10 @@ fn summarize(fits: &[Fit], stamps: &[&Stamp], sigma: f64, given_fwhm: Option<f64
                     n += 1;
                 }
             }
-            if n > 0 && g.p[A] > 0.0 {
-                eps.push((s2 / n as f64 - sigma * sigma).max(0.0).sqrt() / g.p[A]);
-            }
-        }
-    }
+            (n > 0 && g.p[A] > 0.0)
+                .then(|| (s2 / n as f64 - sigma * sigma).max(0.0).sqrt() / g.p[A])
+        })
+        .collect();
     let epsilon = if eps.is_empty() {
         0.1
     } else {
@@ -755,8 +838,11 @@ pub fn measure(
     let mut fits: Vec<Fit> = vec![];
     for _ in 0..2 {
         fits.clear();
+        let mut memo = HashMap::new();
         for (snr, rel) in [(25.0, 0.01), (10.0, 0.1), (10.0, 0.3)] {
-            let f = fit_stars(data, w, h, peaks, bad, sigma, f0, given_fwhm, snr, rel, tol);
+            let f = fit_stars(
+                data, w, h, peaks, bad, sigma, f0, given_fwhm, snr, rel, tol, &mut memo,
+            );
             if f.len() > fits.len() {
                 fits = f;
             }

@@ -7,7 +7,8 @@ use super::psf::{
     A, ALPHA, BETA, Fit, NP, Psf, X, Y, fit_moffat, moffat_flux, moffat_radius, stamp,
 };
 use super::stats::{
-    annulus_medians, box_mean, centroid, components, dilate, gaussian, mad_sigma, median,
+    annulus_median, annulus_medians, box_mean, centroid, components, dilate, gaussian, mad_sigma,
+    median,
 };
 
 /// Peaks of `filt` above `thresh` (3×3 local maxima, ties to the first in scan
@@ -457,7 +458,7 @@ pub fn fits_psf(f: &Fit, psf: &Psf) -> bool {
 
 /// Start of a fit: the brightest pixel near (x, y) above the local annulus.
 pub fn start_amp(work: &[f32], w: usize, h: usize, x: usize, y: usize, fwhm: f64) -> f64 {
-    let (bg, _) = annulus_medians(work, work, w, h, x, y, 2.5 * fwhm, 4.0 * fwhm);
+    let bg = annulus_median(work, w, h, x, y, 2.5 * fwhm, 4.0 * fwhm);
     work[y * w + x] as f64 - bg
 }
 

@@ -354,6 +354,28 @@ pub fn annulus_medians(
     (med(&mut va), med(&mut vb))
 }
 
+/// The first of `annulus_medians` alone (of one image).
+pub fn annulus_median(
+    a: &[f32],
+    w: usize,
+    h: usize,
+    x: usize,
+    y: usize,
+    r_in: f64,
+    r_out: f64,
+) -> f64 {
+    let mut v: Vec<f32> = annulus(w, h, x, y, r_in, r_out)
+        .map(|i| a[i])
+        .filter(|v| v.is_finite())
+        .collect();
+    if v.is_empty() {
+        0.0
+    } else {
+        let m = v.len() / 2;
+        *v.select_nth_unstable_by(m, f32::total_cmp).1 as f64
+    }
+}
+
 /// Robust sigma from the median absolute deviation.
 pub fn mad_sigma(values: &[f32]) -> f64 {
     let mut v: Vec<f32> = values.iter().copied().filter(|x| x.is_finite()).collect();

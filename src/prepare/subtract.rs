@@ -99,33 +99,28 @@ pub(super) fn model_stars(
     for pass in 0..=passes {
         let cands = first.take().unwrap_or_else(|| detect(&st.work));
         let before = st.entries.len();
+        let mut taken = Taken::new(sc, &st.entries);
+        let mut glare_taken = st.entries.iter().any(|e| e.kind == MASK_GLARE);
         for (x, y, _, _) in cands {
             if sc.sat_skip[y * w + x] {
                 continue;
             }
             // A second peak of a star already modelled.
-            let taken = st.entries.iter().any(|e| {
-                e.model.is_some_and(|m| {
-                    let r = (0.6 * psf.fwhm).max(e.r_core + 0.5 * psf.fwhm);
-                    (m.x - x as f64).powi(2) + (m.y - y as f64).powi(2) < r * r
-                })
-            });
-            if taken {
+            if taken.hit(x, y) {
                 continue;
             }
             let Some((m, fits_psf)) = point_source(sc, &st.work, x, y) else {
                 continue;
             };
-            let central = !glare_done
-                && !st.entries.iter().any(|e| e.kind == MASK_GLARE)
-                && (m.x - s0x).hypot(m.y - s0y) <= central_tol;
+            let central =
+                !glare_done && !glare_taken && (m.x - s0x).hypot(m.y - s0y) <= central_tol;
             // At the star's place the nebula itself peaks: not a star there unless
             // its light falls as a star's does.
             if central && !starlike_wings(sc, &st.work, &m) {
                 continue;
             }
             st.apply(&m, 1.0, floor, w, h);
-            st.entries.push(Entry {
+            let e = Entry {
                 model: Some(m),
                 kind: if central { MASK_GLARE } else { MASK_STAR },
                 part: None,
@@ -136,7 +131,10 @@ pub(super) fn model_stars(
                 } else {
                     psf.epsilon.max(0.5)
                 },
-            });
+            };
+            taken.insert(sc, &e);
+            glare_taken |= central;
+            st.entries.push(e);
         }
         let new = st.entries.len() > before;
         if new || pass == 0 {
@@ -155,6 +153,67 @@ pub(super) fn model_stars(
         central_at_position(sc, &mut st);
     }
     st
+}
+
+/// The models taken so far, by where they lie, for the test of a candidate against
+/// every one of them (a second peak of a star already modelled): those whose reach
+/// is at most a cell in cells of the frame, the wider ones (saturated cores) apart.
+struct Taken {
+    cell: f64,
+    gx: usize,
+    gy: usize,
+    /// Per cell: centre x, centre y and reach of each model in it.
+    cells: Vec<Vec<(f64, f64, f64)>>,
+    wide: Vec<(f64, f64, f64)>,
+}
+
+impl Taken {
+    fn new(sc: &Scene, entries: &[Entry]) -> Self {
+        let cell = (2.0 * sc.psf.fwhm).max(8.0);
+        let (gx, gy) = (
+            (sc.w as f64 / cell).ceil() as usize + 1,
+            (sc.h as f64 / cell).ceil() as usize + 1,
+        );
+        let mut t = Self {
+            cell,
+            gx,
+            gy,
+            cells: vec![vec![]; gx * gy],
+            wide: vec![],
+        };
+        for e in entries {
+            t.insert(sc, e);
+        }
+        t
+    }
+
+    fn at(&self, v: f64, g: usize) -> usize {
+        ((v / self.cell).floor().max(0.0) as usize).min(g - 1)
+    }
+
+    fn insert(&mut self, sc: &Scene, e: &Entry) {
+        let Some(m) = e.model else { return };
+        let r = (0.6 * sc.psf.fwhm).max(e.r_core + 0.5 * sc.psf.fwhm);
+        if r <= self.cell {
+            let k = self.at(m.y, self.gy) * self.gx + self.at(m.x, self.gx);
+            self.cells[k].push((m.x, m.y, r));
+        } else {
+            self.wide.push((m.x, m.y, r));
+        }
+    }
+
+    /// Whether a model taken lies within its reach of (x, y).
+    fn hit(&self, x: usize, y: usize) -> bool {
+        let near = |&(mx, my, r): &(f64, f64, f64)| {
+            (mx - x as f64).powi(2) + (my - y as f64).powi(2) < r * r
+        };
+        let (cx, cy) = (self.at(x as f64, self.gx), self.at(y as f64, self.gy));
+        self.wide.iter().any(near)
+            || (cy.saturating_sub(1)..=(cy + 1).min(self.gy - 1)).any(|yy| {
+                (cx.saturating_sub(1)..=(cx + 1).min(self.gx - 1))
+                    .any(|xx| self.cells[yy * self.gx + xx].iter().any(near))
+            })
+    }
 }
 
 /// Saturated parts, largest first: the PSF's profile on their unsaturated wings.
