@@ -4,6 +4,7 @@
 
 use super::stats::{box_mean, clipped_stats, mode, solve3};
 use anyhow::{Result, anyhow};
+use rayon::prelude::*;
 
 /// Sky model subtracted from the frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -57,16 +58,17 @@ pub fn sky_level(
         .zip(exclude)
         .map(|(&v, &e)| if e { f32::NAN } else { v })
         .collect();
-    let (m1, med1, s1) =
-        clipped_stats(&mut valid.clone()).ok_or_else(|| anyhow!("no valid pixel"))?;
-    let mut sky1 = mode(m1, med1, s1);
-    let mut s_now = s1;
     // Sources at two scales: compact (5×5 box) and faint extended wings (13×13 box),
     // each above 4 sigma of its smoothed noise (rarely reached by noise alone, which
     // would bias the sky low), then dilated; iterated so the threshold rests on the
-    // cleaner sky.
-    let small = box_mean(&valid, w, h, 2);
-    let large = box_mean(&valid, w, h, 6);
+    // cleaner sky. (The first statistics and the two smoothings at once.)
+    let (first, (small, large)) = rayon::join(
+        || clipped_stats(&mut valid.clone()),
+        || rayon::join(|| box_mean(&valid, w, h, 2), || box_mean(&valid, w, h, 6)),
+    );
+    let (m1, med1, s1) = first.ok_or_else(|| anyhow!("no valid pixel"))?;
+    let mut sky1 = mode(m1, med1, s1);
+    let mut s_now = s1;
     let mut is_source = vec![false; w * h];
     let free_of = |is_source: &[bool]| -> Vec<f32> {
         valid
@@ -76,7 +78,11 @@ pub fn sky_level(
             .map(|(v, _)| *v)
             .collect()
     };
+    // The statistics of the last round's free pixels (the final ones when the
+    // rounds ran to the end) and how many they were.
+    let mut last = None;
     for _ in 0..2 {
+        last = None;
         let (t_small, t_large) = (sky1 + 4.0 * s_now / 5.0, sky1 + 4.0 * s_now / 13.0);
         let source: Vec<f32> = small
             .iter()
@@ -98,20 +104,31 @@ pub fn sky_level(
         let (m, med, sd) = clipped_stats(&mut free).expect("non-empty");
         sky1 = mode(m, med, sd);
         s_now = sd;
+        last = Some((free.len(), (m, med, sd)));
     }
-    let mut free = free_of(&is_source);
+    let n_free = match last {
+        Some((n, _)) => n,
+        None => valid
+            .iter()
+            .zip(&is_source)
+            .filter(|(v, s)| v.is_finite() && !**s)
+            .count(),
+    };
     let n_valid = valid.iter().filter(|v| v.is_finite()).count();
     // A frame filled by the nebula leaves few source-free pixels; they are still the
     // best sky there is (a threshold on their share would make the estimate jump).
-    let (mean, median, std) = if free.len() >= (n_valid / 200).max(16) {
-        clipped_stats(&mut free).expect("non-empty")
+    let (mean, median, std) = if n_free >= (n_valid / 200).max(16) {
+        match last {
+            Some((_, st)) => st,
+            None => clipped_stats(&mut free_of(&is_source)).expect("non-empty"),
+        }
     } else {
         (m1, med1, s1)
     };
     // Where sources (a crowded field, a nebula filling the frame) leave few free
     // pixels, their scatter is polluted: the noise then comes from differences of
     // neighbouring pixels, which smooth structure does not raise.
-    let std = if free.len() < (n_valid / 20).max(500) {
+    let std = if n_free < (n_valid / 20).max(500) {
         let d = diff_sigma(&valid, w, h);
         if d > 0.0 { d.min(std) } else { std }
     } else {
@@ -151,9 +168,11 @@ fn mesh_nodes(
     prev: Option<&[f32]>,
 ) -> (usize, usize, Vec<Node>) {
     let (nx, ny) = (w.div_ceil(b).max(1), h.div_ceil(b).max(1));
-    let mut nodes = vec![];
-    for by in 0..ny {
-        for bx in 0..nx {
+    // Each box on its own (in parallel), in order.
+    let nodes: Vec<Node> = (0..nx * ny)
+        .into_par_iter()
+        .map(|k| {
+            let (bx, by) = (k % nx, k / nx);
             let (xa, xb) = (bx * b, ((bx + 1) * b).min(w));
             let (ya, yb) = (by * b, ((by + 1) * b).min(h));
             let mut v = vec![];
@@ -180,9 +199,9 @@ fn mesh_nodes(
             } else {
                 f64::NAN
             };
-            nodes.push((cx, cy, val, k));
-        }
-    }
+            (cx, cy, val, k)
+        })
+        .collect();
     (nx, ny, nodes)
 }
 
