@@ -25,9 +25,16 @@ pub fn prepare_cmd(a: &PrepareCmd, rep: &Reporter) -> Result<()> {
     // A reconstruct may be writing target.fits and mask.png here: one run at a time.
     let _lock = super::reconstruct::lock_out(&a.out)?;
     let bar = super::progress_bar(rep, crate::prepare::STAGES.len() as u64, "prepare");
+    // The stage that runs, and how many of the stages are done (one may be skipped:
+    // the PSF is measured on the models only where too few stars were isolated).
+    let stages = &crate::prepare::STAGES;
     let p = crate::prepare::prepare_with(&a.input, &opts, &mut |stage| {
+        let done = stages
+            .iter()
+            .position(|s| *s == stage)
+            .unwrap_or(stages.len());
         bar.set_message(format!("prepare: {stage}"));
-        bar.inc(1);
+        bar.set_position(done as u64);
     });
     bar.finish_and_clear();
     let p = p?;

@@ -259,8 +259,8 @@ pub fn fit_moffat(
 type Pixel = [f64; 8];
 
 /// `fit_moffat` with `K` free parameters, `idx` their indices; the curvature terms
-/// only where `CURVED`.
-#[allow(clippy::too_many_arguments)]
+/// only where `CURVED`. (Index loops: the matrix arithmetic in `solve_linear`'s order.)
+#[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
 fn fit_free<const K: usize, const CURVED: bool>(
     s: &Stamp,
     init: [f64; NP],
@@ -430,6 +430,7 @@ fn fit_free<const K: usize, const CURVED: bool>(
 
 /// `stats::solve_linear` on a `K × K` system on the stack (the same operations in the
 /// same order, so the same solution to the bit).
+#[allow(clippy::needless_range_loop)]
 fn solve_small<const K: usize>(mut a: [[f64; K]; K], mut b: [f64; K]) -> Option<[f64; K]> {
     let scale = a.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
     if !(scale > 0.0 && scale.is_finite()) {
