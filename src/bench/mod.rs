@@ -302,8 +302,11 @@ pub fn fit_ideal(
         s.prior = variant.parse().map_err(parse_err)?;
         s.init = crate::fit::Init::Flat;
     }
-    // The random field is fitted by the gradient strategy in its own coordinates.
-    if s.prior == crate::fit::optimize::Prior::Field {
+    // The random field is fitted in its own coordinates: by the gradient strategy
+    // unless `+newton` asked for Newton–CG.
+    if s.prior == crate::fit::optimize::Prior::Field
+        && s.optimizer != crate::fit::strategy::OptimizerKind::Newton
+    {
         s.optimizer = crate::fit::strategy::OptimizerKind::Gradient;
     }
     let _ = std::fs::remove_dir_all(out);

@@ -35,8 +35,9 @@ pub struct BenchArgs {
     )]
     pub kinds: Vec<String>,
     /// bench depth: fits to compare (none, smooth, tv, mass: from the flat start;
-    /// prior@init, e.g. smooth@uniform-depth; uniform-depth; default; each with
-    /// +gradient or +powell for the strategy, e.g. default+gradient).
+    /// prior@init, e.g. smooth@uniform-depth; uniform-depth; default; field; each
+    /// with +gradient or +powell for the strategy, e.g. default+gradient, and
+    /// field+newton).
     #[arg(
         long,
         default_value = "none,smooth,uniform-depth,default",

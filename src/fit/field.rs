@@ -1082,40 +1082,51 @@ mod tests {
         assert!((ceiling(-5.0, 14.0).0 / (-5.0f64).exp() - 1.0).abs() < 1e-3);
     }
 
-    /// Newton–CG's metric products: `M` is symmetric, and `vᵀ M v` is the prior's
-    /// `vᵀ P v` plus `|P⊥ J v|²_W` with `J v` from central differences of the image
-    /// (the sky plane's columns projected out, as variable projection's Jacobian).
-    #[test]
-    fn the_metric_is_the_gauss_newton_product() {
+    /// A small field fit for the tests: one star near the centre, a random target and
+    /// weights of scale `weight`, the sky plane fitted where `sky`.
+    fn small(
+        n: usize,
+        seed: u64,
+        weight: f64,
+        sky: bool,
+        solver: Solver,
+    ) -> (Field, crate::model::synth::Rng) {
         use crate::model::dust::Dust;
         use crate::model::scene::Star;
-        let n = 6;
         let dust = Dust::new(0.6, 0.6, 1.0).unwrap();
         let star = Star::new(glam::DVec3::new(0.03, -0.02, 0.01), 1.0).unwrap();
-        let mut rng = crate::model::synth::Rng::new(11);
+        let mut rng = crate::model::synth::Rng::new(seed);
         let problem = Problem {
             n,
             h: 1.0 / n as f64,
             dust,
             stars: vec![star],
             target: (0..n * n).map(|_| 0.02 * rng.uniform()).collect(),
-            weight: (0..n * n).map(|_| 1e7 * (0.5 + rng.uniform())).collect(),
-        };
-        let nuisance = Nuisance {
-            sky: true,
-            star_psf: None,
+            weight: (0..n * n).map(|_| weight * (0.5 + rng.uniform())).collect(),
         };
         let f = Field::new(
             problem,
             &vec![0.3f32; n * n * n],
             Spectrum::new(n, n, &Hyper::default()).unwrap(),
             Illumination::Exact,
-            nuisance,
+            Nuisance {
+                sky,
+                star_psf: None,
+            },
             Rules::default(),
             None,
-            Solver::Newton,
+            solver,
         )
         .unwrap();
+        (f, rng)
+    }
+
+    /// Newton–CG's metric products: `M` is symmetric, and `vᵀ M v` is the prior's
+    /// `vᵀ P v` plus `|P⊥ J v|²_W` with `J v` from central differences of the image
+    /// (the sky plane's columns projected out, as variable projection's Jacobian).
+    #[test]
+    fn the_metric_is_the_gauss_newton_product() {
+        let (f, mut rng) = small(6, 11, 1e7, true, Solver::Newton);
         let len = f.spectrum.len();
         let mut theta: Vec<f64> = (0..len).map(|_| rng.uniform() - 0.5).collect();
         theta.extend([-1.0, 0.5, -2.0]);
@@ -1163,34 +1174,7 @@ mod tests {
     /// θ's dimension (`E[bᵀ M⁻¹ b] = tr(M⁻¹ M)`), within the sampling error.
     #[test]
     fn metric_samples_have_the_inverse_metric_as_covariance() {
-        use crate::model::dust::Dust;
-        use crate::model::scene::Star;
-        let n = 4;
-        let dust = Dust::new(0.6, 0.6, 1.0).unwrap();
-        let star = Star::new(glam::DVec3::new(0.03, -0.02, 0.01), 1.0).unwrap();
-        let mut rng = crate::model::synth::Rng::new(5);
-        let problem = Problem {
-            n,
-            h: 1.0 / n as f64,
-            dust,
-            stars: vec![star],
-            target: (0..n * n).map(|_| 0.02 * rng.uniform()).collect(),
-            weight: (0..n * n).map(|_| 1e7 * (0.5 + rng.uniform())).collect(),
-        };
-        let f = Field::new(
-            problem,
-            &vec![0.3f32; n * n * n],
-            Spectrum::new(n, n, &Hyper::default()).unwrap(),
-            Illumination::Exact,
-            Nuisance {
-                sky: true,
-                star_psf: None,
-            },
-            Rules::default(),
-            None,
-            Solver::Newton,
-        )
-        .unwrap();
+        let (f, mut rng) = small(4, 5, 1e7, true, Solver::Newton);
         let lin = f.linearise(&f.point.x, &f.terms);
         let dim = f.parameters();
         let draws = 400;
@@ -1213,32 +1197,7 @@ mod tests {
     /// central finite differences, on ξ components and the envelope's coefficients.
     #[test]
     fn the_gradient_matches_finite_differences() {
-        use crate::model::dust::Dust;
-        use crate::model::scene::Star;
-        let n = 6;
-        let dust = Dust::new(0.6, 0.6, 1.0).unwrap();
-        let star = Star::new(glam::DVec3::new(0.03, -0.02, 0.01), 1.0).unwrap();
-        let mut rng = crate::model::synth::Rng::new(7);
-        let problem = Problem {
-            n,
-            h: 1.0 / n as f64,
-            dust,
-            stars: vec![star],
-            target: (0..n * n).map(|_| 0.02 * rng.uniform()).collect(),
-            weight: (0..n * n).map(|_| 1e4 * (0.5 + rng.uniform())).collect(),
-        };
-        let rho = vec![0.3f32; n * n * n];
-        let mut f = Field::new(
-            problem,
-            &rho,
-            Spectrum::new(n, n, &Hyper::default()).unwrap(),
-            Illumination::Exact,
-            Nuisance::default(),
-            Rules::default(),
-            None,
-            Solver::Lbfgs,
-        )
-        .unwrap();
+        let (mut f, mut rng) = small(6, 7, 1e4, false, Solver::Lbfgs);
         let len = f.spectrum.len();
         let mut theta: Vec<f64> = (0..len).map(|_| rng.uniform() - 0.5).collect();
         theta.extend([-1.0, 0.5, -2.0]);
