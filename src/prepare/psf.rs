@@ -645,6 +645,19 @@ fn fit_peak(
     let s = stamp(data, w, h, x, y, r_fit, None);
     let bg = annulus_median(data, w, h, p.0, p.1, 0.8 * r_fit, r_fit);
     let amp = data[p.1 * w + p.0] as f64 - bg;
+    fit_profile(&s, [amp, x, y, bg], f0, given_fwhm, sigma)
+}
+
+/// A Moffat profile fitted to stamp `s` from (amplitude, x, y, background), β = 3 and
+/// the width `f0`, with a plane under the star (no curvature: on a stamp this small it
+/// trades against the wings' β); the width held where `given_fwhm` is.
+fn fit_profile(
+    s: &Stamp,
+    [amp, x, y, bg]: [f64; 4],
+    f0: f64,
+    given_fwhm: Option<f64>,
+    sigma: f64,
+) -> Option<Fit> {
     let b0 = 3.0;
     let init = [
         amp,
@@ -659,8 +672,6 @@ fn fit_peak(
         0.0,
         0.0,
     ];
-    // A plane under the star: curvature trades against the wings' beta on a stamp
-    // this small.
     let mut free = [true; NP];
     for f in free.iter_mut().skip(8) {
         *f = false;
@@ -668,7 +679,7 @@ fn fit_peak(
     if given_fwhm.is_some() {
         free[ALPHA] = false;
     }
-    fit_moffat(&s, init, free, sigma, (0.2, 60.0, 1.05, 15.0), 2.0)
+    fit_moffat(s, init, free, sigma, (0.2, 60.0, 1.05, 15.0), 2.0)
 }
 
 /// Plausible profiles only, and a fit that describes the star: its residual rms
@@ -697,30 +708,8 @@ pub fn measure_on_stamps(
     given_fwhm: Option<f64>,
     tol: f64,
 ) -> Result<Psf, Option<(f64, f64)>> {
-    let fit_on = |(s, amp): &(Stamp, f64)| {
-        let b0 = 3.0;
-        let init = [
-            *amp,
-            s.cx,
-            s.cy,
-            moffat_alpha(f0, b0),
-            b0,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-        ];
-        let mut free = [true; NP];
-        for f in free.iter_mut().skip(8) {
-            *f = false;
-        }
-        if given_fwhm.is_some() {
-            free[ALPHA] = false;
-        }
-        fit_moffat(s, init, free, sigma, (0.2, 60.0, 1.05, 15.0), 2.0)
-    };
+    let fit_on =
+        |(s, amp): &(Stamp, f64)| fit_profile(s, [*amp, s.cx, s.cy, 0.0], f0, given_fwhm, sigma);
     // Each stamp's fit (the same at either threshold), made once, in parallel.
     let mut memo: Vec<Option<Option<Fit>>> = vec![None; stamps.len()];
     let mut rough = (vec![], vec![]);
