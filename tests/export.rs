@@ -390,9 +390,14 @@ fn rescaling_the_length_unit_changes_no_pixel() {
 
 /// The cell data of a .vti: the decoded `density` array, and the field data's text.
 fn vtk_density(text: &str) -> Vec<f32> {
+    vtk_cells(text, "density")
+}
+
+/// The decoded cell array `name` of a .vti.
+fn vtk_cells(text: &str, name: &str) -> Vec<f32> {
     let b64 = text
         .lines()
-        .skip_while(|l| !l.contains(r#"Name="density""#))
+        .skip_while(|l| !l.contains(&format!(r#"Name="{name}""#)))
         .nth(1)
         .unwrap()
         .trim();
@@ -469,6 +474,84 @@ fn vtk_reads_back_equal_the_volume() {
     let l = vtk_number(&text, "star_luminosity_lsun")[0];
     assert!((l / q.star_band_lsun.unwrap() - 1.0).abs() < 1e-12);
     assert!(vtk_number(&text, "dust_mass")[0] > 0.0);
+}
+
+/// A volume with `--uncertainty`'s per-voxel datasets: the FITS export carries each as
+/// an image extension (EXTNAME the dataset's name in capitals) and the VTK export as a
+/// cell array, in the density's unit, equal to the file's values.
+#[test]
+fn exports_carry_the_uncertainty_intervals() {
+    use nebula3d::io::volume::INTERVALS;
+    let dir = tempfile::tempdir().unwrap();
+    let vol_path = dir.path().join("v.h5");
+    let vf = volume_file(random_volume(5, 4, 3, 9, 0.5), "cube");
+    vf.write(&vol_path).unwrap();
+    let n = vf.volume.len();
+    let arrays: Vec<Vec<f32>> = (0..INTERVALS.len())
+        .map(|k| {
+            vf.volume
+                .density
+                .iter()
+                .map(|d| d * (0.5 + 0.2 * k as f32))
+                .collect()
+        })
+        .collect();
+    {
+        let f = hdf5_metno::File::append(&vol_path).unwrap();
+        for (name, data) in INTERVALS.iter().zip(&arrays) {
+            let arr = ndarray::Array3::from_shape_vec((3, 4, 5), data.clone()).unwrap();
+            f.new_dataset_builder()
+                .with_data(&arr)
+                .create(*name)
+                .unwrap();
+        }
+    }
+    let run = |format: &str, out: &std::path::Path| {
+        nebula3d_ok(&[
+            "export",
+            vol_path.to_str().unwrap(),
+            "--format",
+            format,
+            "--out",
+            out.to_str().unwrap(),
+            "-q",
+        ])
+    };
+    let vti = dir.path().join("d.vti");
+    run("vtk", &vti);
+    let text = std::fs::read_to_string(&vti).unwrap();
+    assert_eq!(vtk_density(&text), vf.volume.density);
+    for (name, data) in INTERVALS.iter().zip(&arrays) {
+        assert_eq!(&vtk_cells(&text, name), data, "{name}");
+    }
+    let fits = dir.path().join("d.fits");
+    run("fits", &fits);
+    let mut f = FitsFile::open(&fits).unwrap();
+    for (name, data) in INTERVALS.iter().zip(&arrays) {
+        let hdu = f.hdu(name.to_uppercase().as_str()).unwrap();
+        let got: Vec<f32> = hdu.read_image(&mut f).unwrap();
+        assert_eq!(got.len(), n);
+        assert_eq!(&got, data, "{name}");
+    }
+    // A dataset of the wrong size is refused, naming it.
+    {
+        let f = hdf5_metno::File::open_rw(&vol_path).unwrap();
+        f.unlink("density_std").unwrap();
+        f.new_dataset_builder()
+            .with_data(&ndarray::Array1::from(vec![1f32; 7]))
+            .create("density_std")
+            .unwrap();
+    }
+    let o = nebula3d(&[
+        "export",
+        vol_path.to_str().unwrap(),
+        "--format",
+        "vtk",
+        "--out",
+        dir.path().join("e.vti").to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("density_std"), "{err}");
 }
 
 fn decode_base64(s: &str) -> Vec<u8> {

@@ -198,8 +198,15 @@ pub fn export(
         }
     };
     check_physical(&vf, format, opacity).map_err(super::invalid)?;
+    // The per-voxel intervals of `--uncertainty`, where the volume has them.
+    let intervals = match format {
+        ExportFormat::Fits | ExportFormat::Vtk => {
+            crate::io::volume::read_intervals(volume, vf.volume.len())?
+        }
+        ExportFormat::Radmc3d => vec![],
+    };
     let note = match format {
-        ExportFormat::Fits => crate::io::export::write_fits(&vf, out, opacity)?,
+        ExportFormat::Fits => crate::io::export::write_fits(&vf, out, opacity, &intervals)?,
         ExportFormat::Radmc3d => {
             let ro = RadmcOptions {
                 opacity,
@@ -211,7 +218,7 @@ pub fn export(
             };
             crate::io::export::write_radmc3d(&vf, out, &ro)?
         }
-        ExportFormat::Vtk => crate::io::export::write_vtk(&vf, out, opacity)?,
+        ExportFormat::Vtk => crate::io::export::write_vtk(&vf, out, opacity, &intervals)?,
     };
     Ok(note)
 }

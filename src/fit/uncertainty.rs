@@ -620,6 +620,7 @@ impl Ensemble {
                 &part,
                 &out.join(format!("{name}.fits")),
                 crate::fit::report::OPACITY_CGS,
+                &[],
             )?;
         }
         Ok(())

@@ -73,15 +73,23 @@ pub fn sky_wcs(vf: &VolumeFile) -> Option<Wcs> {
 /// observer, centred on the box; without a WCS all three are linear X, Y, Z. In a
 /// physical length unit the data are g/cm³ (for `opacity_cgs`), else the volume's own
 /// density (kappa·density = extinction per length unit) with no BUNIT.
-pub fn write_fits(vf: &VolumeFile, path: &Path, opacity_cgs: f64) -> Result<String> {
+pub fn write_fits(
+    vf: &VolumeFile,
+    path: &Path,
+    opacity_cgs: f64,
+    intervals: &[(&str, Vec<f32>)],
+) -> Result<String> {
     let vf = &with_opacity(vf, opacity_cgs);
     let v = &vf.volume;
     let h = v.voxel_size;
     let cm = cm_per_unit(&vf.length_unit);
     let mut hdr = Header::new();
+    // The density's unit factor, applied to the intervals' datasets too.
+    let mut factor = 1.0;
     let (data, what): (Vec<f32>, String) = match cm {
         Some(cm) => {
             let f = grams_per_cm3(vf, opacity_cgs, cm)?;
+            factor = f;
             hdr.push(card(
                 "BUNIT",
                 Card::Text("g cm-3".into()),
@@ -168,17 +176,37 @@ pub fn write_fits(vf: &VolumeFile, path: &Path, opacity_cgs: f64) -> Result<Stri
         &vf.provenance,
         &[format!("export fits: {what}, {note}")],
     ));
-    write_fits_hdus(
-        path,
-        &[HduSpec {
-            name: "DENSITY",
+    let scaled: Vec<(String, Vec<f32>)> = intervals
+        .iter()
+        .map(|(name, d)| {
+            let values = d.iter().map(|&x| (x as f64 * factor) as f32).collect();
+            (name.to_uppercase(), values)
+        })
+        .collect();
+    let bunit = hdr.iter().find(|c| c.0 == "BUNIT").cloned();
+    let mut hdus = vec![HduSpec {
+        name: "DENSITY",
+        dims: vec![v.nz, v.ny, v.nx],
+        data: HduData::F32(&data),
+        header: hdr,
+    }];
+    for (name, values) in &scaled {
+        hdus.push(HduSpec {
+            name,
             dims: vec![v.nz, v.ny, v.nx],
-            data: HduData::F32(&data),
-            header: hdr,
-        }],
-    )?;
+            data: HduData::F32(values),
+            header: bunit.iter().cloned().collect(),
+        });
+    }
+    write_fits_hdus(path, &hdus)?;
+    let extensions = if scaled.is_empty() {
+        String::new()
+    } else {
+        let names: Vec<&str> = scaled.iter().map(|(n, _)| n.as_str()).collect();
+        format!("; uncertainty extensions {}", names.join(", "))
+    };
     Ok(format!(
-        "density cube {}x{}x{}, {what}, {note}",
+        "density cube {}x{}x{}, {what}, {note}{extensions}",
         v.nx, v.ny, v.nz
     ))
 }
@@ -503,7 +531,12 @@ fn base64(bytes: &[u8]) -> String {
 /// is physical, else the volume's own density; field data the units, the star
 /// (position, luminosity in the volume's units and in L_sun where known, Teff),
 /// the distance, the dust and the provenance.
-pub fn write_vtk(vf: &VolumeFile, path: &Path, opacity_cgs: f64) -> Result<String> {
+pub fn write_vtk(
+    vf: &VolumeFile,
+    path: &Path,
+    opacity_cgs: f64,
+    intervals: &[(&str, Vec<f32>)],
+) -> Result<String> {
     let vf = &with_opacity(vf, opacity_cgs);
     let v = &vf.volume;
     let h = v.voxel_size;
@@ -518,10 +551,18 @@ pub fn write_vtk(vf: &VolumeFile, path: &Path, opacity_cgs: f64) -> Result<Strin
             ),
         ),
     };
-    let mut raw = Vec::with_capacity(8 + 4 * v.len());
-    raw.extend_from_slice(&((4 * v.len()) as u64).to_le_bytes());
-    for d in &v.density {
-        raw.extend_from_slice(&((*d as f64 * scale) as f32).to_le_bytes());
+    // Each cell array: its byte count, then float32 values in the density's unit.
+    let encode = |values: &[f32]| -> String {
+        let mut raw = Vec::with_capacity(8 + 4 * values.len());
+        raw.extend_from_slice(&((4 * values.len()) as u64).to_le_bytes());
+        for d in values {
+            raw.extend_from_slice(&((*d as f64 * scale) as f32).to_le_bytes());
+        }
+        base64(&raw)
+    };
+    let mut cells = vec![("density", encode(&v.density))];
+    for (name, values) in intervals {
+        cells.push((name, encode(values)));
     }
     let q = vf.quantities();
     let s = vf.star_position;
@@ -611,9 +652,14 @@ pub fn write_vtk(vf: &VolumeFile, path: &Path, opacity_cgs: f64) -> Result<Strin
         writeln!(f, "    </FieldData>")?;
         writeln!(f, r#"    <Piece Extent="0 {} 0 {} 0 {}">"#, v.nx, v.ny, v.nz)?;
         writeln!(f, r#"      <CellData Scalars="density">"#)?;
-        writeln!(f, r#"        <DataArray type="Float32" Name="density" format="binary">"#)?;
-        writeln!(f, "{}", base64(&raw))?;
-        writeln!(f, "        </DataArray>")?;
+        for (name, data) in &cells {
+            writeln!(
+                f,
+                r#"        <DataArray type="Float32" Name="{name}" format="binary">"#
+            )?;
+            writeln!(f, "{data}")?;
+            writeln!(f, "        </DataArray>")?;
+        }
         writeln!(f, "      </CellData>")?;
         writeln!(f, "    </Piece>")?;
         writeln!(f, "  </ImageData>")?;
@@ -622,9 +668,11 @@ pub fn write_vtk(vf: &VolumeFile, path: &Path, opacity_cgs: f64) -> Result<Strin
         Ok(())
     })
     .with_context(|| format!("{}: cannot write VTK file", path.display()))?;
+    let names: Vec<&str> = cells.iter().map(|(n, _)| *n).collect();
     Ok(format!(
-        "VTK ImageData, spacing {h:e} {}, cell data 'density' in {unit}; units and the star in field data",
-        vf.length_unit
+        "VTK ImageData, spacing {h:e} {}, cell data {} in {unit}; units and the star in field data",
+        vf.length_unit,
+        names.join(", ")
     ))
 }
 

@@ -544,6 +544,43 @@ impl VolumeFile {
 /// Root attribute holding `VolumeFile::checksum` (files of other tools may lack it).
 pub const CHECKSUM_ATTR: &str = "checksum_sha256";
 
+/// The per-voxel uncertainty datasets `--uncertainty` adds to a volume file, in the
+/// order the exports write them.
+pub const INTERVALS: [&str; 6] = [
+    "density_median",
+    "density_lo",
+    "density_hi",
+    "density_lo95",
+    "density_hi95",
+    "density_std",
+];
+
+/// The `INTERVALS` datasets of the volume file at `path` that hold `len` values each
+/// (none for a fit without `--uncertainty`); a dataset of another size is an error
+/// naming it.
+pub fn read_intervals(path: &Path, len: usize) -> Result<Vec<(&'static str, Vec<f32>)>> {
+    let file = crate::io::h5::open(path)
+        .map_err(|_| anyhow!("{}: not a readable HDF5 file", path.display()))?;
+    let mut out = vec![];
+    for name in INTERVALS {
+        let Ok(ds) = file.dataset(name) else {
+            continue;
+        };
+        let data = ds
+            .read_raw::<f32>()
+            .map_err(|e| anyhow!("{}: '/{name}' is not readable: {e}", path.display()))?;
+        if data.len() != len {
+            bail!(
+                "{}: '/{name}' holds {} values, the density {len}",
+                path.display(),
+                data.len()
+            );
+        }
+        out.push((name, data));
+    }
+    Ok(out)
+}
+
 /// "sha256:HEX" of the parts, each prefixed by its length so that no two different
 /// lists of parts hash alike.
 pub fn sha256_parts(parts: &[&[u8]]) -> String {
