@@ -135,6 +135,10 @@ fn off_adds_nothing_and_fast_adds_intervals_shaped_like_the_density() {
     assert!(u.extinction_area_lo <= r.extinction_area && r.extinction_area <= u.extinction_area_hi);
     let html = std::fs::read_to_string(fast.join("report.html")).unwrap();
     assert!(html.contains("68% interval"), "the report does not show it");
+    assert!(
+        html.contains("standard deviation of the side and top views"),
+        "the report does not say what its spread panels are"
+    );
     // The figure has the two uncertainty panels: a fifth column.
     let w_off = image::open(off.join("report.png")).unwrap().width();
     let w_fast = image::open(fast.join("report.png")).unwrap().width();

@@ -303,6 +303,38 @@ fn input_panel(p: &Prepared) -> Panel {
     })
 }
 
+/// A view's standard deviation over the uncertainty ensemble, in its own stretch.
+fn spread_panel(
+    what: &str,
+    sd: &Image,
+    unit: &str,
+    half: f64,
+    (x_label, y_label): (&str, &str),
+) -> Panel {
+    let s_hi = percentile(sd.data.iter().map(|&x| x as f64).collect(), 0.995).max(1e-30);
+    Panel::Image(ImagePanel {
+        title: format!("{what} view: standard deviation over the ensemble"),
+        raster: Raster::from_field(
+            sd.width,
+            sd.height,
+            |x, y| Some(sd.data[y * sd.width + x] as f64),
+            &|t| figure::viridis(t / s_hi),
+            [0, 0, 0],
+        ),
+        x: -half..half,
+        y: -half..half,
+        x_label: x_label.into(),
+        y_label: y_label.into(),
+        bar: Some(ColourBar {
+            lo: 0.0,
+            hi: s_hi,
+            label: format!("σ of surface brightness ({unit})"),
+            colour: Box::new(move |t| figure::viridis(t / s_hi)),
+        }),
+        marker: None,
+    })
+}
+
 /// A view of the fitted volume in its own stretch.
 fn view_panel(title: &str, v: &Image, unit: &str, half: f64, axes: (&str, &str)) -> Panel {
     let data: Vec<f64> = v.data.iter().map(|&x| x as f64).collect();
@@ -345,7 +377,7 @@ pub fn write_all(
     let side = backend.render(&scene, &Camera::new(ViewSpec::Side, v, None, Some(1))?)?;
     let top = backend.render(
         &scene,
-        &Camera::new(ViewSpec::AzEl(0.0, 90.0), v, None, Some(1))?,
+        &Camera::new(crate::fit::uncertainty::TOP, v, None, Some(1))?,
     )?;
     let (tau_med, tau_p99, tau_voxel) = optical_depths(v, vf.dust.kappa);
     let h3 = v.voxel_size.powi(3);
@@ -528,29 +560,12 @@ pub fn write_all(
             }),
             marker: None,
         }));
-        let sd = &e.side_std;
-        let s_hi = percentile(sd.data.iter().map(|&x| x as f64).collect(), 0.995).max(1e-30);
-        panels.push(Panel::Image(ImagePanel {
-            title: "side view: standard deviation over the ensemble".into(),
-            raster: Raster::from_field(
-                sd.width,
-                sd.height,
-                |x, y| Some(sd.data[y * sd.width + x] as f64),
-                &|t| figure::viridis(t / s_hi),
-                [0, 0, 0],
-            ),
-            x: -half..half,
-            y: -half..half,
-            x_label: depth.into(),
-            y_label: xy.1.into(),
-            bar: Some(ColourBar {
-                lo: 0.0,
-                hi: s_hi,
-                label: format!("σ of surface brightness ({unit})"),
-                colour: Box::new(move |t| figure::viridis(t / s_hi)),
-            }),
-            marker: None,
-        }));
+        for (what, sd, axes) in [
+            ("side", &e.side_std, (depth, xy.1)),
+            ("top", &e.top_std, (xy.0, depth)),
+        ] {
+            panels.push(spread_panel(what, sd, unit, half, axes));
+        }
     }
     let heading = format!(
         "nebula3d: {} — {n}³, fit {} (chi² per pixel {:.2}), L = {:.4e}",
@@ -762,6 +777,11 @@ fn html(
     } else {
         format!("<br>likely cause: {}", escape(&q.cause))
     };
+    let spread = if x.uncertainty.is_some() {
+        " Last: the uncertainty ensemble's column optical depth 68% interval width, and the standard deviation of the side and top views over its members, beside the volume's own views."
+    } else {
+        ""
+    };
     Ok(format!(
         r#"<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>nebula3d report: {name}</title>
@@ -771,7 +791,7 @@ fn html(
 <p class="verdict {grade}">Fit quality <b>{grade}</b>: chi² per measured pixel {chi2:.3} (residual/noise {ron:.2}), {masked:.1}% of the target masked.{cause}</p>
 <h2>Main figure</h2>
 <figure><img id="main" src="{fig}" alt="input crop with its masks, prepared target, fitted front view, residual over noise, column optical depth, side and top views, convergence" width="{fw}" height="{fh}">
-<figcaption>Top: the input crop at the frame's resolution, its masked pixels tinted (red: stars, yellow: saturated, cyan: the central star's glare, magenta: blank or your mask) and their share in its title, the prepared target, the fit's front view in the same stretch, and the residual over the noise (blue: model too faint, red: too bright). Bottom: column optical depth, side and top views of the fitted volume (each in its own stretch), and chi² and the prior's weight per sweep. Also in <code>report.png</code>.</figcaption></figure>
+<figcaption>Top: the input crop at the frame's resolution, its masked pixels tinted (red: stars, yellow: saturated, cyan: the central star's glare, magenta: blank or your mask) and their share in its title, the prepared target, the fit's front view in the same stretch, and the residual over the noise (blue: model too faint, red: too bright). Bottom: column optical depth, side and top views of the fitted volume (each in its own stretch), and chi² and the prior's weight per sweep.{spread} Also in <code>report.png</code>.</figcaption></figure>
 <h2>Depth</h2>
 <figure><img id="depth" src="{depth}" alt="mass per depth plane" width="{dw}" height="{dh}">
 <figcaption>The dust's mass per depth plane (κ·M of each plane z). One image does not fix the depth: a single tall bar is a sheet at one depth, a fit's artefact rather than a nebula (a fit at the noise with a sheet or a runaway voxel is graded at best fair).</figcaption></figure>

@@ -134,8 +134,10 @@ pub struct Ensemble {
     /// κ·M of every member, and its 68% interval.
     pub extinction_area: Vec<f64>,
     pub extinction_area_interval: (f64, f64),
-    /// Per side-view pixel: the members' standard deviation of the side view.
+    /// Per side-view pixel: the members' standard deviation of the side view; the
+    /// same of the top view (observer at +y, as the report's).
     pub side_std: Image,
+    pub top_std: Image,
     /// Each member's chi² per weighted pixel against its own noisy target.
     pub member_chi2: Vec<f64>,
     pub seconds: f64,
@@ -390,6 +392,7 @@ pub fn estimate(
     let mut cols: Vec<Vec<f64>> = vec![];
     let mut areas = vec![];
     let mut sides: Vec<Image> = vec![];
+    let mut tops: Vec<Image> = vec![];
     let mut rng = Rng::new(seed ^ 0x5EED_0021);
     let stars = vf.scene_stars()?;
     let npix = p.weight.iter().filter(|&&w| w > 0.0).count().max(1) as f64;
@@ -431,6 +434,7 @@ pub fn estimate(
         );
         let scene = Scene::new(&v, vf.dust, &stars)?;
         sides.push(backend.render(&scene, &Camera::new(ViewSpec::Side, &v, None, Some(1))?)?);
+        tops.push(backend.render(&scene, &Camera::new(TOP, &v, None, Some(1))?)?);
         fits.push(v.density);
         member_chi2.push(err / npix);
     }
@@ -465,17 +469,8 @@ pub fn estimate(
     let main_area =
         p.dust.kappa * v.density.iter().map(|&d| d as f64).sum::<f64>() * v.voxel_size.powi(3);
     let (_, a, b) = interval(route, &areas, main_area, Level::P68);
-    let side_std = {
-        let (w, h) = (sides[0].width, sides[0].height);
-        let data = (0..w * h)
-            .map(|i| mean_sd(sides.iter().map(|s| s.data[i] as f64)).1 as f32)
-            .collect();
-        Image {
-            width: w,
-            height: h,
-            data,
-        }
-    };
+    let side_std = spread(&sides);
+    let top_std = spread(&tops);
     Ok(Some(Ensemble {
         mode,
         route,
@@ -492,9 +487,26 @@ pub fn estimate(
         extinction_area: areas,
         extinction_area_interval: (a, b),
         side_std,
+        top_std,
         member_chi2,
         seconds: t0.elapsed().as_secs_f64(),
     }))
+}
+
+/// The report's top view: the observer at +y.
+pub const TOP: ViewSpec = ViewSpec::AzEl(0.0, 90.0);
+
+/// Per pixel, the members' standard deviation of their renders.
+fn spread(views: &[Image]) -> Image {
+    let (w, h) = (views[0].width, views[0].height);
+    let data = (0..w * h)
+        .map(|i| mean_sd(views.iter().map(|s| s.data[i] as f64)).1 as f32)
+        .collect();
+    Image {
+        width: w,
+        height: h,
+        data,
+    }
 }
 
 /// Share of each column's dust that a member's start moves along the line of sight:
