@@ -508,6 +508,8 @@ pub fn prepare_with(
 
     stages.next(STAGES[1]);
     let sat = saturation(&frame);
+    // Where the frame is clipped, the pixels at the clip are bounds: no fit uses them.
+    let clipped = sat.clipped(&frame.data);
     let (sky, data, sky_sigma) = background(&frame, &sat, opts.background).map_err(ctx)?;
     // Detection and star fits see blank pixels filled from their neighbours (a blank
     // on a star's peak would hide the star); fits leave them out, the target masks them.
@@ -520,6 +522,7 @@ pub fn prepare_with(
         w,
         h,
         &sat,
+        &clipped,
         sky_sigma,
         opts.psf_fwhm,
         picture.is_some(),
@@ -584,7 +587,12 @@ pub fn prepare_with(
     let star0 = (sx - 1.0, sy - 1.0);
 
     let sat_skip = stats::dilate(&sat.pixels, w, h, 1.5);
-    let skip: Vec<bool> = sat_skip.iter().zip(&blank).map(|(a, b)| *a || *b).collect();
+    let skip: Vec<bool> = sat_skip
+        .iter()
+        .zip(&blank)
+        .zip(&clipped)
+        .map(|((a, b), c)| *a || *b || *c)
+        .collect();
     let scene = subtract::Scene {
         w,
         h,
@@ -799,6 +807,15 @@ pub fn prepare_with(
     let mut mask = vec![0u8; w * h];
     masks::blank_mask(&frame.data, &mut mask);
     let sources = masks::star_masks(&msc, &modelled.entries, &mut mask);
+    // A clipped pixel outside the saturated parts (a star's clipped peak) is no
+    // measurement either.
+    if opts.mask_stars {
+        for (m, c) in mask.iter_mut().zip(&clipped) {
+            if *c {
+                *m |= MASK_SATURATED;
+            }
+        }
+    }
     if opts.mask_stars {
         masks::grow_masks(&msc, &modelled.work, sky_sigma, &sources, &mut mask);
     }
@@ -999,6 +1016,7 @@ fn measure_psf(
     w: usize,
     h: usize,
     sat: &stars::Saturation,
+    clipped: &[bool],
     sky_sigma: f64,
     given: Option<f64>,
     picture: bool,
@@ -1009,7 +1027,9 @@ fn measure_psf(
     let bad = stats::dilate(&sat.pixels, w, h, 3.0);
     let start = psf::half_max_fwhm(&hp0, w, h, &prelim, &bad);
     let tol = if picture { 0.1 } else { 0.03 };
-    let psf = psf::measure(data, w, h, &prelim, &bad, sky_sigma, start, given, tol);
+    let psf = psf::measure(
+        data, w, h, &prelim, &bad, clipped, sky_sigma, start, given, tol,
+    );
     let note = match (psf.stars, given) {
         (0, Some(f)) => format!(
             "PSF FWHM {f:.2} px as given, beta {:.2} (default: fewer than {} isolated, unsaturated, well-fitted stars for a measurement)",

@@ -560,6 +560,7 @@ fn fit_stars(
     h: usize,
     peaks: &[(usize, usize, f64, f64)],
     bad: &[bool],
+    clipped: &[bool],
     sigma: f64,
     f0: f64,
     given_fwhm: Option<f64>,
@@ -602,7 +603,11 @@ fn fit_stars(
         .collect();
     let got: Vec<Option<Fit>> = todo
         .par_iter()
-        .map(|&i| fit_peak(data, w, h, &peaks[i], bad, sigma, f0, given_fwhm, r_fit))
+        .map(|&i| {
+            fit_peak(
+                data, w, h, &peaks[i], bad, clipped, sigma, f0, given_fwhm, r_fit,
+            )
+        })
         .collect();
     memo.extend(todo.into_iter().zip(got));
     chosen
@@ -612,9 +617,10 @@ fn fit_stars(
         .collect()
 }
 
-/// A peak's Moffat fit (all parameters free) on its stamp of radius `r_fit`; None
-/// where the stamp touches `bad` pixels, the peak is a flat (clipped) top or the fit
-/// fails.
+/// A peak's Moffat fit (all parameters free) on its stamp of radius `r_fit`, the
+/// `clipped` pixels (bounds, not values) left out; None where the stamp touches
+/// `bad` pixels, the peak is a flat top not known to be clipped (a knot, or a clip
+/// below the frame's) or the fit fails.
 #[allow(clippy::too_many_arguments)]
 fn fit_peak(
     data: &[f32],
@@ -622,6 +628,7 @@ fn fit_peak(
     h: usize,
     p: &(usize, usize, f64, f64),
     bad: &[bool],
+    clipped: &[bool],
     sigma: f64,
     f0: f64,
     given_fwhm: Option<f64>,
@@ -639,10 +646,11 @@ fn fit_peak(
                 && bad[yy as usize * w + xx as usize]
         })
     });
-    if touches_bad || flat_top(data, w, h, p.0, p.1) {
+    let peak_clipped = clipped[p.1 * w + p.0];
+    if touches_bad || (!peak_clipped && flat_top(data, w, h, p.0, p.1)) {
         return None;
     }
-    let s = stamp(data, w, h, x, y, r_fit, None);
+    let s = stamp(data, w, h, x, y, r_fit, Some(clipped));
     let bg = annulus_median(data, w, h, p.0, p.1, 0.8 * r_fit, r_fit);
     let amp = data[p.1 * w + p.0] as f64 - bg;
     fit_profile(&s, [amp, x, y, bg], f0, given_fwhm, sigma)
@@ -816,6 +824,7 @@ pub fn measure(
     h: usize,
     peaks: &[(usize, usize, f64, f64)],
     bad: &[bool],
+    clipped: &[bool],
     sigma: f64,
     start_fwhm: Option<f64>,
     given_fwhm: Option<f64>,
@@ -831,7 +840,7 @@ pub fn measure(
         let mut memo = HashMap::new();
         for (snr, rel) in [(25.0, 0.01), (10.0, 0.1), (10.0, 0.3)] {
             let f = fit_stars(
-                data, w, h, peaks, bad, sigma, f0, given_fwhm, snr, rel, tol, &mut memo,
+                data, w, h, peaks, bad, clipped, sigma, f0, given_fwhm, snr, rel, tol, &mut memo,
             );
             if f.len() > fits.len() {
                 fits = f;
@@ -882,7 +891,7 @@ pub fn measure(
     let r_fit = (4.0 * f0).clamp(5.0, 30.0);
     let stamps: Vec<Stamp> = fits
         .iter()
-        .map(|f| stamp(data, w, h, f.p[X], f.p[Y], r_fit, None))
+        .map(|f| stamp(data, w, h, f.p[X], f.p[Y], r_fit, Some(clipped)))
         .collect();
     summarize(&fits, &stamps.iter().collect::<Vec<_>>(), sigma, given_fwhm)
 }

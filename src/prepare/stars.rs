@@ -171,6 +171,9 @@ fn annulus_sigma(
 #[derive(Debug, Clone)]
 pub struct Saturation {
     pub level: Option<f64>,
+    /// The value at and above which a pixel may be clipped (`SATURATE` less 0.1%,
+    /// else the maximum less 3%, of the range above the median).
+    pub cut: f64,
     pub from_header: bool,
     pub pixels: Vec<bool>,
     pub parts: Vec<Vec<usize>>,
@@ -230,9 +233,25 @@ pub fn saturation_candidates(data: &[f32], w: usize, h: usize, header: Option<f6
     }
     Saturation {
         level: if parts.is_empty() { None } else { level },
+        cut,
         from_header: header.is_some(),
         pixels: keep,
         parts,
+    }
+}
+
+impl Saturation {
+    /// Pixels whose value is a bound, not a measurement: where the frame is clipped
+    /// (confirmed saturated parts), every pixel at or above the clip's cut (a star's
+    /// single clipped peak is no saturated part, yet its value is only a lower
+    /// bound). Fits leave them out, so a profile describes what was recorded.
+    pub fn clipped(&self, data: &[f32]) -> Vec<bool> {
+        if self.level.is_none() {
+            return vec![false; data.len()];
+        }
+        data.iter()
+            .map(|&v| v.is_finite() && v as f64 >= self.cut)
+            .collect()
     }
 }
 
