@@ -943,4 +943,28 @@ mod tests {
         );
         assert!((f.p[A] - 500.0).abs() < 0.1 && (f.p[6] - 0.1).abs() < 1e-4);
     }
+
+    /// A star clipped below its top, fitted with its clipped pixels left out (they
+    /// are bounds), gives back the profile; with them in, it does not.
+    #[test]
+    fn a_clipped_star_is_fitted_on_its_unclipped_pixels() {
+        let (w, h) = (41, 41);
+        let (a, b) = (moffat_alpha(2.2, 3.0), 3.0);
+        let data: Vec<f32> = (0..w * h)
+            .map(|i| {
+                let (x, y) = ((i % w) as f64, (i / w) as f64);
+                let r2 = (x - 20.3).powi(2) + (y - 19.6).powi(2);
+                (500.0 * (1.0 + r2 / (a * a)).powf(-b) + 10.0).min(250.0) as f32
+            })
+            .collect();
+        let clipped: Vec<bool> = data.iter().map(|&v| v >= 250.0).collect();
+        assert!(clipped.iter().filter(|c| **c).count() >= 2);
+        let fwhm = |skip: Option<&[bool]>| {
+            let s = stamp(&data, w, h, 20.0, 20.0, 10.0, skip);
+            let f = fit_profile(&s, [240.0, 20.0, 20.0, 10.0], 2.5, None, 1.0).unwrap();
+            moffat_fwhm(f.p[ALPHA], f.p[BETA])
+        };
+        assert!((fwhm(Some(&clipped)) - 2.2).abs() < 0.01);
+        assert!((fwhm(None) - 2.2).abs() > 0.1);
+    }
 }
