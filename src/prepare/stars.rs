@@ -160,10 +160,7 @@ fn annulus_sigma(
     r_in: f64,
     r_out: f64,
 ) -> f64 {
-    let v: Vec<f32> = super::stats::annulus(w, h, x, y, r_in, r_out)
-        .map(|i| img[i])
-        .filter(|p| p.is_finite())
-        .collect();
+    let v = super::stats::annulus_values(img, w, h, (x, y), r_in, r_out);
     if v.len() < 8 { 0.0 } else { mad_sigma(&v) }
 }
 

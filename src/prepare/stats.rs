@@ -343,15 +343,32 @@ pub fn annulus_medians(
             vb.push(b[i]);
         }
     }
-    let med = |v: &mut Vec<f32>| {
-        if v.is_empty() {
-            0.0
-        } else {
-            let m = v.len() / 2;
-            *v.select_nth_unstable_by(m, f32::total_cmp).1 as f64
-        }
-    };
-    (med(&mut va), med(&mut vb))
+    (upper_median(&mut va), upper_median(&mut vb))
+}
+
+/// The element at `len / 2` in order (the upper median), 0 for none.
+fn upper_median(v: &mut [f32]) -> f64 {
+    if v.is_empty() {
+        0.0
+    } else {
+        let m = v.len() / 2;
+        *v.select_nth_unstable_by(m, f32::total_cmp).1 as f64
+    }
+}
+
+/// The finite values of `a` in the annulus r_in..r_out around (x, y).
+pub fn annulus_values(
+    a: &[f32],
+    w: usize,
+    h: usize,
+    (x, y): (usize, usize),
+    r_in: f64,
+    r_out: f64,
+) -> Vec<f32> {
+    annulus(w, h, x, y, r_in, r_out)
+        .map(|i| a[i])
+        .filter(|v| v.is_finite())
+        .collect()
 }
 
 /// The first of `annulus_medians` alone (of one image).
@@ -364,16 +381,7 @@ pub fn annulus_median(
     r_in: f64,
     r_out: f64,
 ) -> f64 {
-    let mut v: Vec<f32> = annulus(w, h, x, y, r_in, r_out)
-        .map(|i| a[i])
-        .filter(|v| v.is_finite())
-        .collect();
-    if v.is_empty() {
-        0.0
-    } else {
-        let m = v.len() / 2;
-        *v.select_nth_unstable_by(m, f32::total_cmp).1 as f64
-    }
+    upper_median(&mut annulus_values(a, w, h, (x, y), r_in, r_out))
 }
 
 /// Robust sigma from the median absolute deviation.
