@@ -96,8 +96,8 @@ fn read(path: &Path, name: &str) -> Result<Vec<f32>> {
 
 /// The coverage of a fitted volume file's intervals for `truth`.
 pub fn coverage_of(volume: &Path, truth: &[f32]) -> Result<Coverage> {
-    let [lo, hi, lo95, hi95] =
-        ["density_lo", "density_hi", "density_lo95", "density_hi95"].map(|d| read(volume, d));
+    let [_, lo, hi, lo95, hi95, _] = crate::io::volume::INTERVALS;
+    let [lo, hi, lo95, hi95] = [lo, hi, lo95, hi95].map(|d| read(volume, d));
     Ok(coverage(truth, (&lo?, &hi?), (&lo95?, &hi95?)))
 }
 

@@ -561,13 +561,45 @@ impl Field {
 
     /// The optical depths of θ and each one's derivative in u.
     fn depths(&self, theta: &[f64]) -> (Vec<f64>, Vec<f64>) {
+        self.field_of(theta)
+            .into_par_iter()
+            .map(|u| ceiling(u, self.upper))
+            .unzip()
+    }
+
+    /// The linear map `L` from θ to the log optical depth in the box,
+    /// `u = c0 + c1 r + c2 r² + crop(A ξ)` (for a change of θ, u's change).
+    fn field_of(&self, theta: &[f64]) -> Vec<f64> {
         let len = self.spectrum.len();
         let c = &theta[len..];
         let s = self.spectrum.crop(&self.spectrum.apply(&theta[..len]));
         s.par_iter()
             .zip(&self.r)
-            .map(|(s, r)| ceiling(c[0] + c[1] * r + c[2] * r * r + s, self.upper))
-            .unzip()
+            .map(|(s, r)| c[0] + c[1] * r + c[2] * r * r + s)
+            .collect()
+    }
+
+    /// `Lᵀ g` for `g` per box voxel: `A` on the padded grid, then each envelope
+    /// coefficient's `Σ g r^j` (θ's length).
+    fn pull_back(&self, g: &[f64]) -> Vec<f64> {
+        let mut out = self.spectrum.apply(&self.spectrum.extend(g));
+        for j in 0..ENVELOPE {
+            out.push(
+                g.iter()
+                    .zip(&self.r)
+                    .map(|(g, r)| g * r.powi(j as i32))
+                    .sum(),
+            );
+        }
+        out
+    }
+
+    /// `J_θᵀ y` for `y` per pixel at `lin`: the adjoint renderer, the ceiling and exp
+    /// (`lin.dx`), then `Lᵀ`.
+    fn image_pull_back(&self, lin: &Linear, y: &[f64]) -> Vec<f64> {
+        let gx = self.objective.model.gradient(&lin.x, &lin.fwd, y);
+        let gu: Vec<f64> = gx.iter().zip(&lin.dx).map(|(g, d)| g * d).collect();
+        self.pull_back(&gu)
     }
 
     fn evaluate(&self, theta: &[f64]) -> Evaluation {
@@ -598,8 +630,9 @@ impl Field {
         // ∂E/∂u and the data term's curvature in u (Gauss–Newton on each voxel's column).
         let gu: Vec<f64> = gx.iter().zip(&dx).map(|(g, d)| 0.5 * g * d).collect();
         let hu: Vec<f64> = curv.iter().zip(&dx).map(|(h, d)| 0.5 * h * d * d).collect();
-        let mut grad = self.spectrum.apply(&self.spectrum.extend(&gu));
-        grad.par_iter_mut()
+        let mut grad = self.pull_back(&gu);
+        grad[..len]
+            .par_iter_mut()
             .zip(xi)
             .zip(xi0)
             .for_each(|((g, x), m)| *g += x - m);
@@ -611,14 +644,13 @@ impl Field {
         let sigma2 = self.spectrum.sigma * self.spectrum.sigma;
         let mut diag = vec![1.0 + sigma2 * mean_h; len];
         for j in 0..ENVELOPE {
-            let (mut g, mut h) = (0.0, 0.0);
-            for ((gu, hu), r) in gu.iter().zip(&hu).zip(&self.r) {
-                let p = r.powi(j as i32);
-                g += gu * p;
-                h += hu * p * p;
-            }
+            let h: f64 = hu
+                .iter()
+                .zip(&self.r)
+                .map(|(h, r)| h * r.powi(j as i32) * r.powi(j as i32))
+                .sum();
             let w2 = ENVELOPE_WIDTH[j] * ENVELOPE_WIDTH[j];
-            grad.push(g + (c[j] - c0[j]) / w2);
+            grad[len + j] += (c[j] - c0[j]) / w2;
             diag.push(h + 1.0 / w2);
         }
         Evaluation {
@@ -642,32 +674,53 @@ impl Field {
     /// projected out, `P` the prior's (1 on ξ, 1/w_j² on the envelope).
     fn metric(&self, lin: &Linear, v: &[f64]) -> Vec<f64> {
         let len = self.spectrum.len();
-        let (vxi, vc) = v.split_at(len);
-        let s = self.spectrum.crop(&self.spectrum.apply(vxi));
-        let dx: Vec<f64> = s
-            .par_iter()
-            .zip(&self.r)
+        let dx: Vec<f64> = self
+            .field_of(v)
+            .into_par_iter()
             .zip(&lin.dx)
-            .map(|((s, r), d)| (vc[0] + vc[1] * r + vc[2] * r * r + s) * d)
+            .map(|(u, d)| u * d)
             .collect();
         let mut ji = self.objective.model.linearised(&lin.x, &lin.fwd, &dx);
         self.objective.project_out(&lin.cols, &mut ji);
         ji.iter_mut()
             .zip(&self.objective.weight)
             .for_each(|(j, w)| *j *= w);
-        let gx = self.objective.model.gradient(&lin.x, &lin.fwd, &ji);
-        let gu: Vec<f64> = gx.iter().zip(&lin.dx).map(|(g, d)| g * d).collect();
-        let mut out = self.spectrum.apply(&self.spectrum.extend(&gu));
-        out.par_iter_mut().zip(vxi).for_each(|(o, v)| *o += v);
+        let mut out = self.image_pull_back(lin, &ji);
+        out[..len]
+            .par_iter_mut()
+            .zip(&v[..len])
+            .for_each(|(o, v)| *o += v);
         for (j, w) in ENVELOPE_WIDTH.iter().enumerate() {
-            let g: f64 = gu
-                .iter()
-                .zip(&self.r)
-                .map(|(g, r)| g * r.powi(j as i32))
-                .sum();
-            out.push(g + vc[j] / (w * w));
+            out[len + j] += v[len + j] / (w * w);
         }
         out
+    }
+
+    /// One sweep of L-BFGS (`gradient::sweep_within`, unbounded), on copies as
+    /// `evaluate` borrows the field; the terms and optical depths follow the accepted
+    /// point together.
+    fn sweep_lbfgs(&mut self, deadline: Option<Instant>) -> SweepStats {
+        let mut point = self.point.clone();
+        let mut memory = self.memory.clone();
+        let mut state = (self.terms.clone(), std::mem::take(&mut self.x));
+        let this = &*self;
+        let s = super::gradient::sweep_within(
+            &mut point,
+            &mut memory,
+            &mut state,
+            (f64::NEG_INFINITY, f64::INFINITY),
+            1.0,
+            ITERATIONS_PER_SWEEP,
+            deadline,
+            |t: &(Terms, Vec<f64>)| t.0.chi2,
+            &|theta: &[f64]| {
+                let e = this.evaluate(theta);
+                ((e.terms, e.x), e.value, e.grad, e.diag)
+            },
+        );
+        (self.point, self.memory) = (point, memory);
+        (self.terms, self.x) = state;
+        s
     }
 
     /// One sweep of Newton–CG: steps until `PRODUCTS_PER_SWEEP` gradients' worth of
@@ -677,10 +730,11 @@ impl Field {
         let err_before = self.terms.chi2;
         let mut point = self.point.clone();
         let mut state = (self.terms.clone(), self.x.clone());
-        let (mut used, mut work) = (0u64, 0u64);
-        let budget = PRODUCTS_PER_SWEEP as u64;
+        // Products and line-search evaluations, and the steps (each step's
+        // linearisation costs one forward pass).
+        let (mut work, mut steps) = (0u64, 0u64);
         let this = &*self;
-        while used < budget {
+        while work + steps < PRODUCTS_PER_SWEEP as u64 {
             let lin = this.linearise(&point.x, &state.0);
             let (s, t) = super::newton::step(
                 &mut point,
@@ -692,8 +746,7 @@ impl Field {
                 PRODUCTS_PER_SWEEP,
                 deadline,
             );
-            // The linearisation's forward pass, the products, the line search.
-            used += 1 + s.products + s.evaluations;
+            steps += 1;
             work += s.products + s.evaluations;
             if s.stopped {
                 // Back to the sweep's start: a checkpoint holds only whole sweeps.
@@ -743,19 +796,13 @@ impl Field {
             .collect();
         self.objective.project_out(&lin.cols, &mut noise);
         noise.iter_mut().zip(w).for_each(|(n, w)| *n *= w);
-        let gx = self.objective.model.gradient(&lin.x, &lin.fwd, &noise);
-        let gu: Vec<f64> = gx.iter().zip(&lin.dx).map(|(g, d)| g * d).collect();
-        let mut b = self.spectrum.apply(&self.spectrum.extend(&gu));
-        for v in b.iter_mut() {
+        let mut b = self.image_pull_back(&lin, &noise);
+        let len = self.spectrum.len();
+        for v in b[..len].iter_mut() {
             *v += rng.normal();
         }
         for (j, width) in ENVELOPE_WIDTH.iter().enumerate() {
-            let g: f64 = gu
-                .iter()
-                .zip(&self.r)
-                .map(|(g, r)| g * r.powi(j as i32))
-                .sum();
-            b.push(g + rng.normal() / width);
+            b[len + j] += rng.normal() / width;
         }
         let (delta, products) = super::newton::conjugate_gradient(
             &mut |v| self.metric(&lin, v),
@@ -854,36 +901,10 @@ impl Strategy for Field {
         deadline: Option<Instant>,
         _device: Option<&mut crate::render::opencl::OpenClBackend>,
     ) -> Result<SweepStats> {
-        if self.solver == Solver::Newton {
-            let mut s = self.sweep_newton(deadline);
-            if s.complete {
-                let ceiling = 0.999 * self.upper;
-                s.at_ceiling = self.x.iter().filter(|&&x| x >= ceiling).count() as u64;
-            }
-            return Ok(s);
-        }
-        // On copies, as `evaluate` borrows the field; the terms and optical depths
-        // follow the accepted point together.
-        let mut point = self.point.clone();
-        let mut memory = self.memory.clone();
-        let mut state = (self.terms.clone(), std::mem::take(&mut self.x));
-        let this = &*self;
-        let mut s = super::gradient::sweep_within(
-            &mut point,
-            &mut memory,
-            &mut state,
-            (f64::NEG_INFINITY, f64::INFINITY),
-            1.0,
-            ITERATIONS_PER_SWEEP,
-            deadline,
-            |t: &(Terms, Vec<f64>)| t.0.chi2,
-            &|theta: &[f64]| {
-                let e = this.evaluate(theta);
-                ((e.terms, e.x), e.value, e.grad, e.diag)
-            },
-        );
-        (self.point, self.memory) = (point, memory);
-        (self.terms, self.x) = state;
+        let mut s = match self.solver {
+            Solver::Newton => self.sweep_newton(deadline),
+            Solver::Lbfgs => self.sweep_lbfgs(deadline),
+        };
         if s.complete {
             let ceiling = 0.999 * self.upper;
             s.at_ceiling = self.x.iter().filter(|&&x| x >= ceiling).count() as u64;

@@ -20,10 +20,10 @@ use std::collections::VecDeque;
 pub const MEMORY: usize = 8;
 
 /// Armijo constant of the sufficient-decrease test.
-const ARMIJO: f64 = 1e-4;
+pub(crate) const ARMIJO: f64 = 1e-4;
 
 /// Halvings of the step before a line search gives up.
-const MAX_BACKTRACKS: usize = 30;
+pub(crate) const MAX_BACKTRACKS: usize = 30;
 
 /// The optimizer's memory: everything beyond `x` that the next step depends on.
 #[derive(Debug, Clone, PartialEq, Default)]
@@ -96,7 +96,7 @@ pub struct Step {
 /// sums in order, so a result does not depend on the thread count or scheduling (a
 /// resumed fit stays bit for bit the uninterrupted one); a vector of one chunk sums in
 /// plain order.
-const CHUNK: usize = 1 << 15;
+pub(crate) const CHUNK: usize = 1 << 15;
 
 /// Σ over `0..len` of `part(range)`, each range at most `CHUNK` long, in order.
 pub(crate) fn chunked_sum(len: usize, part: impl Fn(std::ops::Range<usize>) -> f64 + Sync) -> f64 {
@@ -127,7 +127,7 @@ fn dot_free<A: Copy + Into<f64> + Sync, B: Copy + Into<f64> + Sync>(
     })
 }
 
-fn dot(a: &[f64], b: &[f64]) -> f64 {
+pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
     chunked_sum(a.len(), |r| {
         a[r.clone()].iter().zip(&b[r]).map(|(x, y)| x * y).sum()
     })

@@ -10,32 +10,22 @@
 //! orders above the prior's, and L-BFGS with a diagonal start learns those directions
 //! one pair at a time (a 32³ fit still at chi² per pixel 18.7 after its sweeps,
 //! docs/BENCHMARKS.md); CG finds the metric's large eigenvalues first. NIFTy's maps
-//! (Leike & Enßlin 2020) are fitted the same way. Every sum runs in fixed chunks
-//! (`lbfgs::chunked_sum`), so a step does not depend on the thread count.
+//! (Leike & Enßlin 2020) are fitted the same way. It is `--optimizer newton`, not the
+//! default: its lower objective gave worse volumes on outside frames
+//! (docs/BENCHMARKS.md). Every sum runs in fixed chunks (`lbfgs::dot`), so a step
+//! does not depend on the thread count.
 
-use super::lbfgs::{Point, chunked_sum};
+use super::lbfgs::{ARMIJO, CHUNK, MAX_BACKTRACKS, Point, dot};
 use rayon::prelude::*;
 use std::time::Instant;
 
 /// CG stops once `|M p + g| <= TOLERANCE |g|` (in the preconditioner's norm).
 pub const TOLERANCE: f64 = 0.1;
 
-/// Armijo's sufficient-decrease constant.
-const ARMIJO: f64 = 1e-4;
-
-/// Halvings of the step before the direction counts as useless.
-const BACKTRACKS: usize = 30;
-
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    chunked_sum(a.len(), |r| {
-        a[r.clone()].iter().zip(&b[r]).map(|(x, y)| x * y).sum()
-    })
-}
-
 /// `y += c x`, elementwise (exact in any order).
 fn axpy(y: &mut [f64], c: f64, x: &[f64]) {
     y.par_iter_mut()
-        .with_min_len(1 << 15)
+        .with_min_len(CHUNK)
         .zip(x)
         .for_each(|(y, x)| *y += c * x);
 }
@@ -70,7 +60,7 @@ pub fn conjugate_gradient(
     let mut r = b.to_vec();
     let precondition = |r: &[f64]| -> Vec<f64> {
         r.par_iter()
-            .with_min_len(1 << 15)
+            .with_min_len(CHUNK)
             .zip(diag)
             .map(|(r, d)| r / d.max(f64::MIN_POSITIVE))
             .collect()
@@ -99,7 +89,7 @@ pub fn conjugate_gradient(
         let beta = rz_next / rz;
         rz = rz_next;
         d.par_iter_mut()
-            .with_min_len(1 << 15)
+            .with_min_len(CHUNK)
             .zip(&z)
             .for_each(|(d, z)| *d = z + beta * *d);
     }
@@ -138,7 +128,7 @@ pub fn step<T>(
         return (out, None);
     }
     let mut alpha = 1.0;
-    for _ in 0..BACKTRACKS {
+    for _ in 0..MAX_BACKTRACKS {
         if deadline.is_some_and(|dl| Instant::now() >= dl) {
             out.stopped = true;
             return (out, None);

@@ -578,17 +578,19 @@ impl Ensemble {
                 "95% interval of the density, upper bound (main fit + t std of the ensemble)",
             ),
         };
+        // The names the exports look for, from the one list of them.
+        let [n_median, n_lo, n_hi, n_lo95, n_hi95, n_std] = crate::io::volume::INTERVALS;
         [
-            ("density_lo", &self.lo, lo),
-            ("density_hi", &self.hi, hi),
+            (n_lo, &self.lo, lo),
+            (n_hi, &self.hi, hi),
             (
-                "density_std",
+                n_std,
                 &self.std,
                 "standard deviation of the density over the ensemble",
             ),
-            ("density_median", &self.median, centre),
-            ("density_lo95", &self.lo95, lo95),
-            ("density_hi95", &self.hi95, hi95),
+            (n_median, &self.median, centre),
+            (n_lo95, &self.lo95, lo95),
+            (n_hi95, &self.hi95, hi95),
         ]
     }
 

@@ -84,21 +84,22 @@ pub fn write_fits(
     let h = v.voxel_size;
     let cm = cm_per_unit(&vf.length_unit);
     let mut hdr = Header::new();
-    // The density's unit factor, applied to the intervals' datasets too.
-    let mut factor = 1.0;
-    let (data, what): (Vec<f32>, String) = match cm {
-        Some(cm) => {
-            let f = grams_per_cm3(vf, opacity_cgs, cm)?;
-            factor = f;
-            hdr.push(card(
-                "BUNIT",
-                Card::Text("g cm-3".into()),
-                "dust mass density",
-            ));
-            (
-                v.density.iter().map(|&d| (d as f64 * f) as f32).collect(),
-                format!("dust density in g/cm^3 for an opacity of {opacity_cgs:e} cm^2/g"),
-            )
+    // The density's unit factor (g cm^-3 where lengths are physical), applied to the
+    // intervals' datasets too, and the unit card they all carry.
+    let factor = cm
+        .map(|cm| grams_per_cm3(vf, opacity_cgs, cm))
+        .transpose()?;
+    let scale = |d: &[f32]| -> Vec<f32> {
+        match factor {
+            Some(f) => d.iter().map(|&x| (x as f64 * f) as f32).collect(),
+            None => d.to_vec(),
+        }
+    };
+    let bunit = factor.map(|_| card("BUNIT", Card::Text("g cm-3".into()), "dust mass density"));
+    let what = match &bunit {
+        Some(c) => {
+            hdr.push(c.clone());
+            format!("dust density in g/cm^3 for an opacity of {opacity_cgs:e} cm^2/g")
         }
         None => {
             hdr.push(card(
@@ -106,12 +107,10 @@ pub fn write_fits(
                 Card::Text("kappa*density = extinction per length unit".into()),
                 "",
             ));
-            (
-                v.density.clone(),
-                "the volume's density (no physical unit)".into(),
-            )
+            "the volume's density (no physical unit)".into()
         }
     };
+    let data = scale(&v.density);
     let lunit = vf.length_unit.clone();
     let linear = |hdr: &mut Header, a: usize, n: usize, name: &str, note: &str| {
         hdr.push(card(&format!("CTYPE{a}"), Card::Text(name.into()), note));
@@ -178,12 +177,8 @@ pub fn write_fits(
     ));
     let scaled: Vec<(String, Vec<f32>)> = intervals
         .iter()
-        .map(|(name, d)| {
-            let values = d.iter().map(|&x| (x as f64 * factor) as f32).collect();
-            (name.to_uppercase(), values)
-        })
+        .map(|(name, d)| (name.to_uppercase(), scale(d)))
         .collect();
-    let bunit = hdr.iter().find(|c| c.0 == "BUNIT").cloned();
     let mut hdus = vec![HduSpec {
         name: "DENSITY",
         dims: vec![v.nz, v.ny, v.nx],
