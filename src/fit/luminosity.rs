@@ -33,31 +33,35 @@ pub fn header_zero_point(cards: &[String]) -> Option<(f64, &'static str)> {
 /// geometry; the image is linear in L.
 ///
 /// Where the noise is as large as the signal (a picture noise model's fractional floor
-/// of tens of percent), 3 sigma below the target is at or under 0 for 99% of the
-/// pixels and says nothing: the target's own values then set the least instead.
+/// of tens of percent), 3 sigma below the target is at or under 0 for most pixels, and
+/// the few left above it (faint ones a noise spike lifted) set a luminosity thousands
+/// of times too low: unless a tenth of the weighted pixels stand 3 sigma above 0, the
+/// target's own values set the least instead.
 pub fn least_reachable(problem: &Problem) -> Result<f64> {
     let bound = brightness_bound(problem)?;
-    let percentile = |shift: f64| -> Option<f64> {
+    let lit = |shift: f64| -> Vec<f64> {
         let mut ratios: Vec<f64> = vec![];
         for ((t, w), b) in problem.target.iter().zip(&problem.weight).zip(&bound) {
             if *w > 0.0 {
                 ratios.push(((t - shift / w.sqrt()) / b.max(1e-300)).max(0.0));
             }
         }
-        if ratios.is_empty() {
-            return None;
-        }
         ratios.sort_by(f64::total_cmp);
+        ratios
+    };
+    let percentile = |ratios: &[f64]| {
         let k = ((ratios.len() as f64 * 0.99) as usize).min(ratios.len() - 1);
-        Some(ratios[k])
+        ratios[k]
     };
-    let Some(noisy) = percentile(3.0) else {
+    let noisy = lit(3.0);
+    if noisy.is_empty() {
         return Ok(problem.star().luminosity);
-    };
-    let ratio = if noisy > 0.0 {
-        noisy
+    }
+    let significant = noisy.iter().filter(|r| **r > 0.0).count();
+    let ratio = if significant * 10 >= noisy.len() {
+        percentile(&noisy)
     } else {
-        percentile(0.0).unwrap_or(0.0)
+        percentile(&lit(0.0))
     };
     Ok(problem.star().luminosity * ratio.max(1e-300))
 }
@@ -622,5 +626,15 @@ mod tests {
             "{large} vs {noise_free}"
         );
         assert!(small < noise_free && small > 0.9 * noise_free, "{small}");
+        // Three faint pixels of 64 lifted 3 sigma above 0 by their noise do not set it.
+        let mut p = problem(0.4);
+        for k in [3, 17, 40] {
+            p.weight[k] = 1.0 / (0.1 * p.target[k]).powi(2);
+        }
+        let few = least_reachable(&p).unwrap();
+        assert!(
+            (few / noise_free - 1.0).abs() < 1e-9,
+            "{few} vs {noise_free}"
+        );
     }
 }

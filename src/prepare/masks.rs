@@ -49,6 +49,8 @@ pub(super) struct MaskScene<'a> {
     /// The picture noise model's fraction of the signal (0 for the sky model), and
     /// the frame without the star models (its signal).
     pub fraction: f64,
+    /// The picture's sky level error per target pixel (0 for the sky model).
+    pub level: f64,
     pub signal: &'a [f32],
     /// The star models subtracted (the picture's errors follow its light too).
     pub stars: &'a [f32],
@@ -58,8 +60,8 @@ pub(super) struct MaskScene<'a> {
 /// (`StarModel::uncertain_radius`), or under the picture noise model the sky's and
 /// the fraction f of the light there, the star's own (A p(r), p the profile) and the
 /// nebula's under it (S, the median of the frame without stars 2-4 FWHM out): an
-/// uncertainty U p(r) exceeds sqrt(floor² + (f A p(r))² + (f S)²) only where
-/// p(r)² (U² - f² A²) > floor² + (f S)², none where U <= f A (the model is as good
+/// uncertainty U p(r) exceeds sqrt(floor² + e² + (f A p(r))² + (f S)²) (e the sky level's
+/// error) only where p(r)² (U² - f² A²) > floor² + e² + (f S)², none where U <= f A (the model is as good
 /// as the picture). The cross term 2 f² A p S is left out: the mask is the larger.
 fn picture_uncertain_radius(
     sc: &MaskScene,
@@ -85,12 +87,12 @@ fn picture_uncertain_radius(
         .filter(|v| v.is_finite())
         .collect();
     let fs = sc.fraction * stats::median(&ring).unwrap_or(0.0).max(0.0);
-    let noise = (floor * floor + fs * fs).sqrt();
+    let noise = (floor * floor + sc.level * sc.level + fs * fs).sqrt();
     moffat_radius((u * u - fa * fa).sqrt(), noise, m.alpha, m.beta)
 }
 
 /// Where the central star's light falls below the noise of a target pixel: the
-/// sky's (`floor`) or, under the picture noise model, sqrt(floor² + (f S)²) with S
+/// sky's (`floor`) or, under the picture noise model, sqrt(floor² + e² + (f S)²) with S
 /// the median of the star-free frame in the ring at that distance (the nebula's
 /// own light there).
 fn light_radius(sc: &MaskScene, m: &super::stars::StarModel, floor: f64) -> f64 {
@@ -110,7 +112,7 @@ fn light_radius(sc: &MaskScene, m: &super::stars::StarModel, floor: f64) -> f64 
             .map(|i| sc.signal[i])
             .collect();
         let s = stats::median(&ring).unwrap_or(0.0).max(0.0);
-        let noise = (floor * floor + (sc.fraction * s).powi(2)).sqrt();
+        let noise = (floor * floor + sc.level * sc.level + (sc.fraction * s).powi(2)).sqrt();
         if m.amp * (1.0 + r * r / a2).powf(-m.beta) < noise {
             return r;
         }

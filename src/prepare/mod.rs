@@ -771,7 +771,7 @@ pub fn prepare_with(
     // The picture model's fraction on the crop before the masks (blanks and
     // saturation left out): the central star's mask ends where its light falls
     // below that noise.
-    let picture_fraction = if picture.is_some() {
+    let (picture_fraction, picture_level) = if picture.is_some() {
         let ok: Vec<bool> = (0..side * side)
             .map(|o| {
                 let i = (o / side + y0) * w + o % side + x0;
@@ -781,9 +781,12 @@ pub fn prepare_with(
         let crop_work: Vec<f32> = (0..side * side)
             .map(|o| modelled.work[(o / side + y0) * w + o % side + x0])
             .collect();
-        noise::picture_fraction(&crop_work, &ok, side, resolution, sky_sigma).0
+        (
+            noise::picture_fraction(&crop_work, &ok, side, resolution, sky_sigma).0,
+            noise::sky_level_error(&crop_work, &ok, side, resolution, sky_sigma).0,
+        )
     } else {
-        0.0
+        (0.0, 0.0)
     };
     let msc = masks::MaskScene {
         noise_factor: &noise_factor,
@@ -798,6 +801,7 @@ pub fn prepare_with(
         star: star0,
         crop: side,
         fraction: picture_fraction,
+        level: picture_level,
         signal: &modelled.work,
         stars: &modelled.subtracted,
     };
@@ -844,11 +848,16 @@ pub fn prepare_with(
                 })
                 .collect();
             noise::add_fraction(&mut fine, &signal, resolution, f);
+            let (level, below) =
+                noise::sky_level_error(&fine.value, &ok, side, resolution, sky_sigma);
+            noise::add_level(&mut fine, resolution, level);
             NoiseNumbers {
                 model: "picture".into(),
                 why: why.clone(),
                 sky_sigma,
                 fraction: f,
+                sky_level: level,
+                level_pixels: below,
                 pixels: k,
                 resolution,
             }
@@ -861,6 +870,8 @@ pub fn prepare_with(
             },
             sky_sigma,
             fraction: 0.0,
+            sky_level: 0.0,
+            level_pixels: 0,
             pixels: 0,
             resolution,
         },

@@ -3,10 +3,13 @@
 //! picture (a photo format, a colour cube, 8-bit data, a clipped black point, an
 //! 8-bit range stored as floats) does not obey its sky's sigma where the nebula is
 //! bright: its stretch, sharpening and compression make errors that grow with the
-//! signal. There the variance of a target pixel is the sky's plus a fractional
-//! floor, `sigma_sky² / b² + (f I)²` at the fit's resolution (`b` frame pixels per
-//! target pixel), `f` measured from the scatter of the nebula's own target pixels
-//! about the mean of their eight neighbours (a smooth version at that resolution).
+//! signal. There the variance of a target pixel is the sky's plus a level error and a
+//! fractional floor, `sigma_sky² / b² + e² + (f I)²` at the fit's resolution (`b`
+//! frame pixels per target pixel), `f` measured from the scatter of the nebula's own target pixels
+//! about the local quadratic through their eight neighbours (a smooth version at that
+//! resolution that follows the nebula's gradients and curvature). A picture's sky level is uncertain too (an uneven black, a dark lane against the
+//! background glow): its error `e` at the fit's resolution, measured on the target
+//! pixels below zero, which no nebula makes, adds `e²` to every pixel's variance.
 
 use super::stats::median_f64;
 use crate::ingest::Frame;
@@ -41,6 +44,12 @@ pub struct NoiseNumbers {
     pub sky_sigma: f64,
     /// The fractional floor f (0 for the sky model).
     pub fraction: f64,
+    /// The sky level's error per target pixel at the fit's resolution (frame units; 0
+    /// for the sky model), and the target pixels below zero it was measured on.
+    #[serde(default)]
+    pub sky_level: f64,
+    #[serde(default)]
+    pub level_pixels: usize,
     /// Target pixels f was measured on, and their side (the fit's resolution).
     pub pixels: usize,
     pub resolution: usize,
@@ -51,12 +60,14 @@ impl NoiseNumbers {
     pub fn note(&self) -> String {
         if self.model == "picture" {
             format!(
-                "noise model: picture ({}): sigma² = sky {:.4e}² / b² + ({:.4} x signal)² at {}x{} (the fraction from the scatter of {} nebula pixels about their neighbours)",
+                "noise model: picture ({}): sigma² = sky {:.4e}² / b² + level {:.4e}² + ({:.4} x signal)² at {}x{} (the level's error from the {} target pixels below zero, the fraction from the scatter of {} nebula pixels about their neighbours)",
                 self.why,
                 self.sky_sigma,
+                self.sky_level,
                 self.fraction,
                 self.resolution,
                 self.resolution,
+                self.level_pixels,
                 self.pixels
             )
         } else {
@@ -143,19 +154,10 @@ pub fn sky_below_black_point(
     changed
 }
 
-/// The fractional floor f of a picture's errors: the crop (`value`, `ok` where
-/// unmasked, side `side`) averaged to `n × n`; each target pixel's difference from
-/// the mean of its valid neighbours (at least six of eight) is its error times
-/// sqrt(1 + 1/k); f is the robust scatter of those errors over the signal, the
-/// sky's part (`sky` per frame pixel, over b = side/n) removed, among pixels of at
-/// least 10 sky sigmas. Returns (f, pixels used); f is 0 with fewer than 20.
-pub fn picture_fraction(
-    value: &[f32],
-    ok: &[bool],
-    side: usize,
-    n: usize,
-    sky: f64,
-) -> (f64, usize) {
+/// The crop (`value`, `ok` where unmasked, side `side`) averaged to `n × n` target
+/// pixels; NaN where fewer than half of a target pixel's frame pixels count. Returns
+/// the means and b, the frame pixels per target pixel along a side.
+fn binned(value: &[f32], ok: &[bool], side: usize, n: usize) -> (Vec<f64>, f64) {
     let n = n.clamp(1, side);
     let f = side as f64 / n as f64;
     let (mut sum, mut cnt) = (vec![0f64; n * n], vec![0f64; n * n]);
@@ -170,9 +172,8 @@ pub fn picture_fraction(
             }
         }
     }
-    // A target pixel counts where most of its frame pixels are unmasked.
     let full = f * f;
-    let c: Vec<f64> = (0..n * n)
+    let c = (0..n * n)
         .map(|k| {
             if cnt[k] >= 0.5 * full {
                 sum[k] / cnt[k]
@@ -181,35 +182,46 @@ pub fn picture_fraction(
             }
         })
         .collect();
+    (c, f)
+}
+
+/// The fractional floor f of a picture's errors: the crop (`value`, `ok` where
+/// unmasked, side `side`) averaged to `n × n`; each target pixel with all eight
+/// neighbours valid is predicted by the local quadratic through them (half the four
+/// edge neighbours' sum less a quarter of the four corners': exact for any quadratic,
+/// the least-variance such weights), so the nebula's gradients and curvature at the
+/// fit's resolution do not pass for errors as they did about the neighbours' mean;
+/// the difference is the error times 1.5 (1 + 4/4 + 4/16 = 2.25 in variance). f is
+/// the robust scatter of those errors over the signal (the neighbours' mean), the
+/// sky's part (`sky` per frame pixel, over b = side/n) removed, among pixels of at
+/// least 10 sky sigmas. Returns (f, pixels used); f is 0 with fewer than 20.
+pub fn picture_fraction(
+    value: &[f32],
+    ok: &[bool],
+    side: usize,
+    n: usize,
+    sky: f64,
+) -> (f64, usize) {
+    let n = n.clamp(1, side);
+    let (c, f) = binned(value, ok, side, n);
     let sb = sky / f;
     let (mut rel, mut sky_rel) = (vec![], vec![]);
     for y in 1..n.saturating_sub(1) {
         for x in 1..n - 1 {
             let v = c[y * n + x];
-            if !v.is_finite() {
+            let at = |dx: isize, dy: isize| {
+                c[(y as isize + dy) as usize * n + (x as isize + dx) as usize]
+            };
+            let edges = at(-1, 0) + at(1, 0) + at(0, -1) + at(0, 1);
+            let corners = at(-1, -1) + at(1, -1) + at(-1, 1) + at(1, 1);
+            if !(v.is_finite() && edges.is_finite() && corners.is_finite()) {
                 continue;
             }
-            let (mut s, mut k) = (0.0, 0usize);
-            for dy in -1isize..=1 {
-                for dx in -1isize..=1 {
-                    if (dx, dy) == (0, 0) {
-                        continue;
-                    }
-                    let u = c[(y as isize + dy) as usize * n + (x as isize + dx) as usize];
-                    if u.is_finite() {
-                        s += u;
-                        k += 1;
-                    }
-                }
-            }
-            if k < 6 {
-                continue;
-            }
-            let smooth = s / k as f64;
+            let smooth = (edges + corners) / 8.0;
             if smooth < 10.0 * sb {
                 continue;
             }
-            let e = (v - smooth) / (1.0 + 1.0 / k as f64).sqrt();
+            let e = (v - (0.5 * edges - 0.25 * corners)) / 1.5;
             rel.push(e.abs() / smooth);
             sky_rel.push(sb / smooth);
         }
@@ -220,6 +232,44 @@ pub fn picture_fraction(
     let m = 1.4826 * median_f64(&mut rel);
     let s = median_f64(&mut sky_rel);
     ((m * m - s * s).max(0.0).sqrt().clamp(0.0, 1.0), rel.len())
+}
+
+/// The error of a picture's sky level at the fit's resolution: no nebula's light is
+/// negative, so a target pixel below zero measures the sky's error there (a stretch's
+/// uneven black, a gradient the sky mesh does not follow, a dark lane against the
+/// background glow) plus its noise. The sky-subtracted crop (as `picture_fraction`
+/// takes it) averaged to `n × n`; the robust scatter of the pixels below zero (a
+/// half-normal's: 1.4826 times their median depth), less the sky's sigma over b in
+/// quadrature. Returns (error per target pixel, pixels below zero); 0 with fewer
+/// than 20 such pixels.
+pub fn sky_level_error(
+    value: &[f32],
+    ok: &[bool],
+    side: usize,
+    n: usize,
+    sky: f64,
+) -> (f64, usize) {
+    let (c, f) = binned(value, ok, side, n);
+    let mut depth: Vec<f64> = c.iter().filter(|v| **v < 0.0).map(|v| -v).collect();
+    if depth.len() < 20 {
+        return (0.0, depth.len());
+    }
+    let s = 1.4826 * median_f64(&mut depth);
+    let sb = sky / f;
+    ((s * s - sb * sb).max(0.0).sqrt(), depth.len())
+}
+
+/// Adds a sky level's error `e` per target pixel at `n × n` to the fine crop's
+/// variances: (b e)² per fine pixel, so a target pixel's variance gains e².
+pub fn add_level(fine: &mut super::WeightedImage, n: usize, e: f64) {
+    if e <= 0.0 {
+        return;
+    }
+    let b = fine.side as f64 / n.clamp(1, fine.side) as f64;
+    let v = (b * e).powi(2) as f32;
+    for var in fine.variance.iter_mut().filter(|v| v.is_finite()) {
+        *var += v;
+    }
 }
 
 /// Adds the fractional floor to the fine crop's variances: (b f c)² per fine pixel,
@@ -277,6 +327,55 @@ mod tests {
         assert_eq!(sky, [0.0, -0.5, 1.0, 0.0]);
         assert_eq!(data, [0.0, 0.5, 4.0, 0.0]);
         assert_eq!(work, [-0.25, 0.25, 3.75, -0.25]);
+    }
+
+    /// A flat sky-subtracted picture whose level is off by a smooth pattern of rms
+    /// 0.5 at the target's resolution, over fine noise of 0.4 per frame pixel (0.1
+    /// per target pixel): the level's error is measured back from the pixels below
+    /// zero; with the noise alone it is about 0, and a nebula's light above zero does
+    /// not raise it.
+    #[test]
+    fn a_pictures_sky_level_error_is_measured_on_the_pixels_below_zero() {
+        let (side, n) = (256, 64);
+        let mut s = 99u64;
+        let mut g = || {
+            let mut u = || {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                (s >> 11) as f64 / (1u64 << 53) as f64
+            };
+            (-2.0 * u().max(1e-300).ln()).sqrt() * (std::f64::consts::TAU * u()).cos()
+        };
+        let level: Vec<f64> = (0..n * n).map(|_| 0.5 * g()).collect();
+        let frame = |with_level: bool, nebula: f64, g: &mut dyn FnMut() -> f64| -> Vec<f32> {
+            (0..side * side)
+                .map(|i| {
+                    let (x, y) = (i % side, i / side);
+                    let l = if with_level {
+                        level[(y / 4) * n + x / 4]
+                    } else {
+                        0.0
+                    };
+                    let neb = if x < side / 2 { nebula } else { 0.0 };
+                    (l + neb + 0.4 * g()) as f32
+                })
+                .collect()
+        };
+        let ok = vec![true; side * side];
+        let (e, k) = sky_level_error(&frame(true, 0.0, &mut g), &ok, side, n, 0.4);
+        assert!(k > 1500, "{k} pixels below zero");
+        assert!((e / 0.5 - 1.0).abs() < 0.1, "level error {e}");
+        let (e0, _) = sky_level_error(&frame(false, 0.0, &mut g), &ok, side, n, 0.4);
+        assert!(e0 < 0.05, "noise alone: {e0}");
+        let (e1, k1) = sky_level_error(&frame(true, 50.0, &mut g), &ok, side, n, 0.4);
+        assert!(
+            k1 < k && (e1 / 0.5 - 1.0).abs() < 0.1,
+            "with a nebula: {e1} ({k1})"
+        );
+        // Fewer than 20 pixels below zero say nothing.
+        let (e2, k2) = sky_level_error(&frame(false, 50.0, &mut g), &ok, side, 4, 0.4);
+        assert_eq!((e2, k2 < 20), (0.0, true));
     }
 
     #[test]
