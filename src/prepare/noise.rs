@@ -337,16 +337,8 @@ mod tests {
     #[test]
     fn a_pictures_sky_level_error_is_measured_on_the_pixels_below_zero() {
         let (side, n) = (256, 64);
-        let mut s = 99u64;
-        let mut g = || {
-            let mut u = || {
-                s = s
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                (s >> 11) as f64 / (1u64 << 53) as f64
-            };
-            (-2.0 * u().max(1e-300).ln()).sqrt() * (std::f64::consts::TAU * u()).cos()
-        };
+        let mut rng = crate::model::synth::Rng::new(99);
+        let mut g = || rng.normal();
         let level: Vec<f64> = (0..n * n).map(|_| 0.5 * g()).collect();
         let frame = |with_level: bool, nebula: f64, g: &mut dyn FnMut() -> f64| -> Vec<f32> {
             (0..side * side)
@@ -382,16 +374,8 @@ mod tests {
     fn the_fraction_of_a_picture_is_measured_back() {
         // A smooth ramp of signal with errors of 8% of it, and a faint sky noise.
         let (side, n) = (128, 64);
-        let mut s = 4242u64;
-        let mut g = || {
-            let mut u = || {
-                s = s
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                (s >> 11) as f64 / (1u64 << 53) as f64
-            };
-            (-2.0 * u().max(1e-300).ln()).sqrt() * (std::f64::consts::TAU * u()).cos()
-        };
+        let mut rng = crate::model::synth::Rng::new(4242);
+        let mut g = || rng.normal();
         // Errors at the target's resolution: one per 2x2 block.
         let err: Vec<f64> = (0..n * n).map(|_| g()).collect();
         let value: Vec<f32> = (0..side * side)
