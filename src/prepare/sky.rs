@@ -430,6 +430,14 @@ pub fn estimate(
     // Auto: a mesh only where the nodes differ from one level by more than their
     // own estimation noise would make them.
     if choice == Background::Auto {
+        // Fewer than four boxes a side cannot tell a gradient from a nebula that
+        // fills the middle of a small frame: on a 64² frame (3 x 3 boxes of 24 px)
+        // the nebula raised every box, and the mesh took 2.5 sigma from the target's
+        // centre (shared/frames ideal_twostars32), where the frame's constant level
+        // is right to 0.1 sigma.
+        if nx < 4 || ny < 4 {
+            return Ok(constant(Background::Constant));
+        }
         let def: Vec<(f64, usize)> = nodes
             .iter()
             .filter(|n| n.2.is_finite())
@@ -495,5 +503,17 @@ mod tests {
         let sky = estimate(&flat, &none, w, h, Background::Auto).unwrap();
         assert_eq!(sky.kind, Background::Constant);
         assert!((sky.level - 100.0).abs() < 0.05);
+        // A 64² frame whose middle a nebula fills (3 x 3 boxes): a constant sky, at
+        // the true level.
+        let n = 64;
+        let bump: Vec<f32> = (0..n * n)
+            .map(|i| {
+                let (x, y) = ((i % n) as f64 - 31.5, (i / n) as f64 - 31.5);
+                (100.0 + 200.0 * (-(x * x + y * y) / 72.0).exp() + noise()) as f32
+            })
+            .collect();
+        let sky = estimate(&bump, &vec![false; n * n], n, n, Background::Auto).unwrap();
+        assert_eq!(sky.kind, Background::Constant);
+        assert!((sky.level - 100.0).abs() < 0.1, "{}", sky.level);
     }
 }
