@@ -117,6 +117,74 @@ pub fn framed(
     (frame, sigma)
 }
 
+/// A two-star layout of `bench stars`: the second star's offset from the primary in
+/// the box's mid-plane (cube sides; prepare places every further star at depth 0) and
+/// its luminosity (the primary's is 1).
+pub const STAR_LAYOUTS: [(f64, f64, f64); 3] =
+    [(0.25, 0.0, 0.4), (0.0, -0.25, 0.4), (-0.177, 0.177, 0.25)];
+
+/// An ideal frame of `truth` lit by `stars` (`ideal_frame`'s layout: the box in the
+/// middle of a frame twice as wide, a sky of 10 sigma), the noise `noise` times the
+/// 90th percentile of the lit pixels; returns sigma and the clean front view.
+pub fn ideal_frame_stars(
+    path: &std::path::Path,
+    truth: &Volume,
+    stars: &[Star],
+    noise: f64,
+    seed: u64,
+) -> Result<(f64, crate::render::Image)> {
+    use crate::io::output::{Card, card, write_fits};
+    let scene = Scene::new(truth, Dust::default(), stars)?;
+    let cam = Camera::new(ViewSpec::Front, truth, None, Some(1))?;
+    let img = crate::render::cpu::CpuBackend::new().render(&scene, &cam)?;
+    let peak = img.max();
+    let mut lit: Vec<f32> = img
+        .data
+        .iter()
+        .copied()
+        .filter(|&v| v > 1e-6 * peak)
+        .collect();
+    lit.sort_by(f32::total_cmp);
+    // `framed` takes the noise as a fraction of the median lit pixel.
+    let p90 = lit[(lit.len() * 9 / 10).min(lit.len() - 1)] as f64;
+    let median = lit[lit.len() / 2] as f64;
+    let mut rng = synth::Rng::new(seed ^ 0x57A2);
+    let (frame, sigma) = framed(&img, noise * p90 / median, &mut rng);
+    write_fits(
+        path,
+        &[&frame],
+        &vec![card("BUNIT", Card::Text("unit".into()), "")],
+    )?;
+    Ok((sigma, img))
+}
+
+/// The fit's front view against the true clean view in noise units (rms over the
+/// pixels more than 2 px from the primary star, as `shared/frames/score.py` does):
+/// the fitted volume rendered by the CPU oracle with the true stars.
+pub fn front_against_truth(
+    fit: &Volume,
+    stars: &[Star],
+    clean: &crate::render::Image,
+    sigma: f64,
+) -> Result<f64> {
+    let scene = Scene::new(fit, Dust::default(), stars)?;
+    let cam = Camera::new(ViewSpec::Front, fit, None, Some(1))?;
+    let img = crate::render::cpu::CpuBackend::new().render(&scene, &cam)?;
+    let n = img.width;
+    let (mut s, mut k) = (0.0, 0usize);
+    for y in 0..n {
+        for x in 0..n {
+            let r = (x as f64 + 0.5 - n as f64 / 2.0).hypot(y as f64 + 0.5 - n as f64 / 2.0);
+            if r > 2.0 {
+                let d = (img.data[y * n + x] as f64 - clean.data[y * n + x] as f64) / sigma;
+                s += d * d;
+                k += 1;
+            }
+        }
+    }
+    Ok((s / k.max(1) as f64).sqrt())
+}
+
 /// A multi-band ideal frame of `truth`: `ideal_frame`'s layout (box in the middle of
 /// a frame twice as wide, sky of 10 sigma, noise `noise` times each band's median lit
 /// pixel), one plane per band of the bundled dust model, named by FILTERn, the star a
@@ -275,7 +343,15 @@ pub fn fit_ideal(
     variant: &str,
     preset: crate::fit::Preset,
 ) -> Result<(crate::fit::Outcome, f64, f64)> {
-    let mut s = ideal_settings(frame, out, n, preset)?;
+    fit_variant(ideal_settings(frame, out, n, preset)?, variant)
+}
+
+/// `fit_ideal`'s fit of `variant` from settings `s` (`ideal_settings` with any
+/// changes: further stars, their luminosities), into `s.out`.
+pub fn fit_variant(
+    mut s: crate::fit::Settings,
+    variant: &str,
+) -> Result<(crate::fit::Outcome, f64, f64)> {
     let parse_err = |e: String| anyhow::anyhow!(e);
     // `VARIANT+gradient` / `VARIANT+powell`: the same fit with that strategy.
     let variant = match variant.rsplit_once('+') {
@@ -309,7 +385,7 @@ pub fn fit_ideal(
     {
         s.optimizer = crate::fit::strategy::OptimizerKind::Gradient;
     }
-    let _ = std::fs::remove_dir_all(out);
+    let _ = std::fs::remove_dir_all(&s.out);
     let t0 = Instant::now();
     let o = crate::fit::run(&s, None, &mut crate::fit::Silent)?;
     let secs = t0.elapsed().as_secs_f64();

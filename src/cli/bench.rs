@@ -10,8 +10,9 @@ use clap::Args;
 
 #[derive(Args, Debug)]
 pub struct BenchArgs {
-    /// What to time: render, illumination, adjoint, reconstruct, depth, presets or
-    /// coverage (the intervals of `--uncertainty` under `--prior field`).
+    /// What to time: render, illumination, adjoint, reconstruct, depth, stars (two
+    /// stars given, issue 25's floors), presets or coverage (the intervals of
+    /// `--uncertainty` under `--prior field`).
     pub what: String,
     /// Cube sizes.
     #[arg(long, default_value = "32,64,128,256", value_delimiter = ',', value_parser = super::ranges::int_in::<usize>("sizes"))]
@@ -27,7 +28,7 @@ pub struct BenchArgs {
     /// Illumination modes to time (render) against exact: exact, fast, auto.
     #[arg(long, default_value = "exact,fast", value_delimiter = ',', value_parser = clap::value_parser!(crate::render::Illumination))]
     pub illumination: Vec<crate::render::Illumination>,
-    /// bench depth: nebula kinds (clumpy, turbulent, core, shell, cavity).
+    /// bench depth and stars: nebula kinds (clumpy, turbulent, core, shell, cavity).
     #[arg(
         long,
         default_value = "clumpy,turbulent,core,shell,cavity",
@@ -644,6 +645,125 @@ pub fn depth(
                         med(3)
                     );
                 }
+            }
+        }
+    }
+    let _ = rep;
+    Ok(())
+}
+
+/// `nebula3d bench stars`: issue 25's two-star scenes on the project's generator. A
+/// nebula of each kind lit by the primary (L = 1, the box's centre) and a second star in
+/// the mid-plane (`bench::STAR_LAYOUTS`), both given exactly; an ideal frame (noise
+/// 0.5% of the 90th-percentile lit pixel) fitted by each variant; scored against the
+/// truth, the front view against the true clean view, and the grade.
+pub fn stars(
+    sizes: &[usize],
+    kinds: &[String],
+    variants: &[String],
+    seeds: u64,
+    rep: &Reporter,
+) -> Result<()> {
+    use crate::fit::luminosity::StarLuminosity;
+    let tmp = tempfile::tempdir()?;
+    let dir = std::env::var("NEBULA3D_BENCH_KEEP")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|_| tmp.path().to_path_buf());
+    table!(
+        rep,
+        "| n | kind | layout (dx, dy, L2) | seed | fit | 3D error | side-view error | mass ratio | peak ratio | front vs truth (noise rms) | grade | seconds |"
+    );
+    table!(rep, "|---|---|---|---|---|---|---|---|---|---|---|---|");
+    for &n in sizes {
+        for kind in kinds {
+            // (variant, [3D, side, mass, peak, front], meets the floors) per frame.
+            let mut all: Vec<(String, [f64; 5], bool)> = vec![];
+            for &(dx, dy, l2) in &crate::bench::STAR_LAYOUTS {
+                for seed in 7..7 + seeds {
+                    let truth = crate::model::nebulae::kind(kind, n, seed, Dust::default().kappa)?;
+                    let stars = [
+                        Star::new(DVec3::ZERO, 1.0)?,
+                        Star::new(DVec3::new(dx, dy, 0.0), l2)?,
+                    ];
+                    let frame = dir.join(format!("stars{kind}{n}-{dx}-{dy}-{seed}.fits"));
+                    let (sigma, clean) =
+                        crate::bench::ideal_frame_stars(&frame, &truth, &stars, 5e-3, seed)?;
+                    for variant in variants {
+                        let out = dir.join(format!("stars{kind}{n}-{dx}-{dy}-{seed}-{variant}"));
+                        let mut s = crate::bench::ideal_settings(
+                            &frame,
+                            &out,
+                            n,
+                            crate::fit::Preset::Balanced,
+                        )?;
+                        // FITS 1-based: the box's centre is (n + 0.5, n + 0.5).
+                        s.prepare.other_stars = vec![crate::prepare::StarLocator::Pixel(
+                            n as f64 + 0.5 + dx * n as f64,
+                            n as f64 + 0.5 + dy * n as f64,
+                        )];
+                        s.star_luminosities =
+                            vec![StarLuminosity::Given(1.0), StarLuminosity::Given(l2)];
+                        let (o, _, secs) = crate::bench::fit_variant(s, variant)?;
+                        let v = &o.volume_file.volume;
+                        let sc = score(&truth, v, 0.0)?;
+                        let front = crate::bench::front_against_truth(v, &stars, &clean, sigma)?;
+                        let meets = (0.1..=10.0).contains(&sc.peak_ratio)
+                            && (0.5..=2.0).contains(&sc.mass_ratio)
+                            && front <= 1.5;
+                        all.push((
+                            variant.clone(),
+                            [
+                                sc.error_3d,
+                                sc.side_error,
+                                sc.mass_ratio,
+                                sc.peak_ratio,
+                                front,
+                            ],
+                            meets,
+                        ));
+                        table!(
+                            rep,
+                            "| {n}³ | {kind} | ({dx}, {dy}, {l2}) | {seed} | {variant} | {:.3} | {:.3} | {:.2} | {:.2} | {front:.2} | {} | {secs:.1} |",
+                            sc.error_3d,
+                            sc.side_error,
+                            sc.mass_ratio,
+                            sc.peak_ratio,
+                            o.quality.grade.name()
+                        );
+                    }
+                }
+            }
+            for variant in variants {
+                let of: Vec<([f64; 5], bool)> = all
+                    .iter()
+                    .filter(|(v, _, _)| v == variant)
+                    .map(|(_, s, m)| (*s, *m))
+                    .collect();
+                if of.is_empty() {
+                    continue;
+                }
+                let med = |k: usize| {
+                    let mut v: Vec<f64> = of.iter().map(|s| s.0[k]).collect();
+                    v.sort_by(f64::total_cmp);
+                    let m = v.len() / 2;
+                    if v.len().is_multiple_of(2) {
+                        0.5 * (v[m - 1] + v[m])
+                    } else {
+                        v[m]
+                    }
+                };
+                table!(
+                    rep,
+                    "| {n}³ | {kind} | median of {} | | {variant} | {:.3} | {:.3} | {:.2} | {:.2} | {:.2} | floors met on {} of {} | |",
+                    of.len(),
+                    med(0),
+                    med(1),
+                    med(2),
+                    med(3),
+                    med(4),
+                    of.iter().filter(|s| s.1).count(),
+                    of.len()
+                );
             }
         }
     }

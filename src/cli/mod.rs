@@ -313,6 +313,7 @@ fn bench_cmd(a: &BenchArgs, rep: &Reporter) -> Result<()> {
         ),
         "reconstruct" => bench::reconstruct(&a.sizes, rep),
         "depth" => bench::depth(&a.sizes, &a.kinds, &a.variants, a.seeds, rep),
+        "stars" => bench::stars(&a.sizes, &a.kinds, &a.variants, a.seeds, rep),
         "presets" => bench::presets(&a.sizes, rep),
         "coverage" => {
             crate::fit::calibration::run(&a.sizes, a.seeds, a.uncertainty, a.sampler, |l| {
@@ -320,7 +321,7 @@ fn bench_cmd(a: &BenchArgs, rep: &Reporter) -> Result<()> {
             })
         }
         other => Err(invalid(anyhow!(
-            "unknown benchmark '{other}'; available: render, illumination, adjoint, reconstruct, depth, presets, coverage"
+            "unknown benchmark '{other}'; available: render, illumination, adjoint, reconstruct, depth, stars, presets, coverage"
         ))),
     }
 }
