@@ -242,9 +242,10 @@ fn a_frame_at_a_known_distance_gives_the_star_in_l_sun_and_the_dust_in_m_sun() {
 /// The issue's floor for the dust: the fit's mass within a factor 2 of the truth's.
 /// Not met: the fit explains the shell's caps, in front of and behind the star, with
 /// less dust nearer the star's plane (one view does not fix depth; issue 8), so its
-/// mass is 4% of the truth's (measured) though L is right.
+/// mass is 0.9% of the truth's (measured in session 8; 4% when first measured)
+/// though L is right.
 #[test]
-#[ignore = "not met: the fitted shell's mass is 4% of the truth's (depth ambiguity, issue 8)"]
+#[ignore = "not met: the fitted shell's mass is 0.9% of the truth's (session 8; depth ambiguity, issue 25)"]
 fn the_fitted_dust_mass_is_within_a_factor_2_of_the_truth() {
     let dir = tempfile::tempdir().unwrap();
     let (_, _, mass, mass_true, _, _) = physical_run(dir.path());
