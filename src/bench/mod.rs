@@ -79,13 +79,8 @@ pub fn ideal_frame(path: &std::path::Path, truth: &Volume, noise: f64, seed: u64
     Ok(sigma)
 }
 
-/// `img` in the middle of a frame twice as wide, on a sky of 10 sigma, with Gaussian
-/// noise of sigma = `noise` times the median lit pixel; and sigma.
-pub fn framed(
-    img: &crate::render::Image,
-    noise: f64,
-    rng: &mut synth::Rng,
-) -> (crate::render::Image, f64) {
+/// The lit pixels of `img` (above 1e-6 of its peak), sorted.
+fn lit_pixels(img: &crate::render::Image) -> Vec<f32> {
     let peak = img.max();
     let mut lit: Vec<f32> = img
         .data
@@ -94,6 +89,17 @@ pub fn framed(
         .filter(|&v| v > 1e-6 * peak)
         .collect();
     lit.sort_by(f32::total_cmp);
+    lit
+}
+
+/// `img` in the middle of a frame twice as wide, on a sky of 10 sigma, with Gaussian
+/// noise of sigma = `noise` times the median lit pixel; and sigma.
+pub fn framed(
+    img: &crate::render::Image,
+    noise: f64,
+    rng: &mut synth::Rng,
+) -> (crate::render::Image, f64) {
+    let lit = lit_pixels(img);
     let sigma = noise * lit[lit.len() / 2] as f64;
     let n = img.width;
     let side = 2 * n;
@@ -137,14 +143,7 @@ pub fn ideal_frame_stars(
     let scene = Scene::new(truth, Dust::default(), stars)?;
     let cam = Camera::new(ViewSpec::Front, truth, None, Some(1))?;
     let img = crate::render::cpu::CpuBackend::new().render(&scene, &cam)?;
-    let peak = img.max();
-    let mut lit: Vec<f32> = img
-        .data
-        .iter()
-        .copied()
-        .filter(|&v| v > 1e-6 * peak)
-        .collect();
-    lit.sort_by(f32::total_cmp);
+    let lit = lit_pixels(&img);
     // `framed` takes the noise as a fraction of the median lit pixel.
     let p90 = lit[(lit.len() * 9 / 10).min(lit.len() - 1)] as f64;
     let median = lit[lit.len() / 2] as f64;

@@ -518,6 +518,16 @@ pub fn reconstruct(sizes: &[usize], rep: &Reporter) -> Result<()> {
     Ok(())
 }
 
+/// Where a bench writes its frames and runs: a temporary folder (kept alive by the
+/// first value), or NEBULA3D_BENCH_KEEP=DIR to keep them for a look.
+fn bench_dir() -> Result<(tempfile::TempDir, std::path::PathBuf)> {
+    let tmp = tempfile::tempdir()?;
+    let dir = std::env::var("NEBULA3D_BENCH_KEEP")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|_| tmp.path().to_path_buf());
+    Ok((tmp, dir))
+}
+
 /// `nebula3d bench depth`: known nebulae of several kinds, ideal frames with noise
 /// (1% of the median pixel), fitted with the true physics by each prior and by
 /// the uniform-depth fit; scores against the truth.
@@ -528,11 +538,7 @@ pub fn depth(
     seeds: u64,
     rep: &Reporter,
 ) -> Result<()> {
-    let tmp = tempfile::tempdir()?;
-    // NEBULA3D_BENCH_KEEP=DIR keeps the frames and runs for a look.
-    let dir = std::env::var("NEBULA3D_BENCH_KEEP")
-        .map(std::path::PathBuf::from)
-        .unwrap_or_else(|_| tmp.path().to_path_buf());
+    let (_tmp, dir) = bench_dir()?;
     table!(
         rep,
         "| n | kind | fit | 3D error | side-view error | mass ratio | peak ratio | front residual/noise | seconds | peak MiB{} |",
@@ -665,10 +671,7 @@ pub fn stars(
     rep: &Reporter,
 ) -> Result<()> {
     use crate::fit::luminosity::StarLuminosity;
-    let tmp = tempfile::tempdir()?;
-    let dir = std::env::var("NEBULA3D_BENCH_KEEP")
-        .map(std::path::PathBuf::from)
-        .unwrap_or_else(|_| tmp.path().to_path_buf());
+    let (_tmp, dir) = bench_dir()?;
     table!(
         rep,
         "| n | kind | layout (dx, dy, L2) | seed | fit | 3D error | side-view error | mass ratio | peak ratio | front vs truth (noise rms) | grade | seconds |"
