@@ -241,11 +241,24 @@ pub fn fit_moffat(
     let curved = (8..NP).any(|i| free[i] || init[i] != 0.0);
     // The number of free parameters as a constant: the normal equations live on the
     // stack and their loops unroll (a star's fit is millions of pixel visits).
+    // The free parameters of the common fits as a constant too (a star's photometry,
+    // its width test, a profile's measurement): the Jacobian's unused columns are
+    // then never computed.
+    let mask = free
+        .iter()
+        .enumerate()
+        .fold(0u16, |m, (i, &f)| if f { m | 1 << i } else { m });
+    const PHOT: u16 = 0b000_1110_0111;
+    const SHAPE: u16 = 0b000_1110_1111;
+    const PROFILE: u16 = 0b000_1111_1111;
     macro_rules! fit {
         ($($n:literal)*) => {
-            match (k, curved) {
-                $(($n, true) => fit_free::<$n, true>(s, init, free, idx[..$n].try_into().unwrap(), sigma, bounds, max_shift),
-                ($n, false) => fit_free::<$n, false>(s, init, free, idx[..$n].try_into().unwrap(), sigma, bounds, max_shift),)*
+            match (k, curved, mask) {
+                (6, false, PHOT) => fit_free::<6, false, PHOT>(s, init, free, idx[..6].try_into().unwrap(), sigma, bounds, max_shift),
+                (7, false, SHAPE) => fit_free::<7, false, SHAPE>(s, init, free, idx[..7].try_into().unwrap(), sigma, bounds, max_shift),
+                (8, false, PROFILE) => fit_free::<8, false, PROFILE>(s, init, free, idx[..8].try_into().unwrap(), sigma, bounds, max_shift),
+                $(($n, true, _) => fit_free::<$n, true, 0>(s, init, free, idx[..$n].try_into().unwrap(), sigma, bounds, max_shift),
+                ($n, false, _) => fit_free::<$n, false, 0>(s, init, free, idx[..$n].try_into().unwrap(), sigma, bounds, max_shift),)*
                 _ => None,
             }
         };
@@ -253,15 +266,34 @@ pub fn fit_moffat(
     fit!(1 2 3 4 5 6 7 8 9 10 11)
 }
 
+/// The indices of the set bits of `mask`, lowest first (`K` of them; the rest 0).
+const fn mask_idx<const K: usize>(mask: u16) -> [usize; K] {
+    let mut idx = [0usize; K];
+    let (mut i, mut k) = (0, 0);
+    while i < NP && k < K {
+        if mask & (1 << i) != 0 {
+            idx[k] = i;
+            k += 1;
+        }
+        i += 1;
+    }
+    idx
+}
+
 /// A stamp pixel with the factors of the background terms that do not depend on the
 /// parameters: x, y, value, then x - cx, y - cy and their products (the Jacobian's
 /// columns of the slopes and curvatures).
 type Pixel = [f64; 8];
 
-/// `fit_moffat` with `K` free parameters, `idx` their indices; the curvature terms
-/// only where `CURVED`. (Index loops: the matrix arithmetic in `solve_linear`'s order.)
+/// A pixel's model terms at some parameters: the model, dx, dy, r², 1 + r²/alpha² and
+/// the profile.
+type Terms = [f64; 6];
+
+/// `fit_moffat` with `K` free parameters, `idx` their indices (the bits of `MASK`
+/// where it is not 0); the curvature terms only where `CURVED`. (Index loops: the
+/// matrix arithmetic in `solve_linear`'s order.)
 #[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
-fn fit_free<const K: usize, const CURVED: bool>(
+fn fit_free<const K: usize, const CURVED: bool, const MASK: u16>(
     s: &Stamp,
     init: [f64; NP],
     free: [bool; NP],
@@ -274,6 +306,11 @@ fn fit_free<const K: usize, const CURVED: bool>(
     let tab = (!free[BETA] && (bounds.2..=bounds.3).contains(&init[BETA]))
         .then(|| MoffatTable::of(init[BETA]));
     let tab = tab.as_ref().map(|t| (&t.tab[..], (t.tab.len() - 2) as f64));
+    let idx = if MASK != 0 {
+        const { mask_idx::<K>(MASK) }
+    } else {
+        idx
+    };
     let px: Vec<Pixel> =
         s.px.iter()
             .map(|&(x, y, v)| {
@@ -281,55 +318,32 @@ fn fit_free<const K: usize, const CURVED: bool>(
                 [x, y, v, u, w, u * u, u * w, w * w]
             })
             .collect();
-    // The model at a pixel as `eval` computes it, with the profile's terms.
-    let model = |p: &[f64; NP], q: &Pixel| {
-        let (dx, dy) = (q[0] - p[X], q[1] - p[Y]);
-        let a2 = p[ALPHA] * p[ALPHA];
-        let r2 = dx * dx + dy * dy;
-        let t = r2 / a2;
-        let u = 1.0 + t;
-        let ub = match tab {
-            // `MoffatTable::at`.
-            Some((tb, end)) => {
-                let x = t * TABLE_STEPS;
-                if x < end {
-                    let i = x as usize;
-                    let f = x - i as f64;
-                    let (a, b) = (tb[i] as f64, tb[i + 1] as f64);
-                    a + (b - a) * f
-                } else {
-                    u.powf(-p[BETA])
-                }
-            }
-            None => u.powf(-p[BETA]),
-        };
-        let (cu, cv) = (q[3], q[4]);
-        let m = if CURVED {
-            p[A] * ub
-                + p[5]
-                + p[6] * cu
-                + p[7] * cv
-                + p[8] * cu * cu
-                + p[9] * cu * cv
-                + p[10] * cv * cv
-        } else {
-            p[A] * ub + p[5] + p[6] * cu + p[7] * cv
-        };
-        (m, dx, dy, a2, r2, u, ub)
-    };
-    // A sum of squares from +0 (as `Sum` from -0: the same for any pixel).
-    let chi = |p: &[f64; NP]| -> f64 {
+    // A sum of squares from +0 (as `Sum` from -0: the same for any pixel), each
+    // pixel's model terms kept in `terms` for `normal` (the same at the same
+    // parameters); None once the partial sum reaches `limit` (its terms are never
+    // negative, so the whole sum could not fall below it; NaN: no limit).
+    let chi = |p: &[f64; NP], limit: f64, terms: &mut [Terms]| -> Option<f64> {
         let mut c = 0.0;
-        for q in &px {
-            let r = q[2] - model(p, q).0;
+        for (q, t) in px.iter().zip(terms.iter_mut()) {
+            let (m, dx, dy, _, r2, u, ub) = model_terms::<CURVED>(p, q, tab);
+            *t = [m, dx, dy, r2, u, ub];
+            let r = q[2] - m;
             c += r * r;
+            if c >= limit {
+                return None;
+            }
         }
-        c
+        Some(c)
     };
     let clamp = |p: &mut [f64; NP]| {
         p[ALPHA] = p[ALPHA].clamp(bounds.0, bounds.1);
         p[BETA] = p[BETA].clamp(bounds.2, bounds.3);
         let (dx, dy) = (p[X] - init[X], p[Y] - init[Y]);
+        // Well within the shift (the distance is at most |dx| + |dy|) it needs no
+        // `hypot`.
+        if dx.abs() + dy.abs() <= 0.5 * max_shift {
+            return;
+        }
         let d = dx.hypot(dy);
         if d > max_shift {
             p[X] = init[X] + dx * max_shift / d;
@@ -338,31 +352,39 @@ fn fit_free<const K: usize, const CURVED: bool>(
     };
     let mut p = init;
     clamp(&mut p);
-    let mut c = chi(&p);
+    let mut cur: Vec<Terms> = vec![[0.0; 6]; px.len()];
+    let mut next = cur.clone();
+    let mut c = chi(&p, f64::NAN, &mut cur).expect("no limit");
     let mut lambda = 1e-3;
-    let normal = |p: &[f64; NP]| {
+    // The normal equations at `p`, from its model terms `terms` (`chi`'s).
+    let normal = |p: &[f64; NP], terms: &[Terms]| {
         let mut jtj = [[0.0; K]; K];
         let mut jtr = [0.0; K];
-        let mut j = [0.0; NP];
         // NaN marks beta fixed (and, as in `eval`, stays once a pixel made it NaN).
-        let mut jb = if free[BETA] { 0.0 } else { f64::NAN };
-        for q in &px {
-            let (m, dx, dy, a2, r2, u, ub) = model(p, q);
+        let beta_free = free[BETA];
+        let mut jb = if beta_free { 0.0 } else { f64::NAN };
+        let a2 = p[ALPHA] * p[ALPHA];
+        for (q, &[m, dx, dy, r2, u, ub]) in px.iter().zip(terms) {
             let r = q[2] - m;
             let g = p[A] * p[BETA] * ub / u * 2.0 / a2;
-            j[A] = ub;
-            j[X] = g * dx;
-            j[Y] = g * dy;
-            j[ALPHA] = g * r2 / p[ALPHA];
-            jb = if jb.is_nan() {
-                f64::NAN
-            } else {
-                -p[A] * ub * u.ln()
-            };
-            j[BETA] = jb;
-            j[5] = 1.0;
-            j[6..].copy_from_slice(&q[3..]);
-            let jj: [f64; K] = std::array::from_fn(|a| j[idx[a]]);
+            if beta_free {
+                jb = if jb.is_nan() {
+                    f64::NAN
+                } else {
+                    -p[A] * ub * u.ln()
+                };
+            }
+            // The free parameters' columns only (`eval`'s Jacobian; the
+            // background's factors are the pixel's).
+            let jj: [f64; K] = std::array::from_fn(|a| match idx[a] {
+                A => ub,
+                X => g * dx,
+                Y => g * dy,
+                ALPHA => g * r2 / p[ALPHA],
+                BETA => jb,
+                5 => 1.0,
+                i => q[i - 3],
+            });
             for a in 0..K {
                 jtr[a] += jj[a] * r;
                 for b in a..K {
@@ -377,9 +399,12 @@ fn fit_free<const K: usize, const CURVED: bool>(
         }
         (jtj, jtr)
     };
+    // The normal matrix at the final `p` where the last iteration took no step.
+    let mut jtj_final = None;
     for _ in 0..60 {
-        let (jtj, jtr) = normal(&p);
+        let (jtj, jtr) = normal(&p, &cur);
         let mut improved = false;
+        let mut stepped = false;
         for _ in 0..12 {
             let mut m = jtj;
             for (a, row) in m.iter_mut().enumerate() {
@@ -395,11 +420,16 @@ fn fit_free<const K: usize, const CURVED: bool>(
                 t[ia] += d[a];
             }
             clamp(&mut t);
-            let ct = chi(&t);
+            let Some(ct) = chi(&t, c, &mut next) else {
+                lambda *= 4.0;
+                continue;
+            };
             if ct.is_finite() && ct < c {
+                stepped = true;
                 let gain = (c - ct) / c.max(1e-300);
                 p = t;
                 c = ct;
+                std::mem::swap(&mut cur, &mut next);
                 lambda = (lambda / 3.0).max(1e-9);
                 // Converged when chi² falls by less than 1e-7 of itself (1e-9 where
                 // beta is free: a profile's measurement creeps along alpha and beta).
@@ -409,12 +439,15 @@ fn fit_free<const K: usize, const CURVED: bool>(
             lambda *= 4.0;
         }
         if !improved {
+            if !stepped {
+                jtj_final = Some(jtj);
+            }
             break;
         }
     }
     let dof = (s.px.len() - K) as f64;
     let chi2 = c / dof / (sigma * sigma).max(1e-300);
-    let (jtj, _) = normal(&p);
+    let jtj = jtj_final.unwrap_or_else(|| normal(&p, &cur).0);
     let mut err = [0.0; NP];
     let diag = super::stats::inverse_diagonal(jtj.concat(), K)?;
     for (a, &ia) in idx.iter().enumerate() {
@@ -426,6 +459,45 @@ fn fit_free<const K: usize, const CURVED: bool>(
         chi2,
         n: s.px.len(),
     })
+}
+
+/// The model at a pixel as `eval` computes it, with the profile's terms: (model,
+/// dx, dy, alpha², r², 1 + r²/alpha², profile); the profile from its table
+/// `tab` (values, reach in steps) where there is one. (A function of its own so that
+/// it is inlined into the loops over the pixels.)
+#[inline(always)]
+fn model_terms<const CURVED: bool>(
+    p: &[f64; NP],
+    q: &Pixel,
+    tab: Option<(&[f32], f64)>,
+) -> (f64, f64, f64, f64, f64, f64, f64) {
+    let (dx, dy) = (q[0] - p[X], q[1] - p[Y]);
+    let a2 = p[ALPHA] * p[ALPHA];
+    let r2 = dx * dx + dy * dy;
+    let t = r2 / a2;
+    let u = 1.0 + t;
+    let ub = match tab {
+        // `MoffatTable::at`.
+        Some((tb, end)) => {
+            let x = t * TABLE_STEPS;
+            if x < end {
+                let i = x as usize;
+                let f = x - i as f64;
+                let (a, b) = (tb[i] as f64, tb[i + 1] as f64);
+                a + (b - a) * f
+            } else {
+                u.powf(-p[BETA])
+            }
+        }
+        None => u.powf(-p[BETA]),
+    };
+    let (cu, cv) = (q[3], q[4]);
+    let m = if CURVED {
+        p[A] * ub + p[5] + p[6] * cu + p[7] * cv + p[8] * cu * cu + p[9] * cu * cv + p[10] * cv * cv
+    } else {
+        p[A] * ub + p[5] + p[6] * cu + p[7] * cv
+    };
+    (m, dx, dy, a2, r2, u, ub)
 }
 
 /// `stats::solve_linear` on a `K × K` system on the stack (the same operations in the
@@ -703,6 +775,9 @@ fn accept(f: &Fit, snr: f64, sigma: f64, tol: f64) -> bool {
         && (f.chi2 < 4.0 || rms < tol * f.p[A])
 }
 
+/// Most stars `measure_on_stamps` fits at a threshold (the brightest).
+pub const PSF_STAMPS: usize = 80;
+
 /// The PSF from stars already modelled, each on its stamp of the frame with every
 /// other star's model subtracted (so neighbours and blends no longer disturb it):
 /// (stamp, peak, x, y). Stars of 25 sigma first, 10 sigma when too few qualify; None
@@ -727,7 +802,7 @@ pub fn measure_on_stamps(
         rough = (vec![], vec![]);
         let chosen: Vec<usize> = (0..stamps.len())
             .filter(|&k| stamps[k].1 > snr * sigma)
-            .take(80)
+            .take(PSF_STAMPS)
             .collect();
         let todo: Vec<usize> = chosen
             .iter()

@@ -114,6 +114,40 @@ pub fn candidates(
         .into_iter()
         .filter_map(|(x, y, _, a)| {
             let f = filt[y * w + x] as f64;
+            let thresh = detect_sigma * filt_sigma;
+            // First whether either annulus' median could leave the peak above the
+            // threshold (the test below, on counts: the median passes where more than
+            // half the values do), so that most peaks need no median at all.
+            let passes = |v: f64| f - v > thresh;
+            let could = |r_in: f64, r_out: f64| {
+                let (mut n, mut k) = (0usize, 0usize);
+                // `stats::annulus`'s pixels (their order does not matter here).
+                let r = r_out.ceil() as isize;
+                for dy in -r..=r {
+                    let yy = y as isize + dy;
+                    if !(0..h as isize).contains(&yy) {
+                        continue;
+                    }
+                    for dx in -r..=r {
+                        let d2 = (dx * dx + dy * dy) as f64;
+                        let xx = x as isize + dx;
+                        if !((r_in * r_in..=r_out * r_out).contains(&d2)
+                            && (0..w as isize).contains(&xx))
+                        {
+                            continue;
+                        }
+                        let i = yy as usize * w + xx as usize;
+                        if filt[i].is_finite() && hp[i].is_finite() {
+                            n += 1;
+                            k += passes(filt[i] as f64) as usize;
+                        }
+                    }
+                }
+                if n == 0 { passes(0.0) } else { k > n / 2 }
+            };
+            if !could(r_in, r_out) && !could(1.5 * fwhm, r_in) {
+                return None;
+            }
             // The nearer of two annuli where the farther one falls on a brighter
             // neighbour (another star's glare, a knot): a star's own light in the
             // nearer one is a few per cent of its peak.
@@ -128,7 +162,7 @@ pub fn candidates(
             // The lower bound is loose: the high-pass and the annulus take a wide
             // star's wings from both (0.15 for a FWHM of 4.6 px beside a bright
             // star); the point-source fit then decides.
-            if !(f > detect_sigma * filt_sigma && a > 0.0 && (0.1..=0.85).contains(&(f / a))) {
+            if !(f > thresh && a > 0.0 && (0.1..=0.85).contains(&(f / a))) {
                 return None;
             }
             // The peak must also stand above the local texture's scatter (the
@@ -353,10 +387,20 @@ impl StarModel {
         );
         let a2 = self.alpha * self.alpha;
         let tab = super::psf::MoffatTable::of(self.beta);
+        let r2 = r * r;
         for y in y0..=y1 {
-            for x in x0..=x1 {
-                let d2 = (x as f64 - self.x).powi(2) + (y as f64 - self.y).powi(2);
-                if d2 <= r * r {
+            let dy2 = (y as f64 - self.y).powi(2);
+            // d2 is at least dy2: a row beyond the radius has no pixel within it; in
+            // the others only the columns within a pixel of the chord are tested.
+            if dy2 > r2 || r2.is_nan() {
+                continue;
+            }
+            let half = (r2 - dy2).sqrt() + 1.0;
+            let xa = ((self.x - half).floor().max(x0 as f64) as usize).max(x0);
+            let xb = ((self.x + half).ceil().max(0.0) as usize).min(x1);
+            for x in xa..=xb {
+                let d2 = (x as f64 - self.x).powi(2) + dy2;
+                if d2 <= r2 {
                     at(y * w + x, (self.amp * tab.at(d2 / a2)) as f32);
                 }
             }
@@ -421,12 +465,32 @@ pub fn fit_star(
         y.round().clamp(0.0, (h - 1) as f64) as usize,
     );
     let bg = {
-        let v: Vec<f32> =
+        // The distance's test on its square where that is far from the edge (then
+        // `hypot` would say the same); the stamp's values are finite (as `median`
+        // would keep them).
+        let edge = 0.7 * r;
+        let e2 = edge * edge;
+        let mut v: Vec<f32> =
             s.px.iter()
-                .filter(|p| (p.0 - x).hypot(p.1 - y) > 0.7 * r)
+                .filter(|p| {
+                    let (dx, dy) = (p.0 - x, p.1 - y);
+                    let d2 = dx * dx + dy * dy;
+                    if d2 > 1.01 * e2 {
+                        true
+                    } else if d2 < 0.99 * e2 {
+                        false
+                    } else {
+                        dx.hypot(dy) > edge
+                    }
+                })
                 .map(|p| p.2 as f32)
                 .collect();
-        median(&v).unwrap_or(0.0)
+        if v.is_empty() {
+            0.0
+        } else {
+            let m = v.len() / 2;
+            *v.select_nth_unstable_by(m, f32::total_cmp).1 as f64
+        }
     };
     let _ = (ix, iy);
     let init = [amp0, x, y, alpha, beta, bg, 0.0, 0.0, 0.0, 0.0, 0.0];

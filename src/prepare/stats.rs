@@ -186,6 +186,22 @@ pub fn gaussian(data: &[f32], w: usize, h: usize, sigma: f64) -> Vec<f32> {
         for y in 0..h {
             for x in 0..w {
                 let (mut s, mut ws) = (0.0, 0.0);
+                // Away from the edges every tap is inside (the same sums, unchecked).
+                let (c, n, step) = if horizontal { (x, w, 1) } else { (y, h, w) };
+                if c as isize >= r && c as isize + r < n as isize {
+                    let first = y * w + x - r as usize * step;
+                    for (j, kv) in k.iter().enumerate() {
+                        let v = src[first + j * step];
+                        if v.is_finite() {
+                            s += kv * v as f64;
+                            ws += kv;
+                        }
+                    }
+                    if ws > 0.0 {
+                        out[y * w + x] = (s / ws) as f32;
+                    }
+                    continue;
+                }
                 for (j, kv) in k.iter().enumerate() {
                     let d = j as isize - r;
                     let (xx, yy) = if horizontal {

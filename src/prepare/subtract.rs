@@ -447,6 +447,9 @@ pub(super) fn remeasure_psf(
             let full = std::f64::consts::PI * r_fit * r_fit;
             (!touches_bad && s.px.len() as f64 > 0.9 * full).then_some((s, m.amp))
         })
+        // Brightest first: the measurement takes its stars from the first
+        // `PSF_STAMPS` (those above its threshold lead), so no further stamp is cut.
+        .take(super::psf::PSF_STAMPS)
         .collect();
     let tol = if sc.picture { 0.1 } else { 0.03 };
     super::psf::measure_on_stamps(&stamps, sc.sigma, f0, given_fwhm, tol)
