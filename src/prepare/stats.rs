@@ -353,12 +353,12 @@ pub fn annulus_medians(
     r_out: f64,
 ) -> (f64, f64) {
     let (mut va, mut vb) = (vec![], vec![]);
-    for i in annulus(w, h, x, y, r_in, r_out) {
+    each_in_annulus(w, h, x, y, r_in, r_out, |i| {
         if a[i].is_finite() && b[i].is_finite() {
             va.push(a[i]);
             vb.push(b[i]);
         }
-    }
+    });
     (upper_median(&mut va), upper_median(&mut vb))
 }
 
@@ -381,10 +381,41 @@ pub fn annulus_values(
     r_in: f64,
     r_out: f64,
 ) -> Vec<f32> {
-    annulus(w, h, x, y, r_in, r_out)
-        .map(|i| a[i])
-        .filter(|v| v.is_finite())
-        .collect()
+    let mut v = vec![];
+    each_in_annulus(w, h, x, y, r_in, r_out, |i| {
+        if a[i].is_finite() {
+            v.push(a[i]);
+        }
+    });
+    v
+}
+
+/// `annulus`'s pixels in its order, as plain loops (rows outside the frame skipped
+/// whole).
+fn each_in_annulus(
+    w: usize,
+    h: usize,
+    x: usize,
+    y: usize,
+    r_in: f64,
+    r_out: f64,
+    mut at: impl FnMut(usize),
+) {
+    let r = r_out.ceil() as isize;
+    let (lo, hi) = (r_in * r_in, r_out * r_out);
+    for dy in -r..=r {
+        let yy = y as isize + dy;
+        if !(0..h as isize).contains(&yy) {
+            continue;
+        }
+        for dx in -r..=r {
+            let d2 = (dx * dx + dy * dy) as f64;
+            let xx = x as isize + dx;
+            if (lo..=hi).contains(&d2) && (0..w as isize).contains(&xx) {
+                at(yy as usize * w + xx as usize);
+            }
+        }
+    }
 }
 
 /// The first of `annulus_medians` alone (of one image).
