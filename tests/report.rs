@@ -154,6 +154,12 @@ fn every_run_writes_a_self_contained_report_with_its_numbers() {
     );
     assert!(html.contains(&format!("{:.4e}", x.extinction_area)));
     assert!(html.contains("given (--star-luminosity)"));
+    // The noise model the weights followed, as the run's log says it.
+    let noise = x.noise.as_ref().expect("report.json holds the noise model");
+    assert!(
+        html.contains(&format!("noise model: {}", noise.model)),
+        "no noise model in the page"
+    );
     // κ·M is κ Σρ h³ of the volume written.
     let vf = nebula3d::io::volume::VolumeFile::read(&out.join("volume.h5")).unwrap();
     let sum: f64 = vf.volume.density.iter().map(|&d| d as f64).sum();

@@ -713,6 +713,12 @@ fn html(
             ),
         ),
         row("masked share of the target", format!("{:.1}%", 100.0 * q.masked_share)),
+        row(
+            "noise model",
+            x.noise
+                .as_ref()
+                .map_or("not recorded".into(), |n| escape(&n.note())),
+        ),
         row("image relative rms", format!("{:.4e}", q.relative_rms)),
         row(
             "star luminosity L",
