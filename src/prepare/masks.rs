@@ -60,9 +60,10 @@ pub(super) struct MaskScene<'a> {
 /// (`StarModel::uncertain_radius`), or under the picture noise model the sky's and
 /// the fraction f of the light there, the star's own (A p(r), p the profile) and the
 /// nebula's under it (S, the median of the frame without stars 2-4 FWHM out): an
-/// uncertainty U p(r) exceeds sqrt(floor² + e² + (f A p(r))² + (f S)²) (e the sky level's
-/// error) only where p(r)² (U² - f² A²) > floor² + e² + (f S)², none where U <= f A (the model is as good
-/// as the picture). The cross term 2 f² A p S is left out: the mask is the larger.
+/// uncertainty U p(r) exceeds sqrt(floor² + e² + (f A p(r))² + (f S)²) (e the sky
+/// level's error) only where p(r)² (U² - f² A²) > floor² + e² + (f S)², none where
+/// U <= f A (the model is as good as the picture). The cross term 2 f² A p S is left
+/// out: the mask is the larger.
 fn picture_uncertain_radius(
     sc: &MaskScene,
     m: &super::stars::StarModel,
