@@ -631,16 +631,8 @@ pub fn depth(
                     if of.is_empty() {
                         continue;
                     }
-                    let med = |k: usize| {
-                        let mut v: Vec<f64> = of.iter().map(|s| s[k]).collect();
-                        v.sort_by(f64::total_cmp);
-                        let m = v.len() / 2;
-                        if v.len().is_multiple_of(2) {
-                            0.5 * (v[m - 1] + v[m])
-                        } else {
-                            v[m]
-                        }
-                    };
+                    let med =
+                        |k: usize| median_f64(&mut of.iter().map(|s| s[k]).collect::<Vec<_>>());
                     table!(
                         rep,
                         "| {n}³ | {kind}, median of {} | {variant} | {:.3} | {:.3} | {:.2} | {:.2} | | | |",
@@ -745,16 +737,7 @@ pub fn stars(
                 if of.is_empty() {
                     continue;
                 }
-                let med = |k: usize| {
-                    let mut v: Vec<f64> = of.iter().map(|s| s.0[k]).collect();
-                    v.sort_by(f64::total_cmp);
-                    let m = v.len() / 2;
-                    if v.len().is_multiple_of(2) {
-                        0.5 * (v[m - 1] + v[m])
-                    } else {
-                        v[m]
-                    }
-                };
+                let med = |k: usize| median_f64(&mut of.iter().map(|s| s.0[k]).collect::<Vec<_>>());
                 table!(
                     rep,
                     "| {n}³ | {kind} | median of {} | | {variant} | {:.3} | {:.3} | {:.2} | {:.2} | {:.2} | floors met on {} of {} | |",
