@@ -121,28 +121,12 @@ pub fn candidates(
             let passes = |v: f64| f - v > thresh;
             let could = |r_in: f64, r_out: f64| {
                 let (mut n, mut k) = (0usize, 0usize);
-                // `stats::annulus`'s pixels (their order does not matter here).
-                let r = r_out.ceil() as isize;
-                for dy in -r..=r {
-                    let yy = y as isize + dy;
-                    if !(0..h as isize).contains(&yy) {
-                        continue;
+                super::stats::each_in_annulus(w, h, x, y, r_in, r_out, |i| {
+                    if filt[i].is_finite() && hp[i].is_finite() {
+                        n += 1;
+                        k += passes(filt[i] as f64) as usize;
                     }
-                    for dx in -r..=r {
-                        let d2 = (dx * dx + dy * dy) as f64;
-                        let xx = x as isize + dx;
-                        if !((r_in * r_in..=r_out * r_out).contains(&d2)
-                            && (0..w as isize).contains(&xx))
-                        {
-                            continue;
-                        }
-                        let i = yy as usize * w + xx as usize;
-                        if filt[i].is_finite() && hp[i].is_finite() {
-                            n += 1;
-                            k += passes(filt[i] as f64) as usize;
-                        }
-                    }
-                }
+                });
                 if n == 0 { passes(0.0) } else { k > n / 2 }
             };
             if !could(r_in, r_out) && !could(1.5 * fwhm, r_in) {

@@ -304,9 +304,8 @@ pub fn solve3(a: [[f64; 3]; 3], b: [f64; 3]) -> Option<[f64; 3]> {
     Some(out)
 }
 
-/// Medians of two images over the annulus r_in..r_out around (x, y).
 /// Indices of the pixels of a `w × h` frame at distances r_in..r_out (inclusive) from
-/// pixel (x, y).
+/// pixel (x, y), row by row (`each_in_annulus`'s walk).
 pub fn annulus(
     w: usize,
     h: usize,
@@ -315,17 +314,9 @@ pub fn annulus(
     r_in: f64,
     r_out: f64,
 ) -> impl Iterator<Item = usize> {
-    let r = r_out.ceil() as isize;
-    (-r..=r).flat_map(move |dy| {
-        (-r..=r).filter_map(move |dx| {
-            let d2 = (dx * dx + dy * dy) as f64;
-            let (xx, yy) = (x as isize + dx, y as isize + dy);
-            let inside = (r_in * r_in..=r_out * r_out).contains(&d2)
-                && (0..w as isize).contains(&xx)
-                && (0..h as isize).contains(&yy);
-            inside.then(|| yy as usize * w + xx as usize)
-        })
-    })
+    let mut out = vec![];
+    each_in_annulus(w, h, x, y, r_in, r_out, |i| out.push(i));
+    out.into_iter()
 }
 
 /// Median of `v` (reordered), the mean of the middle two for an even count; NaN when empty.
@@ -341,6 +332,7 @@ pub fn median_f64(v: &mut [f64]) -> f64 {
     }
 }
 
+/// Medians of two images over the annulus r_in..r_out around (x, y).
 #[allow(clippy::too_many_arguments)]
 pub fn annulus_medians(
     a: &[f32],
@@ -390,9 +382,10 @@ pub fn annulus_values(
     v
 }
 
-/// `annulus`'s pixels in its order, as plain loops (rows outside the frame skipped
-/// whole).
-fn each_in_annulus(
+/// Calls `at` with each pixel of the annulus r_in..r_out around (x, y), row by row
+/// (rows outside the frame skipped whole): the one walk behind `annulus` and the
+/// annulus statistics.
+pub(super) fn each_in_annulus(
     w: usize,
     h: usize,
     x: usize,
