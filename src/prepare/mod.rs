@@ -781,10 +781,8 @@ pub fn prepare_with(
         let crop_work: Vec<f32> = (0..side * side)
             .map(|o| modelled.work[(o / side + y0) * w + o % side + x0])
             .collect();
-        (
-            noise::picture_fraction(&crop_work, &ok, side, resolution, sky_sigma).0,
-            noise::sky_level_error(&crop_work, &ok, side, resolution, sky_sigma).0,
-        )
+        let e = noise::picture_errors(&crop_work, &ok, side, resolution, sky_sigma);
+        (e.fraction, e.level)
     } else {
         (0.0, 0.0)
     };
@@ -839,7 +837,7 @@ pub fn prepare_with(
     let noise = match &picture {
         Some(why) => {
             let ok: Vec<bool> = fine.variance.iter().map(|v| v.is_finite()).collect();
-            let (f, k) = noise::picture_fraction(&fine.value, &ok, side, resolution, sky_sigma);
+            let e = noise::picture_errors(&fine.value, &ok, side, resolution, sky_sigma);
             // The picture's errors follow its own signal, stars' light included.
             let signal: Vec<f32> = (0..side * side)
                 .map(|o| {
@@ -847,18 +845,16 @@ pub fn prepare_with(
                     if v.is_finite() { v } else { 0.0 }
                 })
                 .collect();
-            noise::add_fraction(&mut fine, &signal, resolution, f);
-            let (level, below) =
-                noise::sky_level_error(&fine.value, &ok, side, resolution, sky_sigma);
-            noise::add_level(&mut fine, resolution, level);
+            noise::add_fraction(&mut fine, &signal, resolution, e.fraction);
+            noise::add_level(&mut fine, resolution, e.level);
             NoiseNumbers {
                 model: "picture".into(),
                 why: why.clone(),
                 sky_sigma,
-                fraction: f,
-                sky_level: level,
-                level_pixels: below,
-                pixels: k,
+                fraction: e.fraction,
+                sky_level: e.level,
+                level_pixels: e.below,
+                pixels: e.pixels,
                 resolution,
             }
         }

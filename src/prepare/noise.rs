@@ -185,26 +185,51 @@ fn binned(value: &[f32], ok: &[bool], side: usize, n: usize) -> (Vec<f64>, f64) 
     (c, f)
 }
 
-/// The fractional floor f of a picture's errors: the crop (`value`, `ok` where
-/// unmasked, side `side`) averaged to `n × n`; each target pixel with all eight
-/// neighbours valid is predicted by the local quadratic through them (half the four
-/// edge neighbours' sum less a quarter of the four corners': exact for any quadratic,
-/// the least-variance such weights), so the nebula's gradients and curvature at the
-/// fit's resolution do not pass for errors as they did about the neighbours' mean;
-/// the difference is the error times 1.5 (1 + 4/4 + 4/16 = 2.25 in variance). f is
-/// the robust scatter of those errors over the signal (the neighbours' mean), the
-/// sky's part (`sky` per frame pixel, over b = side/n) removed, among pixels of at
-/// least 10 sky sigmas. Returns (f, pixels used); f is 0 with fewer than 20.
-pub fn picture_fraction(
+/// A processed picture's measured errors at the fit's resolution.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PictureErrors {
+    /// The fractional floor f, and the target pixels it was measured on.
+    pub fraction: f64,
+    pub pixels: usize,
+    /// The sky level's error per target pixel, and the target pixels below zero it
+    /// was measured on.
+    pub level: f64,
+    pub below: usize,
+}
+
+/// Both of a picture's error measures, on one averaging of the sky-subtracted crop
+/// (`value`, `ok` where unmasked, side `side`) to `n × n`, `sky` the sky's sigma per
+/// frame pixel (its share, sky / b with b = side / n, is removed from each).
+pub fn picture_errors(
     value: &[f32],
     ok: &[bool],
     side: usize,
     n: usize,
     sky: f64,
-) -> (f64, usize) {
+) -> PictureErrors {
     let n = n.clamp(1, side);
-    let (c, f) = binned(value, ok, side, n);
-    let sb = sky / f;
+    let (c, b) = binned(value, ok, side, n);
+    let sb = sky / b;
+    let (fraction, pixels) = fraction_of(&c, n, sb);
+    let (level, below) = level_of(&c, sb);
+    PictureErrors {
+        fraction,
+        pixels,
+        level,
+        below,
+    }
+}
+
+/// The fractional floor f of a picture's errors from the target pixels `c` (`n × n`,
+/// NaN where unmeasured): each pixel with all eight neighbours valid is predicted by
+/// the local quadratic through them (half the four edge neighbours' sum less a quarter
+/// of the four corners': exact for any quadratic, the least-variance such weights),
+/// so the nebula's gradients and curvature at the fit's resolution do not pass for
+/// errors as they did about the neighbours' mean; the difference is the error times
+/// 1.5 (1 + 4/4 + 4/16 = 2.25 in variance). f is the robust scatter of those errors
+/// over the signal (the neighbours' mean), the sky's part `sb` removed, among pixels
+/// of at least 10 `sb`. Returns (f, pixels used); f is 0 with fewer than 20.
+fn fraction_of(c: &[f64], n: usize, sb: f64) -> (f64, usize) {
     let (mut rel, mut sky_rel) = (vec![], vec![]);
     for y in 1..n.saturating_sub(1) {
         for x in 1..n - 1 {
@@ -234,28 +259,19 @@ pub fn picture_fraction(
     ((m * m - s * s).max(0.0).sqrt().clamp(0.0, 1.0), rel.len())
 }
 
-/// The error of a picture's sky level at the fit's resolution: no nebula's light is
-/// negative, so a target pixel below zero measures the sky's error there (a stretch's
-/// uneven black, a gradient the sky mesh does not follow, a dark lane against the
-/// background glow) plus its noise. The sky-subtracted crop (as `picture_fraction`
-/// takes it) averaged to `n × n`; the robust scatter of the pixels below zero (a
-/// half-normal's: 1.4826 times their median depth), less the sky's sigma over b in
-/// quadrature. Returns (error per target pixel, pixels below zero); 0 with fewer
-/// than 20 such pixels.
-pub fn sky_level_error(
-    value: &[f32],
-    ok: &[bool],
-    side: usize,
-    n: usize,
-    sky: f64,
-) -> (f64, usize) {
-    let (c, f) = binned(value, ok, side, n);
+/// The error of a picture's sky level from the target pixels `c`: no nebula's light
+/// is negative, so a target pixel below zero measures the sky's error there (a
+/// stretch's uneven black, a gradient the sky mesh does not follow, a dark lane
+/// against the background glow) plus its noise: the robust scatter of the pixels
+/// below zero (a half-normal's: 1.4826 times their median depth), less the sky's
+/// part `sb` in quadrature. Returns (error per target pixel, pixels below zero); 0
+/// with fewer than 20 such pixels.
+fn level_of(c: &[f64], sb: f64) -> (f64, usize) {
     let mut depth: Vec<f64> = c.iter().filter(|v| **v < 0.0).map(|v| -v).collect();
     if depth.len() < 20 {
         return (0.0, depth.len());
     }
     let s = 1.4826 * median_f64(&mut depth);
-    let sb = sky / f;
     ((s * s - sb * sb).max(0.0).sqrt(), depth.len())
 }
 
@@ -355,18 +371,22 @@ mod tests {
                 .collect()
         };
         let ok = vec![true; side * side];
-        let (e, k) = sky_level_error(&frame(true, 0.0, &mut g), &ok, side, n, 0.4);
+        let level = |v: &[f32], n| {
+            let p = picture_errors(v, &ok, side, n, 0.4);
+            (p.level, p.below)
+        };
+        let (e, k) = level(&frame(true, 0.0, &mut g), n);
         assert!(k > 1500, "{k} pixels below zero");
         assert!((e / 0.5 - 1.0).abs() < 0.1, "level error {e}");
-        let (e0, _) = sky_level_error(&frame(false, 0.0, &mut g), &ok, side, n, 0.4);
+        let (e0, _) = level(&frame(false, 0.0, &mut g), n);
         assert!(e0 < 0.05, "noise alone: {e0}");
-        let (e1, k1) = sky_level_error(&frame(true, 50.0, &mut g), &ok, side, n, 0.4);
+        let (e1, k1) = level(&frame(true, 50.0, &mut g), n);
         assert!(
             k1 < k && (e1 / 0.5 - 1.0).abs() < 0.1,
             "with a nebula: {e1} ({k1})"
         );
         // Fewer than 20 pixels below zero say nothing.
-        let (e2, k2) = sky_level_error(&frame(false, 50.0, &mut g), &ok, side, 4, 0.4);
+        let (e2, k2) = level(&frame(false, 50.0, &mut g), 4);
         assert_eq!((e2, k2 < 20), (0.0, true));
     }
 
@@ -386,7 +406,8 @@ mod tests {
             })
             .collect();
         let ok = vec![true; side * side];
-        let (f, k) = picture_fraction(&value, &ok, side, n, 0.01);
+        let p = picture_errors(&value, &ok, side, n, 0.01);
+        let (f, k) = (p.fraction, p.pixels);
         assert!(k > 3000, "{k} pixels");
         assert!((f - 0.08).abs() < 0.01, "fraction {f}");
     }
