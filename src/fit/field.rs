@@ -29,6 +29,7 @@ use crate::render::Illumination;
 use crate::render::adjoint::FrontModel;
 use anyhow::{Result, bail};
 use rayon::prelude::*;
+use realfft::{ComplexToReal, RealFftPlanner, RealToComplex};
 use rustfft::num_complex::Complex64;
 use rustfft::{Fft, FftPlanner};
 use std::sync::Arc;
@@ -159,14 +160,33 @@ fn shape_sum(n: usize, hyper: &Hyper) -> f64 {
 }
 
 /// The field's convolution `A` on one level's padded grid (real, symmetric: A = Aᵀ).
+///
+/// Applied by real-to-complex FFTs (half the complex transform's work) on the
+/// half-spectrum `kx <= np/2`, pruned where the box makes lines zero or unwanted: ξ
+/// fills the whole padded grid but the field is needed in the box only, and the
+/// gradient comes from the box only but is needed on the whole grid. At 64³ (a 96³
+/// padded grid) that is 0.43 of the full complex transform's line FFTs per product.
 pub struct Spectrum {
     pub n: usize,
     pub np: usize,
     pub sigma: f64,
-    /// Per mode: the factor applied between an unnormalised forward and inverse FFT.
+    /// `np / 2 + 1`: the half-spectrum's length along x.
+    half: usize,
+    /// Per mode of the half-spectrum, in the z pass's layout `(ky, kx, kz)`: the factor
+    /// applied between an unnormalised forward and inverse FFT.
     factor: Vec<f64>,
+    r2c: Arc<dyn RealToComplex<f64>>,
+    c2r: Arc<dyn ComplexToReal<f64>>,
     fwd: Arc<dyn Fft<f64>>,
     inv: Arc<dyn Fft<f64>>,
+}
+
+/// Where a product's input or output lives: the whole padded grid, or the box alone
+/// (the grid's corner `x, y, z < n`, stored as an `n³` array; zero elsewhere on input).
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Grid {
+    Padded,
+    Box,
 }
 
 impl Spectrum {
@@ -174,22 +194,23 @@ impl Spectrum {
     pub fn new(n: usize, final_n: usize, hyper: &Hyper) -> Result<Self> {
         hyper.check()?;
         let np = padded(n);
+        let half = np / 2 + 1;
         let q_sum = shape_sum(final_n, hyper);
         let big_n = (np * np * np) as f64;
-        let mut factor = vec![0.0; np * np * np];
+        let mut factor = vec![0.0; np * half * np];
         factor
-            .par_chunks_mut(np * np)
+            .par_chunks_mut(half * np)
             .enumerate()
-            .for_each(|(a, plane)| {
-                let ka = freq(a, np) as f64;
-                for b in 0..np {
-                    let kb = freq(b, np) as f64;
-                    for c in 0..np {
-                        let kc = freq(c, np) as f64;
+            .for_each(|(b, lines)| {
+                let kb = freq(b, np) as f64;
+                for c in 0..half {
+                    let kc = c as f64;
+                    for a in 0..np {
+                        let ka = freq(a, np) as f64;
                         let k2 = ka * ka + kb * kb + kc * kc;
                         // The zero mode is the envelope's c0.
                         if k2 > 0.0 {
-                            plane[b * np + c] = hyper.sigma
+                            lines[c * np + a] = hyper.sigma
                                 * (shape(k2, n, np, hyper) / q_sum).sqrt()
                                 / big_n.sqrt();
                         }
@@ -197,13 +218,19 @@ impl Spectrum {
                 }
             });
         let mut planner = FftPlanner::new();
+        let fwd = planner.plan_fft_forward(np);
+        let inv = planner.plan_fft_inverse(np);
+        let mut real = RealFftPlanner::new();
         Ok(Self {
             n,
             np,
             sigma: hyper.sigma,
+            half,
             factor,
-            fwd: planner.plan_fft_forward(np),
-            inv: planner.plan_fft_inverse(np),
+            r2c: real.plan_fft_forward(np),
+            c2r: real.plan_fft_inverse(np),
+            fwd,
+            inv,
         })
     }
 
@@ -217,15 +244,117 @@ impl Spectrum {
 
     /// `A v` on the padded grid.
     pub fn apply(&self, v: &[f64]) -> Vec<f64> {
-        self.convolve(v, &self.factor)
+        self.convolve(v, Grid::Padded, Grid::Padded)
     }
 
-    fn convolve(&self, v: &[f64], factor: &[f64]) -> Vec<f64> {
-        let mut c: Vec<Complex64> = v.par_iter().map(|&r| Complex64::new(r, 0.0)).collect();
-        fft3(&mut c, self.np, self.fwd.as_ref());
-        c.par_iter_mut().zip(factor).for_each(|(c, f)| *c *= f);
-        fft3(&mut c, self.np, self.inv.as_ref());
-        c.into_par_iter().map(|c| c.re).collect()
+    /// `crop(A v)`: the field in the box from ξ on the padded grid.
+    pub fn to_box(&self, v: &[f64]) -> Vec<f64> {
+        self.convolve(v, Grid::Padded, Grid::Box)
+    }
+
+    /// `A extend(g)`: the padded grid's pull-back of `g` given in the box.
+    pub fn from_box(&self, g: &[f64]) -> Vec<f64> {
+        self.convolve(g, Grid::Box, Grid::Padded)
+    }
+
+    /// `A` by a real FFT along x, complex ones along y and z, the factor, and back.
+    /// Lines whose input is zero are not transformed, nor lines whose output is not
+    /// wanted. Each line's transform is the same whatever the thread count.
+    fn convolve(&self, v: &[f64], from: Grid, to: Grid) -> Vec<f64> {
+        let (n, np, h) = (self.n, self.np, self.half);
+        let zero = Complex64::new(0.0, 0.0);
+        // Planes (z) and rows (y) of the grid that the input fills and the output needs.
+        let rows_in = if from == Grid::Box { n } else { np };
+        let rows_out = if to == Grid::Box { n } else { np };
+        let plane = np * h;
+        // s[z][y][kx]: after the x pass, then the y pass (planes z < rows_in).
+        let mut s = vec![zero; np * plane];
+        s.par_chunks_mut(plane)
+            .take(rows_in)
+            .enumerate()
+            .for_each_init(
+                || (vec![0.0; np], vec![zero; self.r2c.get_scratch_len()]),
+                |(line, scratch), (z, p)| {
+                    for y in 0..rows_in {
+                        match from {
+                            Grid::Padded => line.copy_from_slice(&v[(z * np + y) * np..][..np]),
+                            Grid::Box => {
+                                line[..n].copy_from_slice(&v[(z * n + y) * n..][..n]);
+                                line[n..].fill(0.0);
+                            }
+                        }
+                        self.r2c
+                            .process_with_scratch(line, &mut p[y * h..(y + 1) * h], scratch)
+                            .expect("the plan's lengths");
+                    }
+                    self.lines(p, h, self.fwd.as_ref());
+                },
+            );
+        // t[ky][kx][kz]: the z pass, the factor and the inverse z pass, per ky.
+        let mut t = vec![zero; np * plane];
+        {
+            let s = &s;
+            t.par_chunks_mut(plane).enumerate().for_each_init(
+                || vec![zero; self.fwd.get_inplace_scratch_len()],
+                |scratch, (y, rows)| {
+                    for z in 0..rows_in {
+                        let line = &s[z * plane + y * h..][..h];
+                        for (kx, c) in line.iter().enumerate() {
+                            rows[kx * np + z] = *c;
+                        }
+                    }
+                    self.fwd.process_with_scratch(rows, scratch);
+                    rows.iter_mut()
+                        .zip(&self.factor[y * plane..(y + 1) * plane])
+                        .for_each(|(c, f)| *c *= f);
+                    self.inv.process_with_scratch(rows, scratch);
+                },
+            );
+        }
+        // Back to s[z][y][kx] for the planes wanted, the inverse y pass, then the
+        // inverse real FFT of the rows wanted.
+        let side = if to == Grid::Box { n } else { np };
+        let mut out = vec![0.0; side * side * side];
+        let t = &t;
+        out.par_chunks_mut(side * side)
+            .zip(s.par_chunks_mut(plane))
+            .take(rows_out)
+            .enumerate()
+            .for_each_init(
+                || (vec![0.0; np], vec![zero; self.c2r.get_scratch_len()]),
+                |(line, scratch), (z, (o, p))| {
+                    for y in 0..np {
+                        let rows = &t[y * plane..(y + 1) * plane];
+                        for (kx, c) in p[y * h..(y + 1) * h].iter_mut().enumerate() {
+                            *c = rows[kx * np + z];
+                        }
+                    }
+                    self.lines(p, h, self.inv.as_ref());
+                    for y in 0..rows_out {
+                        let spectrum = &mut p[y * h..(y + 1) * h];
+                        // A real field's half-spectrum: these are 0 but for rounding.
+                        spectrum[0].im = 0.0;
+                        if np % 2 == 0 {
+                            spectrum[h - 1].im = 0.0;
+                        }
+                        self.c2r
+                            .process_with_scratch(spectrum, line, scratch)
+                            .expect("the plan's lengths");
+                        o[y * side..(y + 1) * side].copy_from_slice(&line[..side]);
+                    }
+                },
+            );
+        out
+    }
+
+    /// The transform along y of one plane `p[y][kx]` (`np` rows of `h`), by transposing
+    /// it so each kx's line is contiguous.
+    fn lines(&self, p: &mut [Complex64], h: usize, fft: &dyn Fft<f64>) {
+        let np = self.np;
+        let mut t = vec![Complex64::new(0.0, 0.0); np * h];
+        transpose::transpose(p, &mut t, h, np);
+        fft.process(&mut t);
+        transpose::transpose(&t, p, np, h);
     }
 
     /// The padded grid's index of box voxel `(x, y, z)` (the box is the grid's corner).
@@ -244,7 +373,8 @@ impl Spectrum {
     }
 
     /// The padded grid holding `boxed` in the box and 0 elsewhere (`crop`'s adjoint).
-    pub fn extend(&self, boxed: &[f64]) -> Vec<f64> {
+    #[cfg(test)]
+    fn extend(&self, boxed: &[f64]) -> Vec<f64> {
         let mut out = vec![0.0; self.len()];
         for (v, &b) in boxed.iter().enumerate() {
             out[self.embed(v)] = b;
@@ -572,7 +702,7 @@ impl Field {
     fn field_of(&self, theta: &[f64]) -> Vec<f64> {
         let len = self.spectrum.len();
         let c = &theta[len..];
-        let s = self.spectrum.crop(&self.spectrum.apply(&theta[..len]));
+        let s = self.spectrum.to_box(&theta[..len]);
         s.par_iter()
             .zip(&self.r)
             .map(|(s, r)| c[0] + c[1] * r + c[2] * r * r + s)
@@ -582,7 +712,7 @@ impl Field {
     /// `Lᵀ g` for `g` per box voxel: `A` on the padded grid, then each envelope
     /// coefficient's `Σ g r^j` (θ's length).
     fn pull_back(&self, g: &[f64]) -> Vec<f64> {
-        let mut out = self.spectrum.apply(&self.spectrum.extend(g));
+        let mut out = self.spectrum.from_box(g);
         for j in 0..ENVELOPE {
             out.push(
                 g.iter()
@@ -1048,6 +1178,60 @@ mod tests {
             scale > 0.0 && worst < 0.05 * scale,
             "worst {worst} of {scale}"
         );
+    }
+
+    /// The real, pruned products against the full complex convolution `Re F⁻¹ f F v`
+    /// (`fft3` and the spectrum's formula), on an even and an odd padded side: `apply`
+    /// on the whole grid, `to_box` as its crop and `from_box` as the product of the
+    /// box's extension by zeros.
+    #[test]
+    fn the_real_pruned_products_are_the_complex_convolution() {
+        for n in [6, 5] {
+            let h = Hyper::default();
+            let s = Spectrum::new(n, 8, &h).unwrap();
+            let np = s.np;
+            let len = s.len();
+            let q_sum = shape_sum(8, &h);
+            let reference = |v: &[f64]| -> Vec<f64> {
+                let mut c: Vec<Complex64> = v.iter().map(|&r| Complex64::new(r, 0.0)).collect();
+                let mut planner = FftPlanner::new();
+                fft3(&mut c, np, planner.plan_fft_forward(np).as_ref());
+                for (i, c) in c.iter_mut().enumerate() {
+                    let (a, b, d) = (i / (np * np), (i / np) % np, i % np);
+                    let k2 = [a, b, d]
+                        .iter()
+                        .map(|&k| (freq(k, np) as f64).powi(2))
+                        .sum::<f64>();
+                    let f = if k2 > 0.0 {
+                        h.sigma * (shape(k2, n, np, &h) / q_sum).sqrt() / (len as f64).sqrt()
+                    } else {
+                        0.0
+                    };
+                    *c *= f;
+                }
+                fft3(&mut c, np, planner.plan_fft_inverse(np).as_ref());
+                c.iter().map(|c| c.re).collect()
+            };
+            let mut rng = crate::model::synth::Rng::new(n as u64);
+            let v: Vec<f64> = (0..len).map(|_| rng.normal()).collect();
+            let g: Vec<f64> = (0..n * n * n).map(|_| rng.normal()).collect();
+            let close = |a: &[f64], b: &[f64], what: &str| {
+                assert_eq!(a.len(), b.len(), "{what}");
+                let scale = b.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+                let worst = a
+                    .iter()
+                    .zip(b)
+                    .fold(0.0f64, |m, (x, y)| m.max((x - y).abs()));
+                assert!(
+                    scale > 0.0 && worst < 1e-12 * scale,
+                    "{what} n {n}: {worst} of {scale}"
+                );
+            };
+            let full = reference(&v);
+            close(&s.apply(&v), &full, "apply");
+            close(&s.to_box(&v), &s.crop(&full), "to_box");
+            close(&s.from_box(&g), &reference(&s.extend(&g)), "from_box");
+        }
     }
 
     /// `fft3` against the plain triple-sum DFT on a small cube of another side.
