@@ -408,3 +408,82 @@ fn field_chain(solver: &[&str]) {
         "field fit after {resumes} --max-time resumes differs from the uninterrupted one"
     );
 }
+
+/// A run stopped by SIGTERM during the uncertainty ensemble keeps the members it had
+/// finished (`OUT/ensemble/`); `resume` reads them back instead of redoing them, and
+/// its intervals are the uninterrupted run's, bit for bit; the folder is gone after.
+#[test]
+fn an_ensemble_stopped_after_a_member_resumes_from_it_to_the_uninterrupted_intervals() {
+    let root = tempfile::tempdir().unwrap();
+    let args = |out: &Path| -> Vec<String> {
+        fit_args(EXAMPLE, out, &["--prior", "field", "--uncertainty", "full"])
+            .into_iter()
+            .map(|a| match a.as_str() {
+                "accurate" => "fast".into(),
+                "32" => "16".into(),
+                _ => a,
+            })
+            .collect()
+    };
+    // Exit 3 (graded poor: the photograph's stars are not masked) writes every output.
+    let graded = |o: &Output| matches!(o.status.code(), Some(0 | 3));
+    let reference = root.path().join("reference");
+    let o = run_in(Path::new("."), &args(&reference));
+    assert!(graded(&o), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = root.path().join("stopped");
+    let a = args(&out);
+    let a: Vec<&str> = a.iter().map(String::as_str).collect();
+    let child = cmd(&a)
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let first = out.join("ensemble").join("member-001.bin");
+    let t0 = Instant::now();
+    while !first.exists() {
+        std::thread::sleep(Duration::from_millis(5));
+        assert!(
+            t0.elapsed() < Duration::from_secs(300),
+            "no member finished"
+        );
+    }
+    unsafe { libc_kill(child.id() as i32, SIGTERM) };
+    let o = child.wait_with_output().unwrap();
+    assert_eq!(
+        o.status.code(),
+        Some(75),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(first.exists(), "the finished member was not kept");
+    let r = run_in(
+        Path::new("."),
+        &["resume".into(), out.display().to_string(), "-q".into()],
+    );
+    assert!(graded(&r), "{}", String::from_utf8_lossy(&r.stderr));
+    assert!(
+        !out.join("ensemble").exists(),
+        "the members' folder was left behind"
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let resumed = report["uncertainty"]["members_resumed"].as_u64().unwrap();
+    assert!(resumed >= 1, "resume redid every member");
+    let read = |dir: &Path, name: &str| -> Vec<f32> {
+        let f = hdf5_metno::File::open(dir.join("volume.h5")).unwrap();
+        f.dataset(name).unwrap().read_raw::<f32>().unwrap()
+    };
+    for name in [
+        "density",
+        "density_lo",
+        "density_hi",
+        "density_median",
+        "density_lo95",
+        "density_hi95",
+        "density_std",
+    ] {
+        assert!(
+            same(&read(&out, name), &read(&reference, name)),
+            "{name} after resuming with {resumed} kept members differs from the uninterrupted run's"
+        );
+    }
+}

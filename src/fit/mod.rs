@@ -559,12 +559,16 @@ fn outputs(
         seed,
         backend.as_mut(),
         &o.volume_file,
+        Some(out),
     )?;
     if let Some(e) = &ens {
         e.write(out, &o.volume_file)?;
+        uncertainty::forget_members(out);
         progress.note(&format!(
-            "uncertainty ({mode}): {} members of {} sweep{} in {:.1} s; /density_{{lo,hi,std,median,lo95,hi95}} in volume.h5 and as FITS beside it; κ·M 68% interval {:.4e} to {:.4e}",
-            e.members, e.sweeps, if e.sweeps == 1 { "" } else { "s" }, e.seconds, e.extinction_area_interval.0, e.extinction_area_interval.1
+            "uncertainty ({mode}): {} members of {} sweep{} in {:.1} s{}; /density_{{lo,hi,std,median,lo95,hi95}} in volume.h5 and as FITS beside it; κ·M 68% interval {:.4e} to {:.4e}",
+            e.members, e.sweeps, if e.sweeps == 1 { "" } else { "s" }, e.seconds,
+            if e.resumed > 0 { format!(" ({} of them finished before the run was stopped)", e.resumed) } else { String::new() },
+            e.extinction_area_interval.0, e.extinction_area_interval.1
         ));
     }
     report::write_all(

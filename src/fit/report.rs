@@ -94,6 +94,10 @@ pub struct UncertaintyNumbers {
     /// Whether the members are posterior samples (`--prior field`).
     #[serde(default)]
     pub posterior: bool,
+    /// Members a stopped run had finished, which the resumed run took as they were
+    /// (`seconds` counts only the resumed run's work).
+    #[serde(default)]
+    pub members_resumed: usize,
 }
 
 /// The report's uncertainty line: what the ensemble gave and what it covers.
@@ -425,6 +429,7 @@ pub fn write_all(
                 column_tau_relative_width: percentile(widths, 0.5),
                 member_chi2_per_pixel: e.member_chi2.clone(),
                 posterior: e.route == crate::fit::uncertainty::Route::Posterior,
+                members_resumed: e.resumed,
             }
         }),
     };

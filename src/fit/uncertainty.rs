@@ -140,7 +140,10 @@ pub struct Ensemble {
     pub top_std: Image,
     /// Each member's chi² per weighted pixel against its own noisy target.
     pub member_chi2: Vec<f64>,
+    /// Seconds of this run's work on the ensemble (members a stopped run had finished
+    /// are read back, not redone: `resumed` of them).
     pub seconds: f64,
+    pub resumed: usize,
 }
 
 /// What a random-field fit's members need beyond the problem: the main fit's
@@ -370,6 +373,11 @@ pub fn interval(route: Route, xs: &[f64], main: f64, level: Level) -> (f64, f64,
 /// and its densities `rho`); None for `off`. `seed` makes it reproducible (the
 /// input's checksum). Without the field the members run the per-voxel line searches
 /// whichever strategy made the main fit.
+///
+/// With `out`, each finished member is kept in `OUT/ensemble/` (`Members`), so a run
+/// stopped by a signal during the ensemble resumes from its last finished member
+/// (`forget_members` removes them once the ensemble is written).
+#[allow(clippy::too_many_arguments)]
 pub fn estimate(
     mode: Mode,
     p: &Problem,
@@ -378,9 +386,15 @@ pub fn estimate(
     seed: u64,
     backend: &mut dyn Backend,
     vf: &VolumeFile,
+    out: Option<&Path>,
 ) -> Result<Option<Ensemble>> {
     let Some((members, sweeps)) = size(mode, k) else {
         return Ok(None);
+    };
+    // MGVI draws every member from one linearisation up front: nothing to resume.
+    let store = match out {
+        Some(dir) if !mgvi(k) => Some(Members::new(dir, mode, members, sweeps, seed, p, rho, k)),
+        _ => None,
     };
     let route = if k.field.is_some() {
         Route::Posterior
@@ -397,6 +411,7 @@ pub fn estimate(
     let stars = vf.scene_stars()?;
     let npix = p.weight.iter().filter(|&&w| w > 0.0).count().max(1) as f64;
     let mut member_chi2 = vec![];
+    let mut resumed = 0;
     let stopped_at = |m: usize| -> Result<()> {
         match super::interrupt::requested() {
             Some(signal) => Err(super::interrupt::Stopped {
@@ -416,17 +431,26 @@ pub fn estimate(
     for m in 0..members {
         let stopped = || stopped_at(m);
         stopped()?;
-        let (v, err) = if let Some(s) = sampled.next() {
+        let kept = store.as_ref().and_then(|s| s.load(m, p.n));
+        let (v, err) = if let Some((v, err, state)) = kept {
+            rng = Rng::from_state(state);
+            resumed += 1;
+            (v, err)
+        } else if let Some(s) = sampled.next() {
             s
         } else {
             let problem = Problem {
                 target: redraw_noise(p, &mut rng),
                 ..p.clone()
             };
-            match &k.field {
+            let member = match &k.field {
                 Some(f) => field_member(problem, rho, f, sweeps, &mut rng, &stopped)?,
                 None => noise_member(problem, rho, k, sweeps, &mut rng, &stopped)?,
+            };
+            if let Some(s) = &store {
+                s.save(m, &member.0, member.1, rng.state())?;
             }
+            member
         };
         cols.push(column_tau(&v, p.dust.kappa));
         areas.push(
@@ -490,7 +514,128 @@ pub fn estimate(
         top_std,
         member_chi2,
         seconds: t0.elapsed().as_secs_f64(),
+        resumed,
     }))
+}
+
+/// The finished members of one ensemble, one file each in `OUT/ensemble/`: a member's
+/// densities, chi² and the generator's state after it, under a key of everything the
+/// ensemble depends on (the main fit's densities and θ, the target, its weights, the
+/// mode and the seed). A file whose key, shape or checksum does not match is not used
+/// (that member is redone), so a stale or damaged file never changes a result.
+struct Members {
+    dir: std::path::PathBuf,
+    key: String,
+}
+
+const MEMBER_MAGIC: &[u8] = b"nebula3d ensemble member 1\n";
+
+impl Members {
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        out: &Path,
+        mode: Mode,
+        members: usize,
+        sweeps: usize,
+        seed: u64,
+        p: &Problem,
+        rho: &[f32],
+        k: &Knobs,
+    ) -> Self {
+        use crate::io::volume::{f32_bytes, sha256_parts};
+        let f64_bytes = |v: &[f64]| -> Vec<u8> { v.iter().flat_map(|x| x.to_le_bytes()).collect() };
+        let knobs = format!(
+            "{mode:?} {members} {sweeps} {seed} {:?} {:e} {:e} {:?} {:e} {} {:?}",
+            k.order,
+            k.rho_step,
+            k.line_tol,
+            k.prior,
+            k.prior_weight,
+            k.preset_sweeps,
+            k.field.as_ref().map(|f| (
+                f.hyper,
+                f.illumination,
+                &f.nuisance.sky,
+                f.solver,
+                f.sampler
+            )),
+        );
+        let theta = k
+            .field
+            .as_ref()
+            .map(|f| f64_bytes(&f.state.x))
+            .unwrap_or_default();
+        let key = sha256_parts(&[
+            knobs.as_bytes(),
+            &f32_bytes(rho),
+            &f64_bytes(&p.target),
+            &f64_bytes(&p.weight),
+            &theta,
+        ]);
+        Self {
+            dir: out.join("ensemble"),
+            key,
+        }
+    }
+
+    fn path(&self, m: usize) -> std::path::PathBuf {
+        self.dir.join(format!("member-{:03}.bin", m + 1))
+    }
+
+    fn save(&self, m: usize, v: &Volume, err: f64, state: u64) -> Result<()> {
+        std::fs::create_dir_all(&self.dir)
+            .with_context(|| format!("cannot create {}", self.dir.display()))?;
+        let mut b = MEMBER_MAGIC.to_vec();
+        b.extend(self.key.as_bytes());
+        for x in [m as u64, state, v.nx as u64] {
+            b.extend(x.to_le_bytes());
+        }
+        for x in [err, v.voxel_size] {
+            b.extend(x.to_le_bytes());
+        }
+        b.extend(crate::io::volume::f32_bytes(&v.density));
+        let sum = crate::io::volume::sha256_parts(&[&b]);
+        b.extend(sum.as_bytes());
+        atomic::write_bytes(&self.path(m), &b)
+    }
+
+    /// Member `m` of a cube of side `n` as `save` wrote it: (volume, chi², generator
+    /// state after it), or None.
+    fn load(&self, m: usize, n: usize) -> Option<(Volume, f64, u64)> {
+        let b = std::fs::read(self.path(m)).ok()?;
+        let sum_len = crate::io::volume::sha256_parts(&[b""]).len();
+        let body = b.len().checked_sub(sum_len)?;
+        let (b, sum) = b.split_at(body);
+        if sum != crate::io::volume::sha256_parts(&[b]).as_bytes() {
+            return None;
+        }
+        let rest = b
+            .strip_prefix(MEMBER_MAGIC)?
+            .strip_prefix(self.key.as_bytes())?;
+        let word = |i: usize| -> Option<[u8; 8]> { rest.get(8 * i..8 * i + 8)?.try_into().ok() };
+        let (index, state, side) = (
+            u64::from_le_bytes(word(0)?),
+            u64::from_le_bytes(word(1)?),
+            u64::from_le_bytes(word(2)?),
+        );
+        let (err, h) = (f64::from_le_bytes(word(3)?), f64::from_le_bytes(word(4)?));
+        let data = &rest[40..];
+        if index != m as u64 || side != n as u64 || data.len() != 4 * n * n * n {
+            return None;
+        }
+        let density = data
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+            .collect();
+        let v = Volume::from_density(n, n, n, h, density).ok()?;
+        Some((v, err, state))
+    }
+}
+
+/// Removes the finished members `estimate` kept in `out` (call once the ensemble is
+/// written: until then they are what a resumed run goes on from).
+pub fn forget_members(out: &Path) {
+    let _ = std::fs::remove_dir_all(out.join("ensemble"));
 }
 
 /// The report's top view: the observer at +y.
@@ -667,6 +812,57 @@ impl Ensemble {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A kept member reads back exactly; one with a flipped byte, another ensemble's
+    /// key or another member's index is not used.
+    #[test]
+    fn kept_members_read_back_exactly_and_damaged_ones_are_not_used() {
+        use crate::model::dust::Dust;
+        use crate::model::scene::Star;
+        let n = 3;
+        let p = Problem {
+            n,
+            h: 1.0 / n as f64,
+            dust: Dust::new(0.6, 0.6, 1.0).unwrap(),
+            stars: vec![Star::new(glam::DVec3::ZERO, 1.0).unwrap()],
+            target: vec![0.5; n * n],
+            weight: vec![1.0; n * n],
+        };
+        let k = Knobs {
+            order: Order::Shells,
+            rho_step: 1e-3,
+            line_tol: 3e-3,
+            prior: Prior::None,
+            prior_weight: 0.0,
+            preset_sweeps: 4,
+            field: None,
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let rho = vec![0.25f32; n * n * n];
+        let store = Members::new(dir.path(), Mode::Fast, 3, 1, 7, &p, &rho, &k);
+        let mut v = Volume::new(n, n, n, p.h).unwrap();
+        v.density = (0..n * n * n).map(|i| i as f32 * 0.125).collect();
+        store.save(1, &v, 2.5, 0xDEAD_BEEF).unwrap();
+        let (w, err, state) = store.load(1, n).expect("the member reads back");
+        assert_eq!(
+            (w.density, w.voxel_size, err, state),
+            (v.density.clone(), v.voxel_size, 2.5, 0xDEAD_BEEF)
+        );
+        assert!(store.load(0, n).is_none(), "no file for member 1");
+        assert!(store.load(1, n + 1).is_none(), "another grid");
+        let other = Members::new(dir.path(), Mode::Fast, 3, 1, 8, &p, &rho, &k);
+        assert!(other.load(1, n).is_none(), "another seed's key");
+        let path = store.path(1);
+        let mut b = std::fs::read(&path).unwrap();
+        let i = b.len() - 100;
+        b[i] ^= 1;
+        std::fs::write(&path, &b).unwrap();
+        assert!(store.load(1, n).is_none(), "a flipped byte");
+        std::fs::write(&path, b"short").unwrap();
+        assert!(store.load(1, n).is_none(), "a truncated file");
+        forget_members(dir.path());
+        assert!(!dir.path().join("ensemble").exists());
+    }
 
     #[test]
     fn the_interval_factor_is_the_normal_prediction_interval() {

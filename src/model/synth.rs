@@ -13,6 +13,16 @@ impl Rng {
         Self(seed ^ 0x9E37_79B9_7F4A_7C15)
     }
 
+    /// The generator's whole state, to go on from later (`from_state`).
+    pub fn state(&self) -> u64 {
+        self.0
+    }
+
+    /// The generator where `state` left it.
+    pub fn from_state(state: u64) -> Self {
+        Self(state)
+    }
+
     pub fn next_u64(&mut self) -> u64 {
         self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
         let mut z = self.0;
