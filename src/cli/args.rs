@@ -606,7 +606,11 @@ fn settings_checked(
         out: out.to_path_buf(),
         prepare: prep.options()?,
         resolution,
-        levels: level_sizes_from(resolution, rec.levels, preset.coarsest())?,
+        levels: level_sizes_from(
+            resolution,
+            rec.levels,
+            preset.coarsest_for(rec.prior.unwrap_or(crate::fit::optimize::Prior::Smooth)),
+        )?,
         field: Default::default(),
         star_luminosity: match rec.star_luminosity.first() {
             Some(Luminosity::Value(l)) => positive(Some(*l), 1.0, "--star-luminosity")?,

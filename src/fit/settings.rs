@@ -41,6 +41,18 @@ impl Preset {
             Self::Accurate => 4,
         }
     }
+
+    /// `coarsest` for a fit under `prior`: the random field starts at 8³ at the
+    /// coarsest. At 4³ (a 6³ padded grid) the field is little more than its envelope,
+    /// and on ideal_clumps64 that level set an overall density the finer levels kept:
+    /// `--preset accurate` ended at 19 times the true mass, column optical depth median
+    /// 0.97 against 0.06, graded good (docs/BENCHMARKS.md, "Presets under the field").
+    pub fn coarsest_for(&self, prior: super::optimize::Prior) -> usize {
+        match prior {
+            super::optimize::Prior::Field => self.coarsest().max(8),
+            _ => self.coarsest(),
+        }
+    }
 }
 
 /// Where each level's fit starts.
