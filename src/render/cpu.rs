@@ -332,6 +332,20 @@ impl OctantBuffer {
     }
 
     /// Adds the box into a full grid.
+    /// The box's values of the whole-grid `x`, as float64 (exact: every density type
+    /// converts exactly).
+    fn gather<D: Density>(&self, x: &[D]) -> Vec<f64> {
+        let [dx, dy, dz] = self.dims;
+        let mut out = Vec::with_capacity(dx * dy * dz);
+        for z in 0..dz {
+            for y in 0..dy {
+                let g = self.lo[0] + self.n[0] * (self.lo[1] + y + self.n[1] * (self.lo[2] + z));
+                out.extend(x[g..g + dx].iter().map(|&v| v.into()));
+            }
+        }
+        out
+    }
+
     fn add_into(&self, out: &mut [f64]) {
         let [dx, dy, dz] = self.dims;
         for z in 0..dz {
@@ -385,10 +399,19 @@ impl Segments {
         self.start[k] as usize..self.start[k + 1] as usize
     }
 
-    fn dot<D: Density>(&self, k: usize, x: &[D]) -> f64 {
+    fn dot(&self, k: usize, x: &[f64]) -> f64 {
         self.range(k)
-            .map(|e| x[self.cell[e] as usize].into() * self.len[e] as f64)
+            .map(|e| x[self.cell[e] as usize] * self.len[e] as f64)
             .sum()
+    }
+
+    /// Moves every cell to its index in `b` (each segment lies in the box).
+    fn localise(&mut self, b: &OctantBuffer, ranges: impl Iterator<Item = std::ops::Range<usize>>) {
+        for r in ranges {
+            for c in &mut self.cell[r] {
+                *c = b.local(*c as usize) as u32;
+            }
+        }
     }
 
     fn bytes(&self) -> usize {
@@ -403,12 +426,12 @@ struct OctantSweep {
     voxel: Vec<u32>,
     node: Vec<[u32; 4]>,
     w: Vec<[f32; 4]>,
+    /// The stencils' segments, their cells as indices into the octant's box.
     local: Segments,
-    /// The same voxels, nodes and segment cells as indices into the octant's box
-    /// (`OctantBuffer`), for the transpose.
+    /// The same voxels and nodes as indices into the octant's box (`OctantBuffer`),
+    /// for the transpose.
     voxel_box: Vec<u32>,
     node_box: Vec<[u32; 4]>,
-    cell_box: Vec<u32>,
 }
 
 /// `tau_field` of one star as a precomputed linear operator `tau = kh · M x`: the
@@ -425,10 +448,9 @@ pub struct IlluminationOperator {
     exact: Vec<u32>,
     rays: Segments,
     octants: Vec<OctantSweep>,
-    /// Per exact voxel: the octant its ray lies in, and the ray's cells as indices
-    /// into that octant's box.
+    /// Per exact voxel: the octant whose box holds its ray (whose cells are indices
+    /// into that box).
     exact_octant: Vec<u8>,
-    ray_cells_box: Vec<u32>,
     /// Per octant: (exact voxel's position in `exact`, its index in the box) for the
     /// exact voxels inside the box (where the sweep hands them lambda).
     exact_in_box: Vec<Vec<(u32, u32)>>,
@@ -488,7 +510,6 @@ impl IlluminationOperator {
                     local: Segments::default(),
                     voxel_box: vec![],
                     node_box: vec![],
-                    cell_box: vec![],
                 };
                 let b = OctantBuffer::new(sc, n, sign);
                 for i in octant_sweep_order(sc, n, sign, radius) {
@@ -511,12 +532,8 @@ impl IlluminationOperator {
                     .iter()
                     .map(|nd| nd.map(|v| b.local(v as usize) as u32))
                     .collect();
-                o.cell_box = o
-                    .local
-                    .cell
-                    .iter()
-                    .map(|&v| b.local(v as usize) as u32)
-                    .collect();
+                let all = 0..o.local.cell.len();
+                o.local.localise(&b, std::iter::once(all));
                 octants.push(o);
             }
         }
@@ -528,11 +545,16 @@ impl IlluminationOperator {
             .iter()
             .map(|&v| octant_of(cell_of(v as usize, n), sc) as u8)
             .collect();
-        let mut ray_cells_box = vec![0u32; rays.cell.len()];
-        for (k, &o) in exact_octant.iter().enumerate() {
-            for e in rays.range(k) {
-                ray_cells_box[e] = boxes[o as usize].local(rays.cell[e] as usize) as u32;
-            }
+        // Each exact ray lies in its octant's box: its cells are stored as indices
+        // there (one index per cell serves the render and the transpose).
+        for (o, b) in boxes.iter().enumerate() {
+            let mine: Vec<std::ops::Range<usize>> = exact_octant
+                .iter()
+                .enumerate()
+                .filter(|(_, e)| **e as usize == o)
+                .map(|(k, _)| rays.range(k))
+                .collect();
+            rays.localise(b, mine.into_iter());
         }
         let exact_in_box = if fast {
             boxes
@@ -557,20 +579,18 @@ impl IlluminationOperator {
             rays,
             octants,
             exact_octant,
-            ray_cells_box,
             exact_in_box,
         })
     }
 
     /// Bytes the operator holds.
     pub fn bytes(&self) -> usize {
-        self.exact.len() * 4
+        self.exact.len() * 5
             + self.rays.bytes()
-            + self.ray_cells_box.len() * 4
             + self
                 .octants
                 .iter()
-                .map(|o| o.voxel.len() * 56 + o.local.bytes() + o.cell_box.len() * 4)
+                .map(|o| o.voxel.len() * 56 + o.local.bytes())
                 .sum::<usize>()
     }
 
@@ -582,11 +602,18 @@ impl IlluminationOperator {
         let ptr = Shared(tau.as_mut_ptr());
         let ptr = &ptr;
         let kh = self.kh;
+        // The densities of each octant's box, where the segments' cells point.
+        let boxed: Vec<Vec<f64>> = octant_signs()
+            .into_par_iter()
+            .map(|sign| OctantBuffer::new(self.sc, self.n, sign).gather(x))
+            .collect();
         self.exact.par_iter().enumerate().for_each(|(k, &v)| {
+            let x = &boxed[self.exact_octant[k] as usize];
             // SAFETY: every exact voxel is written once.
             unsafe { *ptr.0.add(v as usize) = kh * self.rays.dot(k, x) };
         });
-        self.octants.par_iter().for_each(|o| {
+        // `octants` holds every octant in `octant_signs` order, as `boxed` does.
+        self.octants.par_iter().zip(&boxed).for_each(|(o, x)| {
             for k in 0..o.voxel.len() {
                 // SAFETY: octants write their own voxels and read their own or the
                 // exact ones (see `tau_field`).
@@ -624,7 +651,7 @@ impl IlluminationOperator {
                         }
                         let kl = kh * l;
                         for e in o.local.range(k) {
-                            g.data[o.cell_box[e] as usize] += kl * o.local.len[e] as f64;
+                            g.data[o.local.cell[e] as usize] += kl * o.local.len[e] as f64;
                         }
                     }
                     (up, g)
@@ -649,7 +676,7 @@ impl IlluminationOperator {
                     }
                     let kl = kh * l;
                     for e in self.rays.range(k) {
-                        g.data[self.ray_cells_box[e] as usize] += kl * self.rays.len[e] as f64;
+                        g.data[self.rays.cell[e] as usize] += kl * self.rays.len[e] as f64;
                     }
                 }
                 g
