@@ -830,8 +830,16 @@ impl Field {
     /// `evaluate` borrows the field; the terms and optical depths follow the accepted
     /// point together.
     fn sweep_lbfgs(&mut self, deadline: Option<Instant>) -> SweepStats {
-        let mut point = self.point.clone();
-        let mut memory = self.memory.clone();
+        // Moved out, not copied (the memory's pairs are most of a fit's bytes: 0.45 GB at
+        // 128³): `evaluate` reads neither.
+        let empty = Point {
+            x: vec![],
+            f: 0.0,
+            g: vec![],
+            diag: vec![],
+        };
+        let mut point = std::mem::replace(&mut self.point, empty);
+        let mut memory = std::mem::take(&mut self.memory);
         let mut state = (self.terms.clone(), std::mem::take(&mut self.x));
         let this = &*self;
         let s = super::gradient::sweep_within(
