@@ -331,7 +331,6 @@ impl OctantBuffer {
             && (z >= self.lo[2] && z - self.lo[2] < self.dims[2])
     }
 
-    /// Adds the box into a full grid.
     /// The box's values of the whole-grid `x`, as float64 (exact: every density type
     /// converts exactly).
     fn gather<D: Density>(&self, x: &[D]) -> Vec<f64> {
@@ -346,6 +345,7 @@ impl OctantBuffer {
         out
     }
 
+    /// Adds the box into a full grid.
     fn add_into(&self, out: &mut [f64]) {
         let [dx, dy, dz] = self.dims;
         for z in 0..dz {
