@@ -16,7 +16,6 @@ use std::time::Instant;
 /// synthetic nebula at `side` pixels, plus sky, foreground stars and noise; returns
 /// the path written and the truth volume.
 pub fn synthetic_frame(path: &std::path::Path, side: usize, seed: u64) -> Result<(Volume, f64)> {
-    use crate::io::output::{Card, card, write_fits};
     let dust = Dust::default();
     let truth = synth::nebula(64, 64, 64, seed, 1.0, dust.kappa)?;
     let stars = [Star::new(DVec3::ZERO, 1.0)?];
@@ -51,11 +50,7 @@ pub fn synthetic_frame(path: &std::path::Path, side: usize, seed: u64) -> Result
             img.data[y * side + x] = v as f32;
         }
     }
-    write_fits(
-        path,
-        &[&img],
-        &vec![card("BUNIT", Card::Text("unit".into()), "")],
-    )?;
+    write_frame(path, &img)?;
     Ok((truth, sigma))
 }
 
@@ -64,19 +59,24 @@ pub fn synthetic_frame(path: &std::path::Path, side: usize, seed: u64) -> Result
 /// border is the sky that prepare measures), plus a sky of 10 sigma and Gaussian
 /// noise of `noise` times the median lit pixel; no stars. Returns sigma.
 pub fn ideal_frame(path: &std::path::Path, truth: &Volume, noise: f64, seed: u64) -> Result<f64> {
-    use crate::io::output::{Card, card, write_fits};
     let stars = [Star::new(DVec3::ZERO, 1.0)?];
     let scene = Scene::new(truth, Dust::default(), &stars)?;
     let cam = Camera::new(ViewSpec::Front, truth, None, Some(1))?;
     let img = crate::render::cpu::CpuBackend::new().render(&scene, &cam)?;
     let mut rng = synth::Rng::new(seed ^ 0xF00D);
     let (frame, sigma) = framed(&img, noise, &mut rng);
+    write_frame(path, &frame)?;
+    Ok(sigma)
+}
+
+/// Writes a benchmark frame: one image HDU in arbitrary units.
+fn write_frame(path: &std::path::Path, img: &crate::render::Image) -> Result<()> {
+    use crate::io::output::{Card, card, write_fits};
     write_fits(
         path,
-        &[&frame],
+        &[img],
         &vec![card("BUNIT", Card::Text("unit".into()), "")],
-    )?;
-    Ok(sigma)
+    )
 }
 
 /// The lit pixels of `img` (above 1e-6 of its peak), sorted.
@@ -139,7 +139,6 @@ pub fn ideal_frame_stars(
     noise: f64,
     seed: u64,
 ) -> Result<(f64, crate::render::Image)> {
-    use crate::io::output::{Card, card, write_fits};
     let scene = Scene::new(truth, Dust::default(), stars)?;
     let cam = Camera::new(ViewSpec::Front, truth, None, Some(1))?;
     let img = crate::render::cpu::CpuBackend::new().render(&scene, &cam)?;
@@ -149,11 +148,7 @@ pub fn ideal_frame_stars(
     let median = lit[lit.len() / 2] as f64;
     let mut rng = synth::Rng::new(seed ^ 0x57A2);
     let (frame, sigma) = framed(&img, noise * p90 / median, &mut rng);
-    write_fits(
-        path,
-        &[&frame],
-        &vec![card("BUNIT", Card::Text("unit".into()), "")],
-    )?;
+    write_frame(path, &frame)?;
     Ok((sigma, img))
 }
 
