@@ -28,7 +28,7 @@ pub fn prior_draw(n: usize, seed: u64, hyper: &Hyper) -> Result<Volume> {
     let mut rng = Rng::new(seed ^ 0x0C0F_EE28);
     let np = padded(n);
     let xi: Vec<f64> = (0..np * np * np).map(|_| rng.normal()).collect();
-    let field = spectrum.crop(&spectrum.apply(&xi));
+    let field = spectrum.to_box(&xi);
     let mean_voxel = (-0.5 * hyper.sigma * hyper.sigma).exp() / n as f64;
     let c0 = mean_voxel.ln() + 0.5 * rng.normal();
     let c1 = rng.range(-4.0, -1.0);

@@ -358,14 +358,16 @@ impl Spectrum {
     }
 
     /// The padded grid's index of box voxel `(x, y, z)` (the box is the grid's corner).
+    #[cfg(test)]
     fn embed(&self, v: usize) -> usize {
         let (n, np) = (self.n, self.np);
         let (x, y, z) = (v % n, (v / n) % n, v / (n * n));
         (z * np + y) * np + x
     }
 
-    /// The field in the box from its padded grid.
-    pub fn crop(&self, padded: &[f64]) -> Vec<f64> {
+    /// The field in the box from its padded grid (`to_box` applies `A` and crops in one).
+    #[cfg(test)]
+    fn crop(&self, padded: &[f64]) -> Vec<f64> {
         (0..self.n * self.n * self.n)
             .into_par_iter()
             .map(|v| padded[self.embed(v)])
