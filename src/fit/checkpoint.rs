@@ -112,9 +112,7 @@ fn checksum(settings_json: &str, c: &Checkpoint, log_text: &str, bands: Option<&
     // The gradient fit's state: x, the L-BFGS pairs and the iteration count.
     let mut gradient: Vec<u8> = Vec::new();
     if let Some(g) = &c.gradient {
-        for v in &g.x {
-            gradient.extend(v.to_le_bytes());
-        }
+        gradient.extend(crate::io::volume::f64_bytes(&g.x));
         for pair in g.memory.s.iter().chain(&g.memory.y) {
             gradient.extend(crate::io::volume::f32_bytes(pair));
         }

@@ -542,8 +542,7 @@ impl Members {
         rho: &[f32],
         k: &Knobs,
     ) -> Self {
-        use crate::io::volume::{f32_bytes, sha256_parts};
-        let f64_bytes = |v: &[f64]| -> Vec<u8> { v.iter().flat_map(|x| x.to_le_bytes()).collect() };
+        use crate::io::volume::{f32_bytes, f64_bytes, sha256_parts};
         let knobs = format!(
             "{mode:?} {members} {sweeps} {seed} {:?} {:e} {:e} {:?} {:e} {} {:?}",
             k.order,

@@ -599,6 +599,11 @@ pub fn f32_bytes(v: &[f32]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
 
+/// Values as little-endian float64 bytes, in order (for checksums and keys).
+pub fn f64_bytes(v: &[f64]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
 impl VolumeFile {
     /// SHA-256 over the densities, the shape and the physics a render uses (voxel
     /// size, dust, star) and the settings the volume was made with: a flipped bit in
